@@ -1,0 +1,45 @@
+# Two entry points for a fresh machine: `make demo` (the simulated flight) and `make test`.
+# Each sets up what it needs: the Debian packages, a virtual environment in .venv, the Python packages.
+PY ?= python3
+VENV := .venv
+BIN := $(VENV)/bin
+STAMP := $(VENV)/.installed
+APT_PKGS := mosquitto systemd
+
+.PHONY: demo test test-fast lint deps sysdeps table clean
+
+sysdeps:
+	@missing=""; for p in $(APT_PKGS); do dpkg -s $$p >/dev/null 2>&1 || missing="$$missing $$p"; done; \
+	if [ -n "$$missing" ]; then \
+	  echo "installing Debian packages:$$missing"; \
+	  SUDO=$$( [ "$$(id -u)" = 0 ] || echo sudo ); \
+	  $$SUDO apt-get update -qq && DEBIAN_FRONTEND=noninteractive $$SUDO apt-get install -y -qq --no-install-recommends $$missing; \
+	fi
+
+$(STAMP): pyproject.toml
+	test -x $(BIN)/python || $(PY) -m venv $(VENV)
+	$(BIN)/python -m pip install -q --upgrade pip
+	$(BIN)/python -m pip install -q -e '.[dev]'
+	touch $(STAMP)
+
+deps: $(STAMP)
+
+demo: sysdeps deps
+	$(BIN)/python -m svt_sim.demo
+
+test: sysdeps deps
+	$(BIN)/ruff check .
+	$(BIN)/mypy
+	$(BIN)/python -m pytest -n 2 --dist loadgroup
+
+test-fast: deps
+	$(BIN)/python -m pytest -m 'not slow and not integration'
+
+lint: deps
+	$(BIN)/ruff check . && $(BIN)/mypy
+
+table: deps
+	$(BIN)/svt-sim table --runs 4 --out results
+
+clean:
+	rm -rf $(VENV) .pytest_cache .mypy_cache .ruff_cache

@@ -1,0 +1,117 @@
+"""Records passed between the pieces of the pure core. Units and frames are in the names."""
+
+from __future__ import annotations
+
+import enum
+from dataclasses import dataclass
+
+import numpy as np
+from numpy.typing import NDArray
+
+__all__ = [
+    "Detection",
+    "Mode",
+    "PursuerState",
+    "SwitchReason",
+    "TargetEstimate",
+    "TargetObservation",
+    "TickRecord",
+]
+
+F64 = NDArray[np.float64]
+
+
+@dataclass(frozen=True, slots=True)
+class PursuerState:
+    """What telemetry tells about the pursuer at time t_s (monotonic seconds)."""
+
+    t_s: float
+    p_ned_m: F64
+    v_ned_m_s: F64
+    roll_rad: float
+    pitch_rad: float
+    yaw_rad: float
+
+
+@dataclass(frozen=True, slots=True)
+class Detection:
+    """One marker seen in one image: corners in pixels (TL, TR, BR, BL) and its pose in the camera frame."""
+
+    marker_id: int
+    corners_px: F64  # (4, 2)
+    p_cam_m: F64  # marker centre in the camera optical frame
+    reproj_err_px: float
+
+
+@dataclass(frozen=True, slots=True)
+class TargetObservation:
+    """A detection turned into a target position in NED with the pursuer's pose at the frame's capture time."""
+
+    t_capture_s: float
+    p_ned_m: F64
+    range_m: float
+    detection: Detection
+
+
+@dataclass(frozen=True, slots=True)
+class TargetEstimate:
+    """The filter's belief at t_s: position, velocity and their 6x6 covariance (NED)."""
+
+    t_s: float
+    p_ned_m: F64
+    v_ned_m_s: F64
+    P: F64  # covariance over [p, v]
+    t_last_update_s: float  # capture time of the last fused detection (-inf if none)
+
+    @property
+    def age_s(self) -> float:
+        return self.t_s - self.t_last_update_s
+
+    def is_finite(self) -> bool:
+        return bool(np.all(np.isfinite(self.p_ned_m)) and np.all(np.isfinite(self.v_ned_m_s)))
+
+
+class Mode(enum.Enum):
+    """The tracker's mode; the same names appear in logs and on MQTT."""
+
+    IDLE = "idle"  # no target ever seen: hold
+    VISUAL = "visual"  # tracking the target in view
+    RECOVERY = "recovery"  # flying to the recovery pose
+    SEARCH = "search"  # recovery timed out: widen from the still-growing reach set
+    LOST = "lost"  # search timed out: hold and report the target lost
+    HOLD = "hold"  # Baseline's "not visible": hold position
+
+
+class SwitchReason(enum.Enum):
+    FIRST_DETECTION = "first_detection"
+    REACQUIRED = "reacquired"
+    TARGET_LEFT_VIEW = "target_left_view"  # prediction leaves the image and no detection confirms it
+    DETECTION_TIMEOUT = "detection_timeout"  # no detection for too long although predicted in view
+    RECOVERY_TIMEOUT = "recovery_timeout"
+    SEARCH_TIMEOUT = "search_timeout"
+    ESTIMATE_INVALID = "estimate_invalid"
+    RESET = "reset"
+
+
+@dataclass(frozen=True, slots=True)
+class TickRecord:
+    """One control tick of a flight, the unit of flight logs and of the metrics.
+
+    Ground truth (`p_target_true_ned_m`, `visible_true`) is only known in simulation; elsewhere NaN / None.
+    """
+
+    t_s: float
+    mode: Mode
+    detected: bool  # a detection was fused since the previous tick
+    p_pursuer_ned_m: F64
+    v_pursuer_ned_m_s: F64
+    p_target_est_ned_m: F64  # NaN when unknown
+    v_target_est_ned_m_s: F64
+    v_cmd_ned_m_s: F64
+    p_target_true_ned_m: F64  # NaN outside simulation
+    offset_ned_m: F64  # the wanted target - pursuer displacement
+    frames: int  # frames processed since the previous tick
+    frames_detected: int  # of which the marker was detected
+    switch_reason: SwitchReason | None = None
+    recovery_pose_ned_m: F64 | None = None
+    recoverable: bool | None = None

@@ -7,7 +7,11 @@ comes from. The service builds these from its TOML config; the lockstep simulato
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 from dataclasses import dataclass, field
+
+import numpy as np
+from numpy.typing import NDArray
 
 __all__ = [
     "EstimatorParams",
@@ -45,7 +49,9 @@ class Geofence:
 
     def __post_init__(self) -> None:
         _require(
-            _finite(self.north_min_m, self.north_max_m, self.east_min_m, self.east_max_m, self.alt_min_m, self.alt_max_m),
+            _finite(
+                self.north_min_m, self.north_max_m, self.east_min_m, self.east_max_m, self.alt_min_m, self.alt_max_m
+            ),
             "geofence limits must be finite numbers",
         )
         _require(self.north_min_m < self.north_max_m, "geofence north_min must be below north_max")
@@ -56,15 +62,18 @@ class Geofence:
     def parse(text: str) -> Geofence:
         """'N_MIN,N_MAX,E_MIN,E_MAX,ALT_MIN,ALT_MAX' (metres)."""
         parts = [p.strip() for p in text.split(",")]
-        _require(len(parts) == 6, f"geofence needs 6 comma-separated numbers N_MIN,N_MAX,E_MIN,E_MAX,ALT_MIN,ALT_MAX, got {text!r}")
+        _require(
+            len(parts) == 6,
+            f"geofence needs 6 comma-separated numbers N_MIN,N_MAX,E_MIN,E_MAX,ALT_MIN,ALT_MAX, got {text!r}",
+        )
         try:
             vals = [float(p) for p in parts]
         except ValueError:
             raise ValueError(f"geofence values must be numbers, got {text!r}") from None
         return Geofence(*vals)
 
-    def contains(self, p_ned_m: tuple[float, float, float] | list[float] | object, tol_m: float = 0.0) -> bool:
-        n, e, d = (float(v) for v in p_ned_m)  # type: ignore[attr-defined]
+    def contains(self, p_ned_m: Sequence[float] | NDArray[np.float64], tol_m: float = 0.0) -> bool:
+        n, e, d = (float(v) for v in p_ned_m)
         alt = -d
         return (
             self.north_min_m - tol_m <= n <= self.north_max_m + tol_m
@@ -122,9 +131,13 @@ class TargetModelParams:
     sigma_widen: float = 2.0  # the reach box is widened by this many standard deviations of the estimate
 
     def __post_init__(self) -> None:
-        _require(len(self.a_max_m_s2) == 3 and all(_finite(a) and a >= 0 for a in self.a_max_m_s2),
-                 "target a_max must be three numbers >= 0 (m/s^2)")
-        _require(_finite(self.t_recovery_s) and self.t_recovery_s > 0, f"t_recovery must be > 0 s, got {self.t_recovery_s}")
+        _require(
+            len(self.a_max_m_s2) == 3 and all(_finite(a) and a >= 0 for a in self.a_max_m_s2),
+            "target a_max must be three numbers >= 0 (m/s^2)",
+        )
+        _require(
+            _finite(self.t_recovery_s) and self.t_recovery_s > 0, f"t_recovery must be > 0 s, got {self.t_recovery_s}"
+        )
 
 
 @dataclass(frozen=True)
@@ -149,7 +162,9 @@ class TrackerParams:
     def __post_init__(self) -> None:
         _require(self.kind in ("svt", "baseline"), f"tracker kind must be 'svt' or 'baseline', got {self.kind!r}")
         _require(_finite(self.offset_m) and self.offset_m > 0, f"offset must be > 0 m, got {self.offset_m}")
-        _require(_finite(self.vmax_axis_m_s) and self.vmax_axis_m_s > 0, f"vmax must be > 0 m/s, got {self.vmax_axis_m_s}")
+        _require(
+            _finite(self.vmax_axis_m_s) and self.vmax_axis_m_s > 0, f"vmax must be > 0 m/s, got {self.vmax_axis_m_s}"
+        )
         _require(_finite(self.gain_1_s) and self.gain_1_s > 0, "tracker gain must be > 0")
         _require(0 <= self.feedforward <= 1.5, "tracker feedforward must be within [0, 1.5]")
         _require(self.loss_confirm_s >= 0 and self.detection_timeout_s > 0, "tracker loss timers must be >= 0")
@@ -181,6 +196,8 @@ class SafetyParams:
     stale_pursuer_s: float = 0.2  # pursuer telemetry older than this -> hold
 
     def __post_init__(self) -> None:
-        _require(all(_finite(v) and v > 0 for v in (self.v_max_h_m_s, self.v_max_up_m_s, self.v_max_down_m_s)),
-                 "speed limits must be > 0 m/s")
+        _require(
+            all(_finite(v) and v > 0 for v in (self.v_max_h_m_s, self.v_max_up_m_s, self.v_max_down_m_s)),
+            "speed limits must be > 0 m/s",
+        )
         _require(_finite(self.fence_brake_m) and self.fence_brake_m > 0, "fence brake distance must be > 0 m")

@@ -1,0 +1,148 @@
+"""The pursuer's simulated dynamics: a double integrator behind a velocity loop, as a multicopter looks from offboard.
+
+What a PX4 multicopter does with a velocity setpoint, reduced to what matters for visual tracking:
+- the setpoint reaches the controller after a transport delay (MAVLink + the offboard module: ~20 ms);
+- PX4's velocity loop turns the error into an acceleration demand; the vehicle follows with a first-order lag whose
+  time constant is a few tenths of a second (a tuned 250-450 mm quad: velocity step rise time 0.5-0.8 s, i.e.
+  tau ~ 0.25-0.35 s; we default to 0.3 s);
+- the demand is limited like PX4's MPC_ACC_HOR_MAX (5 m/s^2), MPC_ACC_UP_MAX (4) and MPC_ACC_DOWN_MAX (3);
+- the attitude loop realises the acceleration with its own short lag (~60 ms), and the body tilts with it: the
+  camera, fixed to the body, pitches down when the vehicle accelerates forward.
+
+Pure and deterministic given its inputs; time is passed in.
+"""
+
+from __future__ import annotations
+
+import math
+from collections import deque
+from dataclasses import dataclass
+
+import numpy as np
+from numpy.typing import NDArray
+
+from companion.core.geometry import Pose, rot_ned_from_body
+from companion.core.types import PursuerState
+
+__all__ = ["GRAVITY_M_S2", "PursuerParams", "PursuerSim"]
+
+F64 = NDArray[np.float64]
+GRAVITY_M_S2 = 9.80665
+
+
+@dataclass(frozen=True)
+class PursuerParams:
+    tau_v_s: float = 0.3  # velocity response time constant
+    tau_att_s: float = 0.06  # acceleration (attitude) response time constant
+    cmd_delay_s: float = 0.02  # setpoint transport delay
+    a_max_h_m_s2: float = 5.0  # PX4 MPC_ACC_HOR_MAX
+    a_max_up_m_s2: float = 4.0  # PX4 MPC_ACC_UP_MAX
+    a_max_down_m_s2: float = 3.0  # PX4 MPC_ACC_DOWN_MAX
+    yaw_rate_max_rad_s: float = math.radians(60.0)
+    pos_gain_1_s: float = 1.0  # position hold / goto loop (PX4 MPC_XY_P ~ 0.95)
+    pos_v_max_m_s: float = 1.0  # speed of position-controlled moves (hold, takeoff climb)
+    max_step_s: float = 0.005  # integration sub-step
+
+    def __post_init__(self) -> None:
+        for name in ("tau_v_s", "tau_att_s", "a_max_h_m_s2", "a_max_up_m_s2", "a_max_down_m_s2", "max_step_s"):
+            v = getattr(self, name)
+            if not (math.isfinite(v) and v > 0):
+                raise ValueError(f"pursuer {name} must be > 0, got {v}")
+        if not (math.isfinite(self.cmd_delay_s) and self.cmd_delay_s >= 0):
+            raise ValueError(f"pursuer cmd_delay_s must be >= 0, got {self.cmd_delay_s}")
+
+
+class PursuerSim:
+    """`command_velocity` / `command_position` set what the velocity loop chases; `advance(t)` integrates to t."""
+
+    def __init__(self, params: PursuerParams, p0_ned_m: F64, yaw_rad: float = 0.0, t0_s: float = 0.0) -> None:
+        self.params = params
+        self.t_s = t0_s
+        self.p = np.asarray(p0_ned_m, dtype=float).copy()
+        self.v = np.zeros(3)
+        self.a = np.zeros(3)
+        self.yaw = float(yaw_rad)
+        self._yaw_target = float(yaw_rad)
+        # (t_effective, kind, vector): kind "v" velocity setpoint, "p" position setpoint
+        self._queue: deque[tuple[float, str, F64]] = deque()
+        self._active: tuple[str, F64] = ("v", np.zeros(3))
+
+    # --- inputs ------------------------------------------------------------------------------------------------
+    def command_velocity(self, t_s: float, v_ned_m_s: F64, yaw_rad: float | None = None) -> None:
+        v = np.asarray(v_ned_m_s, dtype=float)
+        if not np.all(np.isfinite(v)):
+            return  # PX4 ignores non-finite setpoints
+        self._queue.append((t_s + self.params.cmd_delay_s, "v", v.copy()))
+        if yaw_rad is not None and math.isfinite(yaw_rad):
+            self._yaw_target = float(yaw_rad)
+
+    def command_position(self, t_s: float, p_ned_m: F64, yaw_rad: float | None = None) -> None:
+        p = np.asarray(p_ned_m, dtype=float)
+        if not np.all(np.isfinite(p)):
+            return
+        self._queue.append((t_s + self.params.cmd_delay_s, "p", p.copy()))
+        if yaw_rad is not None and math.isfinite(yaw_rad):
+            self._yaw_target = float(yaw_rad)
+
+    def freeze(self) -> None:
+        """Zero velocity and acceleration now (landed / disarmed)."""
+        self.v[:] = 0.0
+        self.a[:] = 0.0
+        self._queue.clear()
+        self._active = ("v", np.zeros(3))
+
+    # --- integration -------------------------------------------------------------------------------------------
+    def advance(self, t_s: float) -> None:
+        pr = self.params
+        while self.t_s < t_s - 1e-12:
+            dt = min(pr.max_step_s, t_s - self.t_s)
+            while self._queue and self._queue[0][0] <= self.t_s + 1e-12:
+                _, kind, vec = self._queue.popleft()
+                self._active = (kind, vec)
+            kind, vec = self._active
+            if kind == "p":
+                v_sp = pr.pos_gain_1_s * (vec - self.p)
+                n = float(np.linalg.norm(v_sp))
+                if n > pr.pos_v_max_m_s:
+                    v_sp *= pr.pos_v_max_m_s / n
+            else:
+                v_sp = vec
+            a_dem = self._limit_accel((v_sp - self.v) / pr.tau_v_s)
+            # attitude loop lag: the realised acceleration follows the demand (exact first-order discretisation)
+            k = 1.0 - math.exp(-dt / pr.tau_att_s)
+            a_new = self.a + k * (a_dem - self.a)
+            self.p += self.v * dt + 0.5 * a_new * dt * dt
+            self.v += a_new * dt
+            self.a = a_new
+            dyaw = (self._yaw_target - self.yaw + math.pi) % (2 * math.pi) - math.pi
+            step = pr.yaw_rate_max_rad_s * dt
+            self.yaw += max(-step, min(step, dyaw))
+            self.t_s += dt
+
+    def _limit_accel(self, a: F64) -> F64:
+        pr = self.params
+        out = a.copy()
+        h = math.hypot(out[0], out[1])
+        if h > pr.a_max_h_m_s2:
+            out[:2] *= pr.a_max_h_m_s2 / h
+        out[2] = min(max(out[2], -pr.a_max_up_m_s2), pr.a_max_down_m_s2)
+        return out
+
+    # --- outputs -----------------------------------------------------------------------------------------------
+    def attitude(self) -> tuple[float, float, float]:
+        """(roll, pitch, yaw) that realise the current acceleration: thrust along -body z balances a - g."""
+        cy, sy = math.cos(self.yaw), math.sin(self.yaw)
+        a_fwd = self.a[0] * cy + self.a[1] * sy
+        a_right = -self.a[0] * sy + self.a[1] * cy
+        up = GRAVITY_M_S2 - self.a[2]
+        pitch = -math.atan2(a_fwd, up)
+        roll = math.atan2(a_right, math.hypot(a_fwd, up))
+        return roll, pitch, self.yaw
+
+    def pose(self) -> Pose:
+        r, p, y = self.attitude()
+        return Pose(self.p.copy(), rot_ned_from_body(r, p, y))
+
+    def state(self) -> PursuerState:
+        r, p, y = self.attitude()
+        return PursuerState(self.t_s, self.p.copy(), self.v.copy(), r, p, y)

@@ -1,0 +1,195 @@
+"""Kalman filter on the target's NED position and velocity, with outlier gating and prediction between detections.
+
+Model: constant velocity driven by piecewise-constant white acceleration of standard deviation
+`EstimatorParams.accel_noise_m_s2` per axis; the measurement is the position, with isotropic noise whose standard
+deviation grows with the square of the range (PnP depth error), floored at `meas_sigma_min_m`.
+
+Time is only ever an argument (the capture time of a detection, the time of a query); the filter keeps the time its
+state refers to and never moves backwards.
+"""
+
+from __future__ import annotations
+
+import enum
+import math
+from dataclasses import dataclass
+
+import numpy as np
+from filterpy.kalman import KalmanFilter
+from numpy.typing import NDArray
+
+from companion.core.params import EstimatorParams
+from companion.core.types import TargetEstimate, TargetObservation
+
+__all__ = ["EstimatorCounters", "TargetEstimator", "UpdateResult"]
+
+F64 = NDArray[np.float64]
+
+_H: F64 = np.hstack([np.eye(3), np.zeros((3, 3))])
+_CACHE_MAX = 256  # distinct dt values kept; frame and tick periods repeat, so this rarely overflows
+
+
+class UpdateResult(enum.Enum):
+    FUSED = "fused"
+    INITIALISED = "initialised"  # first detection, or a re-initialisation (stale estimate, target really moved)
+    REJECTED_GATE = "rejected_gate"  # far outside the predicted covariance: counted, not fused
+    REJECTED_OLD = "rejected_old"  # captured before the filter's time
+    REJECTED_INVALID = "rejected_invalid"  # NaN / inf position, range or time
+
+
+@dataclass(frozen=True, slots=True)
+class EstimatorCounters:
+    fused: int = 0
+    rejected_gate: int = 0
+    rejected_old: int = 0
+    rejected_invalid: int = 0
+    resets: int = 0  # re-initialisations after the first one (stale estimate or repeated gate rejections)
+
+
+class TargetEstimator:
+    """One target, one filter. `update` with each observation, `estimate` at any later time (pure query)."""
+
+    def __init__(self, params: EstimatorParams) -> None:
+        self._params = params
+        self._kf = KalmanFilter(dim_x=6, dim_z=3)
+        self._kf.H = _H.copy()
+        self._fq_cache: dict[float, tuple[F64, F64]] = {}
+        self._initialised = False
+        self._t_s = -math.inf  # the time the filter's state refers to
+        self._t_last_update_s = -math.inf
+        self._gate_streak = 0
+        self._fused = 0
+        self._rejected_gate = 0
+        self._rejected_old = 0
+        self._rejected_invalid = 0
+        self._resets = 0
+
+    # -- public API --------------------------------------------------------------------------------------------------
+
+    @property
+    def counters(self) -> EstimatorCounters:
+        return EstimatorCounters(
+            fused=self._fused,
+            rejected_gate=self._rejected_gate,
+            rejected_old=self._rejected_old,
+            rejected_invalid=self._rejected_invalid,
+            resets=self._resets,
+        )
+
+    @property
+    def initialised(self) -> bool:
+        return self._initialised
+
+    def reset(self) -> None:
+        """Forget the target (the counters, being statistics of the run, are kept)."""
+        self._initialised = False
+        self._t_s = -math.inf
+        self._t_last_update_s = -math.inf
+        self._gate_streak = 0
+
+    def meas_sigma_m(self, range_m: float) -> float:
+        p = self._params
+        return max(p.meas_sigma_min_m, p.meas_sigma_m * range_m * range_m)
+
+    def update(self, obs: TargetObservation) -> UpdateResult:
+        z = np.asarray(obs.p_ned_m, dtype=np.float64).reshape(3)
+        t = float(obs.t_capture_s)
+        if not (math.isfinite(t) and math.isfinite(obs.range_m) and obs.range_m >= 0 and np.all(np.isfinite(z))):
+            self._rejected_invalid += 1
+            return UpdateResult.REJECTED_INVALID
+        sigma = self.meas_sigma_m(float(obs.range_m))
+
+        if not self._initialised:
+            self._initialise(z, sigma, t)
+            return UpdateResult.INITIALISED
+        if t < self._t_s:
+            self._rejected_old += 1
+            return UpdateResult.REJECTED_OLD
+        if t - self._t_last_update_s > self._params.reset_after_s:
+            self._resets += 1
+            self._initialise(z, sigma, t)
+            return UpdateResult.INITIALISED
+
+        F, Q = self._fq(t - self._t_s)
+        self._kf.predict(F=F, Q=Q)
+        self._t_s = t
+        R = np.eye(3) * (sigma * sigma)
+        x = self._kf.x.reshape(6)
+        y = z - x[:3]
+        S = self._kf.P[:3, :3] + R
+        d2 = float(y @ np.linalg.solve(S, y))
+        if not math.isfinite(d2) or d2 > self._params.gate_chi2:
+            if self._gate_streak >= self._params.max_gate_rejections:
+                # This many detections in a row disagree with the prediction: the target really moved.
+                self._resets += 1
+                self._initialise(z, sigma, t)
+                return UpdateResult.INITIALISED
+            self._gate_streak += 1
+            self._rejected_gate += 1
+            return UpdateResult.REJECTED_GATE
+
+        self._kf.update(z.reshape(3, 1), R=R)
+        self._gate_streak = 0
+        self._t_last_update_s = t
+        self._fused += 1
+        return UpdateResult.FUSED
+
+    def estimate(self, t_s: float) -> TargetEstimate | None:
+        """The filter's prediction to t_s, without changing the filter. None before the first detection.
+
+        A query before the filter's time extrapolates the mean backwards and keeps the covariance (no negative Q).
+        """
+        if not self._initialised or not math.isfinite(t_s):
+            return None
+        x = self._kf.x.reshape(6)
+        P = self._kf.P
+        dt = t_s - self._t_s
+        if dt > 0.0:
+            F, Q = self._fq(dt)
+            x = F @ x
+            P = F @ P @ F.T + Q
+        elif dt < 0.0:
+            x = np.concatenate([x[:3] + dt * x[3:], x[3:]])
+            P = P.copy()
+        else:
+            x = x.copy()
+            P = P.copy()
+        return TargetEstimate(
+            t_s=float(t_s),
+            p_ned_m=x[:3].copy(),
+            v_ned_m_s=x[3:].copy(),
+            P=P,
+            t_last_update_s=self._t_last_update_s,
+        )
+
+    # -- internals ---------------------------------------------------------------------------------------------------
+
+    def _initialise(self, z: F64, sigma_m: float, t_s: float) -> None:
+        self._kf.x = np.concatenate([z, np.zeros(3)]).reshape(6, 1)
+        vs = self._params.init_vel_sigma_m_s
+        self._kf.P = np.diag([sigma_m**2] * 3 + [vs**2] * 3)
+        self._initialised = True
+        self._t_s = t_s
+        self._t_last_update_s = t_s
+        self._gate_streak = 0
+
+    def _fq(self, dt: float) -> tuple[F64, F64]:
+        cached = self._fq_cache.get(dt)
+        if cached is not None:
+            return cached
+        F = np.eye(6)
+        F[0:3, 3:6] = np.eye(3) * dt
+        # Piecewise-constant white acceleration: G = [dt^2/2, dt] per axis, Q = G G^T sigma_a^2.
+        q = self._params.accel_noise_m_s2**2
+        q_pp = q * dt**4 / 4.0
+        q_pv = q * dt**3 / 2.0
+        q_vv = q * dt**2
+        Q = np.zeros((6, 6))
+        Q[0:3, 0:3] = np.eye(3) * q_pp
+        Q[0:3, 3:6] = np.eye(3) * q_pv
+        Q[3:6, 0:3] = np.eye(3) * q_pv
+        Q[3:6, 3:6] = np.eye(3) * q_vv
+        if len(self._fq_cache) >= _CACHE_MAX:
+            self._fq_cache.clear()
+        self._fq_cache[dt] = (F, Q)
+        return F, Q

@@ -199,7 +199,7 @@ def read_camera_info(
     R_body_cam: F64 | None = None,
     t_body_cam_m: F64 | None = None,
 ) -> CameraModel:
-    """The CameraModel in a camera_info file, mounted with R_body_cam / t_body_cam_m (default: forward, at the origin)."""
+    """The CameraModel in a camera_info file, mounted with R_body_cam / t_body_cam_m (default: forward, at origin)."""
     return load_camera_info(path, R_body_cam=R_body_cam, t_body_cam_m=t_body_cam_m).camera
 
 

@@ -122,9 +122,9 @@ class CameraModel:
         """
         return (
             (margin_px - self.cx_px) / self.fx_px,
-            (self.width_px - margin_px - self.cx_px) / self.fx_px,
+            (self.width_px - 1 - margin_px - self.cx_px) / self.fx_px,
             (margin_px - self.cy_px) / self.fy_px,
-            (self.height_px - margin_px - self.cy_px) / self.fy_px,
+            (self.height_px - 1 - margin_px - self.cy_px) / self.fy_px,
         )
 
     # --- frame conversions -------------------------------------------------------------------------------------

@@ -129,6 +129,9 @@ class TargetModelParams:
     a_max_m_s2: tuple[float, float, float] = (2.0, 2.0, 2.0)
     t_recovery_s: float = 1.5  # t_R
     sigma_widen: float = 2.0  # the reach box is widened by this many standard deviations of the estimate
+    # Where the target can be at all (the reach box is clipped to it): the paper's 5.6 x 5.4 x 3 m room. None: nowhere
+    # known (outdoors), only the ground (altitude >= 0) clips.
+    arena: Geofence | None = field(default_factory=lambda: Geofence(-2.8, 2.8, -2.7, 2.7, 0.0, 3.0))
 
     def __post_init__(self) -> None:
         _require(

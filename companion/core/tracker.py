@@ -1,0 +1,213 @@
+"""The Switched Visual Tracker's mode machine, and the Baseline it is compared with (paper section 2).
+
+VISUAL: fly to target - offset along the camera axis, feeding the estimated target velocity forward; the speed
+along the camera axis is limited to vmax (the paper's tracking-rate parameter). A frame or two without a detection
+is not a loss: the filter's prediction carries the pursuer through it. The target counts as lost when its
+prediction leaves the image and no frame has confirmed it for `loss_confirm_s`, or when no frame has detected it
+for `detection_timeout_s`.
+
+RECOVERY (SVT): from the estimate at the loss, the target's reach box over t_R; fly to the pose from which the whole
+box is in view (clamped to the geofence), at the pursuer's own speed limit. A detection switches back to VISUAL.
+SEARCH: recovery ran past its time without reacquiring, so the box keeps growing with the time since the loss
+(up to a cap) and the pose follows it. LOST: the search timed out: hold and report the target lost.
+
+Baseline: the same loss logic, but HOLD (zero velocity) instead of recovering.
+
+Pure: time, pursuer state and the estimate are passed in.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+from numpy.typing import NDArray
+
+from .geometry import CameraModel, Pose, rot_ned_from_body
+from .params import Geofence, TargetModelParams, TrackerParams
+from .reach import RecoveryPlan, plan_recovery, reach_box
+from .types import Mode, PursuerState, SwitchReason, TargetEstimate
+
+__all__ = ["Tracker", "TrackerOutput"]
+
+F64 = NDArray[np.float64]
+_ZERO = np.zeros(3)
+FENCE_MARGIN_M = 0.2  # recovery poses keep this far inside the geofence
+
+
+@dataclass(frozen=True)
+class TrackerOutput:
+    v_cmd_ned_m_s: F64
+    mode: Mode
+    switch: SwitchReason | None  # set on the tick the mode changed
+    recovery: RecoveryPlan | None  # the plan being flown (RECOVERY / SEARCH)
+    predicted_in_view: bool | None
+
+
+class Tracker:
+    """One `update` per control tick. Call `notify_frame` for every processed frame (detected or not)."""
+
+    def __init__(
+        self,
+        params: TrackerParams,
+        target_model: TargetModelParams,
+        camera: CameraModel,
+        geofence: Geofence,
+        yaw_rad: float = 0.0,
+    ) -> None:
+        self.p = params
+        self.tm = target_model
+        self.camera = camera
+        self.geofence = geofence
+        self.yaw_rad = yaw_rad
+        self.axis_ned = np.array([math.cos(yaw_rad), math.sin(yaw_rad), 0.0])  # horizontal camera axis
+        self.mode = Mode.IDLE
+        self._t_mode_s = -math.inf
+        self._t_last_frame_s = -math.inf  # capture time of the newest processed frame
+        self._t_last_det_s = -math.inf  # capture time of the newest detection
+        self._t_undetected_since_s = -math.inf
+        self._loss_estimate: TargetEstimate | None = None
+        self._plan: RecoveryPlan | None = None
+        self._t_loss_s = -math.inf
+        self.recoveries = 0
+
+    @property
+    def offset_ned_m(self) -> F64:
+        """The wanted target - pursuer displacement."""
+        return self.p.offset_m * self.axis_ned
+
+    def notify_frame(self, t_capture_s: float, detected: bool) -> None:
+        if t_capture_s < self._t_last_frame_s:
+            return  # out of order: the newest frame wins
+        self._t_last_frame_s = t_capture_s
+        if detected:
+            self._t_last_det_s = t_capture_s
+
+    def set_params(self, params: TrackerParams, target_model: TargetModelParams | None = None) -> None:
+        self.p = params
+        if target_model is not None:
+            self.tm = target_model
+
+    # ---------------------------------------------------------------------------------------------------------
+    def update(self, t_s: float, pursuer: PursuerState, estimate: TargetEstimate | None) -> TrackerOutput:
+        switch: SwitchReason | None = None
+        valid = estimate is not None and estimate.is_finite()
+        seen_recently = self._t_last_det_s > -math.inf and self._t_last_det_s >= self._t_mode_s - 1e-9
+        new_detection = self._t_last_det_s >= self._t_last_frame_s - 1e-9 and self._t_last_det_s > -math.inf
+
+        if self.mode is not Mode.VISUAL and valid and new_detection and seen_recently:
+            switch = SwitchReason.FIRST_DETECTION if self.mode is Mode.IDLE else SwitchReason.REACQUIRED
+            self._enter(Mode.VISUAL, t_s)
+
+        in_view: bool | None = None
+        if self.mode is Mode.VISUAL:
+            if not valid:
+                switch = SwitchReason.ESTIMATE_INVALID
+                self._lose(t_s, pursuer, None)
+            else:
+                assert estimate is not None
+                in_view = self._predicted_in_view(estimate, pursuer)
+                gap = self._t_last_frame_s - self._t_last_det_s
+                if not in_view and gap >= self.p.loss_confirm_s:
+                    switch = SwitchReason.TARGET_LEFT_VIEW
+                    self._lose(t_s, pursuer, estimate)
+                elif gap >= self.p.detection_timeout_s:
+                    switch = SwitchReason.DETECTION_TIMEOUT
+                    self._lose(t_s, pursuer, estimate)
+        elif (
+            self.mode is Mode.RECOVERY and t_s - self._t_mode_s > self.p.recovery_timeout_factor * self.tm.t_recovery_s
+        ):
+            switch = SwitchReason.RECOVERY_TIMEOUT
+            self._enter(Mode.SEARCH, t_s)
+        elif self.mode is Mode.SEARCH and t_s - self._t_mode_s > self.p.search_timeout_s:
+            switch = SwitchReason.SEARCH_TIMEOUT
+            self._enter(Mode.LOST, t_s)
+            self._plan = None
+
+        if self.mode is Mode.VISUAL:
+            assert estimate is not None
+            v = self._visual_command(t_s, pursuer, estimate)
+        elif self.mode in (Mode.RECOVERY, Mode.SEARCH) and self._loss_estimate is not None:
+            if self.mode is Mode.SEARCH:
+                horizon = min(self.tm.t_recovery_s + (t_s - self._t_loss_s), self.p.search_horizon_max_s)
+                self._plan = self._make_plan(self._loss_estimate, horizon, pursuer)
+            assert self._plan is not None
+            v = self._goto_command(pursuer, self._plan.pose_ned_m)
+        else:
+            v = _ZERO.copy()
+        return TrackerOutput(
+            v, self.mode, switch, self._plan if self.mode in (Mode.RECOVERY, Mode.SEARCH) else None, in_view
+        )
+
+    # ---------------------------------------------------------------------------------------------------------
+    def _enter(self, mode: Mode, t_s: float) -> None:
+        self.mode = mode
+        self._t_mode_s = t_s
+
+    def _lose(self, t_s: float, pursuer: PursuerState, estimate: TargetEstimate | None) -> None:
+        if self.p.kind == "baseline" or estimate is None:
+            self._enter(Mode.HOLD if self.p.kind == "baseline" else Mode.LOST, t_s)
+            self._plan = None
+            return
+        self._t_loss_s = t_s
+        self._loss_estimate = estimate
+        self._plan = self._make_plan(estimate, self.tm.t_recovery_s, pursuer)
+        self.recoveries += 1
+        self._enter(Mode.RECOVERY, t_s)
+
+    def _make_plan(self, est: TargetEstimate, horizon_s: float, pursuer: PursuerState) -> RecoveryPlan:
+        sig = np.sqrt(np.clip(np.diag(est.P), 0.0, None))
+        box = reach_box(
+            est.p_ned_m,
+            est.v_ned_m_s,
+            self.tm.a_max_m_s2,
+            horizon_s,
+            sigma_p_m=sig[:3],
+            sigma_v_m_s=sig[3:],
+            n_sigma=self.tm.sigma_widen,
+        )
+        if self.tm.arena is not None:
+            box = box.clipped(np.array(self.tm.arena.lo_ned_m), np.array(self.tm.arena.hi_ned_m))
+        else:
+            box = box.clipped(np.full(3, -np.inf), np.array([np.inf, np.inf, 0.0]))
+        return plan_recovery(
+            box,
+            self.camera,
+            self.yaw_rad,
+            self.geofence,
+            pursuer.p_ned_m,
+            pursuer.v_ned_m_s,
+            t_recovery_s=self.tm.t_recovery_s,
+            margin_px=self.p.recovery_margin_px,
+            fence_margin_m=FENCE_MARGIN_M,
+            v_max_m_s=self.p.pursuer_v_max_m_s,
+            a_max_m_s2=self.p.pursuer_a_max_m_s2,
+        )
+
+    def _predicted_in_view(self, est: TargetEstimate, pursuer: PursuerState) -> bool:
+        pose = Pose(pursuer.p_ned_m, rot_ned_from_body(pursuer.roll_rad, pursuer.pitch_rad, pursuer.yaw_rad))
+        uv, front = self.camera.project_ned(est.p_ned_m, pose)
+        return bool(front[0] and self.camera.in_image(uv, self.p.image_margin_px)[0])
+
+    def _visual_command(self, t_s: float, pursuer: PursuerState, est: TargetEstimate) -> F64:
+        p_want = est.p_ned_m - self.offset_ned_m
+        v = self.p.feedforward * est.v_ned_m_s + self.p.gain_1_s * (p_want - pursuer.p_ned_m)
+        along = float(v @ self.axis_ned)
+        lim = self.p.vmax_axis_m_s
+        if abs(along) > lim:
+            v = v - (along - math.copysign(lim, along)) * self.axis_ned
+        return v
+
+    def _goto_command(self, pursuer: PursuerState, p_goal: F64) -> F64:
+        """Straight at the goal, as fast as the pursuer may, slowing so as to stop there (sqrt(2 a d) profile)."""
+        d = p_goal - pursuer.p_ned_m
+        dist = float(np.linalg.norm(d))
+        if dist < 1e-6:
+            return _ZERO.copy()
+        speed = min(
+            self.p.pursuer_v_max_m_s,
+            math.sqrt(2.0 * 0.5 * self.p.pursuer_a_max_m_s2 * dist),
+            self.p.gain_1_s * 2.0 * dist,
+        )
+        return d / dist * speed

@@ -165,3 +165,26 @@ def test_reset_forgets_the_target_but_keeps_counters() -> None:
     assert est.counters.fused == 1
     # After a reset an earlier capture time is acceptable again.
     assert est.update(obs(0.0, [2.0, 0.0, -1.0])) is UpdateResult.INITIALISED
+
+
+def test_fast_query_matches_filterpy_predict() -> None:
+    """The structured prediction in `estimate` equals filterpy's own predict with F and Q (two implementations)."""
+    import copy
+
+    from filterpy.common import Q_discrete_white_noise
+
+    p = EstimatorParams(accel_noise_m_s2=1.7)
+    est = TargetEstimator(p)
+    rng = np.random.default_rng(3)
+    for k in range(30):
+        est.update(obs(0.02 * k, rng.normal(0, 0.01, 3) + np.array([0.02 * k, 0, -1]), range_m=1.2))
+    dt = 0.137
+    e = est.estimate(0.58 + dt)
+    assert e is not None
+    kf = copy.deepcopy(est._kf)
+    F = np.eye(6)
+    F[:3, 3:] = np.eye(3) * dt
+    Q = Q_discrete_white_noise(dim=2, dt=dt, var=p.accel_noise_m_s2**2, block_size=3, order_by_dim=False)
+    kf.predict(F=F, Q=Q)
+    np.testing.assert_allclose(e.P, kf.P, rtol=1e-9, atol=1e-15)
+    np.testing.assert_allclose(e.p_ned_m, kf.x[:3, 0], rtol=1e-12)

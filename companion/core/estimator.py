@@ -26,7 +26,35 @@ __all__ = ["EstimatorCounters", "TargetEstimator", "UpdateResult"]
 F64 = NDArray[np.float64]
 
 _H: F64 = np.hstack([np.eye(3), np.zeros((3, 3))])
+_EYE3: F64 = np.eye(3)
 _CACHE_MAX = 256  # distinct dt values kept; frame and tick periods repeat, so this rarely overflows
+
+
+def _mahalanobis2_3(y: F64, S: F64) -> float:
+    """y^T S^-1 y for a symmetric 3x3 S, by the adjugate: a few microseconds instead of a LAPACK call."""
+    a, b, c = float(S[0, 0]), float(S[0, 1]), float(S[0, 2])
+    d, e, f = float(S[1, 1]), float(S[1, 2]), float(S[2, 2])
+    A, B, C = d * f - e * e, c * e - b * f, b * e - c * d
+    det = a * A + b * B + c * C
+    if not det > 0.0:
+        return math.inf
+    D, E, G = a * f - c * c, b * c - a * e, a * d - b * b
+    y0, y1, y2 = float(y[0]), float(y[1]), float(y[2])
+    q = A * y0 * y0 + D * y1 * y1 + G * y2 * y2 + 2.0 * (B * y0 * y1 + C * y0 * y2 + E * y1 * y2)
+    return q / det
+
+
+def _inv_sym3(S: F64) -> F64:
+    """Inverse of a symmetric positive-definite 3x3 by the adjugate (S = H P H^T + R, R > 0)."""
+    a, b, c = float(S[0, 0]), float(S[0, 1]), float(S[0, 2])
+    d, e, f = float(S[1, 1]), float(S[1, 2]), float(S[2, 2])
+    A, B, C = d * f - e * e, c * e - b * f, b * e - c * d
+    det = a * A + b * B + c * C
+    if not det > 0.0:
+        return np.linalg.inv(S)  # raises LinAlgError as filterpy's own inverse would
+    D, E, G = a * f - c * c, b * c - a * e, a * d - b * b
+    k = 1.0 / det
+    return np.array([[A * k, B * k, C * k], [B * k, D * k, E * k], [C * k, E * k, G * k]])
 
 
 class UpdateResult(enum.Enum):
@@ -53,7 +81,8 @@ class TargetEstimator:
         self._params = params
         self._kf = KalmanFilter(dim_x=6, dim_z=3)
         self._kf.H = _H.copy()
-        self._fq_cache: dict[float, tuple[F64, F64]] = {}
+        self._kf.inv = _inv_sym3  # filterpy lets the inverse be replaced; S is always a symmetric 3x3 here
+        self._fq_cache: dict[int, tuple[F64, F64]] = {}
         self._initialised = False
         self._t_s = -math.inf  # the time the filter's state refers to
         self._t_last_update_s = -math.inf
@@ -94,7 +123,9 @@ class TargetEstimator:
     def update(self, obs: TargetObservation) -> UpdateResult:
         z = np.asarray(obs.p_ned_m, dtype=np.float64).reshape(3)
         t = float(obs.t_capture_s)
-        if not (math.isfinite(t) and math.isfinite(obs.range_m) and obs.range_m >= 0 and np.all(np.isfinite(z))):
+        z0, z1, z2 = float(z[0]), float(z[1]), float(z[2])
+        finite = math.isfinite(t) and math.isfinite(z0) and math.isfinite(z1) and math.isfinite(z2)
+        if not (finite and math.isfinite(obs.range_m) and obs.range_m >= 0):
             self._rejected_invalid += 1
             return UpdateResult.REJECTED_INVALID
         sigma = self.meas_sigma_m(float(obs.range_m))
@@ -110,14 +141,14 @@ class TargetEstimator:
             self._initialise(z, sigma, t)
             return UpdateResult.INITIALISED
 
-        F, Q = self._fq(t - self._t_s)
-        self._kf.predict(F=F, Q=Q)
-        self._t_s = t
-        R = np.eye(3) * (sigma * sigma)
-        x = self._kf.x.reshape(6)
-        y = z - x[:3]
-        S = self._kf.P[:3, :3] + R
-        d2 = float(y @ np.linalg.solve(S, y))
+        if t > self._t_s:
+            F, Q = self._fq(t - self._t_s)
+            self._kf.predict(F=F, Q=Q)
+            self._t_s = t
+        R = _EYE3 * (sigma * sigma)
+        x = self._kf.x
+        y = z - x[:3, 0]
+        d2 = _mahalanobis2_3(y, self._kf.P[:3, :3] + R)
         if not math.isfinite(d2) or d2 > self._params.gate_chi2:
             if self._gate_streak >= self._params.max_gate_rejections:
                 # This many detections in a row disagree with the prediction: the target really moved.
@@ -141,22 +172,17 @@ class TargetEstimator:
         """
         if not self._initialised or not math.isfinite(t_s):
             return None
-        x = self._kf.x.reshape(6)
-        P = self._kf.P
+        x = self._kf.x[:, 0]
         dt = t_s - self._t_s
+        P = self._kf.P.copy()
         if dt > 0.0:
-            F, Q = self._fq(dt)
-            x = F @ x
-            P = F @ P @ F.T + Q
-        elif dt < 0.0:
-            x = np.concatenate([x[:3] + dt * x[3:], x[3:]])
-            P = P.copy()
-        else:
-            x = x.copy()
-            P = P.copy()
+            # F P F^T for F = [[I, dt I], [0, I]] by rows then columns, far cheaper than two 6x6 products.
+            P[:3, :] += dt * P[3:, :]
+            P[:, :3] += dt * P[:, 3:]
+            P += self._fq(dt)[1]
         return TargetEstimate(
             t_s=float(t_s),
-            p_ned_m=x[:3].copy(),
+            p_ned_m=x[:3] + dt * x[3:],  # backwards for dt < 0: mean only, no negative process noise
             v_ned_m_s=x[3:].copy(),
             P=P,
             t_last_update_s=self._t_last_update_s,
@@ -174,9 +200,13 @@ class TargetEstimator:
         self._gate_streak = 0
 
     def _fq(self, dt: float) -> tuple[F64, F64]:
-        cached = self._fq_cache.get(dt)
+        # Keyed by whole microseconds: float time makes equal periods differ in the last bits, and a 0.5 us error
+        # in dt is far below anything the model resolves.
+        key = round(dt * 1e6)
+        cached = self._fq_cache.get(key)
         if cached is not None:
             return cached
+        dt = key * 1e-6
         F = np.eye(6)
         F[0:3, 3:6] = np.eye(3) * dt
         # Piecewise-constant white acceleration: G = [dt^2/2, dt] per axis, Q = G G^T sigma_a^2.
@@ -191,5 +221,5 @@ class TargetEstimator:
         Q[3:6, 3:6] = np.eye(3) * q_vv
         if len(self._fq_cache) >= _CACHE_MAX:
             self._fq_cache.clear()
-        self._fq_cache[dt] = (F, Q)
+        self._fq_cache[key] = (F, Q)
         return F, Q

@@ -51,7 +51,7 @@ def _inv_sym3(S: F64) -> F64:
     A, B, C = d * f - e * e, c * e - b * f, b * e - c * d
     det = a * A + b * B + c * C
     if not det > 0.0:
-        return np.linalg.inv(S)  # raises LinAlgError as filterpy's own inverse would
+        return np.asarray(np.linalg.inv(S), dtype=np.float64)  # raises LinAlgError as filterpy's own inverse would
     D, E, G = a * f - c * c, b * c - a * e, a * d - b * b
     k = 1.0 / det
     return np.array([[A * k, B * k, C * k], [B * k, D * k, E * k], [C * k, E * k, G * k]])

@@ -1,0 +1,453 @@
+"""MQTT bridge (aiomqtt 2.x): status, events, availability and commands under {prefix}/{vehicle_id}/.
+
+Topics (payloads: companion/schemas/*.json, docs/mqtt.md):
+- ``status``        JSON snapshot at mqtt.status_rate_hz, QoS 0 (a late status is worthless; the next one replaces it)
+- ``event``         JSON events (mode switches, failsafes, errors), QoS 1
+- ``availability``  retained ``online`` once connected; the retained last will ``offline`` covers a crash or a lost
+                    link, and a clean stop publishes ``offline`` itself
+- ``cmd``           commands in, QoS 1; each one is answered on ``cmd/ack``. With mqtt.commands_enabled = false the
+                    bridge still answers, with an error ack, and never passes the command on.
+
+The caller never waits for the broker: `post_event` is a plain function that appends to a bounded buffer (the oldest
+event is dropped and counted when full), and the status comes from a callable the bridge polls. Everything that
+talks to the broker runs in `run()`'s tasks with a timeout on every await, and reconnects with exponential back-off
+when the broker is absent, goes away or stalls. Call `post_event` from the event loop's thread.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import collections
+import contextlib
+import enum
+import inspect
+import json
+import logging
+import math
+import ssl
+import time
+from collections.abc import Awaitable, Callable, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import aiomqtt
+
+from companion.commands import Command, CommandError, CommandKind, ack_json, parse_command
+from companion.config import ConfigError, MqttConfig
+
+__all__ = [
+    "BridgeStats",
+    "CommandHandler",
+    "Event",
+    "EventKind",
+    "MqttBridge",
+    "StatusSnapshot",
+    "StatusSource",
+    "Topics",
+    "read_password",
+    "tls_context",
+]
+
+log = logging.getLogger(__name__)
+
+Vec3 = tuple[float, float, float]
+Scalar = str | int | float | bool | None
+
+
+class EventKind(enum.Enum):
+    MODE_SWITCH = "mode_switch"  # data: from, to, reason (companion.core.types Mode / SwitchReason values)
+    STATE_CHANGE = "state_change"  # data: from, to, reason (supervisor states)
+    FAILSAFE = "failsafe"
+    ERROR = "error"
+    WARNING = "warning"
+    COMMAND = "command"  # data: id, command, ok
+    INFO = "info"
+
+
+@dataclass(frozen=True)
+class Event:
+    t_s: float  # monotonic seconds
+    kind: EventKind
+    message: str
+    data: tuple[tuple[str, Scalar], ...] = ()
+
+    @staticmethod
+    def make(t_s: float, kind: EventKind, message: str, **data: Scalar | enum.Enum) -> Event:
+        items = tuple((k, v.value if isinstance(v, enum.Enum) else v) for k, v in sorted(data.items()))
+        return Event(t_s, kind, message, items)
+
+    def to_payload(self, dropped_before: int = 0) -> dict[str, object]:
+        doc: dict[str, object] = {
+            "t_s": _num(self.t_s),
+            "kind": self.kind.value,
+            "message": self.message[:1024],
+            "data": {k: _scalar(v) for k, v in self.data},
+        }
+        if dropped_before:
+            doc["dropped_before"] = dropped_before
+        return doc
+
+
+@dataclass(frozen=True)
+class StatusSnapshot:
+    """What the service reports at status rate. Vectors with any NaN are reported as null (unknown)."""
+
+    t_s: float
+    state: str | enum.Enum  # the supervisor's state
+    mode: str | enum.Enum  # the tracker's Mode
+    visible: bool
+    target_ned_m: Sequence[float] | None
+    pursuer_ned_m: Sequence[float] | None
+    setpoint_ned_m_s: Sequence[float] | None
+    ftv: float | None
+    armed: bool | None = None
+    flight_mode: str | None = None
+    frame_rate_hz: float | None = None
+    tick_rate_hz: float | None = None
+    battery_fraction: float | None = None
+
+    def to_payload(self) -> dict[str, object]:
+        return {
+            "t_s": _num(self.t_s),
+            "state": _text(self.state),
+            "mode": _text(self.mode),
+            "visible": bool(self.visible),
+            "target_ned_m": _vec(self.target_ned_m),
+            "pursuer_ned_m": _vec(self.pursuer_ned_m),
+            "setpoint_ned_m_s": _vec(self.setpoint_ned_m_s),
+            "ftv": _num(self.ftv),
+            "armed": self.armed,
+            "flight_mode": self.flight_mode,
+            "frame_rate_hz": _num(self.frame_rate_hz),
+            "tick_rate_hz": _num(self.tick_rate_hz),
+            "battery_fraction": _num(self.battery_fraction),
+        }
+
+
+def _text(v: str | enum.Enum) -> str:
+    return str(v.value) if isinstance(v, enum.Enum) else str(v)
+
+
+def _num(x: float | None) -> float | None:
+    if x is None:
+        return None
+    f = float(x)
+    return f if math.isfinite(f) else None
+
+
+def _scalar(v: Scalar) -> Scalar:
+    return _num(v) if isinstance(v, float) else v
+
+
+def _vec(v: Sequence[float] | None) -> list[float] | None:
+    if v is None:
+        return None
+    xs = [float(x) for x in v]
+    return xs if len(xs) == 3 and all(math.isfinite(x) for x in xs) else None
+
+
+StatusSource = Callable[[], StatusSnapshot | None]
+# Returns None when the command was accepted, else the error for the ack; may be a coroutine function.
+CommandHandler = Callable[[Command], "str | Awaitable[str | None] | None"]
+
+
+@dataclass(frozen=True)
+class Topics:
+    status: str
+    event: str
+    availability: str
+    cmd: str
+    ack: str
+
+    @staticmethod
+    def for_vehicle(prefix: str, vehicle_id: str) -> Topics:
+        base = f"{prefix}/{vehicle_id}"
+        return Topics(f"{base}/status", f"{base}/event", f"{base}/availability", f"{base}/cmd", f"{base}/cmd/ack")
+
+
+@dataclass(frozen=True)
+class BridgeStats:
+    connected: bool
+    connects: int  # successful connections so far
+    connect_failures: int
+    status_sent: int
+    events_sent: int
+    events_dropped: int  # dropped because the buffer was full
+    events_pending: int
+    commands_accepted: int
+    commands_rejected: int
+    last_error: str
+
+
+@dataclass
+class _Counters:
+    connected: bool = False
+    connects: int = 0
+    connect_failures: int = 0
+    status_sent: int = 0
+    events_sent: int = 0
+    events_dropped: int = 0
+    commands_accepted: int = 0
+    commands_rejected: int = 0
+    last_error: str = ""
+    dropped_unreported: int = field(default=0)
+
+
+def read_password(path: Path) -> str:
+    """The first line of the password file (read once at start-up); ConfigError naming mqtt.password_file."""
+    try:
+        text = path.read_text(encoding="utf-8")
+    except OSError as e:
+        raise ConfigError([f"config: mqtt.password_file: cannot read {path}: {e.strerror or e}"]) from None
+    lines = text.splitlines()
+    if not lines or not lines[0]:
+        raise ConfigError([f"config: mqtt.password_file: {path} is empty"])
+    return lines[0]
+
+
+def tls_context(cfg: MqttConfig) -> ssl.SSLContext | None:
+    """An SSL context from mqtt.tls (None when TLS is off); ConfigError naming the key on unreadable files."""
+    t = cfg.tls
+    if not t.enabled:
+        return None
+    try:
+        ctx = ssl.create_default_context(cafile=str(t.ca_file) if t.ca_file else None)
+    except (OSError, ssl.SSLError) as e:
+        raise ConfigError([f"config: mqtt.tls.ca_file: cannot load {t.ca_file}: {e}"]) from None
+    if t.cert_file is not None and t.key_file is not None:
+        try:
+            ctx.load_cert_chain(str(t.cert_file), str(t.key_file))
+        except (OSError, ssl.SSLError) as e:
+            raise ConfigError([f"config: mqtt.tls.cert_file: cannot load {t.cert_file} / {t.key_file}: {e}"]) from None
+    if t.insecure:
+        ctx.check_hostname = False
+    return ctx
+
+
+class MqttBridge:
+    """Owns the broker connection. Create it at start-up, run `run()` as a task, feed it with `post_event`."""
+
+    def __init__(
+        self,
+        cfg: MqttConfig,
+        vehicle_id: str,
+        status_source: StatusSource,
+        on_command: CommandHandler | None = None,
+        *,
+        password: str | None = None,
+        ssl_context: ssl.SSLContext | None = None,
+        clock: Callable[[], float] = time.monotonic,
+    ) -> None:
+        if not cfg.host:
+            raise ValueError("MqttBridge needs mqtt.host (empty means: run without MQTT)")
+        self._cfg = cfg
+        self._vehicle_id = vehicle_id
+        self.topics = Topics.for_vehicle(cfg.prefix, vehicle_id)
+        self._status_source = status_source
+        self._on_command = on_command
+        self._password = password
+        self._ssl = ssl_context
+        self._clock = clock
+        self._allowed = frozenset(CommandKind(c) for c in cfg.allowed_commands)
+        self._events: collections.deque[Event] = collections.deque(maxlen=cfg.event_queue_size)
+        self._wake = asyncio.Event()
+        self._n = _Counters()
+        self._connected_once = asyncio.Event()
+
+    @staticmethod
+    def from_config(
+        cfg: MqttConfig,
+        vehicle_id: str,
+        status_source: StatusSource,
+        on_command: CommandHandler | None = None,
+        *,
+        clock: Callable[[], float] = time.monotonic,
+    ) -> MqttBridge:
+        """Reads the password file and the TLS files now, so that their errors show at start-up."""
+        password = read_password(cfg.password_file) if cfg.password_file is not None else None
+        return MqttBridge(
+            cfg, vehicle_id, status_source, on_command, password=password, ssl_context=tls_context(cfg), clock=clock
+        )
+
+    # --- the caller's side: never blocks -----------------------------------------------------------------------
+    def post_event(self, event: Event) -> bool:
+        """Queue an event for publishing; False when the buffer was full and the oldest event was dropped."""
+        full = len(self._events) == self._events.maxlen
+        if full:
+            self._n.events_dropped += 1
+            self._n.dropped_unreported += 1
+        self._events.append(event)
+        self._wake.set()
+        return not full
+
+    def stats(self) -> BridgeStats:
+        n = self._n
+        return BridgeStats(
+            connected=n.connected,
+            connects=n.connects,
+            connect_failures=n.connect_failures,
+            status_sent=n.status_sent,
+            events_sent=n.events_sent,
+            events_dropped=n.events_dropped,
+            events_pending=len(self._events),
+            commands_accepted=n.commands_accepted,
+            commands_rejected=n.commands_rejected,
+            last_error=n.last_error,
+        )
+
+    async def wait_connected(self, timeout_s: float) -> bool:
+        """True once the bridge has been connected at least once (for start-up logs and tests)."""
+        try:
+            await asyncio.wait_for(self._connected_once.wait(), timeout_s)
+        except asyncio.TimeoutError:
+            return False
+        return True
+
+    # --- the broker's side -------------------------------------------------------------------------------------
+    async def run(self) -> None:
+        """Connect, serve, reconnect with back-off; returns only by cancellation."""
+        backoff = self._cfg.reconnect_min_s
+        while True:
+            connects_before = self._n.connects
+            try:
+                await self._session()
+            except (aiomqtt.MqttError, OSError, asyncio.TimeoutError) as e:
+                self._n.last_error = f"{type(e).__name__}: {e}" if str(e) else type(e).__name__
+                if self._n.connects == connects_before:
+                    self._n.connect_failures += 1
+                log.warning("mqtt: %s; retrying in %.2f s", self._n.last_error, backoff)
+            finally:
+                self._n.connected = False
+            if self._n.connects > connects_before:
+                backoff = self._cfg.reconnect_min_s  # it worked for a while: start the back-off again
+            await asyncio.sleep(backoff)
+            backoff = min(backoff * 2.0, self._cfg.reconnect_max_s)
+
+    def _client(self) -> aiomqtt.Client:
+        cfg = self._cfg
+        return aiomqtt.Client(
+            cfg.host,
+            cfg.port,
+            username=cfg.username or None,
+            password=self._password,
+            identifier=cfg.client_id or f"svt-companion-{self._vehicle_id}",
+            will=aiomqtt.Will(self.topics.availability, b"offline", qos=1, retain=True),
+            tls_context=self._ssl,
+            keepalive=cfg.keepalive_s,
+            timeout=cfg.timeout_s,
+            clean_session=True,  # no queued commands from an earlier session are replayed
+        )
+
+    async def _session(self) -> None:
+        cfg = self._cfg
+        client = self._client()
+        # The TCP connect runs in an executor thread inside aiomqtt; bound the whole handshake.
+        await asyncio.wait_for(client.__aenter__(), cfg.timeout_s + 1.0)
+        try:
+            self._n.connects += 1
+            self._n.connected = True
+            self._connected_once.set()
+            log.info("mqtt: connected to %s:%d", cfg.host, cfg.port)
+            await client.publish(self.topics.availability, b"online", qos=1, retain=True, timeout=cfg.timeout_s)
+            await client.subscribe(self.topics.cmd, qos=1, timeout=cfg.timeout_s)
+            tasks = [
+                asyncio.ensure_future(self._status_loop(client)),
+                asyncio.ensure_future(self._event_loop(client)),
+                asyncio.ensure_future(self._command_loop(client)),
+            ]
+            try:
+                done, _ = await asyncio.wait(tasks, return_when=asyncio.FIRST_EXCEPTION)
+            finally:
+                for t in tasks:
+                    t.cancel()
+                await asyncio.gather(*tasks, return_exceptions=True)
+            for t in done:
+                exc = t.exception()
+                if exc is not None:
+                    raise exc
+        except asyncio.CancelledError:
+            # A clean stop: say so, since a graceful disconnect does not fire the will.
+            with contextlib.suppress(aiomqtt.MqttError, asyncio.TimeoutError):
+                await client.publish(self.topics.availability, b"offline", qos=1, retain=True, timeout=1.0)
+            raise
+        finally:
+            with contextlib.suppress(aiomqtt.MqttError, asyncio.TimeoutError, OSError):
+                await asyncio.wait_for(client.__aexit__(None, None, None), cfg.timeout_s)
+
+    async def _status_loop(self, client: aiomqtt.Client) -> None:
+        period_s = 1.0 / self._cfg.status_rate_hz
+        next_s = self._clock()
+        while True:
+            snap = self._snapshot()
+            if snap is not None:
+                payload = json.dumps(snap.to_payload(), separators=(",", ":"), allow_nan=False)
+                await client.publish(self.topics.status, payload.encode(), qos=0, timeout=self._cfg.timeout_s)
+                self._n.status_sent += 1
+            now = self._clock()
+            next_s = max(next_s + period_s, now)  # after a stall, carry on at rate instead of bursting
+            await asyncio.sleep(next_s - now)
+
+    def _snapshot(self) -> StatusSnapshot | None:
+        try:
+            return self._status_source()
+        except Exception as e:  # a bug in the snapshot must not take MQTT down with it
+            self._n.last_error = f"status source: {type(e).__name__}: {e}"
+            log.exception("mqtt: status source failed")
+            return None
+
+    async def _event_loop(self, client: aiomqtt.Client) -> None:
+        while True:
+            self._wake.clear()
+            while self._events:
+                event = self._events[0]  # removed only once published, so a lost connection loses nothing
+                dropped = self._n.dropped_unreported
+                payload = json.dumps(event.to_payload(dropped), separators=(",", ":"), allow_nan=False)
+                await client.publish(self.topics.event, payload.encode(), qos=1, timeout=self._cfg.timeout_s)
+                if self._events and self._events[0] is event:
+                    self._events.popleft()
+                self._n.dropped_unreported -= dropped
+                self._n.events_sent += 1
+            with contextlib.suppress(asyncio.TimeoutError):
+                await asyncio.wait_for(self._wake.wait(), 1.0)
+
+    async def _command_loop(self, client: aiomqtt.Client) -> None:
+        messages = client.messages
+        while True:
+            try:
+                msg = await asyncio.wait_for(messages.__anext__(), 1.0)
+            except asyncio.TimeoutError:
+                continue
+            if not msg.topic.matches(self.topics.cmd):
+                continue
+            cid, error = await self._handle(msg)
+            if error is None:
+                self._n.commands_accepted += 1
+            else:
+                self._n.commands_rejected += 1
+                log.warning("mqtt: command %s rejected: %s", cid, error)
+            await client.publish(self.topics.ack, ack_json(cid, error), qos=1, timeout=self._cfg.timeout_s)
+
+    async def _handle(self, msg: aiomqtt.Message) -> tuple[str | None, str | None]:
+        payload = msg.payload
+        raw = payload if isinstance(payload, (bytes, bytearray)) else str(payload if payload is not None else "")
+        try:
+            cmd = parse_command(raw, enabled=self._cfg.commands_enabled, allowed=self._allowed)
+        except CommandError as e:
+            return e.command_id, e.message
+        if msg.retain:
+            # A retained command would be replayed on every reconnect.
+            return cmd.id, "retained commands are rejected; publish commands with retain = false"
+        if self._on_command is None:
+            return cmd.id, "this vehicle has no command handler"
+        try:
+            result = self._on_command(cmd)
+            if inspect.isawaitable(result):
+                result = await asyncio.wait_for(result, self._cfg.timeout_s)
+        except CommandError as e:
+            return cmd.id, e.message
+        except asyncio.TimeoutError:
+            return cmd.id, f"the vehicle did not answer within {self._cfg.timeout_s:g} s"
+        except Exception as e:
+            log.exception("mqtt: command handler failed on %s", cmd)
+            return cmd.id, f"internal error: {type(e).__name__}"
+        return cmd.id, result

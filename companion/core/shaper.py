@@ -1,0 +1,115 @@
+"""Jerk-limited velocity shaping with Ruckig's velocity interface (3 DOFs, NED).
+
+Each `step` re-plans from the last commanded velocity and acceleration to the new target velocity and advances one
+control period, so a mode switch in the tracker changes only the target and never makes the setpoint jump (the state
+hand-over of PX4's `FlightTask.activate(last_setpoint)` and Ruckig's `pass_to_input`).
+
+Ruckig raises on invalid or numerically hopeless input (NaN, enormous targets). That never escapes `step`: the shaper
+then takes one jerk- and acceleration-limited step of its own towards the target (towards zero for a non-finite
+target), counts it in `fallbacks`, and tells the caller through `ShaperOutput.fallback`.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from numpy.typing import NDArray
+from ruckig import ControlInterface, InputParameter, OutputParameter, Result, Ruckig
+
+from companion.core.params import ShaperParams
+
+__all__ = ["ShaperOutput", "VelocityShaper"]
+
+F64 = NDArray[np.float64]
+
+_OK = (Result.Working, Result.Finished)
+
+
+@dataclass(frozen=True, slots=True)
+class ShaperOutput:
+    v_ned_m_s: F64  # the velocity setpoint for this tick
+    a_ned_m_s2: F64  # the acceleration that goes with it (the autopilot's feed-forward)
+    fallback: bool  # Ruckig failed on this tick and the shaper's own limited step was used
+
+
+class VelocityShaper:
+    def __init__(self, params: ShaperParams) -> None:
+        self._params = params
+        self._a_max = np.asarray(params.a_max_m_s2, dtype=np.float64)
+        self._j_max = np.asarray(params.j_max_m_s3, dtype=np.float64)
+        self._otg = Ruckig(3, params.dt_s)
+        self._inp = InputParameter(3)
+        self._out = OutputParameter(3)
+        self._inp.control_interface = ControlInterface.Velocity
+        self._inp.max_acceleration = list(params.a_max_m_s2)
+        self._inp.max_jerk = list(params.j_max_m_s3)
+        self._inp.target_acceleration = [0.0, 0.0, 0.0]
+        self._v = np.zeros(3)
+        self._a = np.zeros(3)
+        self.fallbacks = 0
+
+    @property
+    def v_ned_m_s(self) -> F64:
+        return self._v.copy()
+
+    @property
+    def a_ned_m_s2(self) -> F64:
+        return self._a.copy()
+
+    def reset(self, v_ned_m_s: F64 | None = None, a_ned_m_s2: F64 | None = None) -> None:
+        """Continue from the given state (e.g. the vehicle's when offboard starts); zero if not given or not finite."""
+        v = np.zeros(3) if v_ned_m_s is None else np.asarray(v_ned_m_s, dtype=np.float64).reshape(3)
+        a = np.zeros(3) if a_ned_m_s2 is None else np.asarray(a_ned_m_s2, dtype=np.float64).reshape(3)
+        self._v = v.copy() if np.all(np.isfinite(v)) else np.zeros(3)
+        # An acceleration beyond the limits would make Ruckig's first step infeasible: start inside them.
+        self._a = np.clip(a, -self._a_max, self._a_max) if np.all(np.isfinite(a)) else np.zeros(3)
+
+    def step(self, v_target_ned_m_s: F64) -> ShaperOutput:
+        target = np.asarray(v_target_ned_m_s, dtype=np.float64).reshape(3)
+        finite = bool(np.all(np.isfinite(target)))
+        if finite:
+            try:
+                v, a = self._ruckig_step(target)
+            except Exception:
+                v, a = None, None
+            if v is not None and a is not None:
+                self._v, self._a = v, a
+                return ShaperOutput(v.copy(), a.copy(), False)
+        self.fallbacks += 1
+        self._v, self._a = self._fallback_step(target if finite else np.zeros(3))
+        return ShaperOutput(self._v.copy(), self._a.copy(), True)
+
+    def _ruckig_step(self, target: F64) -> tuple[F64, F64] | tuple[None, None]:
+        inp, out = self._inp, self._out
+        inp.current_position = [0.0, 0.0, 0.0]  # position is not shaped; keep it from growing without bound
+        inp.current_velocity = self._v.tolist()
+        inp.current_acceleration = self._a.tolist()
+        inp.target_velocity = target.tolist()
+        result = self._otg.update(inp, out)
+        if result not in _OK:
+            return None, None
+        v = np.array(out.new_velocity, dtype=np.float64)
+        a = np.array(out.new_acceleration, dtype=np.float64)
+        if not (np.all(np.isfinite(v)) and np.all(np.isfinite(a))):
+            return None, None
+        return v, a
+
+    def _fallback_step(self, target: F64) -> tuple[F64, F64]:
+        """One step per axis of a jerk- and acceleration-limited approach to the target velocity.
+
+        The wanted acceleration is the largest from which the acceleration can still be ramped to zero at j_max by
+        the time the velocity error closes (a = sqrt(2 j |dv|)); it is reached at no more than j_max.
+        """
+        dt = self._params.dt_s
+        dv = target - self._v
+        a_want = np.sign(dv) * np.minimum(np.sqrt(2.0 * self._j_max * np.abs(dv)), self._a_max)
+        da = np.clip(a_want - self._a, -self._j_max * dt, self._j_max * dt)
+        a_new = np.clip(self._a + da, -self._a_max, self._a_max)
+        v_new = self._v + 0.5 * (self._a + a_new) * dt
+        # Never overshoot the target within one step: land on it (the acceleration then ramps down next ticks).
+        crossed = np.sign(target - v_new) != np.sign(dv)
+        v_new = np.where(crossed & (dv != 0.0), target, v_new)
+        if not (np.all(np.isfinite(v_new)) and np.all(np.isfinite(a_new))):
+            return np.zeros(3), np.zeros(3)
+        return v_new, a_new

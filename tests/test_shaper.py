@@ -1,0 +1,123 @@
+"""The velocity shaper: limits hold for any targets, bad input survives, no setpoint jumps across re-targeting."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from companion.core.params import ShaperParams
+from companion.core.shaper import VelocityShaper
+
+PARAMS = ShaperParams(dt_s=0.02, a_max_m_s2=(3.0, 3.0, 2.0), j_max_m_s3=(15.0, 15.0, 10.0))
+A_MAX = np.array(PARAMS.a_max_m_s2)
+J_MAX = np.array(PARAMS.j_max_m_s3)
+TOL = 1e-6
+
+speed = st.floats(-6.0, 6.0, allow_nan=False)
+vec = st.tuples(speed, speed, speed)
+bad = st.sampled_from([math.nan, math.inf, -math.inf, 1e12, -1e300, 1e6])
+any_component = st.one_of(speed, bad)
+segment = st.tuples(st.tuples(any_component, any_component, any_component), st.integers(1, 40))
+
+
+def run(shaper: VelocityShaper, targets: list[tuple[float, float, float]]) -> tuple[np.ndarray, np.ndarray]:
+    vs = [shaper.v_ned_m_s]
+    accs = [shaper.a_ned_m_s2]
+    for tgt in targets:
+        out = shaper.step(np.array(tgt))
+        vs.append(out.v_ned_m_s)
+        accs.append(out.a_ned_m_s2)
+    return np.array(vs), np.array(accs)
+
+
+def check_limits(vs: np.ndarray, accs: np.ndarray) -> None:
+    dt = PARAMS.dt_s
+    assert np.all(np.isfinite(vs)) and np.all(np.isfinite(accs))
+    assert np.all(np.abs(accs) <= A_MAX + TOL)
+    jerk = np.diff(accs, axis=0) / dt
+    assert np.all(np.abs(jerk) <= J_MAX + 1e-3)
+    # No setpoint jump: the velocity changes by at most a_max * dt per tick.
+    assert np.all(np.abs(np.diff(vs, axis=0)) <= A_MAX * dt + TOL)
+
+
+@settings(max_examples=60, deadline=None)
+@given(st.lists(st.tuples(vec, st.integers(1, 60)), min_size=1, max_size=8))
+def test_limits_hold_for_random_retargeting(segments: list[tuple[tuple[float, float, float], int]]) -> None:
+    """GIVEN any sequence of finite targets, each held for 1-60 ticks (a mode switch is a new target)
+    THEN |a| <= a_max, |jerk| <= j_max and the velocity setpoint never jumps; Ruckig never needed a fallback."""
+    shaper = VelocityShaper(PARAMS)
+    targets = [tgt for tgt, n in segments for _ in range(n)]
+    vs, accs = run(shaper, targets)
+    check_limits(vs, accs)
+    assert shaper.fallbacks == 0
+
+
+@settings(max_examples=60, deadline=None)
+@given(st.lists(segment, min_size=1, max_size=8))
+def test_bad_targets_never_escape_and_limits_still_hold(segments: list[tuple[tuple[float, ...], int]]) -> None:
+    """GIVEN targets mixing NaN, inf and enormous values THEN step never raises, the output stays finite and
+    limited, and every tick Ruckig could not serve is counted as a fallback."""
+    shaper = VelocityShaper(PARAMS)
+    targets = [tgt for tgt, n in segments for _ in range(n)]
+    flagged = 0
+    vs = [shaper.v_ned_m_s]
+    accs = [shaper.a_ned_m_s2]
+    for tgt in targets:
+        out = shaper.step(np.array(tgt, dtype=float))
+        flagged += out.fallback
+        vs.append(out.v_ned_m_s)
+        accs.append(out.a_ned_m_s2)
+    check_limits(np.array(vs), np.array(accs))
+    assert flagged == shaper.fallbacks
+    n_nonfinite = sum(1 for tgt in targets if not all(math.isfinite(c) for c in tgt))
+    assert shaper.fallbacks >= n_nonfinite
+
+
+def test_nan_target_brakes_to_zero() -> None:
+    shaper = VelocityShaper(PARAMS)
+    shaper.reset(np.array([2.0, -1.0, 0.5]), np.zeros(3))
+    for _ in range(200):
+        out = shaper.step(np.array([math.nan, 0.0, 0.0]))
+        assert out.fallback
+    np.testing.assert_allclose(out.v_ned_m_s, 0.0, atol=0.05)
+    assert shaper.fallbacks == 200
+
+
+def test_reaches_a_constant_target_in_time_optimal_order() -> None:
+    """From rest to 1 m/s north: jerk-limited time = a/j + v/a = 0.2 + 0.333 s; allow a few ticks."""
+    shaper = VelocityShaper(PARAMS)
+    v, _ = run(shaper, [(1.0, 0.0, 0.0)] * 40)
+    first = int(np.argmax(np.abs(v[:, 0] - 1.0) < 1e-6))
+    assert 0.5 <= first * PARAMS.dt_s <= 0.62
+    np.testing.assert_allclose(v[-1], [1.0, 0.0, 0.0], atol=1e-9)
+    # Ruckig does not overshoot a velocity target from rest.
+    assert v[:, 0].max() <= 1.0 + 1e-9
+
+
+def test_reset_continues_from_the_given_state() -> None:
+    """A mode hands its state over: after reset(v, a) the first setpoint is within one tick of the given state."""
+    shaper = VelocityShaper(PARAMS)
+    v0 = np.array([1.5, -0.5, 0.2])
+    a0 = np.array([2.0, 0.0, -1.0])
+    shaper.reset(v0, a0)
+    out = shaper.step(np.array([-1.0, 1.0, 0.0]))
+    assert np.all(np.abs(out.v_ned_m_s - v0) <= A_MAX * PARAMS.dt_s)
+    assert np.all(np.abs(out.a_ned_m_s2 - a0) <= J_MAX * PARAMS.dt_s + TOL)
+    # Acceleration beyond the limits and NaN state are made safe, not passed to Ruckig.
+    shaper.reset(np.array([0.0, 0.0, 0.0]), np.array([50.0, 0.0, 0.0]))
+    np.testing.assert_allclose(shaper.a_ned_m_s2, [3.0, 0.0, 0.0])
+    shaper.reset(np.array([math.nan, 0.0, 0.0]), None)
+    np.testing.assert_array_equal(shaper.v_ned_m_s, 0.0)
+    assert not shaper.step(np.zeros(3)).fallback
+
+
+def test_fallback_then_ruckig_resume_without_jump() -> None:
+    shaper = VelocityShaper(PARAMS)
+    targets: list[tuple[float, float, float]] = [(2.0, 0.0, 0.0)] * 10 + [(1e12, 0.0, 0.0)] * 5 + [(0.0, 1.0, 0.0)] * 50
+    vs, accs = run(shaper, targets)
+    check_limits(vs, accs)
+    assert shaper.fallbacks == 5
+    np.testing.assert_allclose(vs[-1], [0.0, 1.0, 0.0], atol=1e-6)

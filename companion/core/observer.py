@@ -1,0 +1,280 @@
+"""ArUco marker detection and pose: image -> marker in the camera frame -> target position in NED.
+
+Pure: OpenCV maths on an image passed in, no capture, no files, no clocks (the capture time comes in as an argument).
+
+Detection runs in a region of interest (ROI) around where the caller predicts the marker, because a full-frame
+`detectMarkers` on a cluttered 640x480 image costs ~6 ms on one thread here, more than half the 10 ms frame period at
+100 fps. The ROI is searched first; if the marker is not found there the full frame is searched, and always when
+there is no prediction. Corners found in the ROI are offset back to full-image pixels, so a Detection means the same
+whichever way it was found.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+from numpy.typing import NDArray
+
+from companion.core.geometry import CameraModel, Pose
+from companion.core.params import MarkerParams
+from companion.core.types import Detection, TargetObservation
+
+__all__ = [
+    "MarkerObserver",
+    "ObserverStats",
+    "Roi",
+    "marker_object_points",
+    "roi_from_prediction",
+]
+
+F64 = NDArray[np.float64]
+U8 = NDArray[np.uint8]
+
+
+def marker_object_points(size_m: float) -> F64:
+    """The marker's corners TL, TR, BR, BL in its own frame (x right, y up, z out of the face), as IPPE_SQUARE wants."""
+    h = size_m / 2.0
+    return np.array([[-h, h, 0.0], [h, h, 0.0], [h, -h, 0.0], [-h, -h, 0.0]])
+
+
+@dataclass(frozen=True, slots=True)
+class Roi:
+    """An axis-aligned search window in full-image pixels: centre (u, v) and half-sizes.
+
+    `marker_side_px` is the predicted side of the marker (0 if unknown): a big marker is searched in a decimated crop
+    and its corners refined at full resolution, which keeps the cost of a close marker's large window low.
+    """
+
+    u_px: float
+    v_px: float
+    half_w_px: float
+    half_h_px: float
+    marker_side_px: float = 0.0
+
+    def __post_init__(self) -> None:
+        if not (math.isfinite(self.u_px) and math.isfinite(self.v_px)):
+            raise ValueError(f"ROI centre must be finite, got ({self.u_px}, {self.v_px})")
+        if not (self.half_w_px > 0 and self.half_h_px > 0):
+            raise ValueError(f"ROI half-sizes must be > 0 px, got {self.half_w_px} x {self.half_h_px}")
+
+    def clip(self, width_px: int, height_px: int) -> tuple[int, int, int, int] | None:
+        """Integer bounds x0, y0, x1, y1 (exclusive) clipped to the image, or None if nothing of it is left."""
+        x0 = max(0, math.floor(self.u_px - self.half_w_px))
+        y0 = max(0, math.floor(self.v_px - self.half_h_px))
+        x1 = min(width_px, math.ceil(self.u_px + self.half_w_px) + 1)
+        y1 = min(height_px, math.ceil(self.v_px + self.half_h_px) + 1)
+        if x1 - x0 < 8 or y1 - y0 < 8:
+            return None
+        return x0, y0, x1, y1
+
+    @property
+    def decimation(self) -> int:
+        """Integer downscale for the search: the marker keeps >= ~32 px a side (5 px a module) after it."""
+        return int(min(4, max(1, self.marker_side_px // _DECIMATE_SIDE_PX)))
+
+
+_DECIMATE_SIDE_PX = 32.0
+
+
+@dataclass(slots=True)
+class ObserverStats:
+    """Counters over the observer's life (mutable on purpose: it is a tally)."""
+
+    frames: int = 0
+    detections: int = 0
+    roi_hits: int = 0  # found inside the ROI, no full-frame search needed
+    roi_misses: int = 0  # a ROI was given but the marker was not found in it
+    full_frame_searches: int = 0
+    other_ids_ignored: int = 0  # markers of the dictionary with another id
+
+
+def roi_from_prediction(
+    camera: CameraModel,
+    marker: MarkerParams,
+    p_target_ned_m: F64,
+    sigma_m: float,
+    pose: Pose,
+    margin_px: float = 12.0,
+    max_half_px: float = 200.0,
+) -> Roi | None:
+    """Project the predicted marker with its uncertainty into the image.
+
+    The window covers the marker's half-diagonal plus `sigma_m` (the prediction's position uncertainty; the caller
+    picks how many standard deviations) at the predicted depth, plus `margin_px`. None when the prediction is behind
+    the camera, too close to mean anything, or the window would lie wholly outside the image (the caller then searches
+    the full frame).
+    """
+    p_cam = camera.ned_to_cam(np.asarray(p_target_ned_m, dtype=float), pose)
+    z = float(p_cam[2])
+    if not (math.isfinite(z) and math.isfinite(sigma_m)) or z < 0.1:
+        return None
+    uv, _ = camera.project_cam(p_cam[None, :])
+    u, v = float(uv[0, 0]), float(uv[0, 1])
+    # The marker's half-diagonal, widened by the uncertainty; the nearest plausible depth makes it look biggest.
+    z_near = max(0.1, z - sigma_m)
+    r_m = marker.size_m * math.sqrt(0.5) + sigma_m
+    half_w = min(max_half_px, camera.fx_px * r_m / z_near + margin_px)
+    half_h = min(max_half_px, camera.fy_px * r_m / z_near + margin_px)
+    if u + half_w < 0 or u - half_w > camera.width_px - 1 or v + half_h < 0 or v - half_h > camera.height_px - 1:
+        return None
+    return Roi(u, v, half_w, half_h, camera.fx_px * marker.size_m / z)
+
+
+def _dictionary_id(name: str) -> int:
+    value = getattr(cv2.aruco, name, None)
+    if not isinstance(value, int):
+        raise ValueError(f"unknown ArUco dictionary {name!r}")
+    return value
+
+
+class MarkerObserver:
+    """Finds the configured marker in a grey image and turns it into a camera-frame position and an NED observation.
+
+    One object per camera; `detect` and `observe` are its steps. `stats` counts what happened.
+    """
+
+    def __init__(self, camera: CameraModel, marker: MarkerParams, *, use_roi: bool = True) -> None:
+        self.camera = camera
+        self.marker = marker
+        self.use_roi = use_roi
+        self.stats = ObserverStats()
+        dictionary = cv2.aruco.getPredefinedDictionary(_dictionary_id(marker.dictionary))
+        params = cv2.aruco.DetectorParameters()
+        # SUBPIX: ~3 mm at 1 m instead of corners ~0.55 px inside and a 2-6 % range bias (vision-and-libs.md).
+        params.cornerRefinementMethod = cv2.aruco.CORNER_REFINE_SUBPIX
+        # OpenCV groups candidates whose corners lie within 0.125 perimeter of each other and decodes one per group.
+        # The marker's border and the edge of a 2-module white quiet zone are 0.06 perimeter apart, so the default
+        # sometimes picks the quiet zone and loses the marker (seen in ~10 % of ROI crops); 0.05 keeps them apart.
+        params.minMarkerDistanceRate = 0.05
+        self._params = params
+        self._detector = cv2.aruco.ArucoDetector(dictionary, params, cv2.aruco.RefineParameters())
+        self._obj_pts = marker_object_points(marker.size_m)
+        self._marker_modules = dictionary.markerSize + 2
+        self._K = camera.K
+        self._dist = camera.dist_coeffs if camera.distortion_model == "plumb_bob" else np.zeros(5)
+        self._fisheye = camera.distortion_model == "fisheye"
+
+    # --- detection ---------------------------------------------------------------------------------------------
+    def _search(self, image_gray: U8, x0: int, y0: int) -> F64 | None:
+        """detectMarkers on image_gray (a crop whose top-left is (x0, y0)); the wanted marker's corners in full px."""
+        corners, ids, _ = self._detector.detectMarkers(image_gray)
+        if ids is None or len(ids) == 0:
+            return None
+        found: F64 | None = None
+        for c, i in zip(corners, ids.ravel(), strict=True):
+            if int(i) == self.marker.marker_id and found is None:
+                found = np.asarray(c, dtype=float).reshape(4, 2) + np.array([x0, y0], dtype=float)
+            else:
+                self.stats.other_ids_ignored += 1
+        return found
+
+    def find_corners(self, image_gray: U8, roi: Roi | None) -> F64 | None:
+        """The wanted marker's corners TL, TR, BR, BL in full-image pixels: ROI first, then the full frame."""
+        if image_gray.ndim != 2 or image_gray.dtype != np.uint8:
+            raise ValueError(f"observer wants a 2-D uint8 grey image, got {image_gray.dtype} {image_gray.shape}")
+        if roi is not None and self.use_roi:
+            h, w = image_gray.shape
+            bounds = roi.clip(w, h)
+            if bounds is not None:
+                x0, y0, x1, y1 = bounds
+                if x1 - x0 < w or y1 - y0 < h:
+                    corners = self._search_roi(image_gray, bounds, roi.decimation)
+                    if corners is not None and self._clear_of_edges(corners, bounds, w, h):
+                        self.stats.roi_hits += 1
+                        return corners
+                    self.stats.roi_misses += 1
+        self.stats.full_frame_searches += 1
+        return self._search(image_gray, 0, 0)
+
+    def _search_roi(self, image_gray: U8, bounds: tuple[int, int, int, int], f: int) -> F64 | None:
+        x0, y0, x1, y1 = bounds
+        if f <= 1:
+            return self._search(image_gray[y0:y1, x0:x1], x0, y0)
+        x1, y1 = x0 + f * ((x1 - x0) // f), y0 + f * ((y1 - y0) // f)
+        small: U8 = np.asarray(
+            cv2.resize(image_gray[y0:y1, x0:x1], ((x1 - x0) // f, (y1 - y0) // f), interpolation=cv2.INTER_AREA),
+            dtype=np.uint8,
+        )
+        c = self._search(small, 0, 0)
+        if c is None:
+            return None
+        # INTER_AREA: small pixel j covers full pixels f j .. f j + f - 1, centred on f j + (f - 1) / 2.
+        c = c * f + np.array([x0 + (f - 1) / 2.0, y0 + (f - 1) / 2.0])
+        side = float(np.mean(np.linalg.norm(c - np.roll(c, 1, axis=0), axis=1)))
+        # The window OpenCV's own SUBPIX refinement would use at this size: 0.3 module, at most 5 px.
+        p = self._params
+        module_px = side / (self._marker_modules)
+        win = int(max(1, min(p.cornerRefinementWinSize, round(p.relativeCornerRefinmentWinSize * module_px))))
+        crit = (cv2.TERM_CRITERIA_MAX_ITER | cv2.TERM_CRITERIA_EPS, p.cornerRefinementMaxIterations,
+                p.cornerRefinementMinAccuracy)  # fmt: skip
+        pts = np.ascontiguousarray(c, dtype=np.float32).reshape(4, 1, 2)
+        cv2.cornerSubPix(image_gray, pts, (win, win), (-1, -1), crit)
+        return pts.reshape(4, 2).astype(float)
+
+    @staticmethod
+    def _clear_of_edges(corners: F64, bounds: tuple[int, int, int, int], w: int, h: int) -> bool:
+        """A marker touching a crop edge that is not the image edge may be cut: let the full frame decide."""
+        x0, y0, x1, y1 = bounds
+        pad = 2.0
+        lo_u, hi_u = corners[:, 0].min(), corners[:, 0].max()
+        lo_v, hi_v = corners[:, 1].min(), corners[:, 1].max()
+        return not (
+            (x0 > 0 and lo_u < x0 + pad)
+            or (y0 > 0 and lo_v < y0 + pad)
+            or (x1 < w and hi_u > x1 - 1 - pad)
+            or (y1 < h and hi_v > y1 - 1 - pad)
+        )
+
+    def pose_from_corners(self, corners_px: F64) -> Detection | None:
+        """IPPE_SQUARE pose of the marker from its four corners; None if PnP fails or gives a point behind."""
+        img_pts = np.ascontiguousarray(corners_px, dtype=np.float64).reshape(4, 1, 2)
+        if self._fisheye:
+            # Undistort to normalized coordinates first, then PnP with an identity camera.
+            img_pts = np.asarray(cv2.fisheye.undistortPoints(img_pts, self._K, self.camera.dist_coeffs), dtype=float)
+            K, dist = np.eye(3), np.zeros(5)
+        else:
+            K, dist = self._K, self._dist
+        ok, rvec, tvec = cv2.solvePnP(self._obj_pts, img_pts, K, dist, flags=cv2.SOLVEPNP_IPPE_SQUARE)
+        if not ok:
+            return None
+        p_cam = np.asarray(tvec, dtype=float).reshape(3)
+        if not (np.all(np.isfinite(p_cam)) and p_cam[2] > 0):
+            return None
+        proj, _ = cv2.projectPoints(self._obj_pts, rvec, tvec, K, dist)
+        err = float(np.sqrt(np.mean(np.sum((proj.reshape(4, 2) - img_pts.reshape(4, 2)) ** 2, axis=1))))
+        if self._fisheye:
+            err *= self.camera.fx_px  # normalized -> approximately pixels
+        return Detection(self.marker.marker_id, np.asarray(corners_px, dtype=float).reshape(4, 2), p_cam, err)
+
+    def detect(self, image_gray: U8, roi: Roi | None = None) -> Detection | None:
+        """The configured marker in this image (camera frame), or None. Counts the frame."""
+        self.stats.frames += 1
+        corners = self.find_corners(image_gray, roi)
+        if corners is None:
+            return None
+        det = self.pose_from_corners(corners)
+        if det is not None:
+            self.stats.detections += 1
+        return det
+
+    def to_observation(self, t_capture_s: float, det: Detection, pose_at_capture: Pose) -> TargetObservation:
+        """Camera-frame detection -> NED with the pursuer's pose at the frame's capture time."""
+        p_ned = self.camera.cam_to_ned(det.p_cam_m, pose_at_capture)
+        return TargetObservation(t_capture_s, p_ned, float(np.linalg.norm(det.p_cam_m)), det)
+
+    def observe(
+        self, t_capture_s: float, image_gray: U8, pose_at_capture: Pose, roi: Roi | None = None
+    ) -> TargetObservation | None:
+        det = self.detect(image_gray, roi)
+        if det is None:
+            return None
+        return self.to_observation(t_capture_s, det, pose_at_capture)
+
+    def roi_from_prediction(
+        self, p_target_ned_m: F64, sigma_m: float, pose: Pose, margin_px: float = 12.0
+    ) -> Roi | None:
+        """`roi_from_prediction` with this observer's camera and marker."""
+        return roi_from_prediction(self.camera, self.marker, p_target_ned_m, sigma_m, pose, margin_px)

@@ -1,0 +1,150 @@
+"""The SVT mode machine and the Baseline: GIVEN a situation, WHEN a tick runs, THEN the mode and reason are right."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from companion.core.geometry import default_camera
+from companion.core.params import Geofence, TargetModelParams, TrackerParams
+from companion.core.tracker import Tracker
+from companion.core.types import Mode, PursuerState, SwitchReason, TargetEstimate
+
+PURSUER = PursuerState(0.0, np.array([0.5, 0.0, -1.5]), np.zeros(3), 0.0, 0.0, 0.0)
+IN_VIEW = np.array([1.5, 0.0, -1.5])  # straight ahead, 1 m
+OUT_OF_VIEW = np.array([1.5, 1.5, -1.5])  # 56 deg to the right: outside the 35 deg half-angle
+
+
+def est(t: float, p: np.ndarray, v: np.ndarray | None = None, t_upd: float | None = None) -> TargetEstimate:
+    return TargetEstimate(t, p, np.zeros(3) if v is None else v, np.eye(6) * 1e-4, t if t_upd is None else t_upd)
+
+
+def make(kind: str = "svt", **kw: float) -> Tracker:
+    return Tracker(TrackerParams(kind=kind, **kw), TargetModelParams(), default_camera(), Geofence())
+
+
+def see(tr: Tracker, t: float, p: np.ndarray = IN_VIEW):
+    tr.notify_frame(t, True)
+    return tr.update(t, PURSUER, est(t, p))
+
+
+def test_idle_holds_until_the_first_detection():
+    tr = make()
+    out = tr.update(0.0, PURSUER, None)
+    assert out.mode is Mode.IDLE and np.all(out.v_cmd_ned_m_s == 0)
+    out = see(tr, 0.01)
+    assert out.mode is Mode.VISUAL and out.switch is SwitchReason.FIRST_DETECTION
+
+
+def test_a_short_gap_in_view_is_not_a_loss():
+    tr = make()
+    see(tr, 0.0)
+    for i in range(1, 10):  # 90 ms without a detection, target predicted in view: below detection_timeout 0.3 s
+        tr.notify_frame(0.01 * i, False)
+        out = tr.update(0.01 * i, PURSUER, est(0.01 * i, IN_VIEW, t_upd=0.0))
+        assert out.mode is Mode.VISUAL and out.switch is None
+
+
+def test_leaving_the_view_starts_a_recovery_once_confirmed():
+    tr = make(loss_confirm_s=0.05)
+    see(tr, 0.0)
+    tr.notify_frame(0.02, False)
+    out = tr.update(0.02, PURSUER, est(0.02, OUT_OF_VIEW, t_upd=0.0))
+    assert out.mode is Mode.VISUAL  # 20 ms: not yet confirmed
+    tr.notify_frame(0.06, False)
+    out = tr.update(0.06, PURSUER, est(0.06, OUT_OF_VIEW, t_upd=0.0))
+    assert out.mode is Mode.RECOVERY and out.switch is SwitchReason.TARGET_LEFT_VIEW
+    assert out.recovery is not None and Geofence().contains(out.recovery.pose_ned_m)
+    # the command heads for the recovery pose
+    d = out.recovery.pose_ned_m - PURSUER.p_ned_m
+    assert float(out.v_cmd_ned_m_s @ d) > 0
+
+
+def test_no_detection_for_too_long_in_view_starts_a_recovery():
+    tr = make(detection_timeout_s=0.3)
+    see(tr, 0.0)
+    tr.notify_frame(0.31, False)
+    out = tr.update(0.31, PURSUER, est(0.31, IN_VIEW, t_upd=0.0))
+    assert out.mode is Mode.RECOVERY and out.switch is SwitchReason.DETECTION_TIMEOUT
+
+
+def lose(tr: Tracker, t: float = 0.1) -> None:
+    see(tr, 0.0)
+    tr.notify_frame(t, False)
+    tr.update(t, PURSUER, est(t, OUT_OF_VIEW, t_upd=0.0))
+
+
+def test_a_detection_during_recovery_reacquires():
+    tr = make()
+    lose(tr)
+    assert tr.mode is Mode.RECOVERY
+    out = see(tr, 0.2)
+    assert out.mode is Mode.VISUAL and out.switch is SwitchReason.REACQUIRED
+
+
+def test_a_detection_captured_before_the_loss_does_not_reacquire():
+    """Latency: a frame exposed before the switch but processed after it says nothing new."""
+    tr = make()
+    lose(tr, t=0.1)
+    tr.notify_frame(0.09, True)  # older than the newest frame: ignored
+    out = tr.update(0.12, PURSUER, est(0.12, OUT_OF_VIEW, t_upd=0.0))
+    assert out.mode is Mode.RECOVERY
+
+
+def test_recovery_times_out_into_search_then_lost():
+    tr = make(recovery_timeout_factor=1.0, search_timeout_s=2.0)
+    lose(tr)
+    t_r = TargetModelParams().t_recovery_s
+    out = tr.update(0.1 + t_r + 0.01, PURSUER, est(0.1 + t_r + 0.01, OUT_OF_VIEW, t_upd=0.0))
+    assert out.mode is Mode.SEARCH and out.switch is SwitchReason.RECOVERY_TIMEOUT
+    box_first = out.recovery.box  # type: ignore[union-attr]
+    out = tr.update(0.1 + t_r + 1.0, PURSUER, est(0.1 + t_r + 1.0, OUT_OF_VIEW, t_upd=0.0))
+    assert out.mode is Mode.SEARCH
+    assert out.recovery is not None and out.recovery.box.horizon_s > box_first.horizon_s  # the search widens
+    out = tr.update(0.1 + t_r + 2.1, PURSUER, est(0.1 + t_r + 2.1, OUT_OF_VIEW, t_upd=0.0))
+    assert out.mode is Mode.LOST and out.switch is SwitchReason.SEARCH_TIMEOUT
+    assert np.all(out.v_cmd_ned_m_s == 0)
+    assert see(tr, 10.0).switch is SwitchReason.REACQUIRED
+
+
+def test_baseline_holds_instead_of_recovering():
+    tr = make("baseline")
+    lose(tr)
+    out = tr.update(0.2, PURSUER, est(0.2, OUT_OF_VIEW, t_upd=0.0))
+    assert out.mode is Mode.HOLD and out.recovery is None and np.all(out.v_cmd_ned_m_s == 0)
+    assert see(tr, 0.3).mode is Mode.VISUAL
+
+
+@pytest.mark.parametrize("bad", [np.array([np.nan, 0.0, -1.5]), np.array([np.inf, 0.0, 0.0])])
+def test_an_invalid_estimate_never_reaches_the_command(bad):
+    tr = make()
+    see(tr, 0.0)
+    tr.notify_frame(0.01, True)
+    out = tr.update(0.01, PURSUER, est(0.01, bad))
+    assert out.switch is SwitchReason.ESTIMATE_INVALID and out.mode is Mode.LOST
+    assert np.all(np.isfinite(out.v_cmd_ned_m_s)) and np.all(out.v_cmd_ned_m_s == 0)
+
+
+def test_vmax_limits_only_the_camera_axis_in_visual_mode():
+    tr = make(vmax_axis_m_s=0.1, gain_1_s=2.0)
+    far = np.array([2.5, 1.0, -1.5])  # 1 m too far ahead and 1 m to the right
+    tr.notify_frame(0.0, True)
+    out = tr.update(0.0, PURSUER, est(0.0, far))
+    assert out.v_cmd_ned_m_s[0] == pytest.approx(0.1)
+    assert out.v_cmd_ned_m_s[1] == pytest.approx(2.0)
+
+
+def test_visual_mode_feeds_the_target_velocity_forward():
+    tr = make()
+    tr.notify_frame(0.0, True)
+    v_t = np.array([0.0, 0.8, -0.2])
+    out = tr.update(0.0, PURSUER, est(0.0, IN_VIEW, v=v_t))  # at the offset already: only feed-forward remains
+    assert np.allclose(out.v_cmd_ned_m_s, v_t)
+
+
+def test_yawed_camera_axis_sets_the_offset_direction():
+    yaw = math.radians(90)
+    tr = Tracker(TrackerParams(offset_m=1.5), TargetModelParams(), default_camera(), Geofence(), yaw_rad=yaw)
+    assert np.allclose(tr.offset_ned_m, [0.0, 1.5, 0.0], atol=1e-12)

@@ -1,0 +1,150 @@
+"""The pursuer's recent telemetry, answering "where was the pursuer at time t" for a frame's capture time.
+
+Position/velocity and attitude arrive as separate telemetry streams with their own timestamps (monotonic seconds,
+stamped on arrival by the link). Each stream is kept in a bounded history and interpolated on its own: linear for
+position and velocity, along the shorter arc for the Euler angles. A query slightly after the newest sample
+(within `tolerance_s`) extrapolates position with the newest velocity and holds the attitude; further outside the
+buffered span the answer is None: no pose is better than a made-up one.
+
+Pure: no clock, no I/O; not thread-safe by itself (the link guards it with a lock).
+"""
+
+from __future__ import annotations
+
+import bisect
+import math
+from collections import deque
+from dataclasses import dataclass
+
+import numpy as np
+from numpy.typing import NDArray
+
+from companion.core.types import PursuerState
+
+__all__ = ["PoseBuffer", "PoseBufferParams"]
+
+F64 = NDArray[np.float64]
+
+
+@dataclass(frozen=True)
+class PoseBufferParams:
+    history: int = 512  # samples kept per stream (10 s of 50 Hz telemetry)
+    tolerance_s: float = 0.1  # how far outside the buffered span a query may still be answered
+
+    def __post_init__(self) -> None:
+        if self.history < 2:
+            raise ValueError(f"pose buffer history must be >= 2 samples, got {self.history}")
+        if not (math.isfinite(self.tolerance_s) and self.tolerance_s >= 0):
+            raise ValueError(f"pose buffer tolerance must be >= 0 s, got {self.tolerance_s}")
+
+
+def _wrap(a: float) -> float:
+    return (a + math.pi) % (2 * math.pi) - math.pi
+
+
+class _Series:
+    """Timestamps and row vectors, strictly increasing in time, bounded."""
+
+    def __init__(self, maxlen: int) -> None:
+        self.t: deque[float] = deque(maxlen=maxlen)
+        self.x: deque[tuple[float, ...]] = deque(maxlen=maxlen)
+
+    def add(self, t_s: float, x: tuple[float, ...]) -> bool:
+        if not (math.isfinite(t_s) and all(math.isfinite(v) for v in x)):
+            return False
+        if self.t and t_s <= self.t[-1]:
+            return False  # out of order or duplicate: keep the series monotonic
+        self.t.append(t_s)
+        self.x.append(x)
+        return True
+
+    def bracket(self, t_s: float) -> tuple[int, int, float] | None:
+        """Indices (i, j) around t_s and the fraction between them; None if t_s is outside the span."""
+        n = len(self.t)
+        if n == 0 or t_s < self.t[0] or t_s > self.t[-1]:
+            return None
+        if n == 1:
+            return 0, 0, 0.0
+        j = bisect.bisect_left(self.t, t_s)
+        if j == 0:
+            return 0, 0, 0.0
+        i = j - 1
+        t0, t1 = self.t[i], self.t[j]
+        return i, j, (t_s - t0) / (t1 - t0)
+
+
+class PoseBuffer:
+    def __init__(self, params: PoseBufferParams | None = None) -> None:
+        self.params = params or PoseBufferParams()
+        self._pv = _Series(self.params.history)
+        self._att = _Series(self.params.history)
+        self.rejected = 0  # non-finite or out-of-order samples dropped
+
+    # --- input -------------------------------------------------------------------------------------------------
+    def add_position_velocity(self, t_s: float, p_ned_m: F64, v_ned_m_s: F64) -> None:
+        x = (*(float(v) for v in p_ned_m), *(float(v) for v in v_ned_m_s))
+        if len(x) != 6 or not self._pv.add(t_s, x):
+            self.rejected += 1
+
+    def add_attitude(self, t_s: float, roll_rad: float, pitch_rad: float, yaw_rad: float) -> None:
+        if not self._att.add(t_s, (float(roll_rad), float(pitch_rad), float(yaw_rad))):
+            self.rejected += 1
+
+    def add_state(self, s: PursuerState) -> None:
+        """A combined sample (e.g. from a simulator) feeds both streams."""
+        self.add_position_velocity(s.t_s, s.p_ned_m, s.v_ned_m_s)
+        self.add_attitude(s.t_s, s.roll_rad, s.pitch_rad, s.yaw_rad)
+
+    # --- queries -----------------------------------------------------------------------------------------------
+    def span(self) -> tuple[float, float] | None:
+        """The time span both streams cover, or None while either is empty."""
+        if not self._pv.t or not self._att.t:
+            return None
+        return max(self._pv.t[0], self._att.t[0]), min(self._pv.t[-1], self._att.t[-1])
+
+    def latest(self) -> PursuerState | None:
+        """The newest position/velocity sample with the newest attitude, stamped with the position's time."""
+        if not self._pv.t or not self._att.t:
+            return None
+        x = self._pv.x[-1]
+        r, p, y = self._att.x[-1]
+        return PursuerState(self._pv.t[-1], np.array(x[:3]), np.array(x[3:]), r, p, y)
+
+    def pose_at(self, t_s: float) -> PursuerState | None:
+        """The interpolated state at t_s, or None if t_s is outside the buffered span by more than the tolerance."""
+        if not math.isfinite(t_s):
+            return None
+        pv = self._pos_vel_at(t_s)
+        att = self._attitude_at(t_s)
+        if pv is None or att is None:
+            return None
+        return PursuerState(t_s, pv[0], pv[1], *att)
+
+    def _pos_vel_at(self, t_s: float) -> tuple[F64, F64] | None:
+        s, tol = self._pv, self.params.tolerance_s
+        if not s.t or t_s < s.t[0] - tol or t_s > s.t[-1] + tol:
+            return None
+        b = s.bracket(t_s)
+        if b is None:  # within tolerance outside the span: extrapolate with the edge sample's velocity
+            k = 0 if t_s < s.t[0] else -1
+            x = np.array(s.x[k])
+            return x[:3] + x[3:] * (t_s - s.t[k]), x[3:]
+        i, j, f = b
+        x = (1 - f) * np.array(s.x[i]) + f * np.array(s.x[j])
+        return x[:3], x[3:]
+
+    def _attitude_at(self, t_s: float) -> tuple[float, float, float] | None:
+        s, tol = self._att, self.params.tolerance_s
+        if not s.t or t_s < s.t[0] - tol or t_s > s.t[-1] + tol:
+            return None
+        b = s.bracket(t_s)
+        if b is None:
+            r, p, y = s.x[0] if t_s < s.t[0] else s.x[-1]
+            return r, p, y
+        i, j, f = b
+        a0, a1 = s.x[i], s.x[j]
+        r, p, y = (_wrap(u + f * _wrap(v - u)) for u, v in zip(a0, a1, strict=True))
+        return r, p, y
+
+    def __len__(self) -> int:
+        return len(self._pv.t)

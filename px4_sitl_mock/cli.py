@@ -1,0 +1,188 @@
+"""px4-sitl-mock: a PX4-like autopilot over MAVLink/UDP with a simulated world and camera, for tests and demos.
+
+Once ready it prints one JSON line on stdout, e.g.
+    {"mavlink": "udp://127.0.0.1:40123", "camera": "tcp://127.0.0.1:40124", "control": "tcp://127.0.0.1:40125"}
+and runs until SIGINT / SIGTERM (or `quit` on the control port). Bad flags: one line on stderr, exit code 2.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import signal
+import sys
+import time
+from collections.abc import Sequence
+from types import FrameType
+
+import numpy as np
+
+from companion.core.params import Geofence
+from px4_sitl_mock.autopilot import AutopilotParams, FenceAction
+from px4_sitl_mock.camera_server import CameraServer
+from px4_sitl_mock.mavlink_mock import Faults, MockAutopilot
+from px4_sitl_mock.scenarios import SCENARIOS, CsvTrajectory, TargetTrajectory, make_scenario
+from px4_sitl_mock.world import World, WorldParams, make_renderer
+
+__all__ = ["main", "parse_host_port"]
+
+
+class _UsageError(Exception):
+    pass
+
+
+class _Parser(argparse.ArgumentParser):
+    def error(self, message: str) -> None:  # type: ignore[override]
+        raise _UsageError(message)
+
+
+def parse_host_port(text: str, what: str) -> tuple[str, int]:
+    host, sep, port_s = text.rpartition(":")
+    if not sep or not host or not port_s.isdigit() or not 0 <= int(port_s) < 65536:
+        raise _UsageError(f"{what} must be HOST:PORT with a port in 0..65535, got {text!r}")
+    return host.strip("[]"), int(port_s)
+
+
+def _positive(name: str, v: float) -> float:
+    if not (math.isfinite(v) and v > 0):
+        raise _UsageError(f"{name} must be > 0, got {v}")
+    return v
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = _Parser(prog="px4-sitl-mock", description=__doc__.splitlines()[0] if __doc__ else None)
+    net = p.add_argument_group("network")
+    net.add_argument("--bind", metavar="HOST:PORT", help="bind this UDP port (0: a free one) and talk to whoever sends")
+    net.add_argument(
+        "--target", metavar="HOST:PORT", default="127.0.0.1:14540", help="without --bind: send here, like PX4 SITL"
+    )
+    net.add_argument("--camera-bind", metavar="HOST:PORT", default="127.0.0.1:0", help="the camera's TCP port")
+    w = p.add_argument_group("world")
+    w.add_argument("--scenario", choices=SCENARIOS, default="ellip", help="the target's reference trajectory")
+    w.add_argument("--offset", type=float, default=1.0, help="start this far (m) south of the target")
+    w.add_argument("--target-csv", metavar="PATH", help="replay this t_s,north_m,east_m,down_m trajectory instead")
+    w.add_argument("--speed-scale", type=float, default=1.0, help="play the target's trajectory this much faster")
+    w.add_argument("--speed", type=float, default=1.0, help="world seconds per real second")
+    w.add_argument("--camera-fps", type=float, default=100.0, help="camera frame rate")
+    w.add_argument("--camera-render", choices=("rendered", "flat"), default="rendered", help="frame content")
+    w.add_argument("--no-camera", action="store_true", help="serve no camera")
+    w.add_argument("--seed", type=int, default=0, help="seed of the camera noise and the fault injection")
+    a = p.add_argument_group("autopilot (PX4 parameters)")
+    a.add_argument("--takeoff-alt", type=float, default=1.5, help="MIS_TAKEOFF_ALT, m (PX4's default is 2.5)")
+    a.add_argument("--offboard-loss-s", type=float, default=1.0, help="COM_OF_LOSS_T, s")
+    a.add_argument("--disarm-land-s", type=float, default=2.0, help="COM_DISARM_LAND, s")
+    a.add_argument(
+        "--geofence",
+        metavar="N_MIN,N_MAX,E_MIN,E_MAX,ALT_MIN,ALT_MAX",
+        default="-2.8,2.8,-2.7,2.7,0,3",
+        help="the fence box (the room by default); ALT_MIN is not enforced (PX4 has no floor fence); 'none': off",
+    )
+    a.add_argument("--fence-action", choices=("hold", "land"), default="hold", help="what a fence breach does")
+    a.add_argument("--home", metavar="LAT,LON,ALT", default="47.397742,8.545594,488.0", help="home position")
+    f = p.add_argument_group("fault injection (also at runtime on the control port)")
+    f.add_argument("--loss", type=float, default=0.0, help="drop this fraction of datagrams, both directions")
+    f.add_argument("--latency-s", type=float, default=0.0, help="delay every datagram this long, each direction")
+    f.add_argument("--withhold-acks", action="store_true", help="execute commands but never send COMMAND_ACK")
+    return p
+
+
+def _build(args: argparse.Namespace) -> tuple[World, CameraServer | None, MockAutopilot]:
+    _positive("--offset", args.offset)
+    _positive("--speed-scale", args.speed_scale)
+    _positive("--camera-fps", args.camera_fps)
+    if not (math.isfinite(args.speed) and 0 < args.speed <= 20):
+        raise _UsageError(f"--speed must be within (0, 20], got {args.speed}")
+    if not 0.0 <= args.loss <= 1.0:
+        raise _UsageError(f"--loss must be within [0, 1], got {args.loss}")
+    if not (math.isfinite(args.latency_s) and 0 <= args.latency_s <= 5):
+        raise _UsageError(f"--latency-s must be within [0, 5], got {args.latency_s}")
+    fence_ne: tuple[float, float, float, float] | None = None
+    fence_alt: float | None = None
+    if args.geofence.strip().lower() != "none":
+        try:
+            g = Geofence.parse(args.geofence)
+        except ValueError as exc:
+            raise _UsageError(f"--geofence: {exc}") from None
+        fence_ne, fence_alt = (g.north_min_m, g.north_max_m, g.east_min_m, g.east_max_m), g.alt_max_m
+    try:
+        lat, lon, alt = (float(x) for x in args.home.split(","))
+    except ValueError:
+        raise _UsageError(f"--home must be LAT,LON,ALT, got {args.home!r}") from None
+    if not (abs(lat) <= 90 and abs(lon) <= 180 and math.isfinite(alt)):
+        raise _UsageError(f"--home out of range: {args.home!r}")
+    target: TargetTrajectory
+    try:
+        target = (
+            CsvTrajectory.load(args.target_csv) if args.target_csv else make_scenario(args.scenario, args.speed_scale)
+        )
+        ap = AutopilotParams(
+            takeoff_alt_m=_positive("--takeoff-alt", args.takeoff_alt),
+            offboard_loss_s=_positive("--offboard-loss-s", args.offboard_loss_s),
+            disarm_land_s=_positive("--disarm-land-s", args.disarm_land_s),
+            fence_ne_m=fence_ne,
+            fence_alt_max_m=fence_alt,
+            fence_action=FenceAction(args.fence_action),
+        )
+        params = WorldParams(offset_m=args.offset, speed=args.speed, autopilot=ap)
+    except ValueError as exc:
+        raise _UsageError(str(exc)) from None
+    bind = parse_host_port(args.bind, "--bind") if args.bind else None
+    tgt = parse_host_port(args.target, "--target")
+    cam_host, cam_port = parse_host_port(args.camera_bind, "--camera-bind")
+    rng = np.random.default_rng(args.seed)
+    world = World(params, target, time.monotonic())
+    camera = None
+    try:
+        if not args.no_camera:
+            renderer = make_renderer(args.camera_render, world.camera_model, rng, args.camera_fps)
+            camera = CameraServer(world, renderer, args.camera_fps, cam_host, cam_port)
+        mock = MockAutopilot(
+            world,
+            camera,
+            bind=bind,
+            target=tgt,
+            faults=Faults(args.loss, args.latency_s, args.withhold_acks),
+            rng=np.random.default_rng(args.seed + 1),
+            home_lat_lon_alt=(lat, lon, alt),
+        )
+    except OSError as exc:
+        if camera is not None:
+            camera.close()
+        raise _UsageError(f"cannot open the network ports: {exc.strerror or exc}") from None
+    return world, camera, mock
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    try:
+        args = build_parser().parse_args(argv)
+        _world, camera, mock = _build(args)
+    except _UsageError as exc:
+        print(f"px4-sitl-mock: {exc}", file=sys.stderr)
+        return 2
+
+    def _on_signal(signum: int, frame: FrameType | None) -> None:
+        mock.stop()
+
+    signal.signal(signal.SIGTERM, _on_signal)
+    signal.signal(signal.SIGINT, _on_signal)
+    host, port = mock.address
+    endpoints: dict[str, str] = {"mavlink": f"udp://{'127.0.0.1' if host == '0.0.0.0' else host}:{port}"}
+    if mock.address[0] == "0.0.0.0" and not args.bind:
+        endpoints["mavlink_target"] = f"udp://{args.target}"
+    if camera is not None:
+        camera.start()
+        endpoints["camera"] = f"tcp://{camera.address[0]}:{camera.address[1]}"
+    endpoints["control"] = f"tcp://{mock.control_address[0]}:{mock.control_address[1]}"
+    print(json.dumps(endpoints), flush=True)
+    try:
+        mock.run()
+    finally:
+        mock.close()
+        if camera is not None:
+            camera.close()
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,238 @@
+"""The mock's real-time world: the PX4 rules, the pursuer's dynamics, the target's trajectory and the camera.
+
+Thread-safe: the MAVLink loop steps it and feeds it commands, the camera server thread takes snapshots. World time
+runs `speed` times faster than CLOCK_MONOTONIC from the mock's start; the camera's capture stamps stay in
+CLOCK_MONOTONIC seconds so the companion can compare them with its own clock.
+
+Frames: local NED is the room's frame (design.md: north [-2.8, 2.8], east [-2.7, 2.7], altitude [0, 3]), as an
+indoor PX4 with motion capture reports it. Home is where the pursuer starts: on the floor at target(0) - (offset,
+0, 0), camera looking north (yaw 0).
+"""
+
+from __future__ import annotations
+
+import math
+import threading
+from dataclasses import dataclass, field, replace
+from typing import Protocol
+
+import numpy as np
+from numpy.typing import NDArray
+
+from companion.core.geometry import CameraModel, Pose, default_camera
+from companion.core.params import MarkerParams
+from companion.core.types import PursuerState
+from px4_sitl_mock.autopilot import (
+    Autopilot,
+    AutopilotParams,
+    CommandResult,
+    DemandKind,
+    FlightMode,
+    LandedState,
+    Setpoint,
+    VehicleState,
+)
+from px4_sitl_mock.dynamics import PursuerParams, PursuerSim
+from px4_sitl_mock.scenarios import TargetTrajectory
+
+__all__ = ["FrameRenderer", "PlaceholderCamera", "World", "WorldParams", "WorldSnapshot", "make_renderer"]
+
+F64 = NDArray[np.float64]
+U8 = NDArray[np.uint8]
+
+
+class FrameRenderer(Protocol):
+    """What the camera server needs: one gray frame for the pursuer's pose and the target's position."""
+
+    def render(self, pose: Pose, p_target_ned_m: F64) -> U8: ...
+
+
+class PlaceholderCamera:
+    """A flat gray frame: enough to exercise the transport when rendering is not wanted (--camera-render flat)."""
+
+    def __init__(self, camera: CameraModel, level: int = 128) -> None:
+        self._img = np.full((camera.height_px, camera.width_px), level, dtype=np.uint8)
+
+    def render(self, pose: Pose, p_target_ned_m: F64) -> U8:
+        return self._img
+
+
+class _Rendered:
+    """px4_sitl_mock.camera.RenderedCamera behind the FrameRenderer shape."""
+
+    def __init__(self, camera: CameraModel, rng: np.random.Generator, fps: float) -> None:
+        from px4_sitl_mock.camera import CameraSimParams, RenderedCamera
+
+        self._cam = RenderedCamera(camera, MarkerParams(), CameraSimParams(fps=fps), rng)
+
+    def render(self, pose: Pose, p_target_ned_m: F64) -> U8:
+        return self._cam.render(pose, p_target_ned_m)
+
+
+def make_renderer(kind: str, camera: CameraModel, rng: np.random.Generator, fps: float) -> FrameRenderer:
+    if kind == "flat":
+        return PlaceholderCamera(camera)
+    if kind == "rendered":
+        return _Rendered(camera, rng, fps)
+    raise ValueError(f"unknown camera renderer {kind!r} (rendered or flat)")
+
+
+@dataclass(frozen=True)
+class WorldParams:
+    offset_m: float = 1.0  # the pursuer starts this far south of the target's start
+    speed: float = 1.0  # world seconds per monotonic second
+    pursuer: PursuerParams = field(default_factory=PursuerParams)
+    autopilot: AutopilotParams = field(default_factory=AutopilotParams)
+
+    def __post_init__(self) -> None:
+        if not (math.isfinite(self.offset_m) and self.offset_m > 0):
+            raise ValueError(f"offset must be > 0 m, got {self.offset_m}")
+        if not (math.isfinite(self.speed) and 0 < self.speed <= 20):
+            raise ValueError(f"speed factor must be within (0, 20], got {self.speed}")
+
+
+@dataclass(frozen=True)
+class WorldSnapshot:
+    t_world_s: float
+    t_mono_s: float
+    pursuer: PursuerState
+    pose: Pose
+    p_target_ned_m: F64
+    armed: bool
+    mode: FlightMode
+    landed: LandedState
+    frozen: bool
+
+    def to_json(self) -> dict[str, object]:
+        s = self.pursuer
+        return {
+            "t_world_s": round(self.t_world_s, 4),
+            "t_mono_s": round(self.t_mono_s, 4),
+            "p_ned_m": [round(float(v), 4) for v in s.p_ned_m],
+            "v_ned_m_s": [round(float(v), 4) for v in s.v_ned_m_s],
+            "yaw_deg": round(math.degrees(s.yaw_rad), 3),
+            "p_target_ned_m": [round(float(v), 4) for v in self.p_target_ned_m],
+            "armed": self.armed,
+            "mode": self.mode.name,
+            "landed": self.landed.name,
+            "frozen": self.frozen,
+        }
+
+
+class World:
+    def __init__(self, params: WorldParams, target: TargetTrajectory, t0_mono_s: float) -> None:
+        self.params = params
+        self.target = target
+        self.t0_mono_s = t0_mono_s
+        self.camera_model = default_camera()
+        p0 = np.asarray(target.position(0.0), dtype=float) - np.array([params.offset_m, 0.0, 0.0])
+        p0[2] = 0.0  # on the floor below
+        self.home_ned_m = p0.copy()
+        self.sim = PursuerSim(params.pursuer, p0, 0.0, 0.0)
+        self.ap = Autopilot(params.autopilot, 0.0)
+        self._lock = threading.Lock()
+        self._t = 0.0
+        self._yaw_ref = 0.0
+        self._yaw_rate_mode = False
+        self.frozen = False
+        self.ap.step(0.0, self._vehicle_state())
+
+    # --- time --------------------------------------------------------------------------------------------------
+    def world_time(self, t_mono_s: float) -> float:
+        return (t_mono_s - self.t0_mono_s) * self.params.speed
+
+    def _vehicle_state(self) -> VehicleState:
+        return VehicleState(self.sim.p.copy(), self.sim.v.copy(), self.sim.yaw)
+
+    def step(self, t_mono_s: float) -> None:
+        t = self.world_time(t_mono_s)
+        with self._lock:
+            if t <= self._t:
+                return
+            dt = t - self._t
+            self._t = t
+            if self.frozen:
+                self.sim.t_s = t  # the vehicle does not move; telemetry repeats the same state
+                self.ap.step(t, self._vehicle_state())
+                return
+            demand = self.ap.step(t, self._vehicle_state())
+            sim = self.sim
+            if demand.kind is DemandKind.IDLE:
+                sim.freeze()
+                sim.t_s = t
+                return
+            if demand.yaw_rate_rad_s is not None:
+                if not self._yaw_rate_mode:
+                    self._yaw_ref = sim.yaw
+                self._yaw_rate_mode = True
+                self._yaw_ref += demand.yaw_rate_rad_s * dt
+            else:
+                self._yaw_rate_mode = False
+                if demand.yaw_rad is not None:
+                    self._yaw_ref = demand.yaw_rad
+            if demand.kind is DemandKind.POSITION:
+                sim.command_position(sim.t_s, demand.vec, self._yaw_ref)
+            else:
+                sim.command_velocity(sim.t_s, demand.vec, self._yaw_ref)
+            p_before = sim.p.copy()
+            sim.advance(t)
+            if sim.p[2] > 0.0:  # the floor
+                sim.p[2] = 0.0
+                sim.v[2] = min(sim.v[2], 0.0)
+                sim.a[2] = min(sim.a[2], 0.0)
+                if self.ap.landed_state is LandedState.ON_GROUND or p_before[2] >= 0.0:
+                    sim.p[:2] = p_before[:2]  # friction: a vehicle on the floor does not slide
+                    sim.v[:2] = 0.0
+                    sim.a[:2] = 0.0
+
+    # --- inputs (from the MAVLink loop) ------------------------------------------------------------------------
+    def arm(self, t_mono_s: float, arm: bool, force: bool = False) -> CommandResult:
+        with self._lock:
+            return self.ap.arm(self.world_time(t_mono_s), arm, force)
+
+    def takeoff(self, t_mono_s: float, alt_m: float | None) -> CommandResult:
+        with self._lock:
+            return self.ap.takeoff(self.world_time(t_mono_s), alt_m)
+
+    def land(self, t_mono_s: float) -> CommandResult:
+        with self._lock:
+            return self.ap.land(self.world_time(t_mono_s))
+
+    def set_mode(self, t_mono_s: float, mode: FlightMode | None) -> CommandResult:
+        with self._lock:
+            return self.ap.set_mode(self.world_time(t_mono_s), mode)
+
+    def setpoint(self, t_mono_s: float, sp: Setpoint) -> bool:
+        with self._lock:
+            return self.ap.setpoint(self.world_time(t_mono_s), sp)
+
+    def update_autopilot_params(self, **changes: float) -> None:
+        """A PARAM_SET: raises ValueError (params unchanged) if the new value is invalid."""
+        with self._lock:
+            self.ap.params = replace(self.ap.params, **changes)  # type: ignore[arg-type]
+
+    def set_frozen(self, frozen: bool) -> None:
+        with self._lock:
+            self.frozen = frozen
+
+    def drain_statustexts(self) -> list[tuple[int, str]]:
+        with self._lock:
+            out = list(self.ap.statustexts)
+            self.ap.statustexts.clear()
+            return out
+
+    # --- outputs -----------------------------------------------------------------------------------------------
+    def snapshot(self, t_mono_s: float) -> WorldSnapshot:
+        with self._lock:
+            t = self._t
+            return WorldSnapshot(
+                t,
+                t_mono_s,
+                self.sim.state(),
+                self.sim.pose(),
+                np.asarray(self.target.position(t), dtype=float),
+                self.ap.armed,
+                self.ap.mode,
+                self.ap.landed_state,
+                self.frozen,
+            )

@@ -1,0 +1,167 @@
+"""The last word before a setpoint: NaN / stale input -> hold, speed limits, and a geofence that brakes in time.
+
+Geofence law (per axis and wall). A real multirotor does not follow a velocity setpoint at once: PX4's velocity loop
+and the airframe respond roughly like a first-order lag of a few tenths of a second (`response_lag_s`, default
+0.3 s), with the acceleration limited (`brake_accel_m_s2`). The speed allowed towards a wall at distance d is
+
+    v_allow(d) = min(d' / t_stop, sqrt(2 a_brake d')),   d' = max(0, d - margin),   t_stop = 4 * response_lag_s
+
+Why: with the command v = d / t_stop, a first-order-lag vehicle (time constant tau) obeys tau d'' + d' + d / t_stop =
+0, which is critically damped for t_stop = 4 tau and overdamped above: the distance decays to zero without ever
+crossing it (starting from the command's own curve, which is where a vehicle that obeyed the filter so far is). A
+smaller t_stop makes it ring through the wall. The square-root term keeps the braking within what the vehicle can
+do where the linear term would ask for more; the margin absorbs the control period and the telemetry age. The
+pursuer's position is extrapolated with its velocity over the telemetry's age before the distances are taken.
+
+Outside the fence, on each axis where the vehicle is out, only a small velocity back towards the inside is allowed
+(`return_speed_m_s`). `clamp_point` keeps recovery poses inside the fence shrunk by a margin.
+"""
+
+from __future__ import annotations
+
+import enum
+import math
+from dataclasses import dataclass
+
+import numpy as np
+from numpy.typing import NDArray
+
+from companion.core.params import SafetyParams
+from companion.core.types import PursuerState
+
+__all__ = ["SafetyFilter", "SafetyOutput", "SafetyReason"]
+
+F64 = NDArray[np.float64]
+
+
+class SafetyReason(enum.Enum):
+    NAN_COMMAND = "nan_command"
+    NO_PURSUER_STATE = "no_pursuer_state"
+    STALE_PURSUER_STATE = "stale_pursuer_state"
+    NAN_PURSUER_STATE = "nan_pursuer_state"
+    SPEED_LIMIT_H = "speed_limit_h"
+    SPEED_LIMIT_V = "speed_limit_v"
+    GEOFENCE_BRAKE = "geofence_brake"
+    OUTSIDE_GEOFENCE = "outside_geofence"
+
+
+HOLD_REASONS = frozenset(
+    {
+        SafetyReason.NAN_COMMAND,
+        SafetyReason.NO_PURSUER_STATE,
+        SafetyReason.STALE_PURSUER_STATE,
+        SafetyReason.NAN_PURSUER_STATE,
+    }
+)
+
+
+@dataclass(frozen=True, slots=True)
+class SafetyOutput:
+    v_ned_m_s: F64
+    reasons: frozenset[SafetyReason]  # empty when the command passed unchanged
+
+    @property
+    def hold(self) -> bool:
+        """The command was replaced by zero velocity because an input could not be trusted."""
+        return not self.reasons.isdisjoint(HOLD_REASONS)
+
+
+class SafetyFilter:
+    def __init__(
+        self,
+        params: SafetyParams,
+        *,
+        response_lag_s: float = 0.3,
+        brake_accel_m_s2: float = 2.0,
+        wall_margin_m: float = 0.05,
+        return_speed_m_s: float = 0.3,
+    ) -> None:
+        """response_lag_s: the vehicle's velocity time constant (PX4 multirotors: 0.2-0.4 s); brake_accel_m_s2: the
+        deceleration counted on near a wall (below PX4's MPC_ACC_HOR 3 m/s^2, so a tilt limit or wind leaves room);
+        wall_margin_m: distance kept from the wall; return_speed_m_s: speed back in when outside."""
+        for name, val in (
+            ("response lag", response_lag_s),
+            ("brake acceleration", brake_accel_m_s2),
+            ("return speed", return_speed_m_s),
+        ):
+            if not (math.isfinite(val) and val > 0):
+                raise ValueError(f"safety {name} must be > 0, got {val}")
+        if not (math.isfinite(wall_margin_m) and wall_margin_m >= 0):
+            raise ValueError(f"safety wall margin must be >= 0 m, got {wall_margin_m}")
+        self._params = params
+        self._t_stop_s = 4.0 * response_lag_s
+        self._a_brake = brake_accel_m_s2
+        self._margin = wall_margin_m
+        self._v_return = return_speed_m_s
+        gf = params.geofence
+        self._lo = np.array(gf.lo_ned_m, dtype=np.float64)
+        self._hi = np.array(gf.hi_ned_m, dtype=np.float64)
+
+    @property
+    def params(self) -> SafetyParams:
+        return self._params
+
+    def v_allow_m_s(self, dist_m: float) -> float:
+        """The largest speed towards a wall dist_m away from which the lagged vehicle still stops before it."""
+        d = max(0.0, dist_m - self._margin)
+        return min(d / self._t_stop_s, math.sqrt(2.0 * self._a_brake * d))
+
+    def apply(self, t_s: float, v_cmd_ned_m_s: F64, pursuer: PursuerState | None) -> SafetyOutput:
+        v = np.asarray(v_cmd_ned_m_s, dtype=np.float64).reshape(3)
+        if not np.all(np.isfinite(v)):
+            return _hold(SafetyReason.NAN_COMMAND)
+        if pursuer is None:
+            return _hold(SafetyReason.NO_PURSUER_STATE)
+        p = np.asarray(pursuer.p_ned_m, dtype=np.float64).reshape(3)
+        vp = np.asarray(pursuer.v_ned_m_s, dtype=np.float64).reshape(3)
+        if not (np.all(np.isfinite(p)) and np.all(np.isfinite(vp)) and math.isfinite(pursuer.t_s)):
+            return _hold(SafetyReason.NAN_PURSUER_STATE)
+        age_s = t_s - pursuer.t_s
+        if not math.isfinite(age_s) or age_s > self._params.stale_pursuer_s:
+            return _hold(SafetyReason.STALE_PURSUER_STATE)
+
+        reasons: set[SafetyReason] = set()
+        v = v.copy()
+        prm = self._params
+        h = math.hypot(float(v[0]), float(v[1]))
+        if h > prm.v_max_h_m_s:
+            v[:2] *= prm.v_max_h_m_s / h
+            reasons.add(SafetyReason.SPEED_LIMIT_H)
+        if v[2] < -prm.v_max_up_m_s or v[2] > prm.v_max_down_m_s:
+            v[2] = min(max(float(v[2]), -prm.v_max_up_m_s), prm.v_max_down_m_s)
+            reasons.add(SafetyReason.SPEED_LIMIT_V)
+
+        # Where the vehicle is now, not where telemetry last saw it.
+        p_now = p + vp * max(0.0, age_s)
+        for i in range(3):
+            d_lo = float(p_now[i] - self._lo[i])  # distance to the wall on the negative side of this axis
+            d_hi = float(self._hi[i] - p_now[i])
+            outside = d_lo < 0.0 or d_hi < 0.0
+            if outside:
+                reasons.add(SafetyReason.OUTSIDE_GEOFENCE)
+                lo, hi = (0.0, self._v_return) if d_lo < 0.0 else (-self._v_return, 0.0)
+            else:
+                lo, hi = -self.v_allow_m_s(d_lo), self.v_allow_m_s(d_hi)
+            vi = float(v[i])
+            if vi < lo or vi > hi:
+                v[i] = min(max(vi, lo), hi)
+                if not outside:
+                    reasons.add(SafetyReason.GEOFENCE_BRAKE)
+        return SafetyOutput(v, frozenset(reasons))
+
+    def clamp_point(self, p_ned_m: F64, margin_m: float | None = None) -> F64:
+        """The point clamped into the fence shrunk by margin_m (default: params.fence_brake_m), e.g. for recovery
+        poses. If the fence is narrower than twice the margin on an axis, that axis is clamped to its centre."""
+        m = self._params.fence_brake_m if margin_m is None else float(margin_m)
+        lo = self._lo + m
+        hi = self._hi - m
+        mid = 0.5 * (self._lo + self._hi)
+        lo, hi = np.where(lo <= hi, lo, mid), np.where(lo <= hi, hi, mid)
+        return np.asarray(np.clip(np.asarray(p_ned_m, dtype=np.float64).reshape(3), lo, hi), dtype=np.float64)
+
+    def contains(self, p_ned_m: F64, tol_m: float = 0.0) -> bool:
+        return self._params.geofence.contains(p_ned_m, tol_m)
+
+
+def _hold(reason: SafetyReason) -> SafetyOutput:
+    return SafetyOutput(np.zeros(3), frozenset({reason}))

@@ -1,0 +1,189 @@
+"""The safety filter: untrusted input holds with a reason, speed limits, a geofence that the lagged vehicle never
+leaves, and clamping of recovery poses."""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from companion.core.params import Geofence, SafetyParams
+from companion.core.safety import SafetyFilter, SafetyReason
+from companion.core.types import PursuerState
+
+PARAMS = SafetyParams()  # fence N [-2.5, 2.5], E [-2.4, 2.4], altitude [0.3, 2.7]; 3 / 1.5 up / 1.0 down m/s
+CENTRE = np.array([0.0, 0.0, -1.5])
+
+
+def state(
+    p: Sequence[float] | np.ndarray = CENTRE, v: Sequence[float] | np.ndarray = (0.0, 0.0, 0.0), t: float = 10.0
+) -> PursuerState:
+    return PursuerState(t, np.asarray(p, dtype=float), np.asarray(v, dtype=float), 0.0, 0.0, 0.0)
+
+
+@pytest.mark.parametrize(
+    ("cmd", "pursuer", "reason"),
+    [
+        ([math.nan, 0.0, 0.0], state(), SafetyReason.NAN_COMMAND),
+        ([0.0, math.inf, 0.0], state(), SafetyReason.NAN_COMMAND),
+        ([0.5, 0.0, 0.0], None, SafetyReason.NO_PURSUER_STATE),
+        ([0.5, 0.0, 0.0], state(t=9.7), SafetyReason.STALE_PURSUER_STATE),
+        ([0.5, 0.0, 0.0], state(p=[math.nan, 0.0, -1.5]), SafetyReason.NAN_PURSUER_STATE),
+        ([0.5, 0.0, 0.0], state(v=[0.0, -math.inf, 0.0]), SafetyReason.NAN_PURSUER_STATE),
+        ([0.5, 0.0, 0.0], state(t=math.nan), SafetyReason.NAN_PURSUER_STATE),
+    ],
+)
+def test_untrusted_input_holds_with_its_reason(cmd: list[float], pursuer: PursuerState | None, reason) -> None:
+    out = SafetyFilter(PARAMS).apply(10.0, np.array(cmd), pursuer)
+    np.testing.assert_array_equal(out.v_ned_m_s, 0.0)
+    assert out.reasons == {reason}
+    assert out.hold
+
+
+def test_a_sane_command_passes_unchanged() -> None:
+    cmd = np.array([0.4, -0.3, 0.2])
+    out = SafetyFilter(PARAMS).apply(10.05, cmd, state())
+    np.testing.assert_array_equal(out.v_ned_m_s, cmd)
+    assert out.reasons == frozenset() and not out.hold
+
+
+def test_speed_limits_keep_direction_and_respect_ned_signs() -> None:
+    sf = SafetyFilter(PARAMS, response_lag_s=0.01)  # negligible lag: test the limits alone, far from walls
+    out = sf.apply(10.0, np.array([3.0, 4.0, 0.0]), state(p=[0.0, 0.0, -1.5]))
+    np.testing.assert_allclose(out.v_ned_m_s, [1.8, 2.4, 0.0])
+    assert out.reasons == {SafetyReason.SPEED_LIMIT_H}
+    up = sf.apply(10.0, np.array([0.0, 0.0, -5.0]), state())  # negative down = climbing
+    assert up.v_ned_m_s[2] == pytest.approx(-PARAMS.v_max_up_m_s)
+    down = sf.apply(10.0, np.array([0.0, 0.0, 5.0]), state())
+    assert down.v_ned_m_s[2] == pytest.approx(PARAMS.v_max_down_m_s)
+    assert up.reasons == down.reasons == {SafetyReason.SPEED_LIMIT_V}
+
+
+@pytest.mark.parametrize("axis", [0, 1, 2])
+@pytest.mark.parametrize("sign", [-1.0, 1.0])
+def test_speed_towards_a_wall_is_limited_and_away_is_not(axis: int, sign: float) -> None:
+    sf = SafetyFilter(PARAMS)
+    lo = np.array(PARAMS.geofence.lo_ned_m)
+    hi = np.array(PARAMS.geofence.hi_ned_m)
+    p = CENTRE.copy()
+    p[axis] = (hi[axis] - 0.4) if sign > 0 else (lo[axis] + 0.4)
+    toward = np.zeros(3)
+    toward[axis] = sign * 1.0
+    out = sf.apply(10.0, toward, state(p=p))
+    assert out.v_ned_m_s[axis] * sign == pytest.approx(sf.v_allow_m_s(0.4))
+    assert 0 < sf.v_allow_m_s(0.4) < 1.0
+    assert SafetyReason.GEOFENCE_BRAKE in out.reasons
+    away = sf.apply(10.0, -0.9 * toward, state(p=p))
+    np.testing.assert_allclose(away.v_ned_m_s, -0.9 * toward)
+    assert away.reasons == frozenset()
+
+
+def test_outside_the_fence_only_a_slow_return_is_allowed() -> None:
+    sf = SafetyFilter(PARAMS, return_speed_m_s=0.3)
+    p = np.array([2.7, 0.0, -1.5])  # 0.2 m beyond north_max
+    out = sf.apply(10.0, np.array([1.0, 0.5, 0.0]), state(p=p))
+    assert out.v_ned_m_s[0] == 0.0  # no further out
+    assert out.v_ned_m_s[1] == pytest.approx(0.5)  # the other axes are inside: free
+    assert SafetyReason.OUTSIDE_GEOFENCE in out.reasons
+    back = sf.apply(10.0, np.array([-2.0, 0.0, 0.0]), state(p=p))
+    assert back.v_ned_m_s[0] == pytest.approx(-0.3)
+    below = sf.apply(10.0, np.array([0.0, 0.0, 1.0]), state(p=[0.0, 0.0, -0.1]))  # altitude 0.1 < 0.3
+    assert below.v_ned_m_s[2] == 0.0
+    climb = sf.apply(10.0, np.array([0.0, 0.0, -1.0]), state(p=[0.0, 0.0, -0.1]))
+    assert climb.v_ned_m_s[2] == pytest.approx(-0.3)
+
+
+def test_position_is_extrapolated_over_the_telemetry_age() -> None:
+    """Telemetry 0.15 s old while flying 2 m/s east: the vehicle is 0.3 m closer to the wall than reported."""
+    sf = SafetyFilter(PARAMS)
+    p = np.array([0.0, 1.4, -1.5])
+    v = np.array([0.0, 2.0, 0.0])
+    fresh = sf.apply(10.0, np.array([0.0, 2.0, 0.0]), state(p=p, v=v, t=10.0))
+    old = sf.apply(10.15, np.array([0.0, 2.0, 0.0]), state(p=p, v=v, t=10.0))
+    assert fresh.v_ned_m_s[1] == pytest.approx(sf.v_allow_m_s(1.0))
+    assert old.v_ned_m_s[1] == pytest.approx(sf.v_allow_m_s(0.7))
+
+
+def test_clamp_point_keeps_recovery_poses_inside_the_shrunk_fence() -> None:
+    sf = SafetyFilter(PARAMS)
+    np.testing.assert_allclose(sf.clamp_point(np.array([-9.0, 9.0, 0.0]), margin_m=0.5), [-2.0, 1.9, -0.8])
+    np.testing.assert_allclose(sf.clamp_point(np.array([0.1, -0.2, -1.0])), [0.1, -0.2, -1.0])
+    narrow = SafetyFilter(SafetyParams(geofence=Geofence(-0.2, 0.2, -2.0, 2.0, 0.5, 2.5)))
+    assert narrow.clamp_point(np.array([5.0, 0.0, -1.0]), margin_m=0.5)[0] == pytest.approx(0.0)
+
+
+def test_invalid_filter_settings_are_refused() -> None:
+    with pytest.raises(ValueError, match="response lag"):
+        SafetyFilter(PARAMS, response_lag_s=0.0)
+    with pytest.raises(ValueError, match="wall margin"):
+        SafetyFilter(PARAMS, wall_margin_m=math.nan)
+
+
+# -- the closed loop ---------------------------------------------------------------------------------------------
+
+TAU_S = 0.3  # vehicle velocity time constant
+A_MAX = 3.0  # vehicle acceleration limit, m/s^2 (norm)
+DT_S = 0.005  # vehicle integration step
+CONTROL_DT_S = 0.02  # the filter runs at the 50 Hz control rate, the command held in between
+LO = np.array(PARAMS.geofence.lo_ned_m)
+HI = np.array(PARAMS.geofence.hi_ned_m)
+V_FULL = np.array([3.0, 3.0, 1.5])
+
+axis_cmd = st.sampled_from([-1.0, -0.5, 0.0, 0.5, 1.0, 2.0, -2.0])
+unit = st.floats(0.0, 1.0)
+
+
+def fly(sf: SafetyFilter, p0: np.ndarray, cmds: list[np.ndarray], seconds_each: float) -> float:
+    """Closed loop v' = (v_cmd - v) / tau with |a| <= A_MAX; returns the smallest distance to any wall (< 0: out)."""
+    p = p0.copy()
+    v = np.zeros(3)
+    worst = math.inf
+    steps_per_cmd = round(seconds_each / DT_S)
+    every = round(CONTROL_DT_S / DT_S)
+    v_set = np.zeros(3)
+    k = 0
+    for cmd in cmds:
+        for _ in range(steps_per_cmd):
+            if k % every == 0:
+                v_set = sf.apply(k * DT_S, cmd, state(p=p.copy(), v=v.copy(), t=k * DT_S)).v_ned_m_s
+            a = (v_set - v) / TAU_S
+            na = float(np.linalg.norm(a))
+            if na > A_MAX:
+                a *= A_MAX / na
+            v = v + a * DT_S
+            p = p + v * DT_S
+            worst = min(worst, float(np.min(p - LO)), float(np.min(HI - p)))
+            k += 1
+    return worst
+
+
+@settings(max_examples=30, deadline=None)
+@given(
+    st.tuples(unit, unit, unit),
+    st.lists(st.tuples(axis_cmd, axis_cmd, axis_cmd), min_size=1, max_size=3),
+)
+def test_closed_loop_never_leaves_the_fence(start: tuple[float, float, float], cmds: list[tuple[float, ...]]) -> None:
+    """GIVEN a first-order-lag vehicle starting at rest anywhere in the fence, commanded at (or beyond) full speed
+    towards and along the walls, THEN it never leaves the fence."""
+    sf = SafetyFilter(PARAMS)
+    p0 = np.clip(LO + np.array(start) * (HI - LO), LO + 1e-3, HI - 1e-3)  # start inside, walls included
+    worst = fly(sf, p0, [np.array(c) * V_FULL for c in cmds], seconds_each=2.0)
+    assert worst >= 0.0
+
+
+def test_closed_loop_corner_dive_at_full_speed() -> None:
+    """The worst case by hand: from one corner diagonally into the opposite one at full speed on every axis."""
+    sf = SafetyFilter(PARAMS)
+    worst = fly(sf, LO + 0.01, [V_FULL.copy()], seconds_each=8.0)
+    assert 0.0 <= worst < 0.1  # it gets close (the filter is not timid) but stays in
+
+
+def test_a_lag_ignorant_fence_would_fail_the_same_loop() -> None:
+    """The closed-loop test can fail: a filter told the vehicle responds instantly brakes too late."""
+    sf = SafetyFilter(PARAMS, response_lag_s=0.02, brake_accel_m_s2=30.0, wall_margin_m=0.0)
+    worst = fly(sf, LO + 0.01, [V_FULL.copy()], seconds_each=8.0)
+    assert worst < 0.0

@@ -458,8 +458,24 @@ def _convert(v: object, typ: Any, lim: Limit) -> object:
     raise TypeError(f"config: no conversion for {typ!r}")  # a programming error, not a user's
 
 
-def _build(cls: type, table: Mapping[str, object], where: str, problems: list[str]) -> Any:
-    """An instance of dataclass `cls` from a TOML table; problems are appended, defaults stand in for bad keys."""
+def _table_type(typ: Any) -> tuple[type | None, bool]:
+    """(the dataclass, whether it is optional) when `typ` is a dataclass or `dataclass | None`, else (None, False)."""
+    if isinstance(typ, type) and dataclasses.is_dataclass(typ):
+        return typ, False
+    if typing.get_origin(typ) in (typing.Union, types.UnionType):
+        args = [a for a in typing.get_args(typ) if a is not type(None)]
+        if len(args) == 1 and isinstance(args[0], type) and dataclasses.is_dataclass(args[0]):
+            return args[0], True
+    return None, False
+
+
+def _build(cls: type, table: Mapping[str, object], where: str, problems: list[str], base: Any = None) -> Any:
+    """`base` (default: `cls()`) with the keys of a TOML table; problems are appended, defaults stand in for bad keys.
+
+    A nested table starts from its parent's default (e.g. target_model.arena is not safety.geofence's default).
+    """
+    if base is None:
+        base = cls()
     hints = typing.get_type_hints(cls)
     fields = {f.name: f for f in dataclasses.fields(cls) if f.name not in _DERIVED.get(cls, frozenset())}
     limits = _CORE_LIMITS.get(cls) or _SERVICE_LIMITS.get(cls) or {}
@@ -472,11 +488,21 @@ def _build(cls: type, table: Mapping[str, object], where: str, problems: list[st
             problems.append(f"config: {name}: unknown key (known keys of [{where}]: {known})")
             continue
         typ = hints[key]
-        if dataclasses.is_dataclass(typ):
-            if not isinstance(value, dict):
-                problems.append(f"config: {name}: expected a table [{name}], got {_type_name(value)} {_show(value)}")
+        table_cls, optional = _table_type(typ)
+        if table_cls is not None:
+            if optional and value in ("", "none"):  # an optional table switched off
+                kwargs[key] = None
                 continue
-            kwargs[key] = _build(typ, value, name, problems)  # type: ignore[arg-type]
+            if not isinstance(value, dict):
+                alt = ' or "none"' if optional else ""
+                problems.append(
+                    f"config: {name}: expected a table [{name}]{alt}, got {_type_name(value)} {_show(value)}"
+                )
+                continue
+            sub_base = getattr(base, key)
+            kwargs[key] = _build(
+                table_cls, value, name, problems, sub_base if isinstance(sub_base, table_cls) else None
+            )
             continue
         lim = limits.get(key) or Limit()
         try:
@@ -484,18 +510,18 @@ def _build(cls: type, table: Mapping[str, object], where: str, problems: list[st
         except _Problem as e:
             problems.append(f"config: {name}: {e}")
     if cls is Geofence:
-        full = {f.name: getattr(Geofence(), f.name) for f in dataclasses.fields(Geofence)} | kwargs
+        full = {f.name: getattr(base, f.name) for f in dataclasses.fields(Geofence)} | kwargs
         for axis in ("north", "east", "alt"):
             lo, hi = full[f"{axis}_min_m"], full[f"{axis}_max_m"]
             if isinstance(lo, float) and isinstance(hi, float) and not lo < hi:
                 problems.append(f"config: {where}.{axis}_max_m: must be > {where}.{axis}_min_m ({lo:g}), got {hi:g}")
-                return cls()
+                return base
     try:
-        return cls(**kwargs)
+        return dataclasses.replace(base, **kwargs)
     except (ValueError, TypeError) as e:
-        # The core's own check caught a combination (e.g. geofence min >= max): name the section.
+        # The core's own check caught a combination the key limits do not cover: name the section.
         problems.append(f"config: {where}: {e}")
-        return cls()
+        return base
 
 
 def _cross_checks(cfg: CompanionConfig, problems: list[str]) -> None:
@@ -523,8 +549,6 @@ def _cross_checks(cfg: CompanionConfig, problems: list[str]) -> None:
         problems.append("config: mqtt.tls.cert_file: a client certificate needs both cert_file and key_file")
     if not m.tls.enabled and (m.tls.ca_file or m.tls.cert_file or m.tls.key_file):
         problems.append("config: mqtt.tls.enabled: TLS files are given but enabled = false")
-    if m.commands_enabled and not m.host:
-        problems.append("config: mqtt.commands_enabled: true, but mqtt.host is empty (no MQTT)")
     try:
         _check_url(cfg.autopilot.url)
     except _Problem as e:

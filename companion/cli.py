@@ -1,0 +1,104 @@
+"""`svt-companion`: check a config, or run the service.
+
+    svt-companion check-config FILE [--set section.key=value ...]
+    svt-companion run --config FILE [--set section.key=value ...]
+
+A bad config prints one line per problem (``config: tracker.offset_m: must be > 0 ...``) and exits with 2, before
+anything connects. Exit codes: 0 ok, 1 the service failed, 2 bad input.
+"""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import inspect
+import sys
+from collections.abc import Sequence
+from typing import NoReturn
+
+from companion.config import CompanionConfig, ConfigError, load_config
+
+__all__ = ["EXIT_BAD_INPUT", "EXIT_FAILED", "build_parser", "main"]
+
+EXIT_FAILED = 1
+EXIT_BAD_INPUT = 2
+
+
+class _Parser(argparse.ArgumentParser):
+    """argparse, but a usage error is one line and exit 2 (argparse prints the whole usage first)."""
+
+    def error(self, message: str) -> NoReturn:
+        self.exit(EXIT_BAD_INPUT, f"{self.prog}: {message} (see {self.prog} --help)\n")
+
+
+def _add_overrides(p: argparse.ArgumentParser) -> None:
+    p.add_argument(
+        "--set",
+        dest="overrides",
+        action="append",
+        default=[],
+        metavar="SECTION.KEY=VALUE",
+        help="override one config key (value in TOML syntax, or a bare string); repeatable",
+    )
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = _Parser(prog="svt-companion", description="Switched Visual Tracker companion service")
+    sub = parser.add_subparsers(dest="command", required=True, parser_class=_Parser)
+    check = sub.add_parser("check-config", help="validate a config file and print a summary")
+    check.add_argument("file", metavar="FILE")
+    check.add_argument(
+        "--no-files", action="store_true", help="skip checking the files it names (calibration, MQTT secrets)"
+    )
+    _add_overrides(check)
+    run = sub.add_parser("run", help="run the service")
+    run.add_argument("--config", required=True, metavar="FILE")
+    _add_overrides(run)
+    return parser
+
+
+def _load(path: str, overrides: Sequence[str], check_files: bool = True) -> CompanionConfig | None:
+    try:
+        return load_config(path, overrides, check_files_exist=check_files)
+    except ConfigError as e:
+        for line in e.problems:
+            print(line, file=sys.stderr)
+        return None
+
+
+def _run(cfg: CompanionConfig) -> int:
+    # Lazily: the service pulls in MAVSDK, OpenCV and aiomqtt, which check-config does not need.
+    from companion.service import run_service
+
+    try:
+        result = run_service(cfg)
+        if inspect.iscoroutine(result):
+            result = asyncio.run(result)
+    except ConfigError as e:  # problems found while opening what the config names (password file, TLS files)
+        for line in e.problems:
+            print(line, file=sys.stderr)
+        return EXIT_BAD_INPUT
+    except KeyboardInterrupt:
+        return 130
+    return int(result) if isinstance(result, int) else 0
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    if args.command == "check-config":
+        cfg = _load(args.file, args.overrides, check_files=not args.no_files)
+        if cfg is None:
+            return EXIT_BAD_INPUT
+        print(f"OK {args.file}")
+        print(cfg.summary())
+        return 0
+    if args.command == "run":
+        cfg = _load(args.config, args.overrides)
+        if cfg is None:
+            return EXIT_BAD_INPUT
+        return _run(cfg)
+    raise AssertionError(args.command)  # argparse allows only the commands above
+
+
+if __name__ == "__main__":
+    sys.exit(main())

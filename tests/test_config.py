@@ -201,10 +201,10 @@ def test_calibration_missing_or_mismatching_is_an_error(tmp_path: Path) -> None:
     with pytest.raises(ConfigError, match=r"camera.calibration: .* is for 640x480, but .* is 1280x720"):
         load_config(p)
     (tmp_path / "broken.yaml").write_text("image_width: [\n")
-    with pytest.raises(ConfigError, match="camera.calibration: .* not valid YAML"):
+    with pytest.raises(ConfigError, match=r"camera.calibration: .* not valid YAML"):
         load_config(p, ["camera.calibration=broken.yaml"])
     (tmp_path / "other.yaml").write_text("image_width: 640\nimage_height: 480\n")
-    with pytest.raises(ConfigError, match="camera.calibration: .* has no camera_matrix.data"):
+    with pytest.raises(ConfigError, match=r"camera.calibration: .* has no camera_matrix.data"):
         load_config(p, ["camera.calibration=other.yaml", "camera.width=640", "camera.height=480"])
 
 

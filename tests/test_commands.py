@@ -1,0 +1,170 @@
+"""MQTT command validation: malformed, unauthorised and out-of-range commands are rejected and change nothing."""
+
+from __future__ import annotations
+
+import json
+
+import pytest
+
+from companion.commands import (
+    MAX_PAYLOAD_BYTES,
+    SETTABLE,
+    Command,
+    CommandError,
+    CommandKind,
+    ack_json,
+    ack_payload,
+    apply_set,
+    parse_command,
+)
+from companion.core.params import TargetModelParams, TrackerParams
+from companion.schemas import load_schema, validate
+
+
+def cmd(**doc: object) -> bytes:
+    return json.dumps(doc).encode()
+
+
+@pytest.mark.parametrize("name", ["start", "stop", "hold", "land"])
+def test_simple_commands(name: str) -> None:
+    c = parse_command(cmd(id="a1", command=name))
+    assert c == Command("a1", CommandKind(name))
+    assert parse_command(cmd(id="a1", command=name, params={})) == c
+    assert validate(json.loads(cmd(id="a1", command=name)), load_schema("cmd")) == []
+
+
+def test_set_command() -> None:
+    c = parse_command(cmd(id="s-1", command="set", params={"offset_m": 1.5, "t_recovery_s": 2}))
+    assert c.kind is CommandKind.SET
+    assert c.changes == (("offset_m", 1.5), ("t_recovery_s", 2.0))
+    tracker, model = apply_set(c, TrackerParams(), TargetModelParams())
+    assert tracker.offset_m == 1.5 and model.t_recovery_s == 2.0
+    assert tracker.vmax_axis_m_s == TrackerParams().vmax_axis_m_s  # nothing else changed
+
+
+def test_set_bounds_edges_are_inclusive() -> None:
+    for key, spec in SETTABLE.items():
+        for x in (spec.lo, spec.hi):
+            c = parse_command(cmd(id="e", command="set", params={key: x}))
+            apply_set(c, TrackerParams(), TargetModelParams())
+
+
+def test_settable_keys_exist_in_their_sections() -> None:
+    sections = {"tracker": TrackerParams(), "target_model": TargetModelParams()}
+    for key, spec in SETTABLE.items():
+        assert hasattr(sections[spec.section], key), key
+        assert spec.lo <= getattr(sections[spec.section], key) <= spec.hi, f"default of {key} outside its set bounds"
+
+
+def test_settable_table_matches_the_cmd_schema() -> None:
+    props = load_schema("cmd")["properties"]["params"]["properties"]
+    assert set(props) == set(SETTABLE)
+    for key, spec in SETTABLE.items():
+        assert (props[key]["minimum"], props[key]["maximum"]) == (spec.lo, spec.hi)
+
+
+REJECTED: list[tuple[bytes | str, str | None, str]] = [
+    # (payload, the id the ack carries, a fragment of the error)
+    (b"", None, "not valid JSON"),
+    (b"{", None, "not valid JSON"),
+    (b"\xff\xfe", None, "not valid JSON"),
+    (b'"start"', None, "expected a JSON object, got string"),
+    (b"[1, 2]", None, "expected a JSON object, got array"),
+    (b"null", None, "expected a JSON object, got null"),
+    (cmd(command="start"), None, "missing field 'id'"),
+    (cmd(id=7, command="start"), None, "'id' must be a string"),
+    (cmd(id="", command="start"), None, "'id' must be a string"),
+    (cmd(id="a b", command="start"), None, "'id' must be a string"),
+    (cmd(id="x" * 65, command="start"), None, "'id' must be a string"),
+    (cmd(id="a", command="start", extra=1), "a", "unknown field(s): extra"),
+    (cmd(id="a"), "a", "missing field 'command'"),
+    (cmd(id="a", command=3), "a", "'command' must be a string, got number"),
+    (cmd(id="a", command="START"), "a", "unknown command 'START'"),
+    (cmd(id="a", command="arm"), "a", "unknown command 'arm'"),
+    (cmd(id="a", command="start", params=[]), "a", "'params' must be an object, got array"),
+    (cmd(id="a", command="land", params={"offset_m": 1}), "a", "takes no params"),
+    (cmd(id="a", command="set"), "a", "'set' needs params"),
+    (cmd(id="a", command="set", params={}), "a", "'set' needs params"),
+    (cmd(id="a", command="set", params={"kind": "baseline"}), "a", "params.kind: not settable"),
+    (cmd(id="a", command="set", params={"pursuer_v_max_m_s": 9}), "a", "params.pursuer_v_max_m_s: not settable"),
+    (cmd(id="a", command="set", params={"offset_m": "1"}), "a", "params.offset_m: expected a number, got string"),
+    (cmd(id="a", command="set", params={"offset_m": True}), "a", "params.offset_m: expected a number, got boolean"),
+    (cmd(id="a", command="set", params={"offset_m": None}), "a", "expected a number, got null"),
+    (cmd(id="a", command="set", params={"offset_m": [1]}), "a", "expected a number, got array"),
+    (
+        cmd(id="a", command="set", params={"offset_m": 0.49}),
+        "a",
+        "params.offset_m: must be within [0.5, 3] m, got 0.49",
+    ),
+    (cmd(id="a", command="set", params={"offset_m": 3.01}), "a", "must be within [0.5, 3] m"),
+    (cmd(id="a", command="set", params={"offset_m": -1}), "a", "must be within"),
+    (cmd(id="a", command="set", params={"vmax_axis_m_s": 1e9}), "a", "must be within [0.1, 2] m/s"),
+    (b'{"id": "a", "command": "set", "params": {"offset_m": NaN}}', None, "not valid JSON"),
+    (b'{"id": "a", "command": "set", "params": {"offset_m": Infinity}}', None, "not valid JSON"),
+    (b'{"id": "a", "command": "set", "params": {"offset_m": 1e999}}', "a", "must be within"),
+    # one bad key among good ones: the whole command is rejected (never half-applied)
+    (cmd(id="a", command="set", params={"offset_m": 1.5, "gain_1_s": 99}), "a", "params.gain_1_s: must be within"),
+    (b"{" + b" " * MAX_PAYLOAD_BYTES + b"}", None, "payload too large"),
+]
+
+
+@pytest.mark.parametrize(
+    ("payload", "cid", "fragment"), REJECTED, ids=[f"{i}:{r[2][:24]}" for i, r in enumerate(REJECTED)]
+)
+def test_malformed_or_out_of_range_commands_are_rejected(payload: bytes | str, cid: str | None, fragment: str) -> None:
+    with pytest.raises(CommandError) as ei:
+        parse_command(payload)
+    assert ei.value.command_id == cid
+    assert fragment in ei.value.message, ei.value.message
+    assert "\n" not in ei.value.message
+    ack = json.loads(ack_json(ei.value.command_id, ei.value.message))
+    assert ack == {"id": cid, "ok": False, "error": ei.value.message}
+    assert validate(ack, load_schema("ack")) == []
+
+
+def test_rejected_payloads_also_fail_the_cmd_schema() -> None:
+    """The schema and the validator agree on what a command is (for payloads that are JSON objects)."""
+    schema = load_schema("cmd")
+    for payload, _, fragment in REJECTED:
+        try:
+            doc = json.loads(payload)
+        except ValueError:
+            continue
+        if not isinstance(doc, dict) or "takes no params" in fragment or "needs params" in fragment:
+            continue  # the schema does not tie params to the command kind
+        if "too large" in fragment or "1e999" in str(payload):
+            continue
+        assert validate(doc, schema) != [], payload
+
+
+def test_unauthorised_commands() -> None:
+    with pytest.raises(CommandError, match="commands are disabled") as ei:
+        parse_command(cmd(id="u1", command="land"), enabled=False)
+    assert ei.value.command_id == "u1"
+    allowed = {CommandKind.HOLD, CommandKind.STOP}
+    assert parse_command(cmd(id="u2", command="hold"), allowed=allowed).kind is CommandKind.HOLD
+    for name in ("start", "land", "set"):
+        params = {"offset_m": 1.0} if name == "set" else {}
+        with pytest.raises(CommandError, match=f"command '{name}' is not allowed"):
+            parse_command(cmd(id="u3", command=name, params=params), allowed=allowed)
+    # disabled wins over a malformed command only after the command is understood: garbage is still "not JSON"
+    with pytest.raises(CommandError, match="not valid JSON"):
+        parse_command(b"garbage", enabled=False)
+
+
+def test_apply_set_is_all_or_nothing() -> None:
+    tracker, model = TrackerParams(), TargetModelParams()
+    bad = Command("x", CommandKind.SET, (("offset_m", 1.5), ("no_such_key", 1.0)))
+    with pytest.raises(CommandError):
+        apply_set(bad, tracker, model)
+    with pytest.raises(CommandError, match="not a 'set' command"):
+        apply_set(Command("x", CommandKind.HOLD), tracker, model)
+    # the inputs are frozen, so "nothing changed" means: the same objects come back only from a success
+    assert tracker == TrackerParams() and model == TargetModelParams()
+
+
+def test_ack_payload() -> None:
+    assert ack_payload("a") == {"id": "a", "ok": True, "error": None}
+    assert ack_payload(None, "bad") == {"id": None, "ok": False, "error": "bad"}
+    assert json.loads(ack_json("a")) == {"id": "a", "ok": True, "error": None}
+    assert validate(ack_payload("a"), load_schema("ack")) == []

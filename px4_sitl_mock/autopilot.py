@@ -333,7 +333,7 @@ class Autopilot:
             if self.armed and alt > pr.landed_alt_m + 0.05:
                 self.landed_state = LandedState.IN_AIR
                 self._t_landed = None
-        elif alt <= pr.landed_alt_m and float(state.v_ned_m_s[2]) >= -0.05:
+        elif alt <= pr.landed_alt_m and abs(float(state.v_ned_m_s[2])) < 0.1:
             self.landed_state = LandedState.ON_GROUND
             self._t_landed = t_s
             self._text(6, "Landing detected")
@@ -363,6 +363,8 @@ class Autopilot:
         if self.mode is FlightMode.TAKEOFF and self.landed_state is LandedState.IN_AIR:
             self._text(6, "Takeoff complete, holding")
             self._enter(FlightMode.HOLD)
+            if self._takeoff_p is not None:
+                self._hold_p = self._takeoff_p.copy()  # hold at the takeoff altitude, not where the climb ended
 
         return self._demand(state)
 

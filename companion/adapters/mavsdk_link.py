@@ -1,0 +1,607 @@
+"""The companion's link to the autopilot through MAVSDK 4.x (the native binding), for asyncio callers.
+
+What it does, and why it is built this way (../shared/reference/mavsdk-v4.md):
+- It uses MAVSDK's callback API, not the asyncio wrappers: the wrappers park a thread of the default executor on
+  every call that waits for an ACK, and `destroy()` hangs while such a call is still waiting. Callbacks resolve
+  asyncio futures through `call_soon_threadsafe`; every wait has a timeout; pending callbacks are drained before
+  MAVSDK is destroyed, and `destroy()` itself runs in a thread with a timeout.
+- Telemetry callbacks (C threads) stamp each sample with CLOCK_MONOTONIC on arrival and feed the pose buffer and the
+  status snapshot under a lock, independent of the event loop.
+- The hot setpoint call goes through a dedicated one-thread executor, never the default one.
+- Offboard: setpoints are streamed for the proof of life before `start`; the vehicle's flight mode (not
+  `is_active()`, which only means "MAVSDK is streaming") decides whether we are in control. When the vehicle leaves
+  OFFBOARD (the pilot took over, a failsafe) the link stops commanding, reports an event and never re-enters
+  OFFBOARD by itself.
+- Watchdog: MAVSDK re-sends the last setpoint at 20 Hz forever, so a stalled control tick would keep PX4's
+  offboard-loss failsafe from firing. A watchdog thread (so it also works when the event loop itself is frozen)
+  destroys the Offboard plugin when no fresh setpoint came for `setpoint_stale_s`: that stops MAVSDK's re-sending
+  without a mode change (offboard.stop() would switch to Hold itself), and PX4's COM_OF_LOSS_T failsafe takes over.
+- MAVSDK errors become LinkError with a one-line reason.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import concurrent.futures
+import contextlib
+import enum
+import math
+import threading
+import time
+from collections import deque
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from typing import Any, TypeVar
+
+import numpy as np
+from mavsdk import ComponentType, Configuration, Mavsdk
+from mavsdk.plugins.action import Action, ActionResult
+from mavsdk.plugins.offboard import Offboard, OffboardResult, VelocityBodyYawspeed, VelocityNedYaw
+from mavsdk.plugins.telemetry import FlightMode as _MavFlightMode
+from mavsdk.plugins.telemetry import LandedState as _MavLandedState
+from mavsdk.plugins.telemetry import Telemetry
+from numpy.typing import NDArray
+
+from companion.adapters.pose_buffer import PoseBuffer, PoseBufferParams
+from companion.core.types import PursuerState
+
+__all__ = [
+    "LandedState",
+    "LinkError",
+    "LinkEvent",
+    "LinkEventKind",
+    "LinkParams",
+    "LinkStatus",
+    "MavsdkLink",
+    "OffboardState",
+    "VehicleMode",
+]
+
+F64 = NDArray[np.float64]
+T = TypeVar("T")
+
+
+class LinkError(RuntimeError):
+    """The autopilot link failed; the message says what and why in one line."""
+
+
+class VehicleMode(enum.Enum):
+    """The vehicle's flight mode as MAVSDK reports it."""
+
+    UNKNOWN = "unknown"
+    READY = "ready"
+    TAKEOFF = "takeoff"
+    HOLD = "hold"
+    MISSION = "mission"
+    RETURN_TO_LAUNCH = "return_to_launch"
+    LAND = "land"
+    OFFBOARD = "offboard"
+    FOLLOW_ME = "follow_me"
+    MANUAL = "manual"
+    ALTCTL = "altctl"
+    POSCTL = "posctl"
+    ACRO = "acro"
+    STABILIZED = "stabilized"
+    RATTITUDE = "rattitude"
+
+
+class LandedState(enum.Enum):
+    UNKNOWN = "unknown"
+    ON_GROUND = "on_ground"
+    IN_AIR = "in_air"
+    TAKING_OFF = "taking_off"
+    LANDING = "landing"
+
+
+class OffboardState(enum.Enum):
+    IDLE = "idle"  # not commanding
+    PRESTREAM = "prestream"  # streaming setpoints for the proof of life, not yet in OFFBOARD
+    COMMANDING = "commanding"
+    ENDED = "ended"  # the vehicle left OFFBOARD (pilot, failsafe): we stopped and wait for an explicit restart
+    WATCHDOG = "watchdog"  # our caller stalled: we stopped refreshing setpoints
+
+
+class LinkEventKind(enum.Enum):
+    CONNECTED = "connected"
+    DISCONNECTED = "disconnected"
+    OFFBOARD_STARTED = "offboard_started"
+    OFFBOARD_ENDED = "offboard_ended"  # the vehicle left OFFBOARD while we commanded it
+    WATCHDOG_TRIPPED = "watchdog_tripped"
+
+
+@dataclass(frozen=True)
+class LinkEvent:
+    t_s: float
+    kind: LinkEventKind
+    detail: str = ""
+
+
+@dataclass(frozen=True)
+class LinkParams:
+    url: str = "udpin://0.0.0.0:14540"  # where PX4 SITL sends; udpout://HOST:PORT to reach a vehicle on PORT
+    component: str = "companion"  # MAVLink identity: "companion" (onboard computer) or "gcs"
+    connect_timeout_s: float = 10.0
+    command_timeout_s: float = 5.0  # a command's ACK (MAVSDK itself gives up after ~2 s and retries)
+    prestream_s: float = 1.2  # PX4 wants setpoints above 2 Hz for ~1 s before it accepts OFFBOARD
+    prestream_rate_hz: float = 20.0
+    offboard_confirm_s: float = 3.0  # after start, the heartbeat must show OFFBOARD within this
+    setpoint_stale_s: float = 0.3  # watchdog: no fresh setpoint from the caller for this long -> stop refreshing
+    setpoint_call_timeout_s: float = 0.5
+    takeoff_timeout_s: float = 30.0
+    land_timeout_s: float = 60.0
+    close_timeout_s: float = 5.0
+    pose: PoseBufferParams = field(default_factory=PoseBufferParams)
+
+    def __post_init__(self) -> None:
+        if self.component not in ("companion", "gcs"):
+            raise ValueError(f"MAVLink component must be 'companion' or 'gcs', got {self.component!r}")
+        for name in (
+            "connect_timeout_s",
+            "command_timeout_s",
+            "prestream_s",
+            "prestream_rate_hz",
+            "offboard_confirm_s",
+            "setpoint_stale_s",
+            "setpoint_call_timeout_s",
+            "takeoff_timeout_s",
+            "land_timeout_s",
+            "close_timeout_s",
+        ):
+            v = getattr(self, name)
+            if not (math.isfinite(v) and v > 0):
+                raise ValueError(f"link {name} must be > 0, got {v}")
+
+
+@dataclass(frozen=True)
+class LinkStatus:
+    t_s: float  # when this snapshot was taken
+    connected: bool
+    armed: bool
+    mode: VehicleMode
+    landed: LandedState
+    in_air: bool
+    health_ok: bool  # MAVSDK's is_armable and local position ok
+    offboard: OffboardState
+    t_last_telemetry_s: float  # arrival of the newest position sample (-inf: none yet)
+
+
+_MODES = {m.value: m for m in VehicleMode}
+
+
+def _mode_from_mavsdk(m: Any) -> VehicleMode:
+    try:
+        return _MODES.get(_MavFlightMode(m).name.lower(), VehicleMode.UNKNOWN)
+    except ValueError:
+        return VehicleMode.UNKNOWN
+
+
+def _landed_from_mavsdk(s: Any) -> LandedState:
+    try:
+        return LandedState[_MavLandedState(s).name]
+    except (ValueError, KeyError):
+        return LandedState.UNKNOWN
+
+
+def _resolve(fut: asyncio.Future[Any], value: Any) -> None:
+    if not fut.done():
+        fut.set_result(value)
+
+
+class MavsdkLink:
+    def __init__(self, params: LinkParams | None = None) -> None:
+        self.params = params or LinkParams()
+        self.pose_buffer = PoseBuffer(self.params.pose)
+        self._lock = threading.Lock()  # guards everything the C callback threads and the watchdog touch
+        self._loop: asyncio.AbstractEventLoop | None = None
+        self._mavsdk: Mavsdk | None = None
+        self._system: Any = None
+        self._action: Action | None = None
+        self._telemetry: Telemetry | None = None
+        self._offboard: Offboard | None = None
+        self._offboard_to_destroy: list[Offboard] = []
+        self._setpoint_pool = concurrent.futures.ThreadPoolExecutor(1, thread_name_prefix="mavsdk-setpoint")
+        self._pending = 0  # MAVSDK callbacks still outstanding (destroy must wait for them)
+        self._connected = False
+        self._armed = False
+        self._mode = VehicleMode.UNKNOWN
+        self._landed = LandedState.UNKNOWN
+        self._in_air = False
+        self._health_ok = False
+        self._t_telemetry = -math.inf
+        self._yaw_deg = 0.0
+        self._ob_state = OffboardState.IDLE
+        self._seen_offboard = False
+        self._t_setpoint = -math.inf
+        self._events: deque[LinkEvent] = deque(maxlen=256)
+        self._event_signal: asyncio.Event | None = None
+        self._watchdog_stop = threading.Event()
+        self._watchdog: threading.Thread | None = None
+        self.setpoints_sent = 0
+        self.watchdog_trips = 0
+
+    # --- small helpers -----------------------------------------------------------------------------------------
+    def _event(self, kind: LinkEventKind, detail: str = "") -> None:
+        """Any thread."""
+        self._events.append(LinkEvent(time.monotonic(), kind, detail))
+        loop, sig = self._loop, self._event_signal
+        if loop is not None and sig is not None and not loop.is_closed():
+            with contextlib.suppress(RuntimeError):  # the loop closed meanwhile
+                loop.call_soon_threadsafe(sig.set)
+
+    async def _call(self, start: Callable[[Callable[..., None]], None], what: str, timeout_s: float) -> Any:
+        """Run a MAVSDK *_async call; its callback's first argument resolves the await."""
+        loop = asyncio.get_running_loop()
+        fut: asyncio.Future[Any] = loop.create_future()
+
+        def done(result: Any, *_: Any) -> None:
+            with self._lock:
+                self._pending -= 1
+            if not loop.is_closed():
+                loop.call_soon_threadsafe(_resolve, fut, result)
+
+        with self._lock:
+            self._pending += 1
+        try:
+            start(done)
+        except Exception as exc:
+            with self._lock:
+                self._pending -= 1
+            raise LinkError(f"{what}: {exc}") from None
+        try:
+            return await asyncio.wait_for(fut, timeout_s)
+        except TimeoutError:
+            raise LinkError(f"{what}: no answer from the autopilot within {timeout_s:.1f} s") from None
+
+    def _require(self, obj: T | None, what: str) -> T:
+        if obj is None:
+            raise LinkError(f"{what}: not connected")
+        return obj
+
+    # --- connection --------------------------------------------------------------------------------------------
+    async def connect(self) -> None:
+        """Open the connection and wait for the autopilot; raises LinkError on failure or timeout."""
+        p = self.params
+        self._loop = asyncio.get_running_loop()
+        self._event_signal = asyncio.Event()
+        comp = ComponentType.COMPANION_COMPUTER if p.component == "companion" else ComponentType.GROUND_STATION
+        self._mavsdk = Mavsdk(Configuration.create_with_component_type(comp))
+        try:
+            self._mavsdk.add_any_connection_with_handle(p.url)
+        except Exception as exc:
+            raise LinkError(f"cannot open MAVLink connection {p.url!r}: {exc}") from None
+        loop = self._loop
+        fut: asyncio.Future[Any] = loop.create_future()
+
+        def found(system: Any) -> None:
+            if not loop.is_closed():
+                loop.call_soon_threadsafe(_resolve, fut, system)
+
+        handle = self._mavsdk.first_autopilot_async(p.connect_timeout_s, found)
+        try:
+            system = await asyncio.wait_for(fut, p.connect_timeout_s + 1.0)
+        except TimeoutError:
+            system = None
+        finally:
+            self._mavsdk.cancel_first_autopilot(handle)
+        if system is None:
+            raise LinkError(f"no autopilot on {p.url} within {p.connect_timeout_s:.1f} s")
+        self._system = system
+        self._action = Action(system)
+        self._telemetry = Telemetry(system)
+        self._offboard = Offboard(system)
+        self._subscribe(system, self._telemetry)
+        self._connected = True
+        self._watchdog = threading.Thread(target=self._watchdog_loop, name="link-watchdog", daemon=True)
+        self._watchdog.start()
+        self._event(LinkEventKind.CONNECTED, p.url)
+
+    def _subscribe(self, system: Any, tel: Telemetry) -> None:
+        """Telemetry callbacks run on MAVSDK's threads: stamp, store, never raise."""
+
+        def pos_vel(pv: Any, _: Any = None) -> None:
+            t = time.monotonic()
+            p = np.array([pv.position.north_m, pv.position.east_m, pv.position.down_m], dtype=float)
+            v = np.array([pv.velocity.north_m_s, pv.velocity.east_m_s, pv.velocity.down_m_s], dtype=float)
+            with self._lock:
+                self.pose_buffer.add_position_velocity(t, p, v)
+                self._t_telemetry = t
+
+        def attitude(e: Any, _: Any = None) -> None:
+            t = time.monotonic()
+            with self._lock:
+                self.pose_buffer.add_attitude(
+                    t, math.radians(e.roll_deg), math.radians(e.pitch_deg), math.radians(e.yaw_deg)
+                )
+                if math.isfinite(e.yaw_deg):
+                    self._yaw_deg = float(e.yaw_deg)
+
+        def armed(a: Any, _: Any = None) -> None:
+            with self._lock:
+                self._armed = bool(a)
+
+        def landed(s: Any, _: Any = None) -> None:
+            with self._lock:
+                self._landed = _landed_from_mavsdk(s)
+
+        def in_air(b: Any, _: Any = None) -> None:
+            with self._lock:
+                self._in_air = bool(b)
+
+        def health(h: Any, _: Any = None) -> None:
+            with self._lock:
+                self._health_ok = bool(h.is_armable and h.is_local_position_ok)
+
+        def flight_mode(m: Any, _: Any = None) -> None:
+            mode = _mode_from_mavsdk(m)
+            ended = ""
+            with self._lock:
+                self._mode = mode
+                if self._ob_state is OffboardState.COMMANDING:
+                    if mode is VehicleMode.OFFBOARD:
+                        self._seen_offboard = True
+                    elif self._seen_offboard:
+                        # the pilot or a failsafe took over: stop, and leave the plugin's teardown to the watchdog
+                        # thread (destroying a plugin from inside a MAVSDK callback could deadlock)
+                        self._ob_state = OffboardState.ENDED
+                        self._retire_offboard_locked()
+                        ended = mode.value
+            if ended:
+                self._event(LinkEventKind.OFFBOARD_ENDED, f"vehicle switched to {ended}")
+
+        def connected(c: Any, _: Any = None) -> None:
+            with self._lock:
+                was, self._connected = self._connected, bool(c)
+            if was != bool(c):
+                self._event(LinkEventKind.CONNECTED if c else LinkEventKind.DISCONNECTED)
+
+        tel.subscribe_position_velocity_ned(pos_vel)
+        tel.subscribe_attitude_euler(attitude)
+        tel.subscribe_armed(armed)
+        tel.subscribe_landed_state(landed)
+        tel.subscribe_in_air(in_air)
+        tel.subscribe_health(health)
+        tel.subscribe_flight_mode(flight_mode)
+        system.subscribe_is_connected(connected)
+
+    # --- status ------------------------------------------------------------------------------------------------
+    def status(self) -> LinkStatus:
+        with self._lock:
+            return LinkStatus(
+                time.monotonic(),
+                self._connected,
+                self._armed,
+                self._mode,
+                self._landed,
+                self._in_air,
+                self._health_ok,
+                self._ob_state,
+                self._t_telemetry,
+            )
+
+    def pose_at(self, t_s: float) -> PursuerState | None:
+        with self._lock:
+            return self.pose_buffer.pose_at(t_s)
+
+    def latest_pose(self) -> PursuerState | None:
+        with self._lock:
+            return self.pose_buffer.latest()
+
+    def drain_events(self) -> list[LinkEvent]:
+        out = []
+        while self._events:
+            out.append(self._events.popleft())
+        return out
+
+    async def wait_until(self, pred: Callable[[LinkStatus], bool], timeout_s: float, what: str) -> LinkStatus:
+        """Poll the status until pred holds; LinkError naming `what` on timeout."""
+        deadline = time.monotonic() + timeout_s
+        while True:
+            st = self.status()
+            if pred(st):
+                return st
+            if time.monotonic() > deadline:
+                raise LinkError(
+                    f"{what}: not reached within {timeout_s:.1f} s (mode {st.mode.value}, armed {st.armed}, "
+                    f"landed {st.landed.value})"
+                )
+            await asyncio.sleep(0.02)
+
+    # --- actions -----------------------------------------------------------------------------------------------
+    async def _action_call(self, name: str, timeout_s: float | None = None) -> None:
+        action = self._require(self._action, name)
+        result = await self._call(
+            getattr(action, f"{name}_async"), f"{name}", timeout_s or self.params.command_timeout_s
+        )
+        if result != ActionResult.SUCCESS:
+            raise LinkError(f"{name} refused by the autopilot: {ActionResult(result).name}")
+
+    async def arm(self) -> None:
+        await self._action_call("arm")
+        await self.wait_until(lambda s: s.armed, self.params.command_timeout_s, "arm")
+
+    async def disarm(self) -> None:
+        await self._action_call("disarm")
+
+    async def takeoff(self, wait: bool = True) -> None:
+        """Take off to the autopilot's takeoff altitude (MIS_TAKEOFF_ALT); with wait, until it holds there."""
+        await self._action_call("takeoff")
+        if wait:
+            await self.wait_until(
+                lambda s: s.in_air and s.landed is LandedState.IN_AIR and s.mode is VehicleMode.HOLD,
+                self.params.takeoff_timeout_s,
+                "takeoff",
+            )
+
+    async def land(self, wait: bool = True) -> None:
+        """Land; with wait, until the autopilot has disarmed on the ground. Ends our offboard control."""
+        self._stop_commanding(OffboardState.IDLE)
+        await self._action_call("land")
+        if wait:
+            await self.wait_until(
+                lambda s: s.landed is LandedState.ON_GROUND and not s.armed, self.params.land_timeout_s, "land"
+            )
+
+    # --- offboard ----------------------------------------------------------------------------------------------
+    def _retire_offboard_locked(self) -> None:
+        """Caller holds the lock. Queue the plugin for destruction (that stops MAVSDK's re-sending)."""
+        if self._offboard is not None:
+            self._offboard_to_destroy.append(self._offboard)
+            self._offboard = None
+
+    def _stop_commanding(self, state: OffboardState) -> None:
+        with self._lock:
+            if self._ob_state in (OffboardState.PRESTREAM, OffboardState.COMMANDING):
+                self._retire_offboard_locked()
+            self._ob_state = state
+
+    def _send_locked(self, sp: VelocityNedYaw | VelocityBodyYawspeed) -> OffboardResult:
+        """Runs on the setpoint thread."""
+        with self._lock:
+            ob = self._offboard
+            if ob is None or self._ob_state not in (OffboardState.PRESTREAM, OffboardState.COMMANDING):
+                return OffboardResult.NO_SETPOINT_SET
+            try:
+                if isinstance(sp, VelocityNedYaw):
+                    ob.set_velocity_ned(sp)
+                else:
+                    ob.set_velocity_body(sp)
+            except Exception as exc:  # OffboardError or a destroyed plugin
+                raise LinkError(f"setpoint: {exc}") from None
+            self._t_setpoint = time.monotonic()
+            self.setpoints_sent += 1
+            return OffboardResult.SUCCESS
+
+    async def _send(self, sp: VelocityNedYaw | VelocityBodyYawspeed) -> bool:
+        loop = asyncio.get_running_loop()
+        try:
+            fut = loop.run_in_executor(self._setpoint_pool, self._send_locked, sp)
+            result = await asyncio.wait_for(fut, self.params.setpoint_call_timeout_s)
+        except TimeoutError:
+            raise LinkError(
+                f"setpoint: MAVSDK did not take it within {self.params.setpoint_call_timeout_s} s"
+            ) from None
+        return bool(result == OffboardResult.SUCCESS)
+
+    async def start_offboard(self, v0_ned_m_s: tuple[float, float, float] = (0.0, 0.0, 0.0)) -> None:
+        """Stream v0 for the proof of life, switch to OFFBOARD and wait until the vehicle shows it.
+
+        Always an explicit call: after the pilot or a failsafe ended OFFBOARD, or the watchdog tripped, only
+        calling this again resumes control."""
+        p = self.params
+        if not all(math.isfinite(v) for v in v0_ned_m_s):
+            raise LinkError("start_offboard: the initial setpoint must be finite")
+        system = self._require(self._system, "start_offboard")
+        with self._lock:
+            if self._offboard is None:
+                self._offboard = Offboard(system)
+            self._ob_state = OffboardState.PRESTREAM
+            self._seen_offboard = False
+            yaw = self._yaw_deg
+        sp = VelocityNedYaw(*v0_ned_m_s, yaw)
+        t_end = time.monotonic() + p.prestream_s
+        while time.monotonic() < t_end:
+            if not await self._send(sp):
+                raise LinkError("start_offboard: streaming was interrupted")
+            await asyncio.sleep(1.0 / p.prestream_rate_hz)
+        with self._lock:
+            ob = self._offboard
+        if ob is None:
+            raise LinkError("start_offboard: streaming was interrupted")
+        result = await self._call(ob.start_async, "offboard start", p.command_timeout_s)
+        if result != OffboardResult.SUCCESS:
+            self._stop_commanding(OffboardState.IDLE)
+            raise LinkError(f"offboard start refused by the autopilot: {OffboardResult(result).name}")
+        with self._lock:
+            self._ob_state = OffboardState.COMMANDING
+            self._seen_offboard = self._mode is VehicleMode.OFFBOARD
+        try:
+            await self.wait_until(lambda s: s.mode is VehicleMode.OFFBOARD, p.offboard_confirm_s, "offboard start")
+        except LinkError:
+            self._stop_commanding(OffboardState.IDLE)
+            raise
+        with self._lock:
+            self._seen_offboard = True
+        self._event(LinkEventKind.OFFBOARD_STARTED)
+
+    def _check_finite(self, *xs: float) -> None:
+        if not all(math.isfinite(x) for x in xs):
+            raise LinkError("setpoint contains NaN or infinity: not sent")
+
+    async def set_velocity_ned(self, v_ned_m_s: F64 | tuple[float, float, float], yaw_rad: float | None = None) -> bool:
+        """One control tick's velocity in NED. False (nothing sent) when we are not commanding the vehicle."""
+        n, e, d = (float(x) for x in v_ned_m_s)
+        with self._lock:
+            yaw_deg = self._yaw_deg if yaw_rad is None else math.degrees(yaw_rad)
+        self._check_finite(n, e, d, yaw_deg)
+        return await self._send(VelocityNedYaw(n, e, d, yaw_deg))
+
+    async def set_velocity_body(self, v_frd_m_s: F64 | tuple[float, float, float], yawspeed_rad_s: float = 0.0) -> bool:
+        """Velocity in the body frame (forward, right, down; PX4 rotates it by the heading only)."""
+        f, r, d = (float(x) for x in v_frd_m_s)
+        self._check_finite(f, r, d, yawspeed_rad_s)
+        return await self._send(VelocityBodyYawspeed(f, r, d, math.degrees(yawspeed_rad_s)))
+
+    @property
+    def commanding(self) -> bool:
+        with self._lock:
+            return self._ob_state is OffboardState.COMMANDING
+
+    # --- watchdog ----------------------------------------------------------------------------------------------
+    def _watchdog_loop(self) -> None:
+        stale_s = self.params.setpoint_stale_s
+        while not self._watchdog_stop.wait(0.02):
+            tripped = False
+            with self._lock:
+                if (
+                    self._ob_state is OffboardState.COMMANDING
+                    and time.monotonic() - self._t_setpoint > stale_s
+                    and self._offboard is not None
+                ):
+                    self._ob_state = OffboardState.WATCHDOG
+                    self._retire_offboard_locked()
+                    self.watchdog_trips += 1
+                    tripped = True
+                doomed, self._offboard_to_destroy = self._offboard_to_destroy, []
+            for ob in doomed:
+                ob.destroy()  # stops MAVSDK's 20 Hz re-sending, without a mode change
+            if tripped:
+                self._event(LinkEventKind.WATCHDOG_TRIPPED, f"no setpoint for {stale_s:.2f} s: stopped refreshing")
+
+    # --- shutdown ----------------------------------------------------------------------------------------------
+    async def close(self) -> None:
+        """Stop commanding, let pending MAVSDK calls finish, then destroy MAVSDK (in a thread, with a timeout)."""
+        p = self.params
+        self._stop_commanding(OffboardState.IDLE)
+        deadline = time.monotonic() + p.close_timeout_s
+        while True:
+            with self._lock:
+                pending = self._pending
+            if pending <= 0 or time.monotonic() > deadline:
+                break
+            await asyncio.sleep(0.05)
+        self._watchdog_stop.set()
+        if self._watchdog is not None:
+            await asyncio.to_thread(self._watchdog.join, 1.0)
+            self._watchdog = None
+        with self._lock:
+            doomed, self._offboard_to_destroy = self._offboard_to_destroy, []
+            if self._offboard is not None:
+                doomed.append(self._offboard)
+                self._offboard = None
+        for ob in doomed:
+            ob.destroy()
+        self._setpoint_pool.shutdown(wait=False)
+        md, self._mavsdk = self._mavsdk, None
+        self._action = self._telemetry = None
+        self._system = None
+        if md is None:
+            return
+        done = threading.Event()
+
+        def destroy() -> None:
+            md.destroy()
+            done.set()
+
+        threading.Thread(target=destroy, name="mavsdk-destroy", daemon=True).start()
+        if not await asyncio.to_thread(done.wait, max(0.1, deadline - time.monotonic() + 2.0)):
+            raise LinkError("MAVSDK did not shut down in time (a call was still pending)")

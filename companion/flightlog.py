@@ -1,0 +1,253 @@
+"""Per-tick flight log: a CSV file with a header, one row per TickRecord, and a JSON sidecar with the run's metadata.
+
+Columns (docs/flight-log.md describes each with its unit): scalars by name, NED vectors as three columns with the
+axis in place of `ned` (`p_pursuer_ned_m` -> `p_pursuer_n_m, p_pursuer_e_m, p_pursuer_d_m`), NaN for unknown, enums
+by their value, booleans as 1 / 0 and an empty cell for None. The sidecar `<log>.meta.json` next to `<log>.csv`
+holds the format name and version, the column list and whatever metadata the caller gives (scenario, parameters,
+seed, software version).
+
+A log written while flying stays readable if the process dies: rows are flushed every `flush_every` ticks.
+"""
+
+from __future__ import annotations
+
+import csv
+import dataclasses
+import enum
+import json
+import math
+from collections.abc import Iterable, Mapping
+from dataclasses import dataclass
+from pathlib import Path
+from types import TracebackType
+from typing import IO, Any
+
+import numpy as np
+
+from companion.core.types import Mode, SwitchReason, TickRecord
+
+__all__ = [
+    "COLUMNS",
+    "FORMAT_NAME",
+    "FORMAT_VERSION",
+    "FlightLog",
+    "FlightLogError",
+    "FlightLogWriter",
+    "metadata_path",
+    "read_flight_log",
+    "write_flight_log",
+]
+
+FORMAT_NAME = "svt-flight-log"
+FORMAT_VERSION = 1
+
+# TickRecord fields in column order; vectors are expanded to n / e / d columns.
+_SCALARS_HEAD = ("t_s", "mode", "switch_reason", "detected", "frames", "frames_detected")
+_VECTORS = (
+    "p_pursuer_ned_m",
+    "v_pursuer_ned_m_s",
+    "p_target_est_ned_m",
+    "v_target_est_ned_m_s",
+    "v_cmd_ned_m_s",
+    "p_target_true_ned_m",
+    "offset_ned_m",
+    "recovery_pose_ned_m",
+)
+_SCALARS_TAIL = ("recoverable",)
+_OPTIONAL_VECTORS = frozenset({"recovery_pose_ned_m"})
+
+
+def _vector_columns(field: str) -> tuple[str, str, str]:
+    return (field.replace("_ned_", "_n_"), field.replace("_ned_", "_e_"), field.replace("_ned_", "_d_"))
+
+
+COLUMNS: tuple[str, ...] = (
+    *_SCALARS_HEAD,
+    *(c for f in _VECTORS for c in _vector_columns(f)),
+    *_SCALARS_TAIL,
+)
+
+
+class FlightLogError(ValueError):
+    """A flight log that cannot be read; the message is one line naming the file and the problem."""
+
+
+@dataclass(frozen=True)
+class FlightLog:
+    ticks: list[TickRecord]
+    metadata: dict[str, Any]
+
+
+def metadata_path(log_path: str | Path) -> Path:
+    return Path(log_path).with_suffix(".meta.json")
+
+
+def _fmt_float(x: float) -> str:
+    return repr(float(x))
+
+
+def _row(tick: TickRecord) -> list[str]:
+    row = [
+        _fmt_float(tick.t_s),
+        tick.mode.value,
+        "" if tick.switch_reason is None else tick.switch_reason.value,
+        "1" if tick.detected else "0",
+        str(int(tick.frames)),
+        str(int(tick.frames_detected)),
+    ]
+    for f in _VECTORS:
+        vec = getattr(tick, f)
+        if vec is None:
+            row.extend(("nan", "nan", "nan"))
+        else:
+            row.extend(_fmt_float(v) for v in np.asarray(vec, dtype=np.float64).reshape(3))
+    row.append("" if tick.recoverable is None else ("1" if tick.recoverable else "0"))
+    return row
+
+
+def _json_default(obj: object) -> object:
+    if dataclasses.is_dataclass(obj) and not isinstance(obj, type):
+        return dataclasses.asdict(obj)
+    if isinstance(obj, enum.Enum):
+        return obj.value
+    if isinstance(obj, np.ndarray):
+        return obj.tolist()
+    if isinstance(obj, np.generic):
+        return obj.item()
+    if isinstance(obj, Path):
+        return str(obj)
+    if isinstance(obj, (set, frozenset)):
+        return sorted(obj, key=str)
+    raise TypeError(f"metadata value of type {type(obj).__name__} is not JSON-serialisable")
+
+
+def _sanitise(obj: object) -> object:
+    """Non-finite floats become None so the sidecar is strict JSON."""
+    if isinstance(obj, float):
+        return obj if math.isfinite(obj) else None
+    if isinstance(obj, dict):
+        return {str(k): _sanitise(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [_sanitise(v) for v in obj]
+    return obj
+
+
+def _write_metadata(path: Path, metadata: Mapping[str, Any] | None) -> None:
+    meta: dict[str, Any] = {"format": FORMAT_NAME, "version": FORMAT_VERSION, "columns": list(COLUMNS)}
+    if metadata:
+        # Round-trip through JSON first so dataclasses, enums and arrays become plain values.
+        meta["run"] = _sanitise(json.loads(json.dumps(dict(metadata), default=_json_default)))
+    metadata_path(path).write_text(json.dumps(meta, indent=2, allow_nan=False) + "\n", encoding="utf-8")
+
+
+class FlightLogWriter:
+    """Streams ticks to `path` (CSV) and writes the sidecar on open. Use as a context manager."""
+
+    def __init__(self, path: str | Path, metadata: Mapping[str, Any] | None = None, *, flush_every: int = 50) -> None:
+        self.path = Path(path)
+        self._flush_every = max(1, int(flush_every))
+        self._n = 0
+        _write_metadata(self.path, metadata)
+        self._fh: IO[str] | None = self.path.open("w", newline="", encoding="utf-8")
+        self._csv = csv.writer(self._fh, lineterminator="\n")
+        self._csv.writerow(COLUMNS)
+
+    @property
+    def rows(self) -> int:
+        return self._n
+
+    def write(self, tick: TickRecord) -> None:
+        if self._fh is None:
+            raise ValueError(f"flight log {self.path} is closed")
+        self._csv.writerow(_row(tick))
+        self._n += 1
+        if self._n % self._flush_every == 0:
+            self._fh.flush()
+
+    def flush(self) -> None:
+        if self._fh is not None:
+            self._fh.flush()
+
+    def close(self) -> None:
+        if self._fh is not None:
+            self._fh.close()
+            self._fh = None
+
+    def __enter__(self) -> FlightLogWriter:
+        return self
+
+    def __exit__(
+        self, exc_type: type[BaseException] | None, exc: BaseException | None, tb: TracebackType | None
+    ) -> None:
+        self.close()
+
+
+def write_flight_log(path: str | Path, ticks: Iterable[TickRecord], metadata: Mapping[str, Any] | None = None) -> None:
+    with FlightLogWriter(path, metadata, flush_every=1 << 30) as w:
+        for tk in ticks:
+            w.write(tk)
+
+
+def read_flight_log(path: str | Path) -> FlightLog:
+    """Read a log written by FlightLogWriter; the sidecar is optional (metadata {} without it)."""
+    p = Path(path)
+    try:
+        fh = p.open(newline="", encoding="utf-8")
+    except OSError as e:
+        raise FlightLogError(f"cannot open flight log {p}: {e.strerror}") from None
+    with fh:
+        reader = csv.reader(fh)
+        header = next(reader, None)
+        if header is None:
+            raise FlightLogError(f"flight log {p} is empty (no header)")
+        missing = [c for c in COLUMNS if c not in header]
+        if missing:
+            raise FlightLogError(f"flight log {p} lacks column(s) {', '.join(missing)}")
+        idx = {c: header.index(c) for c in COLUMNS}
+        ticks = []
+        for line_no, row in enumerate(reader, start=2):
+            if not row:
+                continue
+            try:
+                ticks.append(_parse_row(row, idx))
+            except (ValueError, IndexError) as e:
+                raise FlightLogError(f"flight log {p} line {line_no}: {e}") from None
+    meta: dict[str, Any] = {}
+    mp = metadata_path(p)
+    if mp.exists():
+        try:
+            meta = json.loads(mp.read_text(encoding="utf-8"))
+        except (OSError, json.JSONDecodeError) as e:
+            raise FlightLogError(f"flight log metadata {mp} is not valid JSON: {e}") from None
+    return FlightLog(ticks=ticks, metadata=meta)
+
+
+def _parse_row(row: list[str], idx: Mapping[str, int]) -> TickRecord:
+    def cell(c: str) -> str:
+        return row[idx[c]].strip()
+
+    def vec(field: str) -> np.ndarray:
+        return np.array([float(cell(c)) for c in _vector_columns(field)], dtype=np.float64)
+
+    def flag(c: str) -> bool:
+        s = cell(c)
+        if s not in ("0", "1"):
+            raise ValueError(f"{c} must be 0 or 1, got {s!r}")
+        return s == "1"
+
+    vectors = {f: vec(f) for f in _VECTORS}
+    for f in _OPTIONAL_VECTORS:
+        if not np.any(np.isfinite(vectors[f])):
+            vectors[f] = None  # type: ignore[assignment]
+    reason = cell("switch_reason")
+    recoverable = cell("recoverable")
+    return TickRecord(
+        t_s=float(cell("t_s")),
+        mode=Mode(cell("mode")),
+        detected=flag("detected"),
+        frames=int(cell("frames")),
+        frames_detected=int(cell("frames_detected")),
+        switch_reason=SwitchReason(reason) if reason else None,
+        recoverable=None if recoverable == "" else flag("recoverable"),
+        **vectors,
+    )

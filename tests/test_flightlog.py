@@ -1,0 +1,145 @@
+"""Flight log: exact round trip of every TickRecord field, metadata sidecar, streaming, malformed files."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from companion.core.params import SafetyParams, TrackerParams
+from companion.core.types import Mode, SwitchReason, TickRecord
+from companion.flightlog import (
+    COLUMNS,
+    FlightLogError,
+    FlightLogWriter,
+    metadata_path,
+    read_flight_log,
+    write_flight_log,
+)
+
+
+def random_ticks(rng: np.random.Generator, n: int) -> list[TickRecord]:
+    modes = list(Mode)
+    reasons: list[SwitchReason | None] = [None, *SwitchReason]
+    out = []
+    for i in range(n):
+        est = rng.normal(size=3) if rng.random() < 0.7 else np.full(3, math.nan)
+        out.append(
+            TickRecord(
+                t_s=1000.0 + i * 0.02 + float(rng.random()) * 1e-7,
+                mode=modes[int(rng.integers(len(modes)))],
+                detected=bool(rng.random() < 0.5),
+                p_pursuer_ned_m=rng.normal(size=3),
+                v_pursuer_ned_m_s=rng.normal(size=3),
+                p_target_est_ned_m=est,
+                v_target_est_ned_m_s=rng.normal(size=3) * 1e-9,
+                v_cmd_ned_m_s=np.array([math.inf, -0.0, 1e300]) if i == 3 else rng.normal(size=3),
+                p_target_true_ned_m=rng.normal(size=3),
+                offset_ned_m=np.array([1.0, 0.0, 0.0]),
+                frames=int(rng.integers(0, 4)),
+                frames_detected=int(rng.integers(0, 2)),
+                switch_reason=reasons[int(rng.integers(len(reasons)))],
+                recovery_pose_ned_m=rng.normal(size=3) if rng.random() < 0.3 else None,
+                recoverable=[None, True, False][int(rng.integers(3))],
+            )
+        )
+    return out
+
+
+def assert_same(a: TickRecord, b: TickRecord) -> None:
+    for f in dataclasses.fields(TickRecord):
+        x, y = getattr(a, f.name), getattr(b, f.name)
+        if isinstance(x, np.ndarray):
+            assert isinstance(y, np.ndarray), f.name
+            np.testing.assert_array_equal(x, y, err_msg=f.name)  # NaN == NaN here; floats must be bit-exact
+        else:
+            assert x == y, f.name
+
+
+def test_every_tick_record_field_has_columns() -> None:
+    """If TickRecord grows a field, this fails until the log (and docs/flight-log.md) carry it."""
+    covered = {c.rsplit("_n_", 1)[0] if "_n_" in c else c for c in COLUMNS}
+    for f in dataclasses.fields(TickRecord):
+        base = f.name.split("_ned_")[0] if "_ned_" in f.name else f.name
+        assert base in covered, f.name
+    doc = (Path(__file__).parent.parent / "docs" / "flight-log.md").read_text(encoding="utf-8")
+    for c in COLUMNS:
+        assert f"`{c}`" in doc, c
+
+
+def test_round_trip_is_exact(tmp_path: Path) -> None:
+    ticks = random_ticks(np.random.default_rng(7), 200)
+    path = tmp_path / "flight.csv"
+    write_flight_log(path, ticks, {"scenario": "Ellip-1.0", "seed": 3})
+    log = read_flight_log(path)
+    assert len(log.ticks) == len(ticks)
+    for a, b in zip(ticks, log.ticks, strict=True):
+        assert_same(a, b)
+    assert log.metadata["format"] == "svt-flight-log"
+    assert log.metadata["columns"] == list(COLUMNS)
+    assert log.metadata["run"] == {"scenario": "Ellip-1.0", "seed": 3}
+
+
+def test_csv_is_plain_with_units_in_the_header(tmp_path: Path) -> None:
+    path = tmp_path / "f.csv"
+    write_flight_log(path, random_ticks(np.random.default_rng(1), 3))
+    header, *rows = path.read_text(encoding="utf-8").splitlines()
+    assert header.split(",")[:8] == [
+        "t_s",
+        "mode",
+        "switch_reason",
+        "detected",
+        "frames",
+        "frames_detected",
+        "p_pursuer_n_m",
+        "p_pursuer_e_m",
+    ]
+    assert len(rows) == 3 and all(len(r.split(",")) == len(COLUMNS) for r in rows)
+
+
+def test_metadata_takes_parameter_dataclasses_and_stays_strict_json(tmp_path: Path) -> None:
+    path = tmp_path / "f.csv"
+    meta = {"tracker": TrackerParams(), "safety": SafetyParams(), "mode": Mode.VISUAL, "x": math.nan}
+    write_flight_log(path, [], meta)
+    raw = json.loads(metadata_path(path).read_text(encoding="utf-8"))
+    assert raw["run"]["tracker"]["vmax_axis_m_s"] == 1.0
+    assert raw["run"]["safety"]["geofence"]["north_max_m"] == 2.5
+    assert raw["run"]["mode"] == "visual" and raw["run"]["x"] is None
+    assert read_flight_log(path).ticks == []
+
+
+def test_streaming_writer_is_readable_before_close(tmp_path: Path) -> None:
+    path = tmp_path / "live.csv"
+    ticks = random_ticks(np.random.default_rng(2), 12)
+    with FlightLogWriter(path, flush_every=5) as w:
+        for tk in ticks:
+            w.write(tk)
+        assert len(read_flight_log(path).ticks) == 10  # two flushes so far
+    assert len(read_flight_log(path).ticks) == 12
+    with pytest.raises(ValueError, match="closed"):
+        w.write(ticks[0])
+
+
+def test_malformed_logs_give_one_line_errors(tmp_path: Path) -> None:
+    good = tmp_path / "good.csv"
+    write_flight_log(good, random_ticks(np.random.default_rng(3), 2))
+    header, row1, _row2 = good.read_text(encoding="utf-8").splitlines()
+
+    cases = {
+        "empty.csv": ("", "empty"),
+        "cols.csv": ("t_s,mode\n1.0,visual\n", "lacks column"),
+        "mode.csv": (header + "\n" + row1.replace(row1.split(",")[1], "cruising", 1) + "\n", "line 2"),
+        "num.csv": (header + "\n" + row1.replace(row1.split(",")[0], "soon", 1) + "\n", "line 2"),
+    }
+    for name, (text, msg) in cases.items():
+        p = tmp_path / name
+        p.write_text(text, encoding="utf-8")
+        with pytest.raises(FlightLogError, match=msg) as ei:
+            read_flight_log(p)
+        assert "\n" not in str(ei.value)
+    with pytest.raises(FlightLogError, match="cannot open"):
+        read_flight_log(tmp_path / "absent.csv")

@@ -143,3 +143,47 @@ def test_malformed_logs_give_one_line_errors(tmp_path: Path) -> None:
         assert "\n" not in str(ei.value)
     with pytest.raises(FlightLogError, match="cannot open"):
         read_flight_log(tmp_path / "absent.csv")
+
+
+def test_plot_of_a_logged_run(tmp_path: Path) -> None:
+    """A logged run read back and plotted: a PNG showing both visible (green) and hidden (red) path colours."""
+    from matplotlib.image import imread
+
+    from companion.core.params import Geofence
+    from companion.plot import plot_log, plot_run
+
+    ticks = []
+    for i in range(300):
+        t = i * 0.02
+        visible = not (100 <= i < 160)
+        target = np.array([1.5, 1.5 * math.sin(t), -1.5 - 0.5 * math.cos(t)])
+        pursuer = target - np.array([1.0, 0.0, 0.0]) + 0.2 * np.array([0.0, math.sin(3 * t), 0.0])
+        ticks.append(
+            TickRecord(
+                t_s=t,
+                mode=Mode.VISUAL if visible else Mode.RECOVERY,
+                detected=visible,
+                p_pursuer_ned_m=pursuer,
+                v_pursuer_ned_m_s=np.zeros(3),
+                p_target_est_ned_m=target,
+                v_target_est_ned_m_s=np.zeros(3),
+                v_cmd_ned_m_s=np.zeros(3),
+                p_target_true_ned_m=target,
+                offset_ned_m=np.array([1.0, 0.0, 0.0]),
+                frames=2,
+                frames_detected=2 if visible else 0,
+                switch_reason=SwitchReason.TARGET_LEFT_VIEW if i == 100 else None,
+                recovery_pose_ned_m=np.array([-0.5, 0.5, -1.5]) if i == 100 else None,
+            )
+        )
+    log = tmp_path / "run.csv"
+    write_flight_log(log, ticks)
+    png = plot_log(log, tmp_path / "fig" / "run.png", "Ellip-1.0, SVT")
+    assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    img = imread(png)[..., :3]
+    green = np.all(np.abs(img - np.array([0x1A, 0x98, 0x50]) / 255) < 0.02, axis=-1).sum()
+    red = np.all(np.abs(img - np.array([0xD7, 0x30, 0x27]) / 255) < 0.02, axis=-1).sum()
+    assert green > 200 and red > 50
+    # Degenerate input still gives a figure, not an exception.
+    assert plot_run([], tmp_path / "empty.png", "empty", geofence=Geofence()).exists()
+    assert plot_run(ticks[:1], tmp_path / "one.png", "one").exists()

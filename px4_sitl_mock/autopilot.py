@@ -341,7 +341,7 @@ class Autopilot:
 
         if self.armed and self.landed_state is LandedState.ON_GROUND:
             t_ref = self._t_landed if self._t_landed is not None else t_s
-            if self._t_armed > t_ref:
+            if self._t_armed >= t_ref:  # armed after (or as) it last landed: preflight rule
                 if t_s - self._t_armed > pr.disarm_preflight_s:
                     self._disarm("auto preflight disarming")
             elif t_s - t_ref > pr.disarm_land_s:

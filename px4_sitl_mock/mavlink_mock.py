@@ -141,6 +141,7 @@ class MockAutopilot:
         self.bad_packets = 0
         self.received = 0
         self.setpoints_rejected = 0
+        self.setpoints = 0
         self._running = True
         self._control = socket.create_server((control_host, 0))
         self._control.setblocking(False)
@@ -258,6 +259,8 @@ class MockAutopilot:
             sp = self._decode_setpoint(msg)
             if sp is None or not self.world.setpoint(now, sp):
                 self.setpoints_rejected += 1
+            else:
+                self.setpoints += 1
         elif t == "SET_MODE":
             if msg.target_system not in (0, SYSID):
                 return
@@ -483,6 +486,7 @@ class MockAutopilot:
                     "received": self.received,
                     "bad_packets": self.bad_packets,
                     "errors": self.errors,
+                    "setpoints": self.setpoints,
                     "setpoints_rejected": self.setpoints_rejected,
                     "frames_sent": self.camera.frames_sent if self.camera else 0,
                 }

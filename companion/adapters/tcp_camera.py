@@ -136,8 +136,6 @@ class TcpFrameSource:
             if sock is None:
                 try:
                     sock = self._sock = self._connect(1.0)
-                    with self._cond:
-                        self._error = ""
                 except OSError as exc:
                     with self._cond:
                         self._error = f"camera tcp://{self.host}:{self.port}: reconnecting ({exc})"
@@ -164,6 +162,7 @@ class TcpFrameSource:
 
     def _publish(self, frame: Frame) -> None:
         with self._cond:
+            self._error = ""  # frames flow again
             if self._unread:
                 self._dropped += 1
             self._latest = frame

@@ -1,0 +1,95 @@
+"""The TCP camera: wire format round trip, and the mock's camera read through the FrameSource interface."""
+
+from __future__ import annotations
+
+import socket
+import time
+
+import numpy as np
+import pytest
+
+from companion.adapters.frames import FrameSource
+from companion.adapters.tcp_camera import HEADER, TcpFrameSource, WireError, decode_frame, decode_header, encode_frame
+from mock_process import start_mock
+
+
+def test_wire_round_trip() -> None:
+    img = np.arange(12 * 7, dtype=np.uint8).reshape(7, 12)
+    rec = encode_frame(42, 123.456, img)
+    assert len(rec) == HEADER.size + img.size
+    f = decode_frame(rec)
+    assert f.seq == 42 and f.t_capture_s == 123.456
+    np.testing.assert_array_equal(f.image, img)
+
+
+def test_wire_rejects_bad_records() -> None:
+    img = np.zeros((4, 4), np.uint8)
+    rec = encode_frame(1, 1.0, img)
+    with pytest.raises(WireError, match="magic"):
+        decode_header(b"XXXX" + rec[4 : HEADER.size])
+    with pytest.raises(WireError, match="payload"):
+        decode_frame(rec[:-1])
+    with pytest.raises(WireError, match="gray"):
+        encode_frame(1, 1.0, np.zeros((4, 4, 3), np.uint8))
+    with pytest.raises(WireError, match="finite"):
+        encode_frame(1, float("nan"), img)
+
+
+def test_source_survives_a_garbage_server_and_reconnects() -> None:
+    """A server sending garbage: the source reports the error and keeps trying instead of dying."""
+    srv = socket.create_server(("127.0.0.1", 0))
+    port = srv.getsockname()[1]
+    src = TcpFrameSource("127.0.0.1", port)
+    src.start()
+    conn, _ = srv.accept()
+    conn.sendall(b"\x00" * 100)
+    conn.close()
+    deadline = time.monotonic() + 3.0
+    while not src.stats().error and time.monotonic() < deadline:
+        time.sleep(0.02)
+    assert "magic" in src.stats().error or "closed" in src.stats().error
+    conn, _ = srv.accept()  # it came back
+    conn.sendall(encode_frame(7, time.monotonic(), np.full((3, 5), 9, np.uint8)))
+    f = src.read(2.0)
+    assert f is not None and f.seq == 7 and f.image.shape == (3, 5)
+    src.close()
+    conn.close()
+    srv.close()
+
+
+@pytest.mark.integration
+@pytest.mark.slow
+def test_mock_camera_streams_monotonic_frames_and_stops_and_resumes_on_command() -> None:
+    with start_mock("--camera-fps", "50") as mock:
+        assert mock.camera is not None
+        src = TcpFrameSource(*mock.camera)
+        assert isinstance(src, FrameSource)
+        src.start()
+        try:
+            frames = []
+            deadline = time.monotonic() + 1.5
+            while time.monotonic() < deadline:
+                f = src.read(1.0)
+                if f is not None:
+                    frames.append((time.monotonic(), f))
+            assert len(frames) >= 20
+            seqs = [f.seq for _, f in frames]
+            stamps = [f.t_capture_s for _, f in frames]
+            assert seqs == sorted(seqs) and all(b > a for a, b in zip(stamps, stamps[1:], strict=False))
+            # one clock on one machine: the capture stamp is a little before we got the frame
+            lags = [t_rx - f.t_capture_s for t_rx, f in frames]
+            assert 0 <= min(lags) and max(lags) < 0.5
+            img = frames[-1][1].image
+            assert img.shape == (480, 640) and img.dtype == np.uint8 and img.std() > 5  # a rendered scene, not flat
+
+            mock.control("camera stop")
+            while src.read(0.2) is not None:  # drain what was in flight
+                pass
+            assert src.read(0.5) is None
+            assert mock.state()["camera_stopped"]
+            mock.control("camera start")
+            f = src.read(2.0)
+            assert f is not None and f.t_capture_s > stamps[-1]
+            assert src.stats().frames >= len(frames) + 1
+        finally:
+            src.close()

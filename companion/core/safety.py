@@ -96,6 +96,8 @@ class SafetyFilter:
         gf = params.geofence
         self._lo = np.array(gf.lo_ned_m, dtype=np.float64)
         self._hi = np.array(gf.hi_ned_m, dtype=np.float64)
+        self._lo_f = [float(x) for x in gf.lo_ned_m]
+        self._hi_f = [float(x) for x in gf.hi_ned_m]
 
     @property
     def params(self) -> SafetyParams:
@@ -107,47 +109,49 @@ class SafetyFilter:
         return min(d / self._t_stop_s, math.sqrt(2.0 * self._a_brake * d))
 
     def apply(self, t_s: float, v_cmd_ned_m_s: F64, pursuer: PursuerState | None) -> SafetyOutput:
-        v = np.asarray(v_cmd_ned_m_s, dtype=np.float64).reshape(3)
-        if not np.all(np.isfinite(v)):
+        # Scalar floats throughout: this runs every control tick, thousands of times a second in the lockstep sim.
+        v = [float(x) for x in np.asarray(v_cmd_ned_m_s, dtype=np.float64).reshape(3)]
+        if not all(map(math.isfinite, v)):
             return _hold(SafetyReason.NAN_COMMAND)
         if pursuer is None:
             return _hold(SafetyReason.NO_PURSUER_STATE)
-        p = np.asarray(pursuer.p_ned_m, dtype=np.float64).reshape(3)
-        vp = np.asarray(pursuer.v_ned_m_s, dtype=np.float64).reshape(3)
-        if not (np.all(np.isfinite(p)) and np.all(np.isfinite(vp)) and math.isfinite(pursuer.t_s)):
+        p = [float(x) for x in np.asarray(pursuer.p_ned_m, dtype=np.float64).reshape(3)]
+        vp = [float(x) for x in np.asarray(pursuer.v_ned_m_s, dtype=np.float64).reshape(3)]
+        if not (all(map(math.isfinite, p)) and all(map(math.isfinite, vp)) and math.isfinite(pursuer.t_s)):
             return _hold(SafetyReason.NAN_PURSUER_STATE)
         age_s = t_s - pursuer.t_s
         if not math.isfinite(age_s) or age_s > self._params.stale_pursuer_s:
             return _hold(SafetyReason.STALE_PURSUER_STATE)
 
         reasons: set[SafetyReason] = set()
-        v = v.copy()
         prm = self._params
-        h = math.hypot(float(v[0]), float(v[1]))
+        h = math.hypot(v[0], v[1])
         if h > prm.v_max_h_m_s:
-            v[:2] *= prm.v_max_h_m_s / h
+            k = prm.v_max_h_m_s / h
+            v[0] *= k
+            v[1] *= k
             reasons.add(SafetyReason.SPEED_LIMIT_H)
         if v[2] < -prm.v_max_up_m_s or v[2] > prm.v_max_down_m_s:
-            v[2] = min(max(float(v[2]), -prm.v_max_up_m_s), prm.v_max_down_m_s)
+            v[2] = min(max(v[2], -prm.v_max_up_m_s), prm.v_max_down_m_s)
             reasons.add(SafetyReason.SPEED_LIMIT_V)
 
         # Where the vehicle is now, not where telemetry last saw it.
-        p_now = p + vp * max(0.0, age_s)
+        age = max(0.0, age_s)
         for i in range(3):
-            d_lo = float(p_now[i] - self._lo[i])  # distance to the wall on the negative side of this axis
-            d_hi = float(self._hi[i] - p_now[i])
+            p_now = p[i] + vp[i] * age
+            d_lo = p_now - self._lo_f[i]  # distance to the wall on the negative side of this axis
+            d_hi = self._hi_f[i] - p_now
             outside = d_lo < 0.0 or d_hi < 0.0
             if outside:
                 reasons.add(SafetyReason.OUTSIDE_GEOFENCE)
                 lo, hi = (0.0, self._v_return) if d_lo < 0.0 else (-self._v_return, 0.0)
             else:
                 lo, hi = -self.v_allow_m_s(d_lo), self.v_allow_m_s(d_hi)
-            vi = float(v[i])
-            if vi < lo or vi > hi:
-                v[i] = min(max(vi, lo), hi)
+            if v[i] < lo or v[i] > hi:
+                v[i] = min(max(v[i], lo), hi)
                 if not outside:
                     reasons.add(SafetyReason.GEOFENCE_BRAKE)
-        return SafetyOutput(v, frozenset(reasons))
+        return SafetyOutput(np.array(v, dtype=np.float64), frozenset(reasons))
 
     def clamp_point(self, p_ned_m: F64, margin_m: float | None = None) -> F64:
         """The point clamped into the fence shrunk by margin_m (default: params.fence_brake_m), e.g. for recovery

@@ -71,7 +71,7 @@ class VelocityShaper:
         if finite:
             try:
                 v, a = self._ruckig_step(target)
-            except Exception:
+            except Exception:  # Ruckig raises RuckigError and ValueError; none may escape a control tick
                 v, a = None, None
             if v is not None and a is not None:
                 self._v, self._a = v, a

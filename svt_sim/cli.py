@@ -1,0 +1,197 @@
+"""`svt-sim`: closed-loop flights in the lockstep simulator (`run`) and the paper's tables (`table`)."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import sys
+from dataclasses import replace
+from pathlib import Path
+from typing import Any
+
+from companion.core.params import Geofence, SafetyParams, TargetModelParams, TrackerParams
+from px4_sitl_mock.camera import CameraSimParams
+from px4_sitl_mock.dynamics import PursuerParams
+from px4_sitl_mock.scenarios import SCENARIOS
+
+from .lockstep import SimConfig, run_flight
+
+__all__ = ["build_config", "main"]
+
+
+class UsageError(Exception):
+    """Bad input: printed as one line, exit code 2."""
+
+
+class _Parser(argparse.ArgumentParser):
+    def error(self, message: str) -> Any:  # one line, exit 2, like every other bad input
+        raise UsageError(message)
+
+
+def _positive(name: str, v: float) -> float:
+    if not (math.isfinite(v) and v > 0):
+        raise UsageError(f"{name} must be a number > 0, got {v}")
+    return v
+
+
+def add_flight_args(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--scenario", default="ellip", help=f"reference trajectory: {', '.join(SCENARIOS)}")
+    p.add_argument("--offset", type=float, default=1.0, help="tracking offset along the camera axis, m")
+    p.add_argument("--target-csv", type=Path, help="replay a trajectory: header t_s,north_m,east_m,down_m")
+    p.add_argument("--tracker", default="svt", help="svt or baseline")
+    p.add_argument(
+        "--vmax",
+        type=float,
+        default=TrackerParams().vmax_axis_m_s,
+        help="speed limit along the camera axis in visual mode, m/s",
+    )
+    p.add_argument("--t-recovery", type=float, default=TargetModelParams().t_recovery_s, help="t_R, s")
+    p.add_argument("--camera", default="rendered", help="rendered or geometric")
+    p.add_argument("--fps", type=float, default=CameraSimParams().fps)
+    p.add_argument("--duration", type=float, default=60.0, help="simulated seconds")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--speed-scale", type=float, default=1.0, help="play the target's trajectory X times faster")
+    p.add_argument("--latency-s", type=float, default=CameraSimParams().latency_s, help="exposure -> estimate, s")
+    p.add_argument(
+        "--tau-v", type=float, default=PursuerParams().tau_v_s, help="the pursuer's velocity response time constant, s"
+    )
+    p.add_argument(
+        "--geofence", help="N_MIN,N_MAX,E_MIN,E_MAX,ALT_MIN,ALT_MAX in metres (default: the room less 0.3 m)"
+    )
+    p.add_argument("--no-roi", action="store_true", help="full-frame marker detection on every frame")
+
+
+def build_config(a: argparse.Namespace) -> SimConfig:
+    if a.scenario not in SCENARIOS:
+        raise UsageError(f"unknown scenario {a.scenario!r} (choose from {', '.join(SCENARIOS)})")
+    if a.tracker not in ("svt", "baseline"):
+        raise UsageError(f"unknown tracker {a.tracker!r} (svt or baseline)")
+    if a.camera not in ("rendered", "geometric"):
+        raise UsageError(f"unknown camera {a.camera!r} (rendered or geometric)")
+    _positive("--offset", a.offset)
+    _positive("--vmax", a.vmax)
+    _positive("--t-recovery", a.t_recovery)
+    _positive("--fps", a.fps)
+    _positive("--duration", a.duration)
+    _positive("--speed-scale", a.speed_scale)
+    _positive("--tau-v", a.tau_v)
+    if not (math.isfinite(a.latency_s) and a.latency_s >= 0):
+        raise UsageError(f"--latency-s must be a number >= 0, got {a.latency_s}")
+    if a.target_csv is not None and not a.target_csv.is_file():
+        raise UsageError(f"--target-csv: no such file {a.target_csv}")
+    try:
+        fence = Geofence.parse(a.geofence) if a.geofence else Geofence()
+        cam_sim = replace(
+            CameraSimParams(),
+            fps=a.fps,
+            latency_s=a.latency_s,
+            exposure_s=min(CameraSimParams().exposure_s, 1.0 / a.fps),
+        )
+        return SimConfig(
+            scenario=a.scenario,
+            offset_m=a.offset,
+            target_csv=a.target_csv,
+            speed_scale=a.speed_scale,
+            tracker=TrackerParams(kind=a.tracker, offset_m=a.offset, vmax_axis_m_s=a.vmax),
+            target_model=TargetModelParams(t_recovery_s=a.t_recovery),
+            safety=SafetyParams(geofence=fence),
+            camera_mode=a.camera,
+            camera_sim=cam_sim,
+            use_roi=not a.no_roi,
+            pursuer=replace(PursuerParams(), tau_v_s=a.tau_v),
+            duration_s=a.duration,
+            seed=a.seed,
+        )
+    except ValueError as e:
+        raise UsageError(str(e)) from None
+
+
+def _cmd_run(a: argparse.Namespace) -> int:
+    cfg = build_config(a)
+    if a.target_csv is not None:  # validate the file before flying
+        from px4_sitl_mock.scenarios import CsvTrajectory
+
+        try:
+            CsvTrajectory.load(a.target_csv)
+        except ValueError as e:
+            raise UsageError(str(e)) from None
+    try:
+        res = run_flight(cfg)
+    except ValueError as e:
+        raise UsageError(str(e)) from None
+    if a.log:
+        from companion.flightlog import write_flight_log
+
+        write_flight_log(a.log, res.ticks, metadata=res.summary())
+    if a.plot:
+        from companion.plot import plot_run
+
+        plot_run(res.ticks, a.plot, title=f"{cfg.name} {cfg.tracker.kind} x{cfg.speed_scale:g} seed {cfg.seed}")
+    s = res.summary()
+    if a.json:
+        print(json.dumps(_jsonable(s), sort_keys=True))
+    else:
+        print(_human(s))
+    return 0
+
+
+def _jsonable(x: Any) -> Any:
+    if isinstance(x, float) and not math.isfinite(x):
+        return None
+    if isinstance(x, dict):
+        return {k: _jsonable(v) for k, v in x.items()}
+    if isinstance(x, list | tuple):
+        return [_jsonable(v) for v in x]
+    return x
+
+
+def _human(s: dict[str, Any]) -> str:
+    def f(v: Any, fmt: str) -> str:
+        return "n/a" if v is None or (isinstance(v, float) and not math.isfinite(v)) else format(v, fmt)
+
+    return (
+        f"{s['scenario']} {s['tracker']} x{s['speed_scale']:g} seed {s['seed']} ({s['camera']} camera)\n"
+        f"  AE {f(s.get('ae_m'), '.3f')} m   FTV {100 * s['ftv']:.1f} %   tau_as {f(s.get('tau_as_s'), '.2f')} s   "
+        f"d_max {f(s.get('d_max_m'), '.2f')} m\n"
+        f"  switches {s['switches']}   loss episodes {s['loss_episodes']}   geofence violations "
+        f"{s['geofence_violations']}\n"
+        f"  {s['sim_time_s']:.0f} s simulated in {s['wall_time_s']:.1f} s ({s['realtime_factor']:.1f}x real time)"
+    )
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = _Parser(prog="svt-sim", description=__doc__)
+    sub = parser.add_subparsers(dest="cmd", parser_class=_Parser)
+    run = sub.add_parser("run", help="one closed-loop flight")
+    add_flight_args(run)
+    run.add_argument("--log", type=Path, help="per-tick flight log (CSV)")
+    run.add_argument("--plot", type=Path, help="figure of the run (PNG)")
+    run.add_argument("--json", action="store_true", help="print one JSON object")
+    table = sub.add_parser("table", help="reproduce the paper's Tables I-IV and a stress table")
+    table.add_argument("--runs", type=int, default=4, help="seeds per cell")
+    table.add_argument("--out", type=Path, default=Path("results"))
+    table.add_argument("--camera", default="rendered", help="rendered or geometric")
+    table.add_argument("--duration", type=float, default=60.0)
+    table.add_argument("--jobs", type=int, default=0, help="worker processes (default: all cores)")
+    table.add_argument("--only", help="comma-separated subset: I,II,III,IV,stress")
+    try:
+        a = parser.parse_args(argv)
+        if a.cmd == "run":
+            return _cmd_run(a)
+        if a.cmd == "table":
+            from .table import run_tables
+
+            return run_tables(a)
+        parser.print_help()
+        return 2
+    except UsageError as e:
+        print(f"svt-sim: error: {e}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print("svt-sim: interrupted", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,281 @@
+"""The lockstep closed-loop simulator: world + camera + the companion's core at a simulated clock.
+
+Event order follows the real pipeline: a frame is exposed at t_c (the pursuer's pose and the target's position at
+t_c), its detection becomes available at t_c + latency (exposure -> estimate), when it is fused into the filter;
+control ticks run at a fixed rate (tracker -> safety -> shaper -> setpoint), and the setpoint reaches the vehicle's
+velocity loop after the vehicle's own transport delay. Everything is seeded: a run is reproducible.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from collections import deque
+from dataclasses import dataclass, field, replace
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+from companion.core.estimator import TargetEstimator, UpdateResult
+from companion.core.geometry import CameraModel, Pose, default_camera
+from companion.core.metrics import compute_metrics
+from companion.core.observer import MarkerObserver
+from companion.core.params import (
+    EstimatorParams,
+    Geofence,
+    MarkerParams,
+    SafetyParams,
+    ShaperParams,
+    TargetModelParams,
+    TrackerParams,
+)
+from companion.core.safety import SafetyFilter
+from companion.core.shaper import VelocityShaper
+from companion.core.tracker import Tracker
+from companion.core.types import Mode, TickRecord
+from px4_sitl_mock.camera import CameraSimParams, ExposureMotion, GeometricCamera, RenderedCamera
+from px4_sitl_mock.dynamics import PursuerParams, PursuerSim
+from px4_sitl_mock.scenarios import CsvTrajectory, TargetTrajectory, make_scenario, scenario_name
+
+__all__ = ["FlightResult", "SimConfig", "run_flight"]
+
+F64 = NDArray[np.float64]
+
+
+@dataclass(frozen=True)
+class ScaledTrajectory:
+    """Plays a trajectory `scale` times faster."""
+
+    inner: TargetTrajectory
+    scale: float
+
+    def position(self, t_s: float) -> F64:
+        return self.inner.position(self.scale * t_s)
+
+    def velocity(self, t_s: float) -> F64:
+        return self.scale * self.inner.velocity(self.scale * t_s)
+
+
+@dataclass(frozen=True)
+class SimConfig:
+    scenario: str = "ellip"
+    offset_m: float = 1.0
+    target_csv: Path | None = None
+    speed_scale: float = 1.0
+    tracker: TrackerParams = field(default_factory=TrackerParams)
+    target_model: TargetModelParams = field(default_factory=TargetModelParams)
+    estimator: EstimatorParams = field(default_factory=EstimatorParams)
+    safety: SafetyParams = field(default_factory=SafetyParams)
+    shaper_a_max_m_s2: tuple[float, float, float] = ShaperParams().a_max_m_s2
+    shaper_j_max_m_s3: tuple[float, float, float] = ShaperParams().j_max_m_s3
+    marker: MarkerParams = field(default_factory=MarkerParams)
+    camera: CameraModel = field(default_factory=default_camera)
+    camera_mode: str = "rendered"  # or "geometric"
+    camera_sim: CameraSimParams = field(default_factory=CameraSimParams)
+    use_roi: bool = True
+    pursuer: PursuerParams = field(default_factory=PursuerParams)
+    control_rate_hz: float = 50.0
+    duration_s: float = 60.0
+    seed: int = 0
+
+    def __post_init__(self) -> None:
+        if self.camera_mode not in ("rendered", "geometric"):
+            raise ValueError(f"camera must be 'rendered' or 'geometric', got {self.camera_mode!r}")
+        if not (math.isfinite(self.duration_s) and self.duration_s > 0):
+            raise ValueError(f"duration must be > 0 s, got {self.duration_s}")
+        if not (math.isfinite(self.control_rate_hz) and self.control_rate_hz > 0):
+            raise ValueError(f"control rate must be > 0 Hz, got {self.control_rate_hz}")
+        if not (math.isfinite(self.speed_scale) and self.speed_scale > 0):
+            raise ValueError(f"speed scale must be > 0, got {self.speed_scale}")
+
+    @property
+    def name(self) -> str:
+        if self.target_csv is not None:
+            return f"{Path(self.target_csv).name}-{self.offset_m:.1f}"
+        return scenario_name(self.scenario, self.offset_m)
+
+
+@dataclass
+class FlightResult:
+    config: SimConfig
+    ticks: list[TickRecord]
+    metrics: dict[str, Any]
+    wall_time_s: float
+    counters: dict[str, int]
+
+    def summary(self) -> dict[str, Any]:
+        out = dict(self.metrics)
+        out.update(
+            scenario=self.config.name,
+            tracker=self.config.tracker.kind,
+            seed=self.config.seed,
+            speed_scale=self.config.speed_scale,
+            camera=self.config.camera_mode,
+            sim_time_s=self.config.duration_s,
+            wall_time_s=self.wall_time_s,
+            realtime_factor=self.config.duration_s / self.wall_time_s if self.wall_time_s > 0 else math.inf,
+        )
+        out.update(self.counters)
+        return out
+
+
+def make_trajectory(cfg: SimConfig) -> TargetTrajectory:
+    inner: TargetTrajectory
+    if cfg.target_csv is not None:
+        inner = CsvTrajectory.load(cfg.target_csv)
+        return inner if cfg.speed_scale == 1.0 else ScaledTrajectory(inner, cfg.speed_scale)
+    return make_scenario(cfg.scenario, cfg.speed_scale)
+
+
+def _body_rates(prev: Pose | None, now: Pose, dt_s: float) -> F64:
+    """Body rates from two attitudes dt apart (small-angle log map)."""
+    if prev is None or dt_s <= 0:
+        return np.zeros(3)
+    dR = prev.R_ned_body.T @ now.R_ned_body
+    return np.array([dR[2, 1] - dR[1, 2], dR[0, 2] - dR[2, 0], dR[1, 0] - dR[0, 1]]) / (2.0 * dt_s)
+
+
+def run_flight(cfg: SimConfig) -> FlightResult:
+    """One closed-loop flight. Raises ValueError (one line) for bad input."""
+    wall0 = time.perf_counter()
+    traj = make_trajectory(cfg)
+    yaw = 0.0
+    axis = np.array([math.cos(yaw), math.sin(yaw), 0.0])
+    p_target0 = traj.position(0.0)
+    p0 = p_target0 - cfg.offset_m * axis
+    fence: Geofence = cfg.safety.geofence
+    if not fence.contains(p0):
+        raise ValueError(
+            f"the geofence excludes the start position N={p0[0]:.2f} E={p0[1]:.2f} alt={-p0[2]:.2f} m "
+            "(target(0) - offset)"
+        )
+    tracker_params = replace(cfg.tracker, offset_m=cfg.offset_m)
+    dt_ctrl = 1.0 / cfg.control_rate_hz
+    rng = np.random.default_rng(cfg.seed)
+
+    pursuer = PursuerSim(cfg.pursuer, p0, yaw_rad=yaw)
+    estimator = TargetEstimator(cfg.estimator)
+    tracker = Tracker(tracker_params, cfg.target_model, cfg.camera, fence, yaw_rad=yaw)
+    safety = SafetyFilter(cfg.safety)
+    shaper = VelocityShaper(ShaperParams(dt_ctrl, cfg.shaper_a_max_m_s2, cfg.shaper_j_max_m_s3))
+    observer = MarkerObserver(cfg.camera, cfg.marker, use_roi=cfg.use_roi)
+    rendered = RenderedCamera(cfg.camera, cfg.marker, cfg.camera_sim, rng) if cfg.camera_mode == "rendered" else None
+    geometric = GeometricCamera(cfg.camera, cfg.marker, cfg.camera_sim, rng) if rendered is None else None
+
+    frame_dt = cfg.camera_sim.frame_period_s
+    latency = cfg.camera_sim.latency_s
+    pending: deque[tuple[float, float, Pose, F64, ExposureMotion]] = deque()
+    ticks: list[TickRecord] = []
+    counters = dict(
+        frames=0,
+        detections=0,
+        fused=0,
+        gate_rejections=0,
+        reach_misses=0,
+        recoveries_checked=0,
+        shaper_fallbacks=0,
+        safety_interventions=0,
+    )
+    frames_since = det_since = 0
+    fused_since = False
+    recovery_checks: deque[tuple[float, Any]] = deque()
+    prev_pose: Pose | None = None
+    prev_mode = Mode.IDLE
+
+    k_frame, k_tick = 0, 0
+    t_end = cfg.duration_s
+    while True:
+        t_frame = k_frame * frame_dt
+        t_tick = k_tick * dt_ctrl
+        t_ready = pending[0][0] if pending else math.inf
+        t = min(t_frame, t_tick, t_ready)
+        if t > t_end + 1e-9:
+            break
+        pursuer.advance(t)
+
+        if t == t_ready:
+            _, t_c, pose_c, p_t_c, motion = pending.popleft()
+            counters["frames"] += 1
+            frames_since += 1
+            est_c = estimator.estimate(t_c)
+            det = None
+            if rendered is not None:
+                img = rendered.render(pose_c, p_t_c, motion=motion)
+                roi = None
+                if est_c is not None and est_c.is_finite():
+                    sigma = float(math.sqrt(max(0.0, float(np.trace(est_c.P[:3, :3])))))
+                    roi = observer.roi_from_prediction(est_c.p_ned_m, sigma, pose_c)
+                det = observer.detect(img, roi)
+            else:
+                assert geometric is not None
+                det = geometric.measure(pose_c, p_t_c, motion=motion)
+            if det is not None:
+                counters["detections"] += 1
+                obs = observer.to_observation(t_c, det, pose_c)
+                res = estimator.update(obs)
+                if res in (UpdateResult.FUSED, UpdateResult.INITIALISED):
+                    counters["fused"] += 1
+                    det_since += 1
+                    fused_since = True
+                    tracker.notify_frame(t_c, True)
+                else:
+                    counters["gate_rejections"] += res is UpdateResult.REJECTED_GATE
+                    tracker.notify_frame(t_c, False)
+            else:
+                tracker.notify_frame(t_c, False)
+            continue
+
+        if t == t_frame:
+            pose = pursuer.pose()
+            st = pursuer.state()
+            motion = ExposureMotion(st.v_ned_m_s, _body_rates(prev_pose, pose, frame_dt), traj.velocity(t))
+            prev_pose = pose
+            pending.append((t + latency, t, pose, traj.position(t), motion))
+            k_frame += 1
+            continue
+
+        # control tick
+        st = pursuer.state()
+        est = estimator.estimate(t)
+        out = tracker.update(t, st, est)
+        safe = safety.apply(t, out.v_cmd_ned_m_s, st)
+        shaped = shaper.step(safe.v_ned_m_s)
+        pursuer.command_velocity(t, shaped.v_ned_m_s, yaw)
+        p_true = traj.position(t)
+        counters["safety_interventions"] += bool(safe.reasons)
+        if out.mode is Mode.RECOVERY and prev_mode is not Mode.RECOVERY and out.recovery is not None:
+            recovery_checks.append((t + cfg.target_model.t_recovery_s, out.recovery.box))
+        while recovery_checks and recovery_checks[0][0] <= t:
+            _, box = recovery_checks.popleft()
+            counters["recoveries_checked"] += 1
+            counters["reach_misses"] += not box.contains(p_true, tol_m=1e-6)
+        prev_mode = out.mode
+        nan3 = np.full(3, np.nan)
+        ticks.append(
+            TickRecord(
+                t_s=t,
+                mode=out.mode,
+                detected=fused_since,
+                p_pursuer_ned_m=st.p_ned_m,
+                v_pursuer_ned_m_s=st.v_ned_m_s,
+                p_target_est_ned_m=est.p_ned_m if est is not None else nan3,
+                v_target_est_ned_m_s=est.v_ned_m_s if est is not None else nan3,
+                v_cmd_ned_m_s=shaped.v_ned_m_s,
+                p_target_true_ned_m=p_true,
+                offset_ned_m=tracker.offset_ned_m,
+                frames=frames_since,
+                frames_detected=det_since,
+                switch_reason=out.switch,
+                recovery_pose_ned_m=out.recovery.pose_ned_m if out.recovery is not None else None,
+                recoverable=out.recovery.recoverable if out.recovery is not None else None,
+            )
+        )
+        frames_since = det_since = 0
+        fused_since = False
+        k_tick += 1
+
+    counters["shaper_fallbacks"] = shaper.fallbacks
+    metrics = compute_metrics(ticks, geofence=fence).to_dict()
+    return FlightResult(cfg, ticks, metrics, time.perf_counter() - wall0, counters)

@@ -1,0 +1,333 @@
+"""`svt-sim table`: the paper's Tables I-IV in simulation, plus a stress table, run in parallel processes.
+
+Every cell is the mean over `--runs` seeds. Runs shared between tables (for example Table II's vmax = 1.0 rows are
+Table I's) are flown once. Output: `tables.md` (Markdown, with the paper's hardware numbers beside ours for
+comparison only), `runs.json` (every run's metrics and the machine), and figures.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import os
+import platform
+import sys
+import time
+from collections.abc import Iterable
+from concurrent.futures import ProcessPoolExecutor, as_completed
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from companion.core.params import TargetModelParams, TrackerParams
+
+from .lockstep import SimConfig, run_flight
+
+__all__ = ["Cell", "run_tables"]
+
+# Paper, Table I (hardware, vmax 1 m/s, 4 runs): AE SVT, AE base, FTV SVT, FTV base. For comparison only.
+PAPER_T1 = {
+    "Ellip-1.0": (0.54, 0.98, 85.8, 25.3),
+    "Ellip-1.5": (0.42, 0.56, 93.9, 52.0),
+    "Ellip-2.0": (0.36, 0.34, 98.7, 84.7),
+    "SLem-1.0": (1.80, 1.29, 43.0, 5.2),
+    "SLem-1.5": (0.80, 0.84, 65.5, 27.2),
+    "SLem-2.0": (0.33, 0.33, 96.2, 88.3),
+}
+# Paper, Table II: (scenario, vmax) -> AE, FTV
+PAPER_T2 = {
+    ("Ellip-1.0", 0.1): (1.27, 88.3),
+    ("Ellip-1.0", 0.5): (0.66, 84.4),
+    ("Ellip-1.0", 1.0): (0.54, 85.8),
+    ("SLem-1.5", 0.1): (1.25, 58.4),
+    ("SLem-1.5", 0.5): (1.07, 47.7),
+    ("SLem-1.5", 1.0): (0.81, 65.5),
+}
+SCEN = [("ellip", 1.0), ("ellip", 1.5), ("ellip", 2.0), ("slem", 1.0), ("slem", 1.5), ("slem", 2.0)]
+STRESS_SCEN = [("ellip", 1.0), ("slem", 1.0), ("ellip", 1.5), ("slem", 1.5)]
+STRESS_SPEEDS = (1.0, 2.0, 3.0)
+T2_VMAX = (0.1, 0.5, 1.0)
+T3_TR = (0.75, 1.5, 2.5)
+
+
+@dataclass(frozen=True)
+class Cell:
+    scenario: str
+    offset_m: float
+    tracker: str = "svt"
+    speed_scale: float = 1.0
+    vmax_m_s: float = 1.0
+    t_recovery_s: float = 1.5
+
+    @property
+    def name(self) -> str:
+        return f"{'Ellip' if self.scenario == 'ellip' else 'SLem'}-{self.offset_m:.1f}"
+
+
+def _run_one(job: tuple[Cell, int, str, float, bool]) -> dict[str, Any]:
+    import cv2
+
+    cv2.setNumThreads(1)  # one core per worker process
+    cell, seed, camera, duration, use_roi = job
+    cfg = SimConfig(
+        scenario=cell.scenario,
+        offset_m=cell.offset_m,
+        speed_scale=cell.speed_scale,
+        tracker=TrackerParams(kind=cell.tracker, offset_m=cell.offset_m, vmax_axis_m_s=cell.vmax_m_s),
+        target_model=TargetModelParams(t_recovery_s=cell.t_recovery_s),
+        camera_mode=camera,
+        use_roi=use_roi,
+        duration_s=duration,
+        seed=seed,
+    )
+    res = run_flight(cfg)
+    out = res.summary()
+    out["cell"] = cell.__dict__
+    return out
+
+
+def _cells(only: set[str]) -> list[Cell]:
+    cells: list[Cell] = []
+    if "I" in only or "IV" in only:
+        cells += [Cell(s, o, tr) for s, o in SCEN for tr in ("svt", "baseline")]
+    if "II" in only:
+        cells += [Cell("ellip", 1.0, vmax_m_s=v) for v in T2_VMAX] + [Cell("slem", 1.5, vmax_m_s=v) for v in T2_VMAX]
+    if "III" in only or "IV" in only:
+        for s, o, v in (("ellip", 1.5, 1.0), ("ellip", 1.0, 0.5), ("ellip", 1.0, 1.0)):
+            cells += [Cell(s, o, vmax_m_s=v, t_recovery_s=tr, speed_scale=2.0) for tr in T3_TR]
+    if "stress" in only:
+        cells += [
+            Cell(s, o, tr, speed_scale=x) for s, o in STRESS_SCEN for x in STRESS_SPEEDS for tr in ("svt", "baseline")
+        ]
+    seen: dict[Cell, None] = {}
+    for c in cells:
+        seen.setdefault(c, None)
+    return list(seen)
+
+
+def _mean(runs: list[dict[str, Any]], key: str) -> float:
+    vals = [r[key] for r in runs if r.get(key) is not None and math.isfinite(r[key])]
+    return float(np.mean(vals)) if vals else math.nan
+
+
+def _f(v: float | None, fmt: str = ".2f") -> str:
+    return "n/a" if v is None or not math.isfinite(v) else format(v, fmt)
+
+
+def _machine() -> str:
+    cpu = platform.processor() or platform.machine()
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                cpu = line.split(":", 1)[1].strip()
+                break
+    except OSError:
+        pass
+    return (
+        f"{cpu}, {os.cpu_count()} cores, Python {platform.python_version()}, {platform.system()} {platform.release()}"
+    )
+
+
+def _progress(done: int, total: int, t0: float) -> None:
+    w = 30
+    k = int(w * done / total)
+    eta = (time.monotonic() - t0) / max(done, 1) * (total - done)
+    sys.stderr.write(f"\r[{'#' * k}{'.' * (w - k)}] {done}/{total} runs, ~{eta:.0f} s left ")
+    sys.stderr.flush()
+
+
+def run_tables(a: argparse.Namespace) -> int:
+    only = set((a.only or "I,II,III,IV,stress").split(","))
+    unknown = only - {"I", "II", "III", "IV", "stress"}
+    if unknown:
+        print(
+            f"svt-sim: error: unknown table(s) {', '.join(sorted(unknown))} (I, II, III, IV, stress)", file=sys.stderr
+        )
+        return 2
+    if a.runs < 1:
+        print(f"svt-sim: error: --runs must be >= 1, got {a.runs}", file=sys.stderr)
+        return 2
+    if a.camera not in ("rendered", "geometric"):
+        print(f"svt-sim: error: unknown camera {a.camera!r} (rendered or geometric)", file=sys.stderr)
+        return 2
+    cells = _cells(only)
+    jobs = [(c, seed, a.camera, a.duration, True) for c in cells for seed in range(a.runs)]
+    n_workers = a.jobs or os.cpu_count() or 1
+    results: dict[Cell, list[dict[str, Any]]] = {c: [] for c in cells}
+    t0 = time.monotonic()
+    with ProcessPoolExecutor(max_workers=n_workers) as pool:
+        futs = [pool.submit(_run_one, j) for j in jobs]
+        for i, fut in enumerate(as_completed(futs), start=1):
+            r = fut.result()
+            results[Cell(**r["cell"])].append(r)
+            _progress(i, len(jobs), t0)
+    sys.stderr.write("\n")
+    elapsed = time.monotonic() - t0
+    a.out.mkdir(parents=True, exist_ok=True)
+    cmd = "svt-sim table " + " ".join(sys.argv[2:]) if len(sys.argv) > 2 else "svt-sim table"
+    header = (
+        f"Generated by `{cmd}` ({a.runs} seeds per cell, {a.camera} camera, {a.duration:g} s flights) "
+        f"on {_machine()}, {elapsed / 60:.1f} min with {n_workers} worker processes.\n"
+    )
+    md = [header]
+    md += _table_sections(results, only)
+    (a.out / "tables.md").write_text("\n".join(md) + "\n")
+    flat = [r for rs in results.values() for r in rs]
+    (a.out / "runs.json").write_text(
+        json.dumps({"machine": _machine(), "command": cmd, "runs": _clean(flat)}, indent=1)
+    )
+    _plots(results, a.out)
+    print((a.out / "tables.md").read_text())
+    return 0
+
+
+def _clean(x: Any) -> Any:
+    if isinstance(x, float) and not math.isfinite(x):
+        return None
+    if isinstance(x, dict):
+        return {k: _clean(v) for k, v in x.items()}
+    if isinstance(x, list):
+        return [_clean(v) for v in x]
+    return x
+
+
+def _get(results: dict[Cell, list[dict[str, Any]]], cell: Cell) -> list[dict[str, Any]]:
+    return results.get(cell, [])
+
+
+def _table_sections(results: dict[Cell, list[dict[str, Any]]], only: set[str]) -> list[str]:
+    out: list[str] = []
+    if "I" in only:
+        out += [
+            "### Table I: SVT against the Baseline (vmax 1 m/s, target at the paper's speed)",
+            "",
+            "| scenario | AE SVT (m) | AE base (m) | FTV SVT | FTV base | switches SVT | paper AE SVT / base "
+            "| paper FTV SVT / base |",
+            "|---|---|---|---|---|---|---|---|",
+        ]
+        for s, o in SCEN:
+            sv, bl = _get(results, Cell(s, o, "svt")), _get(results, Cell(s, o, "baseline"))
+            name = Cell(s, o).name
+            p = PAPER_T1[name]
+            out.append(
+                f"| {name} | {_f(_mean(sv, 'ae_m'))} | {_f(_mean(bl, 'ae_m'))} | "
+                f"{_f(100 * _mean(sv, 'ftv'), '.1f')}% | "
+                f"{_f(100 * _mean(bl, 'ftv'), '.1f')}% | {_f(_mean(sv, 'switches'), '.1f')} | {p[0]} / {p[1]} | "
+                f"{p[2]}% / {p[3]}% |"
+            )
+        out.append("")
+    if "II" in only:
+        out += [
+            "### Table II: tracking rate vmax (SVT)",
+            "",
+            "| scenario | vmax (m/s) | AE (m) | FTV | paper AE | paper FTV |",
+            "|---|---|---|---|---|---|",
+        ]
+        for s, o in (("ellip", 1.0), ("slem", 1.5)):
+            for v in T2_VMAX:
+                rs = _get(results, Cell(s, o, vmax_m_s=v))
+                pa = PAPER_T2[(Cell(s, o).name, v)]
+                out.append(
+                    f"| {Cell(s, o).name} | {v} | {_f(_mean(rs, 'ae_m'))} | {_f(100 * _mean(rs, 'ftv'), '.1f')}% | "
+                    f"{pa[0]} | {pa[1]}% |"
+                )
+        out.append("")
+    if "III" in only:
+        out += [
+            "### Table III: maximum recovery distance d_max, varied through t_R (SVT, target at x2 speed)",
+            "",
+            "| scenario | vmax (m/s) | t_R (s) | d_max (m) | AE (m) | FTV | recoveries | reach misses |",
+            "|---|---|---|---|---|---|---|---|",
+        ]
+        for s, o, v in (("ellip", 1.5, 1.0), ("ellip", 1.0, 0.5), ("ellip", 1.0, 1.0)):
+            for tr in T3_TR:
+                rs = _get(results, Cell(s, o, vmax_m_s=v, t_recovery_s=tr, speed_scale=2.0))
+                out.append(
+                    f"| {Cell(s, o).name} | {v} | {tr} | {_f(_mean(rs, 'd_max_m'))} | {_f(_mean(rs, 'ae_m'))} | "
+                    f"{_f(100 * _mean(rs, 'ftv'), '.1f')}% | {_f(_mean(rs, 'loss_episodes'), '.1f')} | "
+                    f"{_f(_mean(rs, 'reach_misses'), '.1f')} |"
+                )
+        out.append("")
+    if "IV" in only:
+        out += [
+            "### Table IV: average stable dwell time tau_as (every SVT run with k >= 2 recoveries, sorted)",
+            "",
+            "| scenario | speed | t_R (s) | d_max (m) | tau_as (s) | AE (m) | FTV | Theorem 1 condition |",
+            "|---|---|---|---|---|---|---|---|",
+        ]
+        rows = [
+            r
+            for c, rs in results.items()
+            if c.tracker == "svt"
+            for r in rs
+            if r.get("tau_as_s") not in (None,) and math.isfinite(r["tau_as_s"])
+        ]
+        rows.sort(key=lambda r: -r["tau_as_s"])
+        for r in rows[:16]:
+            c = r["cell"]
+            cond = r.get("theorem_condition_holds")
+            out.append(
+                f"| {Cell(c['scenario'], c['offset_m']).name} | x{c['speed_scale']:g} | {c['t_recovery_s']} | "
+                f"{_f(r.get('d_max_m'))} | {_f(r['tau_as_s'])} | {_f(r['ae_m'], '.3f')} | {100 * r['ftv']:.1f}% | "
+                f"{'holds' if cond else ('fails' if cond is not None else 'n/a')} |"
+            )
+        out.append("")
+    if "stress" in only:
+        out += [
+            "### Stress: the target played faster (vmax 1 m/s)",
+            "",
+            "| scenario | speed | AE SVT (m) | AE base (m) | FTV SVT | FTV base | FTV gain (points) |",
+            "|---|---|---|---|---|---|---|",
+        ]
+        for s, o in STRESS_SCEN:
+            for x in STRESS_SPEEDS:
+                sv = _get(results, Cell(s, o, "svt", speed_scale=x))
+                bl = _get(results, Cell(s, o, "baseline", speed_scale=x))
+                fs, fb = 100 * _mean(sv, "ftv"), 100 * _mean(bl, "ftv")
+                out.append(
+                    f"| {Cell(s, o).name} | x{x:g} | {_f(_mean(sv, 'ae_m'))} | {_f(_mean(bl, 'ae_m'))} | "
+                    f"{_f(fs, '.1f')}% | {_f(fb, '.1f')}% | {_f(fs - fb, '+.1f')} |"
+                )
+        out.append("")
+    viol = sum(r.get("geofence_violations", 0) for rs in results.values() for r in rs)
+    out.append(f"Geofence violations over all {sum(len(v) for v in results.values())} runs: {viol}.")
+    return out
+
+
+def _plots(results: dict[Cell, list[dict[str, Any]]], out_dir: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    stress = [
+        (c, rs)
+        for c, rs in results.items()
+        if (c.scenario, c.offset_m) in STRESS_SCEN and c.vmax_m_s == 1.0 and c.t_recovery_s == 1.5
+    ]
+    if not stress:
+        return
+    fig, axes = plt.subplots(1, 2, figsize=(10, 4))
+    for s, o in STRESS_SCEN:
+        for tr, ls in (("svt", "-"), ("baseline", "--")):
+            xs = [x for x in STRESS_SPEEDS if _get(results, Cell(s, o, tr, speed_scale=x))]
+            if not xs:
+                continue
+            ftv = [100 * _mean(_get(results, Cell(s, o, tr, speed_scale=x)), "ftv") for x in xs]
+            ae = [_mean(_get(results, Cell(s, o, tr, speed_scale=x)), "ae_m") for x in xs]
+            lbl = f"{Cell(s, o).name} {tr}"
+            axes[0].plot(xs, ftv, ls, marker="o", label=lbl)
+            axes[1].plot(xs, ae, ls, marker="o", label=lbl)
+    axes[0].set(xlabel="target speed scale", ylabel="FTV (%)", title="fraction of time visible")
+    axes[1].set(xlabel="target speed scale", ylabel="AE (m)", title="average tracking error")
+    axes[0].legend(fontsize=7)
+    fig.tight_layout()
+    fig.savefig(out_dir / "stress.png", dpi=110)
+    plt.close(fig)
+
+
+def cells_for(only: Iterable[str]) -> list[Cell]:
+    return _cells(set(only))

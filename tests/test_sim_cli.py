@@ -1,0 +1,127 @@
+"""`svt-sim`: bad input is one line and exit 2; a run prints the documented JSON; closed-loop behaviour."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from svt_sim.cli import main
+
+
+def run_cli(args: list[str], capsys: pytest.CaptureFixture[str]) -> tuple[int, str, str]:
+    code = main(args)
+    out, err = capsys.readouterr()
+    return code, out, err
+
+
+def write_csv(path: Path, text: str) -> Path:
+    path.write_text(text)
+    return path
+
+
+@pytest.mark.parametrize(
+    ("args", "needle"),
+    [
+        (["run", "--scenario", "circle"], "unknown scenario"),
+        (["run", "--offset", "0"], "--offset"),
+        (["run", "--offset", "-1"], "--offset"),
+        (["run", "--offset", "nan"], "--offset"),
+        (["run", "--vmax", "inf"], "--vmax"),
+        (["run", "--tracker", "magic"], "unknown tracker"),
+        (["run", "--camera", "lidar"], "unknown camera"),
+        (["run", "--duration", "-5"], "--duration"),
+        (["run", "--latency-s", "nan"], "--latency-s"),
+        (["run", "--geofence", "1,2,3"], "geofence needs 6"),
+        (["run", "--geofence", "a,b,c,d,e,f"], "numbers"),
+        (["run", "--geofence", "1,2,-1,1,0.3,2.7"], "excludes the start"),  # start is north 0.5
+        (["run", "--geofence", "2,1,-1,1,0.3,2.7"], "north_min"),
+        (["run", "--offset"], "expected one argument"),
+        (["bogus"], "invalid choice"),
+        (["run", "--target-csv", "/nonexistent.csv"], "no such file"),
+    ],
+)
+def test_bad_input_is_one_line_and_exit_2(args, needle, capsys):
+    code, out, err = run_cli(args, capsys)
+    assert code == 2
+    assert out == ""
+    lines = err.strip().splitlines()
+    assert len(lines) == 1, err
+    assert needle in lines[0]
+    assert "Traceback" not in err
+
+
+@pytest.mark.parametrize(
+    ("text", "needle"),
+    [
+        ("t_s,north_m,east_m\n0,1,2\n1,1,2\n", "missing column"),
+        ("t_s,north_m,east_m,down_m\n0,1,2,-1\n", "at least two rows"),
+        ("t_s,north_m,east_m,down_m\n0,1,2,-1\n1,nan,2,-1\n", "NaN"),
+        ("t_s,north_m,east_m,down_m\n0,1,2,-1\n0,1,2,-1\n", "increase"),
+        ("t_s,north_m,east_m,down_m\n0,1,2,-1\n1,x,2,-1\n", "not four numbers"),
+        ("", "empty"),
+    ],
+)
+def test_malformed_csv_is_rejected_in_one_line(tmp_path, text, needle, capsys):
+    p = write_csv(tmp_path / "t.csv", text)
+    code, _, err = run_cli(["run", "--target-csv", str(p), "--camera", "geometric", "--duration", "1"], capsys)
+    assert code == 2 and len(err.strip().splitlines()) == 1 and needle in err, err
+
+
+def test_binary_garbage_csv_is_rejected(tmp_path, capsys):
+    p = tmp_path / "t.csv"
+    p.write_bytes(b"\xff\xfe\x00garbage\x81")
+    code, _, err = run_cli(["run", "--target-csv", str(p), "--duration", "1"], capsys)
+    assert code == 2 and len(err.strip().splitlines()) == 1
+
+
+def test_json_output_has_the_documented_fields(capsys):
+    code, out, _ = run_cli(["run", "--camera", "geometric", "--duration", "3", "--json"], capsys)
+    assert code == 0
+    d = json.loads(out)
+    for k in (
+        "ae_m",
+        "ftv",
+        "tau_as_s",
+        "d_max_m",
+        "switches",
+        "loss_episodes",
+        "geofence_violations",
+        "sim_time_s",
+        "wall_time_s",
+    ):
+        assert k in d, k
+    assert d["sim_time_s"] == 3 and 0 <= d["ftv"] <= 1 and d["geofence_violations"] == 0
+
+
+def test_csv_replay_starts_behind_the_target(tmp_path, capsys):
+    t = np.linspace(0, 5, 51)
+    rows = "\n".join(f"{ti},{1.2},{0.3 * np.sin(ti)},{-1.6}" for ti in t)
+    p = write_csv(tmp_path / "t.csv", "t_s,north_m,east_m,down_m\n" + rows + "\n")
+    log = tmp_path / "log.csv"
+    code, out, _ = run_cli(
+        ["run", "--target-csv", str(p), "--camera", "geometric", "--duration", "4", "--json", "--log", str(log)], capsys
+    )
+    assert code == 0
+    d = json.loads(out)
+    assert d["ftv"] > 0.9  # a slow target straight ahead stays in view
+    assert log.exists()
+
+
+def test_a_seeded_run_is_reproducible(capsys):
+    args = ["run", "--camera", "rendered", "--duration", "2", "--speed-scale", "2", "--json", "--seed", "7"]
+    a = json.loads(run_cli(args, capsys)[1])
+    b = json.loads(run_cli(args, capsys)[1])
+    for k in ("ae_m", "ftv", "switches"):
+        assert a[k] == b[k]
+
+
+def test_console_script_entry_point_works_from_a_subprocess():
+    r = subprocess.run(
+        [sys.executable, "-m", "svt_sim.cli", "run", "--offset", "-2"], capture_output=True, text=True, timeout=60
+    )
+    assert r.returncode == 2 and r.stderr.count("\n") == 1 and "offset" in r.stderr

@@ -8,9 +8,9 @@ it. Two modes with one contract -- "what would the observer report for this fram
   lens blur, motion blur over the exposure along the marker's image motion, and sensor noise. The caller runs the
   real `MarkerObserver` on it.
 - `GeometricCamera.measure(...)` projects the marker's corners, decides visibility, draws a dropout from a detection
-  probability and perturbs the corners with a noise model, both FITTED to what RenderedCamera + MarkerObserver show
-  (`python -m px4_sitl_mock.fit_camera_model`, docs/camera-model.md), then runs the same IPPE_SQUARE pose as the
-  observer. It returns the Detection the observer would have produced, at ~30 us a frame.
+  probability and perturbs the corners and the position with a noise model, all FITTED to what RenderedCamera +
+  MarkerObserver show (`python -m px4_sitl_mock.fit_camera_model`, docs/camera-model.md). It returns the
+  Detection the observer would have produced, at a few tens of microseconds a frame.
 
 Both are seeded by the numpy Generator passed in: a run is reproducible.
 """
@@ -25,7 +25,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from companion.core.geometry import CameraModel, Pose
-from companion.core.observer import MarkerObserver, marker_object_points
+from companion.core.observer import marker_object_points
 from companion.core.params import MarkerParams
 from companion.core.types import Detection
 from px4_sitl_mock.textures import TargetTexture, WallTexture, make_target_texture, make_wall_texture
@@ -93,13 +93,8 @@ class ExposureMotion:
     v_target_ned_m_s: F64 = field(default_factory=lambda: np.zeros(3))
 
 
-def _rodrigues(w: F64) -> F64:
-    th = float(np.linalg.norm(w))
-    if th < 1e-12:
-        return np.eye(3)
-    k = w / th
-    K = np.array([[0.0, -k[2], k[1]], [k[2], 0.0, -k[0]], [-k[1], k[0], 0.0]])
-    return np.eye(3) + math.sin(th) * K + (1.0 - math.cos(th)) * (K @ K)
+def _cross(a: F64, b: F64) -> F64:
+    return np.array([a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0]])
 
 
 def _marker_axes(normal_ned: Vec3, up_ned: Vec3) -> tuple[F64, F64, F64]:
@@ -110,10 +105,10 @@ def _marker_axes(normal_ned: Vec3, up_ned: Vec3) -> tuple[F64, F64, F64]:
     u = u - n * float(u @ n)
     nu = float(np.linalg.norm(u))
     if nu < 1e-6:  # normal along "up": pick any perpendicular
-        u = np.cross(n, EAST if abs(n[1]) < 0.9 else NORTH)
+        u = _cross(n, EAST if abs(n[1]) < 0.9 else NORTH)
         nu = float(np.linalg.norm(u))
     u = u / nu
-    return n, u, np.cross(u, n)
+    return n, u, _cross(u, n)
 
 
 def marker_corners_ned(
@@ -138,9 +133,26 @@ def project_marker_corners(
     return uv, bool(np.all(front))
 
 
-def _pose_at(pose: Pose, motion: ExposureMotion, dt_s: float) -> Pose:
-    R = pose.R_ned_body @ _rodrigues(np.asarray(motion.omega_body_rad_s, dtype=float) * dt_s)
-    return Pose(pose.p_ned_m + np.asarray(motion.v_pursuer_ned_m_s, dtype=float) * dt_s, R)
+def _image_velocity_px_s(
+    camera: CameraModel, R_ned_cam: F64, p_rel_ned_m: F64, motion: ExposureMotion
+) -> tuple[float, float] | None:
+    """d(u, v)/dt of a point at p_rel (from the camera, NED) for the given motion; None if behind the camera.
+
+    First order is exact enough over a few ms of exposure. The camera's lever arm on the body rates is ignored
+    (a few cm at a few rad/s: well under a pixel of blur).
+    """
+    X, Y, Z = p_rel_ned_m @ R_ned_cam
+    if Z <= 1e-6:
+        return None
+    w_cam = camera.R_body_cam.T @ np.asarray(motion.omega_body_rad_s, dtype=float)
+    v_rel = (np.asarray(motion.v_target_ned_m_s, dtype=float) - np.asarray(motion.v_pursuer_ned_m_s, dtype=float)) @ (
+        R_ned_cam
+    )
+    # Velocity of the point in the (rotating) camera frame: v_rel - w x p.
+    vx = v_rel[0] - (w_cam[1] * Z - w_cam[2] * Y)
+    vy = v_rel[1] - (w_cam[2] * X - w_cam[0] * Z)
+    vz = v_rel[2] - (w_cam[0] * Y - w_cam[1] * X)
+    return camera.fx_px * (vx * Z - X * vz) / (Z * Z), camera.fy_px * (vy * Z - Y * vz) / (Z * Z)
 
 
 def blur_vector_px(
@@ -149,16 +161,13 @@ def blur_vector_px(
     """The marker centre's image displacement over the exposure (pose is mid-exposure), pixels (du, dv)."""
     if motion is None or exposure_s <= 0:
         return np.zeros(2)
-    h = exposure_s / 2.0
-    p_t = np.asarray(p_target_ned_m, dtype=float)
-    v_t = np.asarray(motion.v_target_ned_m_s, dtype=float)
-    pts = []
-    for s in (-h, h):
-        uv, front = camera.project_ned(p_t + v_t * s, _pose_at(pose, motion, s))
-        if not front[0]:
-            return np.zeros(2)
-        pts.append(uv[0])
-    return np.asarray(pts[1] - pts[0], dtype=float)
+    R = camera.R_ned_cam(pose)
+    vel = _image_velocity_px_s(
+        camera, R, np.asarray(p_target_ned_m, dtype=float) - camera.camera_position_ned(pose), motion
+    )
+    if vel is None:
+        return np.zeros(2)
+    return np.array([vel[0] * exposure_s, vel[1] * exposure_s])
 
 
 def _motion_kernel(d_px: F64, psf_sigma_px: float) -> NDArray[np.float32] | None:
@@ -330,20 +339,32 @@ class RenderedCamera:
 class DetectionModel:
     """The geometric camera's fitted model (coefficients from `python -m px4_sitl_mock.fit_camera_model`).
 
-    Detection probability: logistic in the marker's mean side in pixels and the motion blur in marker modules
-    (blur_px / (side_px / 6)): p = sigmoid(b0 + b1 * ln(side_px) + b2 * blur_modules + b3 * blur_modules^2).
-    Corner noise: each corner gets isotropic Gaussian noise of sigma = s0 + s1 * blur_px + s2 / side_px pixels;
-    the pose then comes from the same IPPE_SQUARE solve as the observer's, so range-dependent depth noise follows.
+    With side = the marker's mean side in pixels and blur = its motion blur length in pixels, m = side / 6 the module
+    size and bm = blur / m the blur in modules:
+    - detection probability: p = sigmoid(b0 + b1 ln(side) + b2 bm + b3 bm^2), and 0 below `min_side_px`;
+    - corner bias: each corner moves outwards (negative: inwards, as ArUco's SUBPIX refinement does on a blurred
+      edge) by r0 + r1 / m + r2 blur pixels;
+    - corner noise: isotropic Gaussian of sigma = s0 + s1 blur + s2 / m pixels on each corner;
+    - position: PnP's error is mostly a scale error along the line of sight: the marker's apparent side shrinks by
+      sqrt(2) bias, so p_cam = p_true (1 + e) with e = -kb sqrt(2) bias / side + kn sigma / side N(0, 1), plus a
+      lateral error of sigma / 2 pixels (the mean of four corners) at the marker's depth. kb and kn (~1 in theory)
+      are fitted, so the range error the geometric camera reports matches the observer's (a PnP solve per frame
+      would cost ~20 us more).
     """
 
     b0: float = 0.0
     b1: float = 0.0
     b2: float = 0.0
     b3: float = 0.0
+    r0_px: float = 0.0
+    r1_px2: float = 0.0
+    r2: float = 0.0
     s0_px: float = 0.05
     s1: float = 0.0
     s2_px2: float = 0.0
-    min_side_px: float = 10.0  # below this, never detected (smallest side the fit saw detected)
+    kb: float = 1.0
+    kn: float = 1.0
+    min_side_px: float = 10.0
 
     def p_detect(self, side_px: float, blur_px: float) -> float:
         if side_px < self.min_side_px:
@@ -352,8 +373,12 @@ class DetectionModel:
         x = self.b0 + self.b1 * math.log(side_px) + self.b2 * bm + self.b3 * bm * bm
         return 1.0 / (1.0 + math.exp(-x)) if x > -50 else 0.0
 
+    def corner_bias_px(self, side_px: float, blur_px: float) -> float:
+        return self.r0_px + self.r1_px2 / max(side_px / 6.0, 0.5) + self.r2 * blur_px
+
     def corner_sigma_px(self, side_px: float, blur_px: float) -> float:
-        return max(0.0, self.s0_px + self.s1 * blur_px + self.s2_px2 / max(side_px, 1.0))
+        # Floor: ArUco's SUBPIX corners scatter by a few hundredths of a pixel even on a sharp, large marker.
+        return max(0.05, self.s0_px + self.s1 * blur_px + self.s2_px2 / max(side_px / 6.0, 0.5))
 
 
 # Fitted by `python -m px4_sitl_mock.fit_camera_model` (docs/camera-model.md gives the run). Re-run after changing
@@ -361,8 +386,16 @@ class DetectionModel:
 FITTED_MODEL = DetectionModel()
 
 
+_PREV = np.array([3, 0, 1, 2])
+_SQRT2 = math.sqrt(2.0)
+
+
 class GeometricCamera:
-    """The fast camera: what the observer would report, from geometry and the fitted model. ~30 us a frame."""
+    """The fast camera: what the observer would report, from geometry and the fitted model.
+
+    The per-frame arithmetic is plain Python floats: on four corners that is several times cheaper than small numpy
+    operations, which cost ~1 us each.
+    """
 
     def __init__(
         self,
@@ -373,18 +406,75 @@ class GeometricCamera:
         *,
         model: DetectionModel = FITTED_MODEL,
     ) -> None:
+        _check_pinhole(camera)
         self.camera = camera
         self.marker = marker
         self.params = params
         self.model = model
         self._rng = rng
-        self._pose_solver = MarkerObserver(camera, marker, use_roi=False)
-        self._obj = marker_object_points(marker.size_m)
+        self._h = marker.size_m / 2.0
+        self._axes_key: tuple[float, ...] = ()
+        self._axes: tuple[F64, F64, F64] = (NORTH, NORTH, NORTH)
+        m = params.border_margin_px
+        self._lim = (m, camera.width_px - 1 - m, m, camera.height_px - 1 - m)
+        self._R_bc = camera.R_body_cam
+        self._t_bc = camera.t_body_cam_m
+        self._exposure_s = params.exposure_s if params.motion_blur else 0.0
 
-    def blur_px(self, pose: Pose, p_target_ned_m: F64, motion: ExposureMotion | None) -> F64:
-        if not self.params.motion_blur:
-            return np.zeros(2)
-        return blur_vector_px(self.camera, pose, p_target_ned_m, motion, self.params.exposure_s)
+    def _marker_axes_cached(self, normal: Vec3, up: Vec3) -> tuple[F64, F64, F64]:
+        key = (*(float(x) for x in normal), *(float(x) for x in up))
+        if key != self._axes_key:
+            self._axes_key = key
+            self._axes = _marker_axes(np.asarray(normal, dtype=float), np.asarray(up, dtype=float))
+        return self._axes
+
+    def _geometry(
+        self, pose: Pose, p_target_ned_m: F64, normal: Vec3, up: Vec3, motion: ExposureMotion | None
+    ) -> tuple[list[float], float, float, tuple[float, float, float]] | None:
+        """Corner pixels [u0, v0, ..., u3, v3], mean side px, blur px and the true marker centre in the camera frame;
+        None if the marker faces away, is behind the camera or is not wholly inside the image (with the detector's
+        border margin)."""
+        cam = self.camera
+        n, u, r = self._marker_axes_cached(normal, up)
+        R = (pose.R_ned_body @ self._R_bc).tolist()  # NED <- camera
+        c = (pose.p_ned_m + pose.R_ned_body @ self._t_bc).tolist()
+        p = p_target_ned_m.tolist() if isinstance(p_target_ned_m, np.ndarray) else list(p_target_ned_m)
+        rx, ry, rz = p[0] - c[0], p[1] - c[1], p[2] - c[2]
+        if n[0] * rx + n[1] * ry + n[2] * rz >= 0.0:  # the face points away from the camera
+            return None
+        # Into the camera frame: v_cam = R^T v_ned.
+        (a0, a1, a2), (b0, b1, b2), (c0, c1, c2) = R
+        X, Y, Z = a0 * rx + b0 * ry + c0 * rz, a1 * rx + b1 * ry + c1 * rz, a2 * rx + b2 * ry + c2 * rz
+        h = self._h
+        rv, uv_ = r.tolist(), u.tolist()
+        Rx = (a0 * rv[0] + b0 * rv[1] + c0 * rv[2]) * h, (a1 * rv[0] + b1 * rv[1] + c1 * rv[2]) * h
+        Rz = (a2 * rv[0] + b2 * rv[1] + c2 * rv[2]) * h
+        Ux = (a0 * uv_[0] + b0 * uv_[1] + c0 * uv_[2]) * h, (a1 * uv_[0] + b1 * uv_[1] + c1 * uv_[2]) * h
+        Uz = (a2 * uv_[0] + b2 * uv_[1] + c2 * uv_[2]) * h
+        fx, fy, cx, cy = cam.fx_px, cam.fy_px, cam.cx_px, cam.cy_px
+        x_lo, x_hi, y_lo, y_hi = self._lim
+        px: list[float] = []
+        for sx, sy in ((-1.0, 1.0), (1.0, 1.0), (1.0, -1.0), (-1.0, -1.0)):  # TL, TR, BR, BL
+            zc = Z + sx * Rz + sy * Uz
+            if zc <= 1e-6:
+                return None
+            uc = fx * (X + sx * Rx[0] + sy * Ux[0]) / zc + cx
+            vc = fy * (Y + sx * Rx[1] + sy * Ux[1]) / zc + cy
+            if not (x_lo <= uc <= x_hi and y_lo <= vc <= y_hi):
+                return None
+            px += (uc, vc)
+        side = 0.25 * (
+            math.hypot(px[2] - px[0], px[3] - px[1])
+            + math.hypot(px[4] - px[2], px[5] - px[3])
+            + math.hypot(px[6] - px[4], px[7] - px[5])
+            + math.hypot(px[0] - px[6], px[1] - px[7])
+        )
+        blur = 0.0
+        if motion is not None and self._exposure_s > 0.0:
+            vel = _image_velocity_px_s(cam, np.asarray(R), np.array([rx, ry, rz]), motion)
+            if vel is not None:
+                blur = math.hypot(vel[0], vel[1]) * self._exposure_s
+        return px, side, blur, (X, Y, Z)
 
     def visible_corners(
         self,
@@ -393,17 +483,15 @@ class GeometricCamera:
         marker_normal_ned: Vec3 = MARKER_NORMAL_DEFAULT,
         marker_up_ned: Vec3 = MARKER_UP_DEFAULT,
     ) -> F64 | None:
-        """True corner pixels if the marker faces the camera, is in front and wholly inside the image (with the
-        detector's border margin); else None."""
-        cam = self.camera
-        p_t = np.asarray(p_target_ned_m, dtype=float)
-        n, _, _ = _marker_axes(np.asarray(marker_normal_ned, dtype=float), np.asarray(marker_up_ned, dtype=float))
-        if float(n @ (cam.camera_position_ned(pose) - p_t)) <= 0.0:
-            return None
-        uv, front = project_marker_corners(cam, pose, p_t, self.marker.size_m, marker_normal_ned, marker_up_ned)
-        if not front or not bool(np.all(cam.in_image(uv, self.params.border_margin_px))):
-            return None
-        return uv
+        """True corner pixels (4, 2) if the marker faces the camera, is in front and wholly inside the image (with
+        the detector's border margin); else None."""
+        g = self._geometry(pose, np.asarray(p_target_ned_m, dtype=float), marker_normal_ned, marker_up_ned, None)
+        return None if g is None else np.array(g[0]).reshape(4, 2)
+
+    def blur_px(self, pose: Pose, p_target_ned_m: F64, motion: ExposureMotion | None) -> F64:
+        if not self.params.motion_blur:
+            return np.zeros(2)
+        return blur_vector_px(self.camera, pose, p_target_ned_m, motion, self.params.exposure_s)
 
     def measure(
         self,
@@ -415,14 +503,35 @@ class GeometricCamera:
         motion: ExposureMotion | None = None,
     ) -> Detection | None:
         """The Detection the observer would produce for this frame, or None (out of view, too small, dropped)."""
-        uv = self.visible_corners(pose, p_target_ned_m, marker_normal_ned, marker_up_ned)
-        if uv is None:
+        g = self._geometry(pose, p_target_ned_m, marker_normal_ned, marker_up_ned, motion)
+        if g is None:
             return None
-        d = np.diff(np.vstack([uv, uv[:1]]), axis=0)
-        side = float(np.mean(np.hypot(d[:, 0], d[:, 1])))
-        blur = float(np.hypot(*self.blur_px(pose, p_target_ned_m, motion)))
-        # One uniform draw per visible frame, always: the random stream does not depend on the model's outcome.
-        u, noise = self._rng.random(), self._rng.standard_normal((4, 2))
-        if u >= self.model.p_detect(side, blur):
+        px, side, blur, (X, Y, Z) = g
+        # The same draws for every visible frame: the random stream does not depend on the model's outcome.
+        draws = self._rng.standard_normal(12).tolist()
+        m = self.model
+        # A normal draw through its CDF is a uniform one: one call to the generator per frame.
+        if 0.5 * math.erfc(-draws[11] / _SQRT2) >= m.p_detect(side, blur):
             return None
-        return self._pose_solver.pose_from_corners(uv + noise * self.model.corner_sigma_px(side, blur))
+        bias = m.corner_bias_px(side, blur)
+        sigma = m.corner_sigma_px(side, blur)
+        mu = 0.25 * (px[0] + px[2] + px[4] + px[6])
+        mv = 0.25 * (px[1] + px[3] + px[5] + px[7])
+        out: list[float] = []
+        for k in range(4):
+            du, dv = px[2 * k] - mu, px[2 * k + 1] - mv
+            inv = 1.0 / max(math.hypot(du, dv), 1e-9)
+            out += (
+                px[2 * k] + bias * du * inv + sigma * draws[2 * k],
+                px[2 * k + 1] + bias * dv * inv + sigma * draws[2 * k + 1],
+            )
+        e = (-m.kb * _SQRT2 * bias + m.kn * sigma * draws[8]) / side
+        lat = 0.5 * sigma * Z
+        p_cam = np.array(
+            [
+                X * (1.0 + e) + lat * draws[9] / self.camera.fx_px,
+                Y * (1.0 + e) + lat * draws[10] / self.camera.fy_px,
+                Z * (1.0 + e),
+            ]
+        )
+        return Detection(self.marker.marker_id, np.array(out).reshape(4, 2), p_cam, sigma)

@@ -156,6 +156,9 @@ class MarkerObserver:
         self._K = camera.K
         self._dist = camera.dist_coeffs if camera.distortion_model == "plumb_bob" else np.zeros(5)
         self._fisheye = camera.distortion_model == "fisheye"
+        self._pinhole = not (self._fisheye or any(camera.dist))
+        self._f_px = np.array([camera.fx_px, camera.fy_px])
+        self._c_px = np.array([camera.cx_px, camera.cy_px])
 
     # --- detection ---------------------------------------------------------------------------------------------
     def _search(self, image_gray: U8, x0: int, y0: int) -> F64 | None:
@@ -230,7 +233,8 @@ class MarkerObserver:
 
     def pose_from_corners(self, corners_px: F64) -> Detection | None:
         """IPPE_SQUARE pose of the marker from its four corners; None if PnP fails or gives a point behind."""
-        img_pts = np.ascontiguousarray(corners_px, dtype=np.float64).reshape(4, 1, 2)
+        corners = np.ascontiguousarray(corners_px, dtype=np.float64).reshape(4, 2)
+        img_pts = corners.reshape(4, 1, 2)
         if self._fisheye:
             # Undistort to normalized coordinates first, then PnP with an identity camera.
             img_pts = np.asarray(cv2.fisheye.undistortPoints(img_pts, self._K, self.camera.dist_coeffs), dtype=float)
@@ -240,14 +244,21 @@ class MarkerObserver:
         ok, rvec, tvec = cv2.solvePnP(self._obj_pts, img_pts, K, dist, flags=cv2.SOLVEPNP_IPPE_SQUARE)
         if not ok:
             return None
-        p_cam = np.asarray(tvec, dtype=float).reshape(3)
-        if not (np.all(np.isfinite(p_cam)) and p_cam[2] > 0):
+        p_cam: F64 = np.asarray(tvec, dtype=np.float64).reshape(3)
+        if not (p_cam[2] > 0 and math.isfinite(p_cam[0] + p_cam[1] + p_cam[2])):
             return None
-        proj, _ = cv2.projectPoints(self._obj_pts, rvec, tvec, K, dist)
-        err = float(np.sqrt(np.mean(np.sum((proj.reshape(4, 2) - img_pts.reshape(4, 2)) ** 2, axis=1))))
+        if not self._pinhole:
+            proj, _ = cv2.projectPoints(self._obj_pts, rvec, tvec, K, dist)
+            proj = proj.reshape(4, 2)
+        else:  # pinhole: numpy is ~3x cheaper than projectPoints for four points
+            R, _ = cv2.Rodrigues(rvec)
+            q = self._obj_pts @ R.T + p_cam
+            proj = q[:, :2] / q[:, 2:3] * self._f_px + self._c_px
+        e = proj - (img_pts.reshape(4, 2) if self._fisheye else corners)
+        err = math.sqrt(float(np.sum(e * e)) / 4.0)
         if self._fisheye:
             err *= self.camera.fx_px  # normalized -> approximately pixels
-        return Detection(self.marker.marker_id, np.asarray(corners_px, dtype=float).reshape(4, 2), p_cam, err)
+        return Detection(self.marker.marker_id, corners, p_cam, err)
 
     def detect(self, image_gray: U8, roi: Roi | None = None) -> Detection | None:
         """The configured marker in this image (camera frame), or None. Counts the frame."""

@@ -11,6 +11,7 @@ target), counts it in `fallbacks`, and tells the caller through `ShaperOutput.fa
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -24,6 +25,7 @@ __all__ = ["ShaperOutput", "VelocityShaper"]
 F64 = NDArray[np.float64]
 
 _OK = (Result.Working, Result.Finished)
+_ZERO3 = [0.0, 0.0, 0.0]
 
 
 @dataclass(frozen=True, slots=True)
@@ -47,6 +49,7 @@ class VelocityShaper:
         self._inp.target_acceleration = [0.0, 0.0, 0.0]
         self._v = np.zeros(3)
         self._a = np.zeros(3)
+        self._synced = False  # Ruckig's input already holds self._v / self._a (pass_to_input after a good step)
         self.fallbacks = 0
 
     @property
@@ -64,36 +67,46 @@ class VelocityShaper:
         self._v = v.copy() if np.all(np.isfinite(v)) else np.zeros(3)
         # An acceleration beyond the limits would make Ruckig's first step infeasible: start inside them.
         self._a = np.clip(a, -self._a_max, self._a_max) if np.all(np.isfinite(a)) else np.zeros(3)
+        self._synced = False
 
     def step(self, v_target_ned_m_s: F64) -> ShaperOutput:
-        target = np.asarray(v_target_ned_m_s, dtype=np.float64).reshape(3)
-        finite = bool(np.all(np.isfinite(target)))
+        tgt = v_target_ned_m_s
+        target = [float(tgt[0]), float(tgt[1]), float(tgt[2])]
+        finite = math.isfinite(target[0]) and math.isfinite(target[1]) and math.isfinite(target[2])
         if finite:
             try:
-                v, a = self._ruckig_step(target)
+                ok = self._ruckig_step(target)
             except Exception:  # Ruckig raises RuckigError and ValueError; none may escape a control tick
-                v, a = None, None
-            if v is not None and a is not None:
-                self._v, self._a = v, a
-                return ShaperOutput(v.copy(), a.copy(), False)
+                ok = False
+            if ok:
+                # Fresh arrays each tick: the caller may keep or modify them.
+                return ShaperOutput(self._v.copy(), self._a.copy(), False)
         self.fallbacks += 1
-        self._v, self._a = self._fallback_step(target if finite else np.zeros(3))
+        self._v, self._a = self._fallback_step(np.array(target) if finite else np.zeros(3))
+        self._synced = False
         return ShaperOutput(self._v.copy(), self._a.copy(), True)
 
-    def _ruckig_step(self, target: F64) -> tuple[F64, F64] | tuple[None, None]:
+    def _ruckig_step(self, target: list[float]) -> bool:
         inp, out = self._inp, self._out
-        inp.current_position = [0.0, 0.0, 0.0]  # position is not shaped; keep it from growing without bound
-        inp.current_velocity = self._v.tolist()
-        inp.current_acceleration = self._a.tolist()
-        inp.target_velocity = target.tolist()
-        result = self._otg.update(inp, out)
-        if result not in _OK:
-            return None, None
-        v = np.array(out.new_velocity, dtype=np.float64)
-        a = np.array(out.new_acceleration, dtype=np.float64)
-        if not (np.all(np.isfinite(v)) and np.all(np.isfinite(a))):
-            return None, None
-        return v, a
+        if not self._synced:
+            # After a reset or a fallback the state is ours, not Ruckig's output: hand it over.
+            inp.current_velocity = self._v.tolist()
+            inp.current_acceleration = self._a.tolist()
+        inp.current_position = _ZERO3  # position is not shaped; keep it from growing without bound
+        inp.target_velocity = target
+        if self._otg.update(inp, out) not in _OK:
+            self._synced = False
+            return False
+        v = out.new_velocity
+        a = out.new_acceleration
+        if not (all(map(math.isfinite, v)) and all(map(math.isfinite, a))):
+            self._synced = False
+            return False
+        out.pass_to_input(inp)
+        self._synced = True
+        self._v = np.array(v, dtype=np.float64)
+        self._a = np.array(a, dtype=np.float64)
+        return True
 
     def _fallback_step(self, target: F64) -> tuple[F64, F64]:
         """One step per axis of a jerk- and acceleration-limited approach to the target velocity.

@@ -93,40 +93,56 @@ class PursuerSim:
 
     # --- integration -------------------------------------------------------------------------------------------
     def advance(self, t_s: float) -> None:
+        # Scalar arithmetic on purpose: this runs ~200 times per simulated second and numpy's per-call overhead
+        # on 3-vectors would dominate the lockstep simulator's budget.
         pr = self.params
-        while self.t_s < t_s - 1e-12:
-            dt = min(pr.max_step_s, t_s - self.t_s)
-            while self._queue and self._queue[0][0] <= self.t_s + 1e-12:
+        if self.t_s >= t_s - 1e-12:
+            return
+        px, py, pz = (float(x) for x in self.p)
+        vx, vy, vz = (float(x) for x in self.v)
+        ax, ay, az = (float(x) for x in self.a)
+        yaw = self.yaw
+        ah_max, up_max, down_max = pr.a_max_h_m_s2, pr.a_max_up_m_s2, pr.a_max_down_m_s2
+        inv_tau = 1.0 / pr.tau_v_s
+        t = self.t_s
+        while t < t_s - 1e-12:
+            dt = min(pr.max_step_s, t_s - t)
+            while self._queue and self._queue[0][0] <= t + 1e-12:
                 _, kind, vec = self._queue.popleft()
                 self._active = (kind, vec)
             kind, vec = self._active
             if kind == "p":
-                v_sp = pr.pos_gain_1_s * (vec - self.p)
-                n = float(np.linalg.norm(v_sp))
+                sx, sy, sz = (
+                    pr.pos_gain_1_s * (float(vec[0]) - px),
+                    pr.pos_gain_1_s * (float(vec[1]) - py),
+                    pr.pos_gain_1_s * (float(vec[2]) - pz),
+                )
+                n = math.sqrt(sx * sx + sy * sy + sz * sz)
                 if n > pr.pos_v_max_m_s:
-                    v_sp *= pr.pos_v_max_m_s / n
+                    k = pr.pos_v_max_m_s / n
+                    sx, sy, sz = sx * k, sy * k, sz * k
             else:
-                v_sp = vec
-            a_dem = self._limit_accel((v_sp - self.v) / pr.tau_v_s)
+                sx, sy, sz = float(vec[0]), float(vec[1]), float(vec[2])
+            dx, dy, dz = (sx - vx) * inv_tau, (sy - vy) * inv_tau, (sz - vz) * inv_tau
+            h = math.hypot(dx, dy)
+            if h > ah_max:
+                dx, dy = dx * ah_max / h, dy * ah_max / h
+            dz = min(max(dz, -up_max), down_max)
             # attitude loop lag: the realised acceleration follows the demand (exact first-order discretisation)
             k = 1.0 - math.exp(-dt / pr.tau_att_s)
-            a_new = self.a + k * (a_dem - self.a)
-            self.p += self.v * dt + 0.5 * a_new * dt * dt
-            self.v += a_new * dt
-            self.a = a_new
-            dyaw = (self._yaw_target - self.yaw + math.pi) % (2 * math.pi) - math.pi
+            ax, ay, az = ax + k * (dx - ax), ay + k * (dy - ay), az + k * (dz - az)
+            hdt2 = 0.5 * dt * dt
+            px, py, pz = px + vx * dt + ax * hdt2, py + vy * dt + ay * hdt2, pz + vz * dt + az * hdt2
+            vx, vy, vz = vx + ax * dt, vy + ay * dt, vz + az * dt
+            dyaw = (self._yaw_target - yaw + math.pi) % (2 * math.pi) - math.pi
             step = pr.yaw_rate_max_rad_s * dt
-            self.yaw += max(-step, min(step, dyaw))
-            self.t_s += dt
-
-    def _limit_accel(self, a: F64) -> F64:
-        pr = self.params
-        out = a.copy()
-        h = math.hypot(out[0], out[1])
-        if h > pr.a_max_h_m_s2:
-            out[:2] *= pr.a_max_h_m_s2 / h
-        out[2] = min(max(out[2], -pr.a_max_up_m_s2), pr.a_max_down_m_s2)
-        return out
+            yaw += max(-step, min(step, dyaw))
+            t += dt
+        self.p = np.array([px, py, pz])
+        self.v = np.array([vx, vy, vz])
+        self.a = np.array([ax, ay, az])
+        self.yaw = yaw
+        self.t_s = t
 
     # --- outputs -----------------------------------------------------------------------------------------------
     def attitude(self) -> tuple[float, float, float]:

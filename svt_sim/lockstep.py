@@ -199,10 +199,10 @@ def run_flight(cfg: SimConfig) -> FlightResult:
             _, t_c, pose_c, p_t_c, motion = pending.popleft()
             counters["frames"] += 1
             frames_since += 1
-            est_c = estimator.estimate(t_c)
             det = None
             if rendered is not None:
                 img = rendered.render(pose_c, p_t_c, motion=motion)
+                est_c = estimator.estimate(t_c)
                 roi = None
                 if est_c is not None and est_c.is_finite():
                     sigma = float(math.sqrt(max(0.0, float(np.trace(est_c.P[:3, :3])))))

@@ -71,6 +71,7 @@ class Tracker:
         self._plan: RecoveryPlan | None = None
         self._t_loss_s = -math.inf
         self.recoveries = 0
+        self._bounds = camera.normalized_bounds(params.image_margin_px)
 
     @property
     def offset_ned_m(self) -> F64:
@@ -86,6 +87,7 @@ class Tracker:
 
     def set_params(self, params: TrackerParams, target_model: TargetModelParams | None = None) -> None:
         self.p = params
+        self._bounds = self.camera.normalized_bounds(params.image_margin_px)
         if target_model is not None:
             self.tm = target_model
 
@@ -187,8 +189,12 @@ class Tracker:
 
     def _predicted_in_view(self, est: TargetEstimate, pursuer: PursuerState) -> bool:
         pose = Pose(pursuer.p_ned_m, rot_ned_from_body(pursuer.roll_rad, pursuer.pitch_rad, pursuer.yaw_rad))
-        uv, front = self.camera.project_ned(est.p_ned_m, pose)
-        return bool(front[0] and self.camera.in_image(uv, self.p.image_margin_px)[0])
+        q = self.camera.ned_to_cam(est.p_ned_m, pose)
+        if q[2] <= 1e-6:
+            return False
+        x0, x1, y0, y1 = self._bounds
+        # compare in normalized coordinates: distortion is small at the margin this test uses
+        return bool(x0 <= q[0] / q[2] <= x1 and y0 <= q[1] / q[2] <= y1)
 
     def _visual_command(self, t_s: float, pursuer: PursuerState, est: TargetEstimate) -> F64:
         p_want = est.p_ned_m - self.offset_ned_m

@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import contextlib
 import os
+import pwd
 import shutil
 import signal
 import socket
@@ -105,6 +106,8 @@ class Mosquitto:
             "per_listener_settings false",
             f"listener {self.port} 127.0.0.1",
             "persistence false",
+            # As root, mosquitto drops to user "mosquitto", which cannot read this test's private tmp directory.
+            *([f"user {pwd.getpwuid(os.geteuid()).pw_name}"] if os.geteuid() == 0 else []),
             f"log_dest file {self.log_file}",
             "log_type error",
             "log_type warning",

@@ -345,11 +345,12 @@ class MqttBridge:
         await asyncio.wait_for(client.__aenter__(), cfg.timeout_s + 1.0)
         try:
             self._n.connects += 1
+            await client.publish(self.topics.availability, b"online", qos=1, retain=True, timeout=cfg.timeout_s)
+            await client.subscribe(self.topics.cmd, qos=1, timeout=cfg.timeout_s)
+            # Connected = online announced and listening for commands.
             self._n.connected = True
             self._connected_once.set()
             log.info("mqtt: connected to %s:%d", cfg.host, cfg.port)
-            await client.publish(self.topics.availability, b"online", qos=1, retain=True, timeout=cfg.timeout_s)
-            await client.subscribe(self.topics.cmd, qos=1, timeout=cfg.timeout_s)
             tasks = [
                 asyncio.ensure_future(self._status_loop(client)),
                 asyncio.ensure_future(self._event_loop(client)),

@@ -1,0 +1,557 @@
+"""The MQTT bridge against a real Mosquitto on a free port: status, events, availability and last will, commands,
+authentication, TLS, a broker that goes away or stalls, and a caller that never waits for any of it."""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import gc
+import json
+import math
+import subprocess
+import sys
+import textwrap
+import time
+from collections.abc import AsyncIterator, Awaitable, Callable
+from dataclasses import dataclass, field, replace
+from pathlib import Path
+from typing import Any
+
+import aiomqtt
+import pytest
+from mosquitto import Mosquitto, free_port, mosquitto_available
+
+from companion.adapters.mqtt_bridge import (
+    Event,
+    EventKind,
+    MqttBridge,
+    StatusSnapshot,
+    Topics,
+    read_password,
+)
+from companion.commands import Command, CommandKind
+from companion.config import ConfigError, MqttConfig, MqttTlsConfig, parse_config
+from companion.core.types import Mode
+from companion.schemas import load_schema, validate
+
+pytestmark = [
+    pytest.mark.integration,
+    pytest.mark.skipif(not mosquitto_available(), reason="mosquitto not installed"),
+    pytest.mark.timeout(120),
+]
+
+NAN3 = (math.nan, math.nan, math.nan)
+
+
+def mqtt_cfg(port: int, **kw: Any) -> MqttConfig:
+    base = MqttConfig(
+        host="127.0.0.1",
+        port=port,
+        prefix="test",
+        status_rate_hz=20.0,
+        keepalive_s=2,
+        timeout_s=1.0,
+        reconnect_min_s=0.05,
+        reconnect_max_s=0.4,
+        commands_enabled=True,
+    )
+    return replace(base, **kw)
+
+
+def snapshot(t_s: float = 1.0, target: tuple[float, float, float] = NAN3) -> StatusSnapshot:
+    return StatusSnapshot(
+        t_s=t_s,
+        state="tracking",
+        mode=Mode.VISUAL,
+        visible=True,
+        target_ned_m=target,
+        pursuer_ned_m=(0.0, 0.0, -1.5),
+        setpoint_ned_m_s=(0.1, 0.2, 0.0),
+        ftv=0.9,
+        tick_rate_hz=50.0,
+    )
+
+
+@dataclass
+class Inbox:
+    """Messages a ground-side client received, by topic."""
+
+    messages: list[aiomqtt.Message] = field(default_factory=list)
+    arrived: asyncio.Event = field(default_factory=asyncio.Event)
+
+    def on(self, topic: str) -> list[aiomqtt.Message]:
+        return [m for m in self.messages if m.topic.matches(topic)]
+
+    def payloads(self, topic: str) -> list[Any]:
+        return [json.loads(bytes(m.payload)) for m in self.on(topic)]  # type: ignore[arg-type]
+
+    async def wait_for(self, pred: Callable[[], bool], timeout_s: float = 10.0) -> None:
+        deadline = time.monotonic() + timeout_s
+        while not pred():
+            left = deadline - time.monotonic()
+            if left <= 0:
+                raise AssertionError(f"timed out; got {[(str(m.topic), m.payload) for m in self.messages]}")
+            self.arrived.clear()
+            with contextlib.suppress(asyncio.TimeoutError):
+                await asyncio.wait_for(self.arrived.wait(), min(left, 0.2))
+
+
+@contextlib.asynccontextmanager
+async def ground(broker: Mosquitto, topic: str = "test/#", **kw: Any) -> AsyncIterator[tuple[aiomqtt.Client, Inbox]]:
+    """A ground station: subscribed to `topic`, collecting into an Inbox."""
+    inbox = Inbox()
+    async with aiomqtt.Client(broker.host, broker.port, timeout=5, **kw) as client:
+        await client.subscribe(topic, qos=1)
+
+        async def collect() -> None:
+            async for m in client.messages:
+                inbox.messages.append(m)
+                inbox.arrived.set()
+
+        task = asyncio.ensure_future(collect())
+        try:
+            yield client, inbox
+        finally:
+            task.cancel()
+            with contextlib.suppress(asyncio.CancelledError, aiomqtt.MqttError):
+                await task
+
+
+@contextlib.asynccontextmanager
+async def running(bridge: MqttBridge) -> AsyncIterator[MqttBridge]:
+    task = asyncio.ensure_future(bridge.run())
+    try:
+        yield bridge
+    finally:
+        task.cancel()
+        with contextlib.suppress(asyncio.CancelledError):
+            await asyncio.wait_for(task, 10)
+
+
+def run(coro: Awaitable[None]) -> None:
+    asyncio.run(asyncio.wait_for(coro, 90))  # type: ignore[arg-type]
+
+
+@pytest.fixture
+def broker(tmp_path: Path) -> Any:
+    with Mosquitto(tmp_path) as b:
+        yield b
+
+
+# --- status, events, availability --------------------------------------------------------------------------------
+
+
+def test_status_arrives_at_rate_and_validates(broker: Mosquitto) -> None:
+    schema = load_schema("status")
+    calls = 0
+
+    def source() -> StatusSnapshot:
+        nonlocal calls
+        calls += 1
+        return snapshot(t_s=float(calls), target=(1.5, 0.0, -1.5) if calls % 2 else NAN3)
+
+    async def main() -> None:
+        async with ground(broker) as (_, inbox):
+            bridge = MqttBridge(mqtt_cfg(broker.port), "v1", source)
+            async with running(bridge):
+                await inbox.wait_for(lambda: len(inbox.on("test/v1/status")) >= 6)
+            docs = inbox.payloads("test/v1/status")
+            for doc in docs:
+                assert validate(doc, schema) == [], doc
+            assert {d["target_ned_m"] is None for d in docs} == {True, False}  # NaN is reported as unknown
+            assert docs[0]["mode"] == "visual" and docs[0]["state"] == "tracking"
+            assert [d["t_s"] for d in docs] == sorted(d["t_s"] for d in docs)
+            assert all(not m.retain for m in inbox.on("test/v1/status"))
+            assert bridge.stats().status_sent >= 6
+
+    run(main())
+
+
+def test_no_status_while_the_source_has_none_and_a_failing_source_does_not_stop_the_bridge(broker: Mosquitto) -> None:
+    state = {"n": 0}
+
+    def source() -> StatusSnapshot | None:
+        state["n"] += 1
+        if state["n"] <= 3:
+            return None
+        if state["n"] == 4:
+            raise RuntimeError("bug in the snapshot")
+        return snapshot()
+
+    async def main() -> None:
+        async with ground(broker) as (_, inbox):
+            bridge = MqttBridge(mqtt_cfg(broker.port), "v1", source)
+            async with running(bridge):
+                await inbox.wait_for(lambda: len(inbox.on("test/v1/status")) >= 2)
+            assert "bug in the snapshot" in bridge.stats().last_error
+            assert bridge.stats().connects == 1
+
+    run(main())
+
+
+def test_events_are_published_in_order_and_validate(broker: Mosquitto) -> None:
+    schema = load_schema("event")
+
+    async def main() -> None:
+        async with ground(broker) as (_, inbox):
+            bridge = MqttBridge(mqtt_cfg(broker.port), "v1", lambda: None)
+            bridge.post_event(Event.make(1.0, EventKind.INFO, "queued before the connection"))
+            async with running(bridge):
+                assert await bridge.wait_connected(10)
+                bridge.post_event(
+                    Event.make(2.0, EventKind.MODE_SWITCH, "visual -> recovery", to=Mode.RECOVERY, reason="left")
+                )
+                bridge.post_event(Event.make(3.0, EventKind.FAILSAFE, "geofence", alt_m=float("nan")))
+                await inbox.wait_for(lambda: len(inbox.on("test/v1/event")) >= 3)
+            docs = inbox.payloads("test/v1/event")
+            assert [d["t_s"] for d in docs] == [1.0, 2.0, 3.0]
+            for d in docs:
+                assert validate(d, schema) == [], d
+            assert docs[1]["data"] == {"to": "recovery", "reason": "left"}
+            assert docs[2]["data"] == {"alt_m": None}
+            assert bridge.stats().events_sent == 3 and bridge.stats().events_pending == 0
+
+    run(main())
+
+
+def test_availability_online_retained_and_offline_on_a_clean_stop(broker: Mosquitto) -> None:
+    async def main() -> None:
+        bridge = MqttBridge(mqtt_cfg(broker.port), "v1", lambda: None)
+        async with running(bridge):
+            assert await bridge.wait_connected(10)
+            async with ground(broker, "test/v1/availability") as (_, inbox):  # subscribes after: gets the retained
+                await inbox.wait_for(lambda: bool(inbox.on("test/v1/availability")))
+                (m,) = inbox.on("test/v1/availability")
+                assert m.payload == b"online" and m.retain
+        async with ground(broker, "test/v1/availability") as (_, inbox):
+            await inbox.wait_for(lambda: bool(inbox.on("test/v1/availability")))
+            assert [m.payload for m in inbox.on("test/v1/availability")] == [b"offline"]
+
+    run(main())
+
+
+BRIDGE_PROCESS = textwrap.dedent(
+    """
+    import asyncio, sys
+    from companion.adapters.mqtt_bridge import MqttBridge
+    from companion.config import MqttConfig
+    cfg = MqttConfig(host="127.0.0.1", port=int(sys.argv[1]), prefix="test", keepalive_s=2, timeout_s=1.0)
+    async def main():
+        bridge = MqttBridge(cfg, "v9", lambda: None)
+        task = asyncio.ensure_future(bridge.run())
+        await bridge.wait_connected(20)
+        print("connected", flush=True)
+        await asyncio.sleep(600)
+    asyncio.run(main())
+    """
+)
+
+
+def test_last_will_offline_when_the_bridge_process_is_killed(broker: Mosquitto) -> None:
+    async def main() -> None:
+        proc = subprocess.Popen(
+            [sys.executable, "-c", BRIDGE_PROCESS, str(broker.port)], stdout=subprocess.PIPE, text=True
+        )
+        try:
+            assert proc.stdout is not None
+            line = await asyncio.wait_for(asyncio.to_thread(proc.stdout.readline), 30)
+            assert line.strip() == "connected"
+            async with ground(broker, "test/v9/availability") as (_, inbox):
+                await inbox.wait_for(lambda: [m.payload for m in inbox.on("test/v9/availability")] == [b"online"])
+                proc.kill()  # SIGKILL: no clean disconnect, the broker fires the will
+                await inbox.wait_for(lambda: len(inbox.on("test/v9/availability")) >= 2)
+                assert inbox.on("test/v9/availability")[1].payload == b"offline"
+        finally:
+            proc.kill()
+            proc.wait(10)
+            if proc.stdout is not None:
+                proc.stdout.close()
+        async with ground(broker, "test/v9/availability") as (_, inbox):  # the will was retained
+            await inbox.wait_for(lambda: bool(inbox.on("test/v9/availability")))
+            (m,) = inbox.on("test/v9/availability")
+            assert m.payload == b"offline" and m.retain
+
+    run(main())
+
+
+# --- commands ------------------------------------------------------------------------------------------------------
+
+
+async def send(client: aiomqtt.Client, payload: bytes | dict[str, Any], *, retain: bool = False) -> None:
+    raw = json.dumps(payload).encode() if isinstance(payload, dict) else payload
+    await client.publish("test/v1/cmd", raw, qos=1, retain=retain)
+
+
+def test_commands_are_validated_handed_over_and_acked(broker: Mosquitto) -> None:
+    schema = load_schema("ack")
+    handled: list[Command] = []
+
+    async def handler(cmd: Command) -> str | None:
+        handled.append(cmd)
+        return "not airborne" if cmd.kind is CommandKind.START else None
+
+    async def main() -> None:
+        async with ground(broker) as (client, inbox):
+            bridge = MqttBridge(mqtt_cfg(broker.port), "v1", lambda: None, handler)
+            async with running(bridge):
+                assert await bridge.wait_connected(10)
+                await send(client, {"id": "c1", "command": "hold"})
+                await send(client, {"id": "c2", "command": "start"})
+                await send(client, {"id": "c3", "command": "set", "params": {"offset_m": 9.0}})
+                await send(client, {"id": "c4", "command": "set", "params": {"offset_m": 1.5}})
+                await send(client, b"not json")
+                await send(client, {"id": "c6", "command": "land", "sudo": True})
+                await inbox.wait_for(lambda: len(inbox.on("test/v1/cmd/ack")) >= 6)
+            acks = inbox.payloads("test/v1/cmd/ack")
+            for a in acks:
+                assert validate(a, schema) == [], a
+            by_id = {a["id"]: a for a in acks}
+            assert by_id["c1"] == {"id": "c1", "ok": True, "error": None}
+            assert by_id["c2"] == {"id": "c2", "ok": False, "error": "not airborne"}  # the handler's verdict
+            assert by_id["c3"]["ok"] is False and "params.offset_m: must be within" in by_id["c3"]["error"]
+            assert by_id["c4"]["ok"] is True
+            assert by_id[None]["ok"] is False and "not valid JSON" in by_id[None]["error"]
+            assert by_id["c6"]["ok"] is False and "unknown field(s): sudo" in by_id["c6"]["error"]
+            # only the valid ones reached the handler, the rejected ones changed nothing
+            assert [c.id for c in handled] == ["c1", "c2", "c4"]
+            assert handled[2].changes == (("offset_m", 1.5),)
+            s = bridge.stats()
+            assert (s.commands_accepted, s.commands_rejected) == (2, 4)
+
+    run(main())
+
+
+def test_commands_disabled_get_an_error_ack_and_never_reach_the_handler(broker: Mosquitto) -> None:
+    handled: list[Command] = []
+
+    async def main() -> None:
+        async with ground(broker) as (client, inbox):
+            cfg = mqtt_cfg(broker.port, commands_enabled=False)
+            bridge = MqttBridge(cfg, "v1", lambda: None, handled.append)  # type: ignore[arg-type]
+            async with running(bridge):
+                assert await bridge.wait_connected(10)
+                await send(client, {"id": "d1", "command": "land"})
+                await inbox.wait_for(lambda: bool(inbox.on("test/v1/cmd/ack")))
+            (ack,) = inbox.payloads("test/v1/cmd/ack")
+            assert ack["id"] == "d1" and ack["ok"] is False and "commands are disabled" in ack["error"]
+            assert handled == []
+
+    run(main())
+
+
+def test_not_allowed_retained_slow_and_failing_commands(broker: Mosquitto) -> None:
+    handled: list[str] = []
+
+    async def handler(cmd: Command) -> str | None:
+        handled.append(cmd.id)
+        if cmd.id == "slow":
+            await asyncio.sleep(30)
+        if cmd.id == "boom":
+            raise RuntimeError("secret internals")
+        return None
+
+    async def main() -> None:
+        async with ground(broker) as (client, inbox):
+            # A retained command would be replayed on every reconnect: the bridge rejects what comes retained.
+            await send(client, {"id": "ret", "command": "hold"}, retain=True)
+            cfg = mqtt_cfg(broker.port, allowed_commands=("hold", "stop"))
+            bridge = MqttBridge(cfg, "v1", lambda: None, handler)
+            async with running(bridge):
+                assert await bridge.wait_connected(10)
+                await inbox.wait_for(lambda: len(inbox.on("test/v1/cmd/ack")) >= 1)
+                await client.publish("test/v1/cmd", b"", qos=1, retain=True)  # clears the retained command
+                await send(client, {"id": "na", "command": "land"})
+                await send(client, {"id": "slow", "command": "hold"})
+                await send(client, {"id": "boom", "command": "stop"})
+                await inbox.wait_for(lambda: len(inbox.on("test/v1/cmd/ack")) >= 5)
+            by_id = {a["id"]: a for a in inbox.payloads("test/v1/cmd/ack")}
+            assert "is not allowed" in by_id["na"]["error"]
+            assert "did not answer within 1 s" in by_id["slow"]["error"]
+            assert by_id["boom"]["error"] == "internal error: RuntimeError"  # no internals on the air
+            assert "retained commands are rejected" in by_id["ret"]["error"]
+            assert handled == ["slow", "boom"]
+
+    run(main())
+
+
+# --- authentication and TLS ---------------------------------------------------------------------------------------
+
+
+def test_password_from_a_file_and_a_wrong_password(tmp_path: Path) -> None:
+    with Mosquitto(tmp_path, users={"svt1": "right-horse", "ground": "gs"}) as broker:
+        good = tmp_path / "good.pw"
+        good.write_text("right-horse\n")
+        bad = tmp_path / "bad.pw"
+        bad.write_text("wrong-horse\n")
+        toml = {"mqtt": {"host": "127.0.0.1", "port": broker.port, "prefix": "test", "username": "svt1"}}
+
+        async def main() -> None:
+            async with ground(broker, username="ground", password="gs") as (_, inbox):
+                cfg = parse_config(toml, [f"mqtt.password_file={good}"]).mqtt
+                bridge = MqttBridge.from_config(cfg, "v1", snapshot)
+                async with running(bridge):
+                    await inbox.wait_for(lambda: bool(inbox.on("test/v1/status")))
+                cfg = parse_config(toml, [f"mqtt.password_file={bad}", "mqtt.reconnect_max_s=0.2"]).mqtt
+                bridge = MqttBridge.from_config(cfg, "v2", snapshot)
+                async with running(bridge):
+                    assert not await bridge.wait_connected(1.5)
+                s = bridge.stats()
+                assert s.connects == 0 and s.connect_failures >= 2 and not s.connected
+                assert "135" in s.last_error or "authori" in s.last_error.lower(), s.last_error
+                assert not inbox.on("test/v2/#")
+
+        run(main())
+
+
+def test_password_file_problems_name_the_key(tmp_path: Path) -> None:
+    with pytest.raises(ConfigError, match=r"^config: mqtt.password_file: cannot read .*nope"):
+        read_password(tmp_path / "nope")
+    (tmp_path / "empty").write_text("")
+    with pytest.raises(ConfigError, match=r"^config: mqtt.password_file: .* is empty$"):
+        read_password(tmp_path / "empty")
+    (tmp_path / "pw").write_text("s3cret\nignored\n")
+    assert read_password(tmp_path / "pw") == "s3cret"
+
+
+def test_tls_with_the_brokers_ca(tmp_path: Path) -> None:
+    with Mosquitto(tmp_path, tls=True) as broker:
+        assert broker.ca_file is not None
+
+        async def main() -> None:
+            tls = MqttTlsConfig(enabled=True, ca_file=broker.ca_file)
+            cfg = mqtt_cfg(broker.port, tls=tls)
+            bridge = MqttBridge.from_config(cfg, "v1", snapshot)
+            async with running(bridge):
+                assert await bridge.wait_connected(10)
+                await asyncio.sleep(0.3)
+            assert bridge.stats().status_sent >= 2
+
+        run(main())
+
+
+# paho-mqtt 2.2 does not close the socket when the TLS handshake fails; CPython closes it when the exception is freed
+# and says so with a ResourceWarning, which is all this filter hides.
+@pytest.mark.filterwarnings("ignore::pytest.PytestUnraisableExceptionWarning")
+@pytest.mark.filterwarnings("ignore::ResourceWarning")
+def test_tls_refused_without_the_brokers_ca(tmp_path: Path) -> None:
+    with Mosquitto(tmp_path, tls=True) as broker:
+
+        async def main() -> None:
+            # The system trust store does not know the test CA: no connection.
+            cfg = mqtt_cfg(broker.port, tls=MqttTlsConfig(enabled=True))
+            bridge = MqttBridge.from_config(cfg, "v2", snapshot)
+            async with running(bridge):
+                assert not await bridge.wait_connected(1.5)
+            assert bridge.stats().connects == 0 and bridge.stats().connect_failures >= 1
+            assert "certificate" in bridge.stats().last_error.lower(), bridge.stats().last_error
+
+        run(main())
+        gc.collect()  # finalise the leaked sockets inside this test
+
+
+# --- a broker that is absent, goes away or stalls -----------------------------------------------------------------
+
+
+async def ticker(period_s: float, gaps: list[float], stop: asyncio.Event) -> None:
+    """Stands in for the control tick: records how late each wake-up was."""
+    last = time.monotonic()
+    while not stop.is_set():
+        await asyncio.sleep(period_s)
+        now = time.monotonic()
+        gaps.append(now - last)
+        last = now
+
+
+def test_broker_stopped_and_restarted_reconnects_and_delivers_what_was_queued(broker: Mosquitto) -> None:
+    async def main() -> None:
+        bridge = MqttBridge(mqtt_cfg(broker.port), "v1", snapshot)
+        async with running(bridge):
+            assert await bridge.wait_connected(10)
+            broker.stop()
+            deadline = time.monotonic() + 10
+            while bridge.stats().connected and time.monotonic() < deadline:
+                await asyncio.sleep(0.05)
+            assert not bridge.stats().connected
+            for i in range(5):  # events during the outage wait in the buffer
+                assert bridge.post_event(Event.make(float(i), EventKind.WARNING, f"during outage {i}"))
+            await asyncio.sleep(0.5)  # a few failed reconnects
+            assert bridge.stats().connect_failures >= 1
+            broker.start()
+            async with ground(broker) as (_, inbox):
+                await inbox.wait_for(lambda: len(inbox.on("test/v1/event")) >= 5 and bool(inbox.on("test/v1/status")))
+                assert [d["message"] for d in inbox.payloads("test/v1/event")] == [
+                    f"during outage {i}" for i in range(5)
+                ]
+            assert bridge.stats().connects == 2
+        async with ground(broker, "test/v1/availability") as (_, inbox):  # and it said online again, then offline
+            await inbox.wait_for(lambda: bool(inbox.on("test/v1/availability")))
+            assert inbox.on("test/v1/availability")[0].payload == b"offline"
+
+    run(main())
+
+
+def test_the_callers_put_never_blocks_while_the_broker_is_absent() -> None:
+    port = free_port()  # nothing listens here
+
+    async def main() -> None:
+        bridge = MqttBridge(mqtt_cfg(port, event_queue_size=10), "v1", snapshot)
+        gaps: list[float] = []
+        stop = asyncio.Event()
+        async with running(bridge):
+            tick = asyncio.ensure_future(ticker(0.01, gaps, stop))
+            for i in range(1000):
+                bridge.post_event(Event.make(float(i), EventKind.INFO, "x"))  # a plain call: it cannot wait
+                if i % 50 == 0:
+                    await asyncio.sleep(0.01)
+            await asyncio.sleep(1.0)
+            stop.set()
+            await tick
+        s = bridge.stats()
+        assert s.connects == 0 and s.connect_failures >= 2
+        assert s.events_pending == 10 and s.events_dropped == 990  # drop-oldest, counted
+        assert len(gaps) > 50
+        # The event loop was never held up by the bridge (a generous bound: the machine is shared).
+        assert max(gaps) < 0.5, max(gaps)
+
+    run(main())
+
+
+@pytest.mark.slow
+def test_a_stalled_broker_never_stalls_the_caller_and_the_bridge_recovers(broker: Mosquitto) -> None:
+    async def main() -> None:
+        bridge = MqttBridge(mqtt_cfg(broker.port, event_queue_size=50), "v1", snapshot)
+        gaps: list[float] = []
+        stop = asyncio.Event()
+        async with running(bridge):
+            assert await bridge.wait_connected(10)
+            tick = asyncio.ensure_future(ticker(0.01, gaps, stop))
+            broker.pause()  # SIGSTOP: the TCP connection stays, nothing answers
+            try:
+                t0 = time.monotonic()
+                while bridge.stats().connected and time.monotonic() - t0 < 15:
+                    bridge.post_event(Event.make(time.monotonic(), EventKind.INFO, "while stalled"))
+                    await asyncio.sleep(0.02)
+                assert not bridge.stats().connected  # timeouts / keepalive noticed the stall
+            finally:
+                broker.resume()
+            async with ground(broker) as (_, inbox):
+                await inbox.wait_for(lambda: bool(inbox.on("test/v1/status")), timeout_s=20)
+            stop.set()
+            await tick
+        assert bridge.stats().connects >= 2
+        assert max(gaps) < 0.5, max(gaps)
+
+    run(main())
+
+
+def test_topics() -> None:
+    t = Topics.for_vehicle("fleet/a", "v1")
+    assert (t.status, t.event, t.availability, t.cmd, t.ack) == (
+        "fleet/a/v1/status",
+        "fleet/a/v1/event",
+        "fleet/a/v1/availability",
+        "fleet/a/v1/cmd",
+        "fleet/a/v1/cmd/ack",
+    )
+    with pytest.raises(ValueError, match=r"mqtt\.host"):
+        MqttBridge(MqttConfig(host=""), "v1", snapshot)

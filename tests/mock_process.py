@@ -1,10 +1,10 @@
 """Start px4-sitl-mock as a subprocess on free ports and talk to its control port (a helper for tests).
 
-    with start_mock("--scenario", "ellip") as mock:
-        mock.mavlink_port        # connect MAVSDK with udpout://127.0.0.1:<port>
-        mock.camera              # ("127.0.0.1", port) or None
-        mock.state()             # ground truth: position, mode, armed, counters
-        mock.control("camera stop")
+with start_mock("--scenario", "ellip") as mock:
+    mock.mavlink_port        # connect MAVSDK with udpout://127.0.0.1:<port>
+    mock.camera              # ("127.0.0.1", port) or None
+    mock.state()             # ground truth: position, mode, armed, counters
+    mock.control("camera stop")
 """
 
 from __future__ import annotations
@@ -95,7 +95,8 @@ def start_mock(*args: str, timeout_s: float = 15.0) -> Iterator[MockProcess]:
     """The mock on a free UDP port (plus free camera and control ports); stopped on exit."""
     cmd = [sys.executable, "-m", "px4_sitl_mock.cli", "--bind", "127.0.0.1:0", *args]
     env = dict(os.environ, PYTHONUNBUFFERED="1")
-    err_file = tempfile.TemporaryFile()  # a file, not a pipe: a chatty mock can never block on a full pipe
+    # a file, not a pipe: a chatty mock can never block on a full pipe
+    err_file = tempfile.TemporaryFile()  # noqa: SIM115 (closed in the finally below)
     proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=err_file, env=env)
     assert proc.stdout is not None
     deadline = time.monotonic() + timeout_s
@@ -105,6 +106,8 @@ def start_mock(*args: str, timeout_s: float = 15.0) -> Iterator[MockProcess]:
         ready, _, _ = select.select([proc.stdout], [], [], max(0.0, remaining))
         if not ready:
             proc.kill()
+            proc.wait(timeout=5)
+            err_file.close()
             raise TimeoutError(f"mock did not print its endpoints within {timeout_s} s")
         chunk = os.read(proc.stdout.fileno(), 4096)
         if not chunk:

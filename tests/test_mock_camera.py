@@ -2,15 +2,16 @@
 
 from __future__ import annotations
 
+import itertools
 import socket
 import time
 
 import numpy as np
 import pytest
+from mock_process import start_mock
 
 from companion.adapters.frames import FrameSource
 from companion.adapters.tcp_camera import HEADER, TcpFrameSource, WireError, decode_frame, decode_header, encode_frame
-from mock_process import start_mock
 
 
 def test_wire_round_trip() -> None:
@@ -75,10 +76,10 @@ def test_mock_camera_streams_monotonic_frames_and_stops_and_resumes_on_command()
             assert len(frames) >= 20
             seqs = [f.seq for _, f in frames]
             stamps = [f.t_capture_s for _, f in frames]
-            assert seqs == sorted(seqs) and all(b > a for a, b in zip(stamps, stamps[1:], strict=False))
+            assert seqs == sorted(seqs) and all(b > a for a, b in itertools.pairwise(stamps))
             # one clock on one machine: the capture stamp is a little before we got the frame
             lags = [t_rx - f.t_capture_s for t_rx, f in frames]
-            assert 0 <= min(lags) and max(lags) < 0.5
+            assert min(lags) >= 0 and max(lags) < 0.5
             img = frames[-1][1].image
             assert img.shape == (480, 640) and img.dtype == np.uint8 and img.std() > 5  # a rendered scene, not flat
 

@@ -1,0 +1,321 @@
+"""The companion's MAVSDK link flying the mock autopilot with the real MAVSDK 4.x client.
+
+Each test starts its own mock on free ports (parallel-safe). Ground truth comes from the mock's control port.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import math
+import subprocess
+import sys
+import textwrap
+import time
+from collections.abc import Awaitable, Callable
+from typing import Any
+
+import numpy as np
+import pytest
+from mock_process import MockProcess, start_mock
+from pymavlink.dialects.v20 import common as mav
+
+from companion.adapters.mavsdk_link import LinkError, LinkEventKind, LinkParams, MavsdkLink, OffboardState, VehicleMode
+from px4_sitl_mock.dynamics import PursuerParams, PursuerSim
+
+pytestmark = [pytest.mark.integration, pytest.mark.slow, pytest.mark.timeout(90)]
+
+RATE_HZ = 50.0
+
+
+def run(coro_fn: Callable[[], Awaitable[None]]) -> None:
+    asyncio.run(asyncio.wait_for(coro_fn(), 80.0))
+
+
+async def flying_link(mock: MockProcess, **params: Any) -> MavsdkLink:
+    link = MavsdkLink(LinkParams(url=mock.mavsdk_url, **params))
+    await link.connect()
+    await link.arm()
+    await link.takeoff()
+    return link
+
+
+def p_of(state: dict[str, Any]) -> np.ndarray:
+    return np.array(state["p_ned_m"], dtype=float)
+
+
+async def stream_velocity(
+    link: MavsdkLink, v: tuple[float, float, float], dur_s: float, body: bool = False
+) -> list[float]:
+    """Send v at the control rate for dur_s; returns the send times."""
+    sent = []
+    t_next = time.monotonic()
+    t_end = t_next + dur_s
+    while time.monotonic() < t_end:
+        ok = await (link.set_velocity_body(v) if body else link.set_velocity_ned(v, 0.0))
+        assert ok
+        sent.append(time.monotonic())
+        t_next += 1.0 / RATE_HZ
+        await asyncio.sleep(max(0.0, t_next - time.monotonic()))
+    return sent
+
+
+def replay(p0: np.ndarray, segments: list[tuple[list[float], tuple[float, float, float]]], t_end: float) -> np.ndarray:
+    """PursuerSim (the mock's dynamics) driven with the same setpoints at the same times."""
+    t0 = segments[0][0][0]
+    sim = PursuerSim(PursuerParams(), p0, 0.0, t0)
+    events = sorted((t, v) for times, v in segments for t in times)
+    for t, v in events:
+        sim.advance(t)
+        sim.command_velocity(t, np.array(v), 0.0)
+    sim.advance(t_end)
+    return sim.p.copy()
+
+
+def test_connect_arm_takeoff_offboard_ned_and_body_land_disarm() -> None:
+    """Tolerances: the mock's position after each move is within 0.05 m of PursuerSim replayed with the same
+    setpoint times, and within 0.10 m of the closed-form double integrator's v*T (the velocity loop's lag shifts the
+    motion in time but, once settled, not its length)."""
+
+    async def body() -> None:
+        with start_mock("--no-camera", "--takeoff-alt", "1.5") as mock:
+            link = await flying_link(mock)
+            try:
+                st = mock.state()
+                assert st["mode"] == "HOLD" and st["landed"] == "IN_AIR" and st["armed"]
+                assert abs(st["p_ned_m"][2] + 1.5) < 0.1
+                status = link.status()
+                assert status.in_air and status.health_ok and status.mode is VehicleMode.HOLD
+
+                await link.start_offboard()
+                await stream_velocity(link, (0.0, 0.0, 0.0), 0.6)
+                p0 = p_of(mock.state())
+
+                v = (0.6, 0.3, -0.2)
+                t_move = await stream_velocity(link, v, 2.0)
+                t_stop = await stream_velocity(link, (0.0, 0.0, 0.0), 1.5)
+                st = mock.state()
+                p1 = p_of(st)
+                expected_cf = p0 + np.array(v) * (t_stop[0] - t_move[0])
+                expected_sim = replay(p0, [(t_move, v), (t_stop, (0.0, 0.0, 0.0))], st["t_mono_s"])
+                assert np.linalg.norm(p1 - expected_sim) < 0.05, (p1, expected_sim)
+                assert np.linalg.norm(p1 - expected_cf) < 0.10, (p1, expected_cf)
+                assert st["mode"] == "OFFBOARD"
+                # the link's telemetry agrees with the truth
+                pose = link.latest_pose()
+                assert pose is not None and np.linalg.norm(pose.p_ned_m - p1) < 0.05
+
+                # body frame: turn to face east, then "forward" must move east
+                await link.set_velocity_ned((0.0, 0.0, 0.0), math.pi / 2)
+                t_turn = time.monotonic() + 2.5
+                while time.monotonic() < t_turn:
+                    await link.set_velocity_ned((0.0, 0.0, 0.0), math.pi / 2)
+                    await asyncio.sleep(1.0 / RATE_HZ)
+                st = mock.state()
+                assert abs(st["yaw_deg"] - 90.0) < 2.0
+                p0 = p_of(st)
+                t_move = await stream_velocity(link, (0.5, 0.0, 0.0), 2.0, body=True)
+                await stream_velocity(link, (0.0, 0.0, 0.0), 1.5, body=True)
+                p1 = p_of(mock.state())
+                d = p1 - p0
+                assert abs(d[1] - 0.5 * (t_move[-1] - t_move[0] + 1 / RATE_HZ)) < 0.10, d
+                assert abs(d[0]) < 0.05 and abs(d[2]) < 0.05, d
+
+                await link.land()
+                st = mock.state()
+                assert st["landed"] == "ON_GROUND" and not st["armed"] and abs(st["p_ned_m"][2]) < 0.01
+                assert not link.status().armed
+            finally:
+                await link.close()
+
+    run(body)
+
+
+def test_offboard_refused_without_a_prior_setpoint_stream() -> None:
+    async def body() -> None:
+        with start_mock("--no-camera") as mock:
+            link = await flying_link(mock, prestream_s=0.05)
+            try:
+                with pytest.raises(LinkError, match="offboard start refused"):
+                    await link.start_offboard()
+                assert mock.state()["mode"] == "HOLD"
+                assert link.status().offboard is OffboardState.IDLE
+            finally:
+                await link.close()
+
+    run(body)
+
+
+_CLIENT = textwrap.dedent(
+    """
+    import asyncio, sys
+    from companion.adapters.mavsdk_link import LinkParams, MavsdkLink
+
+    async def main():
+        link = MavsdkLink(LinkParams(url=sys.argv[1]))
+        await link.connect()
+        await link.arm()
+        await link.takeoff()
+        await link.start_offboard()
+        print("commanding", flush=True)
+        while True:
+            await link.set_velocity_ned((0.0, 0.0, 0.0))
+            await asyncio.sleep(0.02)
+
+    asyncio.run(main())
+    """
+)
+
+
+def test_killed_client_makes_the_vehicle_hold_about_one_second_later() -> None:
+    with start_mock("--no-camera") as mock:
+        client = subprocess.Popen(
+            [sys.executable, "-c", _CLIENT, mock.mavsdk_url], stdout=subprocess.PIPE, stderr=subprocess.DEVNULL
+        )
+        try:
+            assert client.stdout is not None
+            assert client.stdout.readline().strip() == b"commanding"
+            time.sleep(0.5)
+            assert mock.state()["mode"] == "OFFBOARD"
+            client.kill()
+            t_kill = time.monotonic()
+            st = mock.wait_for(lambda s: s["mode"] != "OFFBOARD", 5.0, poll_s=0.02)
+            dt = time.monotonic() - t_kill
+            assert st["mode"] == "HOLD"
+            assert 0.8 < dt < 1.6, dt  # COM_OF_LOSS_T = 1 s after the last setpoint
+        finally:
+            client.kill()
+            client.wait(timeout=5)
+            if client.stdout is not None:
+                client.stdout.close()
+
+
+class _SecondClient:
+    """A ground station / the pilot's switch, over plain pymavlink."""
+
+    def __init__(self, port: int) -> None:
+        import socket
+
+        self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        self.addr = ("127.0.0.1", port)
+        self.out: list[bytes] = []
+        self.mav = mav.MAVLink(self, srcSystem=250, srcComponent=190)
+
+    def write(self, data: bytes) -> None:
+        self.sock.sendto(bytes(data), self.addr)
+
+    def close(self) -> None:
+        self.sock.close()
+
+
+def test_mode_change_from_a_second_client_ends_offboard_and_the_link_stops_commanding() -> None:
+    async def body() -> None:
+        with start_mock("--no-camera") as mock:
+            link = await flying_link(mock)
+            gcs = _SecondClient(mock.mavlink_port)
+            try:
+                await link.start_offboard()
+                await stream_velocity(link, (0.0, 0.0, 0.0), 0.5)
+                link.drain_events()
+                # the pilot flips the switch to Position mode
+                gcs.mav.command_long_send(1, 1, mav.MAV_CMD_DO_SET_MODE, 0, 1, 3, 0, 0, 0, 0, 0)
+                t_switch = time.monotonic()
+                ended = False
+                while time.monotonic() - t_switch < 3.0 and not ended:
+                    await link.set_velocity_ned((0.5, 0.0, 0.0))  # the tracker keeps ticking
+                    ended = any(e.kind is LinkEventKind.OFFBOARD_ENDED for e in link.drain_events())
+                    await asyncio.sleep(1.0 / RATE_HZ)
+                assert ended
+                assert link.status().offboard is OffboardState.ENDED and not link.commanding
+                assert not await link.set_velocity_ned((0.5, 0.0, 0.0))
+                n0 = mock.state()["counters"]["setpoints"]
+                for _ in range(50):  # one more second of ticks: nothing reaches the vehicle
+                    await link.set_velocity_ned((0.5, 0.0, 0.0))
+                    await asyncio.sleep(1.0 / RATE_HZ)
+                st = mock.state()
+                assert st["counters"]["setpoints"] - n0 <= 2  # at most what was in flight
+                assert st["mode"] == "POSCTL"  # and the link did not fight back into OFFBOARD
+            finally:
+                gcs.close()
+                await link.close()
+
+    run(body)
+
+
+def test_geofence_breach_switches_to_hold() -> None:
+    async def body() -> None:
+        with start_mock("--no-camera", "--geofence=-2.8,1.2,-2.7,2.7,0,3") as mock:
+            link = await flying_link(mock)
+            try:
+                await link.start_offboard()
+                t_end = time.monotonic() + 5.0
+                while link.commanding and time.monotonic() < t_end:
+                    await link.set_velocity_ned((0.8, 0.0, 0.0))
+                    await asyncio.sleep(1.0 / RATE_HZ)
+                st = mock.state()
+                assert st["mode"] == "HOLD"
+                assert 1.2 <= st["p_ned_m"][0] < 1.8  # crossed the fence, then braked
+                kinds = [e.kind for e in link.drain_events()]
+                assert LinkEventKind.OFFBOARD_ENDED in kinds
+            finally:
+                await link.close()
+
+    run(body)
+
+
+def test_nan_setpoints_are_ignored_by_the_vehicle_and_refused_by_the_link() -> None:
+    async def body() -> None:
+        with start_mock("--no-camera") as mock:
+            link = await flying_link(mock)
+            gcs = _SecondClient(mock.mavlink_port)
+            try:
+                await link.start_offboard()
+                await stream_velocity(link, (0.0, 0.0, 0.0), 0.5)
+                with pytest.raises(LinkError, match="NaN"):
+                    await link.set_velocity_ned((math.nan, 0.0, 0.0))
+                p0 = p_of(mock.state())
+                rejected0 = mock.state()["counters"]["setpoints_rejected"]
+                for k in range(50):
+                    bad = (math.nan, math.inf, -math.inf)[k % 3]
+                    gcs.mav.set_position_target_local_ned_send(
+                        0, 1, 1, mav.MAV_FRAME_LOCAL_NED, 2503, 0, 0, 0, bad, 2.0, bad, 0, 0, 0, 0.0, 0.0
+                    )
+                    await link.set_velocity_ned((0.0, 0.0, 0.0), 0.0)
+                    await asyncio.sleep(1.0 / RATE_HZ)
+                st = mock.state()
+                assert st["mode"] == "OFFBOARD"
+                assert np.linalg.norm(p_of(st) - p0) < 0.03
+                assert st["counters"]["setpoints_rejected"] - rejected0 >= 45
+            finally:
+                gcs.close()
+                await link.close()
+
+    run(body)
+
+
+def test_watchdog_stops_refreshing_when_the_event_loop_freezes_so_px4_holds() -> None:
+    async def body() -> None:
+        with start_mock("--no-camera") as mock:
+            link = await flying_link(mock, setpoint_stale_s=0.3)
+            try:
+                await link.start_offboard()
+                await stream_velocity(link, (0.0, 0.0, 0.0), 0.5)
+                n0 = mock.state()["counters"]["setpoints"]
+                t_last = time.monotonic()
+                time.sleep(2.0)  # the whole application freezes: no tick, no event loop
+                st = mock.state()
+                assert st["mode"] == "HOLD"  # PX4's offboard-loss failsafe fired
+                assert st["counters"]["setpoints"] - n0 < 0.5 * 20  # MAVSDK's 20 Hz re-sending stopped early
+                events = link.drain_events()
+                trip = [e for e in events if e.kind is LinkEventKind.WATCHDOG_TRIPPED]
+                assert len(trip) == 1 and 0.25 < trip[0].t_s - t_last < 0.45
+                assert link.status().offboard is OffboardState.WATCHDOG
+                assert not await link.set_velocity_ned((0.0, 0.0, 0.0))  # no silent re-entry
+                await asyncio.sleep(0.5)
+                assert mock.state()["mode"] == "HOLD"
+                # an explicit restart gives control back
+                await link.start_offboard()
+                assert mock.state()["mode"] == "OFFBOARD"
+            finally:
+                await link.close()
+
+    run(body)

@@ -40,6 +40,7 @@ __all__ = [
     "ImageFolderSource",
     "OpenCVSource",
     "SourceStats",
+    "expand_images",
     "open_source",
     "to_gray_u8",
 ]
@@ -343,7 +344,7 @@ class ImageFolderSource:
     """
 
     def __init__(self, images: str | os.PathLike[str] | Sequence[str | os.PathLike[str]]) -> None:
-        self.paths: list[Path] = _expand_images(images)
+        self.paths: list[Path] = expand_images(images)
         self._next = 0
         self._delivered = 0
         self._started = False
@@ -384,7 +385,7 @@ class ImageFolderSource:
         self.close()
 
 
-def _expand_images(images: str | os.PathLike[str] | Sequence[str | os.PathLike[str]]) -> list[Path]:
+def expand_images(images: str | os.PathLike[str] | Sequence[str | os.PathLike[str]]) -> list[Path]:
     """A folder, a glob or a list of those -> image files in name order (a folder keeps only image suffixes)."""
     items = [images] if isinstance(images, str | os.PathLike) else list(images)
     out: list[Path] = []

@@ -381,9 +381,24 @@ class DetectionModel:
         return max(0.05, self.s0_px + self.s1 * blur_px + self.s2_px2 / max(side_px / 6.0, 0.5))
 
 
-# Fitted by `python -m px4_sitl_mock.fit_camera_model` (docs/camera-model.md gives the run). Re-run after changing
-# the renderer or the observer and paste the printed constructor here.
-FITTED_MODEL = DetectionModel()
+# Fitted by `python -m px4_sitl_mock.fit_camera_model --frames 2000 --seed 1` (docs/camera-model.md gives the run
+# and its check against the rendered camera). Re-run after changing the renderer or the observer and paste the
+# printed constructor here.
+FITTED_MODEL = DetectionModel(
+    b0=-11.44,
+    b1=4.338,
+    b2=0.6862,
+    b3=-4.866,
+    r0_px=-0.1565,
+    r1_px2=-1.205,
+    r2=0.01025,
+    s0_px=-0.1379,
+    s1=0.1205,
+    s2_px2=1.591,
+    kb=0.8822,
+    kn=0.7629,
+    min_side_px=13.9,
+)
 
 
 _PREV = np.array([3, 0, 1, 2])

@@ -1,0 +1,107 @@
+"""`svt-bench`: how fast the lockstep simulator runs (`speed`) and what perception costs per frame (`latency`).
+
+Timings are wall-clock on a shared machine: each figure is a median over repeats, and the two camera modes are
+measured side by side in one run. OpenCV is held to one thread and the process to one core (where the OS allows),
+so "x real time" means on one core.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import statistics
+import sys
+import time
+from typing import Any
+
+__all__ = ["main"]
+
+
+def _one_core() -> None:
+    import cv2
+
+    cv2.setNumThreads(1)
+    if hasattr(os, "sched_setaffinity"):
+        try:
+            os.sched_setaffinity(0, {sorted(os.sched_getaffinity(0))[0]})
+        except OSError:
+            pass
+
+
+def bench_speed(duration_s: float, repeats: int, scenarios: list[tuple[str, float, float]]) -> dict[str, Any]:
+    from .lockstep import SimConfig, run_flight
+
+    out: dict[str, Any] = {"duration_s": duration_s, "repeats": repeats, "fps": 100, "runs": []}
+    for scen, offset, speed in scenarios:
+        for mode in ("rendered", "geometric"):
+            factors = []
+            for seed in range(repeats):
+                cfg = SimConfig(
+                    scenario=scen,
+                    offset_m=offset,
+                    speed_scale=speed,
+                    camera_mode=mode,
+                    duration_s=duration_s,
+                    seed=seed,
+                )
+                t0 = time.perf_counter()
+                run_flight(cfg)
+                factors.append(duration_s / (time.perf_counter() - t0))
+            out["runs"].append(
+                {
+                    "scenario": scen,
+                    "offset_m": offset,
+                    "speed_scale": speed,
+                    "camera": mode,
+                    "realtime_factor_median": statistics.median(factors),
+                    "realtime_factor_min": min(factors),
+                }
+            )
+    return out
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(prog="svt-bench", description=__doc__)
+    sub = p.add_subparsers(dest="cmd")
+    sp = sub.add_parser("speed", help="lockstep simulator speed, rendered and geometric camera, one core")
+    sp.add_argument("--duration", type=float, default=20.0)
+    sp.add_argument("--repeats", type=int, default=3)
+    sp.add_argument("--json", action="store_true")
+    lat = sub.add_parser("latency", help="per-frame perception cost: full-frame detectMarkers vs the pipeline")
+    lat.add_argument("--frames", type=int, default=2000)
+    lat.add_argument("--json", action="store_true")
+    lat.add_argument("--seed", type=int, default=0)
+    a = p.parse_args(argv)
+    if a.cmd == "speed":
+        if a.duration <= 0 or a.repeats < 1:
+            print("svt-bench: error: --duration must be > 0 and --repeats >= 1", file=sys.stderr)
+            return 2
+        _one_core()
+        res = bench_speed(a.duration, a.repeats, [("ellip", 1.0, 1.0), ("ellip", 1.0, 3.0)])
+        if a.json:
+            print(json.dumps(res))
+        else:
+            for r in res["runs"]:
+                print(
+                    f"{r['scenario']}-{r['offset_m']:.1f} x{r['speed_scale']:g} {r['camera']:9s} "
+                    f"{r['realtime_factor_median']:6.1f}x real time (median of {a.repeats}, min "
+                    f"{r['realtime_factor_min']:.1f}x)"
+                )
+        return 0
+    if a.cmd == "latency":
+        if a.frames < 10:
+            print("svt-bench: error: --frames must be >= 10", file=sys.stderr)
+            return 2
+        from .latency import run_latency_bench
+
+        _one_core()
+        res = run_latency_bench(a.frames, a.seed)
+        print(json.dumps(res) if a.json else json.dumps(res, indent=1))
+        return 0
+    p.print_help()
+    return 2
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -8,6 +8,7 @@ so "x real time" means on one core.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import os
 import statistics
@@ -23,10 +24,8 @@ def _one_core() -> None:
 
     cv2.setNumThreads(1)
     if hasattr(os, "sched_setaffinity"):
-        try:
+        with contextlib.suppress(OSError):
             os.sched_setaffinity(0, {sorted(os.sched_getaffinity(0))[0]})
-        except OSError:
-            pass
 
 
 def bench_speed(duration_s: float, repeats: int, scenarios: list[tuple[str, float, float]]) -> dict[str, Any]:

@@ -268,20 +268,27 @@ def _print_rows(title: str, rows: list[BinRow]) -> None:
 
 
 def _roi_costs(n: int, rng: np.random.Generator, camera: CameraModel, marker: MarkerParams) -> dict[str, F64]:
-    """Render, ROI detect and full detect costs on the same frames (ROI from the true position, 5 cm sigma)."""
+    """Render, ROI detect and full detect costs on the same frames (ROI from the true position, 5 cm sigma).
+
+    "roi" is every frame, including those where the marker is out of view or missed and the full frame is searched
+    after the ROI; "roi (hit)" only the frames where the ROI found it.
+    """
     params = CameraSimParams()
     rendered = RenderedCamera(camera, marker, params, rng)
     full = MarkerObserver(camera, marker, use_roi=False)
     roi_obs = MarkerObserver(camera, marker, use_roi=True)
-    t: dict[str, list[float]] = {"render": [], "roi": [], "full": []}
+    t: dict[str, list[float]] = {"render": [], "roi": [], "roi (hit)": [], "full": []}
     for _ in range(n):
         fr = random_frame(rng, camera, params)
         t0 = time.perf_counter()
         img = rendered.render(fr.pose, fr.p_target_ned_m, marker_normal_ned=fr.normal_ned)
         t1 = time.perf_counter()
         roi = roi_obs.roi_from_prediction(fr.p_target_ned_m, 0.05, fr.pose)
+        hits = roi_obs.stats.roi_hits
         roi_obs.detect(img, roi)
         t2 = time.perf_counter()
+        if roi_obs.stats.roi_hits > hits:
+            t["roi (hit)"].append(t2 - t1)
         full.detect(img, None)
         t3 = time.perf_counter()
         t["render"].append(t1 - t0)
@@ -294,12 +301,16 @@ def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(prog="python -m px4_sitl_mock.fit_camera_model", description=__doc__.split("\n")[0])
     ap.add_argument("--frames", type=int, default=2000, help="frames for the fit (and as many again for the check)")
     ap.add_argument("--seed", type=int, default=1)
+    ap.add_argument("--costs-only", action="store_true", help="only measure the per-frame costs (one thread)")
     args = ap.parse_args(argv)
     if args.frames < 50:
         print("fit_camera_model: --frames must be at least 50", file=sys.stderr)
         return 2
     cv2.setNumThreads(1)
     camera, marker, params = default_camera(), MarkerParams(), CameraSimParams()
+    if args.costs_only:
+        _print_costs(args.frames, args.seed, camera, marker, params)
+        return 0
     t0 = time.perf_counter()
     fit_set = sample_frames(args.frames, np.random.default_rng(args.seed), camera, marker, params)
     model = fit_model(fit_set)
@@ -317,17 +328,31 @@ def main(argv: list[str] | None = None) -> int:
     rng = np.random.default_rng(args.seed + 2000)
     _print_rows("Check set, by range (m):", compare(model, check_set, rng, camera, marker, params, "range"))
     _print_rows("Check set, by blur (px):", compare(model, check_set, rng, camera, marker, params, "blur"))
-    costs = _roi_costs(min(400, args.frames), np.random.default_rng(args.seed + 3000), camera, marker)
-    print("\nPer-frame cost, one thread, ms (median / p99):")
+    _print_costs(min(400, args.frames), args.seed, camera, marker, params)
+    return 0
+
+
+def _print_costs(n: int, seed: int, camera: CameraModel, marker: MarkerParams, params: CameraSimParams) -> None:
+    costs = _roi_costs(n, np.random.default_rng(seed + 3000), camera, marker)
+    print(f"\nPer-frame cost over {n} random frames, one thread, ms (median / p99):")
     for k, v in costs.items():
-        print(f"  {k:7s} {np.median(v):.2f} / {np.percentile(v, 99):.2f}")
-    geo = GeometricCamera(camera, marker, params, np.random.default_rng(0), model=model)
+        print(f"  {k:9s} {np.median(v):.2f} / {np.percentile(v, 99):.2f}")
+    geo = GeometricCamera(camera, marker, params, np.random.default_rng(0))
+    rng = np.random.default_rng(seed + 4000)
     frames = [random_frame(rng, camera, params) for _ in range(2000)]
+    pose, p_t = Pose.from_euler(np.array([0.5, 0.0, -1.5]), 0.02, -0.03, 0.0), np.array([1.5, 0.0, -1.5])
+    motion = ExposureMotion(np.array([0.1, 0.4, 0.0]), np.array([0.05, 0.1, 0.0]), np.array([0.0, 0.5, 0.1]))
+    best = math.inf
+    for _ in range(5):
+        t1 = time.perf_counter()
+        for _ in range(2000):
+            geo.measure(pose, p_t, motion=motion)
+        best = min(best, (time.perf_counter() - t1) / 2000)
     t1 = time.perf_counter()
     for fr in frames:
         geo.measure(fr.pose, fr.p_target_ned_m, marker_normal_ned=fr.normal_ned, motion=fr.motion)
-    print(f"  geometric {1e6 * (time.perf_counter() - t1) / len(frames):.0f} us mean")
-    return 0
+    mixed = (time.perf_counter() - t1) / len(frames)
+    print(f"  geometric {1e6 * best:.0f} us (marker in view, best of 5 x 2000), {1e6 * mixed:.0f} us (random frames)")
 
 
 if __name__ == "__main__":

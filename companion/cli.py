@@ -12,6 +12,7 @@ from __future__ import annotations
 import argparse
 import asyncio
 import inspect
+import logging
 import sys
 from collections.abc import Sequence
 from typing import NoReturn
@@ -67,9 +68,17 @@ def _load(path: str, overrides: Sequence[str], check_files: bool = True) -> Comp
 
 
 def _run(cfg: CompanionConfig) -> int:
+    logging.basicConfig(
+        level=getattr(logging, cfg.log.level.name), format="%(levelname)s %(name)s: %(message)s", stream=sys.stderr
+    )
     # Lazily: the service pulls in MAVSDK, OpenCV and aiomqtt, which check-config does not need.
-    from companion.service import run_service
-
+    try:
+        from companion.service import run_service
+    except ModuleNotFoundError as e:
+        if e.name != "companion.service":
+            raise
+        print("svt-companion: this build has no service (companion.service is missing)", file=sys.stderr)
+        return EXIT_FAILED
     try:
         result = run_service(cfg)
         if inspect.iscoroutine(result):

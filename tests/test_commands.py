@@ -168,3 +168,42 @@ def test_ack_payload() -> None:
     assert ack_payload(None, "bad") == {"id": None, "ok": False, "error": "bad"}
     assert json.loads(ack_json("a")) == {"id": "a", "ok": True, "error": None}
     assert validate(ack_payload("a"), load_schema("ack")) == []
+
+
+def test_the_schema_validator_finds_each_kind_of_violation() -> None:
+    """The hand-written validator used by the MQTT tests can fail."""
+    status = load_schema("status")
+    good = {
+        "t_s": 1.0,
+        "state": "tracking",
+        "mode": "visual",
+        "visible": True,
+        "target_ned_m": None,
+        "pursuer_ned_m": [0.0, 0.0, -1.0],
+        "setpoint_ned_m_s": [0.0, 0.0, 0.0],
+        "ftv": 0.5,
+    }
+    assert validate(good, status) == []
+    bad = [
+        ({**good, "t_s": "1"}, "expected number"),
+        ({**good, "state": "flying"}, "not one of"),
+        ({**good, "visible": 1}, "expected boolean"),
+        ({**good, "pursuer_ned_m": [0.0, 0.0]}, "fewer than 3"),
+        ({**good, "pursuer_ned_m": [0.0, 0.0, 1.0, 2.0]}, "more than 3"),
+        ({**good, "pursuer_ned_m": [0.0, "x", 1.0]}, "$.pursuer_ned_m[1]"),
+        ({**good, "ftv": 1.5}, "maximum"),
+        ({**good, "ftv": float("nan")}, "expected number"),
+        ({**good, "extra": 1}, "unexpected property 'extra'"),
+        ({k: v for k, v in good.items() if k != "mode"}, "missing required 'mode'"),
+    ]
+    for doc, fragment in bad:
+        errors = validate(doc, status)
+        assert any(fragment in e for e in errors), (doc, errors)
+    assert any("does not match" in e for e in validate({"id": "a b", "command": "hold"}, load_schema("cmd")))
+
+
+def test_status_mode_enum_is_the_cores_mode() -> None:
+    from companion.core.types import Mode, SwitchReason
+
+    assert load_schema("status")["properties"]["mode"]["enum"] == [m.value for m in Mode]
+    assert {r.value for r in SwitchReason}  # names used in mode_switch events (data.reason)

@@ -315,3 +315,30 @@ def test_an_optional_table_can_be_switched_off() -> None:
 
 
 TargetModelParamsDefault = parse_config({}).target_model.arena or Geofence()
+
+
+def test_run_hands_the_validated_config_to_the_service(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]
+) -> None:
+    import types
+
+    got: list[CompanionConfig] = []
+
+    async def run_service(cfg: CompanionConfig) -> int:
+        got.append(cfg)
+        return 0
+
+    fake = types.ModuleType("companion.service")
+    fake.run_service = run_service  # type: ignore[attr-defined]
+    monkeypatch.setitem(sys.modules, "companion.service", fake)
+    p = write(tmp_path, "[tracker]\noffset_m = 1.0\n")
+    assert main(["run", "--config", str(p), "--set", "tracker.offset_m=2.0"]) == 0
+    (cfg,) = got
+    assert cfg.tracker.offset_m == 2.0 and cfg.source_path == p
+
+    def failing_service(cfg: CompanionConfig) -> int:
+        raise ConfigError(["config: mqtt.password_file: cannot read /x: Permission denied"])
+
+    fake.run_service = failing_service  # type: ignore[attr-defined]
+    assert main(["run", "--config", str(p)]) == 2
+    assert capsys.readouterr().err == "config: mqtt.password_file: cannot read /x: Permission denied\n"

@@ -34,11 +34,14 @@ from companion.config import ConfigError, MqttConfig, MqttTlsConfig, parse_confi
 from companion.core.types import Mode
 from companion.schemas import load_schema, validate
 
-pytestmark = [
-    pytest.mark.integration,
-    pytest.mark.skipif(not mosquitto_available(), reason="mosquitto not installed"),
-    pytest.mark.timeout(120),
-]
+pytestmark = pytest.mark.timeout(120)
+
+
+def needs_broker(f: Callable[..., None]) -> Callable[..., None]:
+    """A test that starts Mosquitto (or another process)."""
+    f = pytest.mark.integration(f)
+    return pytest.mark.skipif(not mosquitto_available(), reason="mosquitto not installed (Debian package)")(f)
+
 
 NAN3 = (math.nan, math.nan, math.nan)
 
@@ -141,6 +144,7 @@ def broker(tmp_path: Path) -> Any:
 # --- status, events, availability --------------------------------------------------------------------------------
 
 
+@needs_broker
 def test_status_arrives_at_rate_and_validates(broker: Mosquitto) -> None:
     schema = load_schema("status")
     calls = 0
@@ -167,6 +171,7 @@ def test_status_arrives_at_rate_and_validates(broker: Mosquitto) -> None:
     run(main())
 
 
+@needs_broker
 def test_no_status_while_the_source_has_none_and_a_failing_source_does_not_stop_the_bridge(broker: Mosquitto) -> None:
     state = {"n": 0}
 
@@ -189,6 +194,7 @@ def test_no_status_while_the_source_has_none_and_a_failing_source_does_not_stop_
     run(main())
 
 
+@needs_broker
 def test_events_are_published_in_order_and_validate(broker: Mosquitto) -> None:
     schema = load_schema("event")
 
@@ -214,6 +220,7 @@ def test_events_are_published_in_order_and_validate(broker: Mosquitto) -> None:
     run(main())
 
 
+@needs_broker
 def test_availability_online_retained_and_offline_on_a_clean_stop(broker: Mosquitto) -> None:
     async def main() -> None:
         bridge = MqttBridge(mqtt_cfg(broker.port), "v1", lambda: None)
@@ -247,6 +254,7 @@ BRIDGE_PROCESS = textwrap.dedent(
 )
 
 
+@needs_broker
 def test_last_will_offline_when_the_bridge_process_is_killed(broker: Mosquitto) -> None:
     async def main() -> None:
         proc = subprocess.Popen(
@@ -282,6 +290,7 @@ async def send(client: aiomqtt.Client, payload: bytes | dict[str, Any], *, retai
     await client.publish("test/v1/cmd", raw, qos=1, retain=retain)
 
 
+@needs_broker
 def test_commands_are_validated_handed_over_and_acked(broker: Mosquitto) -> None:
     schema = load_schema("ack")
     handled: list[Command] = []
@@ -321,6 +330,7 @@ def test_commands_are_validated_handed_over_and_acked(broker: Mosquitto) -> None
     run(main())
 
 
+@needs_broker
 def test_commands_disabled_get_an_error_ack_and_never_reach_the_handler(broker: Mosquitto) -> None:
     handled: list[Command] = []
 
@@ -339,6 +349,7 @@ def test_commands_disabled_get_an_error_ack_and_never_reach_the_handler(broker: 
     run(main())
 
 
+@needs_broker
 def test_not_allowed_retained_slow_and_failing_commands(broker: Mosquitto) -> None:
     handled: list[str] = []
 
@@ -377,6 +388,7 @@ def test_not_allowed_retained_slow_and_failing_commands(broker: Mosquitto) -> No
 # --- authentication and TLS ---------------------------------------------------------------------------------------
 
 
+@needs_broker
 def test_password_from_a_file_and_a_wrong_password(tmp_path: Path) -> None:
     with Mosquitto(tmp_path, users={"svt1": "right-horse", "ground": "gs"}) as broker:
         good = tmp_path / "good.pw"
@@ -413,6 +425,7 @@ def test_password_file_problems_name_the_key(tmp_path: Path) -> None:
     assert read_password(tmp_path / "pw") == "s3cret"
 
 
+@needs_broker
 def test_tls_with_the_brokers_ca(tmp_path: Path) -> None:
     with Mosquitto(tmp_path, tls=True) as broker:
         assert broker.ca_file is not None
@@ -431,6 +444,7 @@ def test_tls_with_the_brokers_ca(tmp_path: Path) -> None:
 
 # paho-mqtt 2.2 does not close the socket when the TLS handshake fails; CPython closes it when the exception is freed
 # and says so with a ResourceWarning, which is all this filter hides.
+@needs_broker
 @pytest.mark.filterwarnings("ignore::pytest.PytestUnraisableExceptionWarning")
 @pytest.mark.filterwarnings("ignore::ResourceWarning")
 def test_tls_refused_without_the_brokers_ca(tmp_path: Path) -> None:
@@ -462,6 +476,7 @@ async def ticker(period_s: float, gaps: list[float], stop: asyncio.Event) -> Non
         last = now
 
 
+@needs_broker
 def test_broker_stopped_and_restarted_reconnects_and_delivers_what_was_queued(broker: Mosquitto) -> None:
     async def main() -> None:
         bridge = MqttBridge(mqtt_cfg(broker.port), "v1", snapshot)
@@ -490,6 +505,7 @@ def test_broker_stopped_and_restarted_reconnects_and_delivers_what_was_queued(br
     run(main())
 
 
+@needs_broker
 def test_the_callers_put_never_blocks_while_the_broker_is_absent() -> None:
     port = free_port()  # nothing listens here
 
@@ -516,6 +532,7 @@ def test_the_callers_put_never_blocks_while_the_broker_is_absent() -> None:
     run(main())
 
 
+@needs_broker
 @pytest.mark.slow
 def test_a_stalled_broker_never_stalls_the_caller_and_the_bridge_recovers(broker: Mosquitto) -> None:
     async def main() -> None:
@@ -555,3 +572,34 @@ def test_topics() -> None:
     )
     with pytest.raises(ValueError, match=r"mqtt\.host"):
         MqttBridge(MqttConfig(host=""), "v1", snapshot)
+
+
+def test_payload_builders_report_unknown_as_null_and_validate() -> None:
+    s = StatusSnapshot(
+        t_s=2.0,
+        state="holding",
+        mode=Mode.LOST,
+        visible=False,
+        target_ned_m=(1.0, math.nan, 0.0),
+        pursuer_ned_m=None,
+        setpoint_ned_m_s=(0.0, 0.0, math.inf),
+        ftv=math.nan,
+    )
+    doc = s.to_payload()
+    assert doc["target_ned_m"] is None and doc["pursuer_ned_m"] is None and doc["setpoint_ned_m_s"] is None
+    assert doc["ftv"] is None and doc["mode"] == "lost"
+    assert validate(doc, load_schema("status")) == []
+    json.dumps(doc, allow_nan=False)
+    e = Event.make(3.0, EventKind.MODE_SWITCH, "m" * 2000, reason=Mode.SEARCH, n=3, x=math.nan)
+    doc = e.to_payload(dropped_before=4)
+    assert doc["data"] == {"n": 3, "reason": "search", "x": None} and doc["dropped_before"] == 4
+    assert len(str(doc["message"])) == 1024
+    assert validate(doc, load_schema("event")) == []
+
+
+def test_post_event_drops_the_oldest_when_full() -> None:
+    bridge = MqttBridge(mqtt_cfg(1, event_queue_size=3), "v1", snapshot)
+    results = [bridge.post_event(Event.make(float(i), EventKind.INFO, str(i))) for i in range(5)]
+    assert results == [True, True, True, False, False]
+    s = bridge.stats()
+    assert (s.events_pending, s.events_dropped) == (3, 2)

@@ -9,7 +9,7 @@ from pathlib import Path
 
 import pytest
 
-from companion.adapters.sdnotify import NotifyEnv, SdNotifier
+from companion.adapters.sdnotify import NotifyEnv, SdNotifier, TickRateGate
 
 
 @pytest.fixture
@@ -88,3 +88,42 @@ def test_watchdog_pid_for_another_process_disables_the_watchdog() -> None:
     assert NotifyEnv.from_environ(env, pid=1234).watchdog_usec == 1_000_000
     assert NotifyEnv.from_environ(env, pid=4321).watchdog_usec is None
     assert NotifyEnv.from_environ({**env, "WATCHDOG_PID": str(os.getpid())}).watchdog_usec == 1_000_000
+
+
+def feed(gate: TickRateGate, t0: float, t1: float, period: float) -> float:
+    t = t0
+    while t < t1:
+        gate.tick(t)
+        t += period
+    return t - period
+
+
+def test_tick_rate_gate_healthy_at_rate() -> None:
+    gate = TickRateGate(rate_hz=50.0, min_fraction=0.8)
+    assert not gate.healthy(0.0)  # no tick yet
+    last = feed(gate, 0.0, 3.0, 0.02)
+    assert gate.healthy(last + 0.01)
+    assert gate.rate(last + 0.01) == pytest.approx(50.0, rel=0.05)
+
+
+def test_tick_rate_gate_frozen_loop() -> None:
+    gate = TickRateGate(rate_hz=50.0, min_fraction=0.8)
+    last = feed(gate, 0.0, 2.0, 0.02)
+    assert gate.healthy(last + 0.05)
+    assert not gate.healthy(last + 0.2)  # 10 periods without a tick
+
+
+def test_tick_rate_gate_slow_loop() -> None:
+    gate = TickRateGate(rate_hz=50.0, min_fraction=0.8)
+    last = feed(gate, 0.0, 3.0, 1 / 35.0)  # ticks keep coming, but at 70 % of the rate
+    assert not gate.healthy(last + 0.001)
+    gate2 = TickRateGate(rate_hz=50.0, min_fraction=0.8)
+    last = feed(gate2, 0.0, 3.0, 1 / 45.0)  # 90 %: fine
+    assert gate2.healthy(last + 0.001)
+
+
+def test_tick_rate_gate_rejects_nonsense() -> None:
+    with pytest.raises(ValueError):
+        TickRateGate(rate_hz=0.0, min_fraction=0.8)
+    with pytest.raises(ValueError):
+        TickRateGate(rate_hz=50.0, min_fraction=1.5)

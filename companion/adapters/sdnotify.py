@@ -11,12 +11,13 @@ notification must not stop the control loop, and systemd's watchdog catches a se
 
 from __future__ import annotations
 
+import collections
 import os
 import socket
 from collections.abc import Mapping
 from dataclasses import dataclass
 
-__all__ = ["NotifyEnv", "SdNotifier"]
+__all__ = ["NotifyEnv", "SdNotifier", "TickRateGate"]
 
 
 @dataclass(frozen=True)
@@ -113,3 +114,53 @@ class SdNotifier:
 
 def _one_line(text: str) -> str:
     return " ".join(text.split())[:200]
+
+
+class TickRateGate:
+    """Decides whether WATCHDOG=1 may be sent: only while the control tick keeps its rate.
+
+    Feed it the monotonic time of every control tick; `healthy(now_s)` is True while, over the last `window_s`, the
+    ticks came at >= `min_fraction` x `rate_hz` and the latest tick is no older than `max_gap_periods` periods. A
+    frozen or starved loop stops the watchdog, so systemd restarts the service and the autopilot's offboard-loss
+    failsafe fires (MAVSDK would otherwise keep re-sending the last setpoint). Pure: time comes in as an argument.
+    """
+
+    def __init__(
+        self, rate_hz: float, min_fraction: float, window_s: float = 1.0, max_gap_periods: float = 5.0
+    ) -> None:
+        if not (rate_hz > 0 and 0 < min_fraction <= 1 and window_s > 0 and max_gap_periods >= 1):
+            raise ValueError("TickRateGate: rate_hz > 0, 0 < min_fraction <= 1, window_s > 0, max_gap_periods >= 1")
+        self.rate_hz = rate_hz
+        self.min_fraction = min_fraction
+        self.window_s = window_s
+        self.max_gap_s = max_gap_periods / rate_hz
+        self._ticks: collections.deque[float] = collections.deque()
+        self._first_s: float | None = None
+
+    def tick(self, t_s: float) -> None:
+        if self._first_s is None:
+            self._first_s = t_s
+        self._ticks.append(t_s)
+        self._trim(t_s)
+
+    def _trim(self, now_s: float) -> None:
+        while self._ticks and self._ticks[0] < now_s - self.window_s:
+            self._ticks.popleft()
+
+    def rate(self, now_s: float) -> float:
+        """Ticks per second over the last window (or since the first tick, if that is shorter)."""
+        self._trim(now_s)
+        if self._first_s is None:
+            return 0.0
+        span = min(self.window_s, now_s - self._first_s)
+        if span <= 0:
+            return 0.0
+        return len(self._ticks) / span
+
+    def healthy(self, now_s: float) -> bool:
+        if not self._ticks or now_s - self._ticks[-1] > self.max_gap_s:
+            return False
+        assert self._first_s is not None
+        if now_s - self._first_s < self.window_s:
+            return True  # not a full window yet: only the gap test applies
+        return self.rate(now_s) >= self.min_fraction * self.rate_hz

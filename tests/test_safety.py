@@ -8,7 +8,7 @@ from collections.abc import Sequence
 
 import numpy as np
 import pytest
-from hypothesis import given, settings
+from hypothesis import example, given, settings
 from hypothesis import strategies as st
 
 from companion.core.params import Geofence, SafetyParams
@@ -98,14 +98,25 @@ def test_outside_the_fence_only_a_slow_return_is_allowed() -> None:
 
 
 def test_position_is_extrapolated_over_the_telemetry_age() -> None:
-    """Telemetry 0.15 s old while flying 2 m/s east: the vehicle is 0.3 m closer to the wall than reported."""
+    """Telemetry 0.15 s old while flying 0.5 m/s east: the vehicle is 0.075 m closer to the wall than reported."""
     sf = SafetyFilter(PARAMS)
     p = np.array([0.0, 1.4, -1.5])
-    v = np.array([0.0, 2.0, 0.0])
+    v = np.array([0.0, 0.5, 0.0])
     fresh = sf.apply(10.0, np.array([0.0, 2.0, 0.0]), state(p=p, v=v, t=10.0))
     old = sf.apply(10.15, np.array([0.0, 2.0, 0.0]), state(p=p, v=v, t=10.0))
     assert fresh.v_ned_m_s[1] == pytest.approx(sf.v_allow_m_s(1.0))
-    assert old.v_ned_m_s[1] == pytest.approx(sf.v_allow_m_s(0.7))
+    assert old.v_ned_m_s[1] == pytest.approx(sf.v_allow_m_s(0.925))
+
+
+def test_a_vehicle_faster_than_the_braking_curve_is_commanded_below_it() -> None:
+    sf = SafetyFilter(PARAMS, excess_gain=2.0)
+    p = np.array([0.0, 1.4, -1.5])  # 1.0 m from the east wall
+    allow = sf.v_allow_m_s(1.0)
+    v = np.array([0.0, allow + 0.3, 0.0])
+    out = sf.apply(10.0, np.array([0.0, 2.0, 0.0]), state(p=p, v=v))
+    assert out.v_ned_m_s[1] == pytest.approx(allow - 2.0 * 0.3)
+    # Moving away from that wall, or slower than the curve, changes nothing.
+    assert sf.apply(10.0, np.array([0.0, -2.0, 0.0]), state(p=p, v=-v)).v_ned_m_s[1] == pytest.approx(-2.0)
 
 
 def test_clamp_point_keeps_recovery_poses_inside_the_shrunk_fence() -> None:
@@ -166,6 +177,8 @@ def fly(sf: SafetyFilter, p0: np.ndarray, cmds: list[np.ndarray], seconds_each: 
     st.tuples(unit, unit, unit),
     st.lists(st.tuples(axis_cmd, axis_cmd, axis_cmd), min_size=1, max_size=3),
 )
+@example(start=(0.75, 0.0, 0.0), cmds=[(-1.0, 1.0, -1.0), (-1.0, -1.0, -1.0)])  # found by hypothesis: reversal
+@example(start=(0.25, 0.25, 0.5), cmds=[(-2.0, 2.0, 0.0), (2.0, -2.0, 2.0), (-2.0, -1.0, 2.0)])
 def test_closed_loop_never_leaves_the_fence(start: tuple[float, float, float], cmds: list[tuple[float, ...]]) -> None:
     """GIVEN a first-order-lag vehicle starting at rest anywhere in the fence, commanded at (or beyond) full speed
     towards and along the walls, THEN it never leaves the fence."""
@@ -187,3 +200,12 @@ def test_a_lag_ignorant_fence_would_fail_the_same_loop() -> None:
     sf = SafetyFilter(PARAMS, response_lag_s=0.02, brake_accel_m_s2=30.0, wall_margin_m=0.0)
     worst = fly(sf, LO + 0.01, [V_FULL.copy()], seconds_each=8.0)
     assert worst < 0.0
+
+
+def test_braking_curve_alone_fails_when_another_axis_takes_the_acceleration() -> None:
+    """Why the excess term exists: reversing east and vertically at full speed while backing north towards the wall
+    starves the north brake of the shared (norm-limited) acceleration; without the excess term the vehicle leaves."""
+    start = np.clip(LO + np.array([0.25, 0.25, 0.5]) * (HI - LO), LO + 1e-3, HI - 1e-3)
+    cmds = [np.array(c) * V_FULL for c in ((-2.0, 2.0, 0.0), (2.0, -2.0, 2.0), (-2.0, -1.0, 2.0))]
+    assert fly(SafetyFilter(PARAMS, excess_gain=0.0), start, cmds, seconds_each=2.0) < -0.05
+    assert fly(SafetyFilter(PARAMS), start, cmds, seconds_each=2.0) >= 0.0

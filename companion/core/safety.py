@@ -13,6 +13,12 @@ smaller t_stop makes it ring through the wall. The square-root term keeps the br
 do where the linear term would ask for more; the margin absorbs the control period and the telemetry age. The
 pursuer's position is extrapolated with its velocity over the telemetry's age before the distances are taken.
 
+The curve alone is not enough when the vehicle's acceleration is limited in norm (its tilt): reversing hard on one
+axis takes the acceleration another axis needs to brake, that axis falls behind its command and overshoots (12 cm
+through the wall in the closed-loop test). So a vehicle measured faster towards a wall than v_allow(d) is commanded
+below the curve by `excess_gain` times the excess, even away from the wall, which makes that axis ask for a larger
+share of the acceleration until it is back on the curve.
+
 Outside the fence, on each axis where the vehicle is out, only a small velocity back towards the inside is allowed
 (`return_speed_m_s`). `clamp_point` keeps recovery poses inside the fence shrunk by a margin.
 """
@@ -75,10 +81,12 @@ class SafetyFilter:
         brake_accel_m_s2: float = 2.0,
         wall_margin_m: float = 0.05,
         return_speed_m_s: float = 0.3,
+        excess_gain: float = 2.0,
     ) -> None:
         """response_lag_s: the vehicle's velocity time constant (PX4 multirotors: 0.2-0.4 s); brake_accel_m_s2: the
         deceleration counted on near a wall (below PX4's MPC_ACC_HOR 3 m/s^2, so a tilt limit or wind leaves room);
-        wall_margin_m: distance kept from the wall; return_speed_m_s: speed back in when outside."""
+        wall_margin_m: distance kept from the wall; return_speed_m_s: speed back in when outside; excess_gain: how
+        much below the braking curve a vehicle that is faster than the curve is commanded (see the module doc)."""
         for name, val in (
             ("response lag", response_lag_s),
             ("brake acceleration", brake_accel_m_s2),
@@ -86,6 +94,8 @@ class SafetyFilter:
         ):
             if not (math.isfinite(val) and val > 0):
                 raise ValueError(f"safety {name} must be > 0, got {val}")
+        if not (math.isfinite(excess_gain) and excess_gain >= 0):
+            raise ValueError(f"safety excess gain must be >= 0, got {excess_gain}")
         if not (math.isfinite(wall_margin_m) and wall_margin_m >= 0):
             raise ValueError(f"safety wall margin must be >= 0 m, got {wall_margin_m}")
         self._params = params
@@ -93,6 +103,7 @@ class SafetyFilter:
         self._a_brake = brake_accel_m_s2
         self._margin = wall_margin_m
         self._v_return = return_speed_m_s
+        self._excess_gain = excess_gain
         gf = params.geofence
         self._lo = np.array(gf.lo_ned_m, dtype=np.float64)
         self._hi = np.array(gf.hi_ned_m, dtype=np.float64)
@@ -146,7 +157,15 @@ class SafetyFilter:
                 reasons.add(SafetyReason.OUTSIDE_GEOFENCE)
                 lo, hi = (0.0, self._v_return) if d_lo < 0.0 else (-self._v_return, 0.0)
             else:
-                lo, hi = -self.v_allow_m_s(d_lo), self.v_allow_m_s(d_hi)
+                allow_lo, allow_hi = self.v_allow_m_s(d_lo), self.v_allow_m_s(d_hi)
+                # A vehicle already faster than the curve (it lagged, or its acceleration went to another axis) is
+                # commanded below the curve, so that this axis asks for more of the shared acceleration.
+                excess_hi = max(0.0, vp[i] - allow_hi)
+                excess_lo = max(0.0, -vp[i] - allow_lo)
+                hi = allow_hi - self._excess_gain * excess_hi
+                lo = -allow_lo + self._excess_gain * excess_lo
+                if lo > hi:
+                    lo = hi = 0.5 * (lo + hi)
             if v[i] < lo or v[i] > hi:
                 v[i] = min(max(v[i], lo), hi)
                 if not outside:

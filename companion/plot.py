@@ -29,9 +29,9 @@ __all__ = ["HIDDEN_COLOUR", "MODE_COLOURS", "VISIBLE_COLOUR", "plot_log", "plot_
 
 F64 = NDArray[np.float64]
 
-VISIBLE_COLOUR = "#1a9850"  # target detected
-HIDDEN_COLOUR = "#d73027"  # target not detected
-TARGET_COLOUR = "#333333"
+VISIBLE_COLOUR = "#1a9850"  # target detected (green, as in the paper)
+HIDDEN_COLOUR = "#d73027"  # target not detected (red)
+TARGET_COLOUR = "#f28e2b"  # orange, as in the paper's example-run figure
 MODE_COLOURS: dict[Mode, str] = {
     Mode.IDLE: "#dddddd",
     Mode.VISUAL: "#c7e9c0",

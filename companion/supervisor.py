@@ -1,0 +1,174 @@
+"""The service's supervisor: a pure state machine from triggers (commands, vehicle events, errors) to actions.
+
+The service feeds it what happened and carries out the actions it returns; nothing here talks to the vehicle. Two
+rules a pilot relies on are enforced here, where a test can pin them:
+- after the pilot (or a failsafe) takes the vehicle out of OFFBOARD, the supervisor never re-enters OFFBOARD on its
+  own: only an explicit `start` command does;
+- a service that starts while the vehicle is already flying (a restart in flight) holds back and waits for a
+  command; `auto_takeoff` applies only on the ground, and `auto_start` only to a flight this service took off.
+"""
+
+from __future__ import annotations
+
+import enum
+from dataclasses import dataclass, field
+
+__all__ = ["Action", "State", "Supervisor", "Transition", "Trigger"]
+
+
+class State(enum.Enum):
+    WAITING_FOR_AUTOPILOT = "waiting_for_autopilot"
+    READY = "ready"
+    ARMING = "arming"
+    TAKING_OFF = "taking_off"
+    TRACKING = "tracking"
+    HOLDING = "holding"
+    LANDING = "landing"
+    LANDED = "landed"
+    FAILSAFE = "failsafe"
+
+
+class Trigger(enum.Enum):
+    AUTOPILOT_CONNECTED = "autopilot_connected"
+    AUTOPILOT_CONNECTED_IN_AIR = "autopilot_connected_in_air"
+    AUTOPILOT_LOST = "autopilot_lost"
+    CMD_START = "cmd_start"
+    CMD_STOP = "cmd_stop"
+    CMD_HOLD = "cmd_hold"
+    CMD_LAND = "cmd_land"
+    ARMED = "armed"
+    AIRBORNE = "airborne"
+    OFFBOARD_STARTED = "offboard_started"
+    PILOT_TOOK_OVER = "pilot_took_over"
+    TARGET_LOST_TOO_LONG = "target_lost_too_long"
+    GEOFENCE = "geofence"
+    LOW_HEALTH = "low_health"
+    LANDED = "landed"
+    ERROR = "error"
+    SHUTDOWN = "shutdown"
+
+
+class Action(enum.Enum):
+    ARM = "arm"
+    TAKEOFF = "takeoff"
+    START_OFFBOARD = "start_offboard"
+    HOLD = "hold"  # stop commanding and put the vehicle in Hold
+    STOP_COMMANDING = "stop_commanding"  # stop sending setpoints, leave the mode to whoever changed it
+    LAND = "land"
+    EXIT = "exit"
+
+
+@dataclass(frozen=True)
+class Transition:
+    t_s: float
+    src: State
+    dst: State
+    trigger: Trigger
+    detail: str
+
+
+@dataclass
+class Supervisor:
+    auto_takeoff: bool = False  # arm and take off by itself once the autopilot is ready
+    auto_start: bool = False  # start tracking by itself once airborne after its own takeoff
+    on_stop: str = "hold"  # "hold" or "land": what SIGTERM / SIGINT or a `stop` command does to a flying vehicle
+    lost_action: str = "hold"  # "hold" or "land": when the tracker has lost the target for good
+    state: State = State.WAITING_FOR_AUTOPILOT
+    history: list[Transition] = field(default_factory=list)
+    _start_requested: bool = False  # a `start` from the ground means: take off, then track
+    _pilot_took_over: bool = False
+
+    def __post_init__(self) -> None:
+        for name in ("on_stop", "lost_action"):
+            if getattr(self, name) not in ("hold", "land"):
+                raise ValueError(f"supervisor {name} must be 'hold' or 'land', got {getattr(self, name)!r}")
+
+    @property
+    def flying(self) -> bool:
+        return self.state in (State.TAKING_OFF, State.TRACKING, State.HOLDING, State.LANDING, State.FAILSAFE)
+
+    def _go(self, t_s: float, dst: State, trig: Trigger, detail: str) -> None:
+        if dst is not self.state:
+            self.history.append(Transition(t_s, self.state, dst, trig, detail))
+            self.state = dst
+
+    def handle(self, t_s: float, trig: Trigger, detail: str = "") -> list[Action]:
+        """Apply one trigger; return the actions to carry out, in order."""
+        s = self.state
+        T = Trigger
+        if trig is T.SHUTDOWN:
+            if s in (State.TRACKING, State.HOLDING, State.TAKING_OFF, State.FAILSAFE):
+                if self.on_stop == "land":
+                    self._go(t_s, State.LANDING, trig, detail)
+                    return [Action.LAND, Action.EXIT]
+                self._go(t_s, State.HOLDING, trig, detail)
+                return [Action.HOLD, Action.EXIT]
+            if s is State.LANDING:
+                return [Action.EXIT]
+            return [Action.STOP_COMMANDING, Action.EXIT]
+        if trig is T.AUTOPILOT_LOST:
+            if s is State.TRACKING:
+                self._go(t_s, State.FAILSAFE, trig, detail or "autopilot link lost")
+            return [Action.STOP_COMMANDING]
+        if s is State.WAITING_FOR_AUTOPILOT:
+            if trig is T.AUTOPILOT_CONNECTED:
+                self._go(t_s, State.READY, trig, detail)
+                if self.auto_takeoff:
+                    self._start_requested = self.auto_start
+                    self._go(t_s, State.ARMING, T.CMD_START, "auto_takeoff")
+                    return [Action.ARM]
+            elif trig is T.AUTOPILOT_CONNECTED_IN_AIR:
+                # a restart in flight: hands off until someone says start
+                self._go(t_s, State.HOLDING, trig, detail or "vehicle already in the air")
+            return []
+        if trig is T.CMD_LAND and s in (State.TRACKING, State.HOLDING, State.TAKING_OFF, State.FAILSAFE):
+            self._go(t_s, State.LANDING, trig, detail)
+            return [Action.LAND]
+        if trig in (T.LOW_HEALTH,) and self.flying and s is not State.LANDING:
+            self._go(t_s, State.LANDING, trig, detail)
+            return [Action.LAND]
+        if trig is T.ERROR:
+            if s is State.TRACKING:
+                self._go(t_s, State.FAILSAFE, trig, detail)
+                return [Action.HOLD]
+            if s is State.ARMING:  # refused on the ground: nothing is flying
+                self._go(t_s, State.READY, trig, detail)
+                return []
+            if s is State.TAKING_OFF:
+                self._go(t_s, State.FAILSAFE, trig, detail)
+                return [Action.HOLD]
+            return []
+        if s in (State.READY, State.LANDED) and trig is T.CMD_START:
+            self._start_requested = True
+            self._go(t_s, State.ARMING, trig, detail)
+            return [Action.ARM]
+        if s is State.ARMING and trig is T.ARMED:
+            self._go(t_s, State.TAKING_OFF, trig, detail)
+            return [Action.TAKEOFF]
+        if s is State.TAKING_OFF and trig is T.AIRBORNE:
+            if self._start_requested and not self._pilot_took_over:
+                return [Action.START_OFFBOARD]
+            self._go(t_s, State.HOLDING, trig, "airborne, waiting for start")
+            return []
+        if trig is T.OFFBOARD_STARTED and s in (State.TAKING_OFF, State.HOLDING, State.FAILSAFE):
+            self._go(t_s, State.TRACKING, trig, detail)
+            return []
+        if trig is T.CMD_START and s in (State.HOLDING, State.FAILSAFE):
+            self._pilot_took_over = False  # an explicit start is the only way back into OFFBOARD
+            return [Action.START_OFFBOARD]
+        if trig is T.PILOT_TOOK_OVER and s in (State.TRACKING, State.TAKING_OFF, State.HOLDING):
+            self._pilot_took_over = True
+            self._go(t_s, State.FAILSAFE, trig, detail or "pilot took over")
+            return [Action.STOP_COMMANDING]
+        if s is State.TRACKING and trig in (T.CMD_HOLD, T.CMD_STOP, T.TARGET_LOST_TOO_LONG, T.GEOFENCE):
+            how = {T.CMD_STOP: self.on_stop, T.TARGET_LOST_TOO_LONG: self.lost_action}.get(trig, "hold")
+            if how == "land":
+                self._go(t_s, State.LANDING, trig, detail)
+                return [Action.LAND]
+            self._go(t_s, State.HOLDING, trig, detail)
+            return [Action.HOLD]
+        if trig is T.LANDED and s in (State.LANDING, State.HOLDING, State.FAILSAFE, State.TAKING_OFF):
+            self._start_requested = False
+            self._go(t_s, State.LANDED, trig, detail)
+            return []
+        return []

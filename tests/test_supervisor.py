@@ -1,0 +1,121 @@
+"""The supervisor: GIVEN a state, WHEN a trigger arrives, THEN the right state and actions, and nothing else."""
+
+from __future__ import annotations
+
+import pytest
+
+from companion.supervisor import Action, State, Supervisor, Trigger
+
+T = Trigger
+
+
+def flying(**kw: object) -> Supervisor:
+    sv = Supervisor(**kw)  # type: ignore[arg-type]
+    sv.handle(0, T.AUTOPILOT_CONNECTED)
+    assert sv.handle(1, T.CMD_START) == [Action.ARM]
+    assert sv.handle(2, T.ARMED) == [Action.TAKEOFF]
+    assert sv.handle(3, T.AIRBORNE) == [Action.START_OFFBOARD]
+    sv.handle(4, T.OFFBOARD_STARTED)
+    assert sv.state is State.TRACKING
+    return sv
+
+
+def test_waits_for_the_autopilot_then_for_a_command():
+    sv = Supervisor()
+    assert sv.state is State.WAITING_FOR_AUTOPILOT
+    assert sv.handle(0, T.CMD_START) == []  # nothing to command yet
+    assert sv.handle(1, T.AUTOPILOT_CONNECTED) == [] and sv.state is State.READY
+
+
+def test_auto_takeoff_and_auto_start_fly_by_themselves():
+    sv = Supervisor(auto_takeoff=True, auto_start=True)
+    assert sv.handle(0, T.AUTOPILOT_CONNECTED) == [Action.ARM]
+    assert sv.handle(1, T.ARMED) == [Action.TAKEOFF]
+    assert sv.handle(2, T.AIRBORNE) == [Action.START_OFFBOARD]
+    sv.handle(3, T.OFFBOARD_STARTED)
+    assert sv.state is State.TRACKING
+    assert [tr.dst for tr in sv.history] == [State.READY, State.ARMING, State.TAKING_OFF, State.TRACKING]
+
+
+def test_auto_takeoff_without_auto_start_hovers_and_waits():
+    sv = Supervisor(auto_takeoff=True)
+    sv.handle(0, T.AUTOPILOT_CONNECTED)
+    sv.handle(1, T.ARMED)
+    assert sv.handle(2, T.AIRBORNE) == [] and sv.state is State.HOLDING
+    assert sv.handle(3, T.CMD_START) == [Action.START_OFFBOARD]
+
+
+def test_a_restart_in_flight_never_takes_offboard_by_itself():
+    sv = Supervisor(auto_takeoff=True, auto_start=True)
+    assert sv.handle(0, T.AUTOPILOT_CONNECTED_IN_AIR) == []
+    assert sv.state is State.HOLDING
+    for trig in (T.AIRBORNE, T.ARMED, T.TARGET_LOST_TOO_LONG, T.GEOFENCE):
+        assert Action.START_OFFBOARD not in sv.handle(1, trig)
+    assert sv.handle(2, T.CMD_START) == [Action.START_OFFBOARD]
+
+
+def test_after_the_pilot_takes_over_only_an_explicit_start_resumes():
+    sv = flying(auto_start=True)
+    assert sv.handle(5, T.PILOT_TOOK_OVER, "mode POSCTL") == [Action.STOP_COMMANDING]
+    assert sv.state is State.FAILSAFE
+    for trig in (T.AIRBORNE, T.ARMED, T.AUTOPILOT_CONNECTED, T.CMD_HOLD, T.TARGET_LOST_TOO_LONG):
+        assert Action.START_OFFBOARD not in sv.handle(6, trig), trig
+    assert sv.handle(7, T.CMD_START) == [Action.START_OFFBOARD]
+    sv.handle(8, T.OFFBOARD_STARTED)
+    assert sv.state is State.TRACKING
+
+
+@pytest.mark.parametrize(
+    ("on_stop", "action", "state"), [("hold", Action.HOLD, State.HOLDING), ("land", Action.LAND, State.LANDING)]
+)
+def test_shutdown_in_flight_does_the_configured_action_then_exits(on_stop, action, state):
+    sv = flying(on_stop=on_stop)
+    assert sv.handle(9, T.SHUTDOWN) == [action, Action.EXIT]
+    assert sv.state is state
+
+
+def test_shutdown_on_the_ground_just_exits():
+    sv = Supervisor()
+    sv.handle(0, T.AUTOPILOT_CONNECTED)
+    assert sv.handle(1, T.SHUTDOWN) == [Action.STOP_COMMANDING, Action.EXIT]
+
+
+@pytest.mark.parametrize(
+    ("trig", "kw", "action", "state"),
+    [
+        (T.CMD_HOLD, {}, Action.HOLD, State.HOLDING),
+        (T.CMD_STOP, {"on_stop": "land"}, Action.LAND, State.LANDING),
+        (T.TARGET_LOST_TOO_LONG, {}, Action.HOLD, State.HOLDING),
+        (T.TARGET_LOST_TOO_LONG, {"lost_action": "land"}, Action.LAND, State.LANDING),
+        (T.GEOFENCE, {}, Action.HOLD, State.HOLDING),
+        (T.LOW_HEALTH, {}, Action.LAND, State.LANDING),
+        (T.CMD_LAND, {}, Action.LAND, State.LANDING),
+        (T.ERROR, {}, Action.HOLD, State.FAILSAFE),
+        (T.AUTOPILOT_LOST, {}, Action.STOP_COMMANDING, State.FAILSAFE),
+    ],
+)
+def test_events_while_tracking(trig, kw, action, state):
+    sv = flying(**kw)
+    assert sv.handle(5, trig) == [action]
+    assert sv.state is state
+    assert sv.history[-1].trigger is trig
+
+
+def test_an_arm_refusal_on_the_ground_returns_to_ready():
+    sv = Supervisor()
+    sv.handle(0, T.AUTOPILOT_CONNECTED)
+    sv.handle(1, T.CMD_START)
+    assert sv.handle(2, T.ERROR, "arm refused: preflight checks") == [] and sv.state is State.READY
+
+
+def test_landing_then_landed_then_a_new_start():
+    sv = flying()
+    sv.handle(5, T.CMD_LAND)
+    sv.handle(6, T.LANDED)
+    assert sv.state is State.LANDED
+    assert sv.handle(7, T.CMD_START) == [Action.ARM]
+
+
+def test_bad_settings_are_refused():
+    with pytest.raises(ValueError, match="on_stop"):
+        Supervisor(on_stop="explode")

@@ -196,7 +196,7 @@ def _page(page: str, need_w_mm: float, need_h_mm: float, margin_mm: float) -> tu
     if need_w_mm + 2 * margin_mm > pw or need_h_mm + 2 * margin_mm > ph:
         raise ValueError(
             f"{need_w_mm:.0f}x{need_h_mm:.0f} mm plus {margin_mm:.0f} mm margins does not fit on {page}; "
-            "use a larger page or --page fit"
+            "use a larger page, smaller squares or --page fit"
         )
     return pw, ph
 

@@ -1,0 +1,48 @@
+"""The mock's world in-process: the speed factor, the floor, and the start pose."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from px4_sitl_mock.autopilot import CommandResult, FlightMode
+from px4_sitl_mock.scenarios import make_scenario
+from px4_sitl_mock.world import World, WorldParams
+
+
+def _fly(world: World, t0: float, dur: float, dt: float = 0.005) -> float:
+    t = t0
+    while t < t0 + dur:
+        t += dt
+        world.step(t)
+    return t
+
+
+def test_start_on_the_floor_south_of_the_target() -> None:
+    traj = make_scenario("slem")
+    w = World(WorldParams(offset_m=1.5), traj, t0_mono_s=50.0)
+    s = w.snapshot(50.0)
+    np.testing.assert_allclose(s.pursuer.p_ned_m, traj.position(0.0) - np.array([1.5, 0.0, traj.position(0.0)[2]]))
+    assert s.mode is FlightMode.HOLD and not s.armed
+
+
+def test_speed_factor_runs_world_time_faster() -> None:
+    w = World(WorldParams(speed=4.0), make_scenario("ellip"), t0_mono_s=0.0)
+    assert w.arm(0.0, True) is CommandResult.ACCEPTED
+    assert w.takeoff(0.0, None) is CommandResult.ACCEPTED
+    t = _fly(w, 0.0, 1.0)  # 1 s of monotonic time = 4 s of world time: the 1.5 m climb is done
+    s = w.snapshot(t)
+    assert abs(s.t_world_s - 4.0) < 0.01
+    assert s.mode is FlightMode.HOLD and s.pursuer.p_ned_m[2] < -1.3
+
+
+def test_floor_stops_the_vehicle_and_landing_disarms() -> None:
+    w = World(WorldParams(), make_scenario("ellip"), t0_mono_s=0.0)
+    w.arm(0.0, True)
+    w.takeoff(0.0, None)
+    t = _fly(w, 0.0, 4.0)
+    assert w.land(t) is CommandResult.ACCEPTED
+    t = _fly(w, t, 6.0)
+    s = w.snapshot(t)
+    assert s.pursuer.p_ned_m[2] == 0.0 and s.landed.name == "ON_GROUND"
+    t = _fly(w, t, 2.5)
+    assert not w.snapshot(t).armed

@@ -17,6 +17,12 @@ from calibration.cli import main
 MM_PER_PT = 25.4 / 72.0
 
 
+def _imread(path: Path) -> np.ndarray:
+    img = cv2.imread(str(path), cv2.IMREAD_GRAYSCALE)
+    assert img is not None, path
+    return np.asarray(img, dtype=np.uint8)
+
+
 def _pdf_fills_mm(path: Path) -> tuple[tuple[float, float], list[tuple[float, float, float, float]]]:
     """Page size and the filled axis-aligned rectangles (x, y, w, h) of a matplotlib PDF, in mm."""
     data = path.read_bytes()
@@ -65,7 +71,7 @@ def test_png_at_dpi_is_detectable_at_the_right_scale(tmp_path: Path) -> None:
     out = write_board(spec, tmp_path / "board.png", dpi=200)
     with Image.open(out) as im:
         assert im.info["dpi"] == pytest.approx((200, 200), abs=0.01)
-    img = cv2.imread(str(out), cv2.IMREAD_GRAYSCALE)
+    img = _imread(out)
     cc, ci, _, _ = cv2.aruco.CharucoDetector(spec.board()).detectBoard(img)
     assert ci is not None and len(ci) == spec.n_corners
     pts = cc.reshape(-1, 2)[np.argsort(ci.ravel())]
@@ -76,7 +82,7 @@ def test_png_at_dpi_is_detectable_at_the_right_scale(tmp_path: Path) -> None:
 def test_legacy_flag_is_what_gets_printed(tmp_path: Path) -> None:
     legacy = BoardSpec(8, 6, 0.025, 0.018, "DICT_5X5_100", legacy=True)
     out = write_board(legacy, tmp_path / "legacy.png", dpi=150)
-    img = cv2.imread(str(out), cv2.IMREAD_GRAYSCALE)
+    img = _imread(out)
     for spec, want in ((legacy, legacy.n_corners), (legacy.with_legacy(False), 0)):
         _, ci, _, mi = cv2.aruco.CharucoDetector(spec.board()).detectBoard(img)
         assert (0 if ci is None else len(ci)) == want
@@ -106,7 +112,7 @@ def test_marker_png_has_size_and_quiet_zone(tmp_path: Path) -> None:
         main(["marker", "--dict", "DICT_4X4_50", "--id", "7", "--size-mm", "100", "--dpi", "200", "--out", str(out)])
         == 0
     )
-    img = cv2.imread(str(out), cv2.IMREAD_GRAYSCALE)
+    img = _imread(out)
     det = cv2.aruco.ArucoDetector(cv2.aruco.getPredefinedDictionary(cv2.aruco.DICT_4X4_50))
     corners, ids, _ = det.detectMarkers(img)
     assert ids is not None and ids.ravel().tolist() == [7]

@@ -28,6 +28,12 @@ def _poses_images() -> tuple[np.ndarray, ...]:
     return tuple(images)
 
 
+def _imread(path: Path) -> np.ndarray:
+    img = cv2.imread(str(path), cv2.IMREAD_GRAYSCALE)
+    assert img is not None, path
+    return np.asarray(img, dtype=np.uint8)
+
+
 def _motion_blur(img: np.ndarray, length_px: int) -> np.ndarray:
     k = np.full((1, length_px), 1.0 / length_px, np.float32)
     return np.asarray(cv2.filter2D(img, -1, k), dtype=np.uint8)
@@ -53,7 +59,7 @@ def _stream() -> tuple[list[np.ndarray], list[str]]:
 def test_sharpness_separates_still_from_moving() -> None:
     sharp_vals, blurred_vals = [], []
     for img in _poses_images()[:6]:
-        cc, ci, _, _ = cv2.aruco.CharucoDetector(SPEC.board()).detectBoard(img)
+        cc, _ci, _, _ = cv2.aruco.CharucoDetector(SPEC.board()).detectBoard(img)
         pts = cc.reshape(-1, 2).astype(float)
         sharp_vals.append(edge_sharpness(img, pts))
         blurred_vals.append(edge_sharpness(_motion_blur(img, 9), pts))
@@ -79,9 +85,9 @@ def test_session_keeps_only_sharp_new_views(tmp_path: Path) -> None:
     assert 12 <= len(kept) <= 18
     # Every kept view is one of the still frames, never a blurred or an empty one, and no still frame twice.
     stills = {i for i, k in enumerate(kinds) if k == "still"}
-    kept_idx = []
+    kept_idx: list[int] = []
     for p in kept:
-        img = cv2.imread(str(p), cv2.IMREAD_GRAYSCALE)
+        img = _imread(p)
         matches = [i for i, f in enumerate(frames) if np.array_equal(f, img)]
         assert matches and set(matches) <= stills
         kept_idx.extend(i for i, f in enumerate(_poses_images()) if np.array_equal(f, img))
@@ -135,7 +141,7 @@ def test_stops_when_coverage_is_good() -> None:
 def test_wrong_size_frames_are_refused() -> None:
     session = CaptureSession(SPEC)
     session.offer(_poses_images()[0])
-    assert session.offer(cv2.resize(_poses_images()[1], (320, 240))).verdict is Verdict.WRONG_SIZE
+    assert session.offer(np.asarray(cv2.resize(_poses_images()[1], (320, 240)), np.uint8)).verdict is Verdict.WRONG_SIZE
 
 
 def test_cli_capture_from_video_then_solve(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:

@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from companion.core.geometry import Pose, default_camera
-from companion.core.observer import MarkerObserver, Roi, roi_from_prediction
+from companion.core.observer import FullFrameSearch, MarkerObserver, Roi, roi_from_prediction
 from companion.core.params import MarkerParams
 from companion.core.types import Detection
 from px4_sitl_mock.camera import CameraSimParams, RenderedCamera, project_marker_corners
@@ -218,3 +218,26 @@ def test_bad_image_is_rejected() -> None:
     obs = MarkerObserver(CAM, MARKER)
     with pytest.raises(ValueError, match="grey image"):
         obs.detect(np.zeros((480, 640, 3), dtype=np.uint8), None)
+
+
+def test_coarse_full_frame_search_finds_a_near_marker_and_falls_through_when_asked(rendered: RenderedCamera) -> None:
+    pose = looking_north((-1.0, 0.0, -1.5))
+    near = rendered.render(pose, target_at_pixel(pose, 200.0, 300.0, 1.5))
+    full = MarkerObserver(CAM, MARKER).detect(near, None)
+    # GIVEN no ROI and the coarse policy: the half-resolution search finds a near marker, refined at full resolution
+    coarse = MarkerObserver(CAM, MARKER, full_frame=FullFrameSearch.COARSE)
+    det = coarse.detect(near, None)
+    assert full is not None and det is not None
+    assert np.max(np.abs(full.corners_px - det.corners_px)) < 1.0
+    assert coarse.stats.coarse_searches == 1 and coarse.stats.full_frame_searches == 0
+    # GIVEN a frame without the marker: COARSE gives up after the coarse search, COARSE_THEN_FULL searches on
+    empty = rendered.render(pose, target_at_pixel(pose, 200.0, 300.0, 1.5) + np.array([0.0, 6.0, 0.0]))
+    assert coarse.detect(empty, None) is None
+    assert coarse.stats.coarse_searches == 2 and coarse.stats.full_frame_searches == 0
+    both = MarkerObserver(CAM, MARKER, full_frame=FullFrameSearch.COARSE_THEN_FULL)
+    assert both.detect(empty, None) is None
+    assert both.stats.coarse_searches == 1 and both.stats.full_frame_searches == 1
+    # AND with a ROI that finds the marker, no full-frame search of either kind happens
+    roi = roi_from_prediction(CAM, MARKER, target_at_pixel(pose, 200.0, 300.0, 1.5), 0.05, pose)
+    assert both.detect(near, roi) is not None
+    assert both.stats.coarse_searches == 1 and both.stats.full_frame_searches == 1 and both.stats.roi_hits == 1

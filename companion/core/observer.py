@@ -11,6 +11,7 @@ whichever way it was found.
 
 from __future__ import annotations
 
+import enum
 import math
 from dataclasses import dataclass
 
@@ -23,6 +24,7 @@ from companion.core.params import MarkerParams
 from companion.core.types import Detection, TargetObservation
 
 __all__ = [
+    "FullFrameSearch",
     "MarkerObserver",
     "ObserverStats",
     "Roi",
@@ -79,6 +81,14 @@ class Roi:
 _DECIMATE_SIDE_PX = 32.0
 
 
+class FullFrameSearch(enum.Enum):
+    """What the observer does when there is no ROI or the marker is not in it."""
+
+    FULL = "full"  # search the full frame at full resolution (~5-6 ms on a cluttered 640x480 frame, one thread)
+    COARSE = "coarse"  # only at half resolution (~1/4 of the cost; a marker under ~30 px a side, ~2.4 m, is missed)
+    COARSE_THEN_FULL = "coarse_then_full"  # half resolution first, the full frame if that finds nothing
+
+
 @dataclass(slots=True)
 class ObserverStats:
     """Counters over the observer's life (mutable on purpose: it is a tally)."""
@@ -88,6 +98,7 @@ class ObserverStats:
     roi_hits: int = 0  # found inside the ROI, no full-frame search needed
     roi_misses: int = 0  # a ROI was given but the marker was not found in it
     full_frame_searches: int = 0
+    coarse_searches: int = 0  # half-resolution full-frame searches (FullFrameSearch.COARSE*)
     other_ids_ignored: int = 0  # markers of the dictionary with another id
 
 
@@ -136,10 +147,18 @@ class MarkerObserver:
     One object per camera; `detect` and `observe` are its steps. `stats` counts what happened.
     """
 
-    def __init__(self, camera: CameraModel, marker: MarkerParams, *, use_roi: bool = True) -> None:
+    def __init__(
+        self,
+        camera: CameraModel,
+        marker: MarkerParams,
+        *,
+        use_roi: bool = True,
+        full_frame: FullFrameSearch = FullFrameSearch.FULL,
+    ) -> None:
         self.camera = camera
         self.marker = marker
         self.use_roi = use_roi
+        self.full_frame = full_frame
         self.stats = ObserverStats()
         dictionary = cv2.aruco.getPredefinedDictionary(_dictionary_id(marker.dictionary))
         params = cv2.aruco.DetectorParameters()
@@ -175,7 +194,8 @@ class MarkerObserver:
         return found
 
     def find_corners(self, image_gray: U8, roi: Roi | None) -> F64 | None:
-        """The wanted marker's corners TL, TR, BR, BL in full-image pixels: ROI first, then the full frame."""
+        """The wanted marker's corners TL, TR, BR, BL in full-image pixels: ROI first, then the full frame (as
+        `full_frame` says). Corners found at reduced resolution are refined at full resolution."""
         if image_gray.ndim != 2 or image_gray.dtype != np.uint8:
             raise ValueError(f"observer wants a 2-D uint8 grey image, got {image_gray.dtype} {image_gray.shape}")
         if roi is not None and self.use_roi:
@@ -189,6 +209,12 @@ class MarkerObserver:
                         self.stats.roi_hits += 1
                         return corners
                     self.stats.roi_misses += 1
+        if self.full_frame is not FullFrameSearch.FULL:
+            self.stats.coarse_searches += 1
+            h, w = image_gray.shape
+            corners = self._search_roi(image_gray, (0, 0, w, h), 2)
+            if corners is not None or self.full_frame is FullFrameSearch.COARSE:
+                return corners
         self.stats.full_frame_searches += 1
         return self._search(image_gray, 0, 0)
 
@@ -214,6 +240,10 @@ class MarkerObserver:
         crit = (cv2.TERM_CRITERIA_MAX_ITER | cv2.TERM_CRITERIA_EPS, p.cornerRefinementMaxIterations,
                 p.cornerRefinementMinAccuracy)  # fmt: skip
         pts = np.ascontiguousarray(c, dtype=np.float32).reshape(4, 1, 2)
+        # The decimated corners can be f / 2 px off: converge with a window that reaches, then finish with the
+        # window the full-frame detector would have used, so both land on the same point.
+        if win < f + 1:
+            cv2.cornerSubPix(image_gray, pts, (f + 1, f + 1), (-1, -1), crit)
         cv2.cornerSubPix(image_gray, pts, (win, win), (-1, -1), crit)
         return pts.reshape(4, 2).astype(float)
 

@@ -182,7 +182,7 @@ class MockAutopilot:
         self._sink.out.clear()
 
     def _sendto_peers(self, data: bytes) -> None:
-        for peer in [*self._fixed_peers, *self._peers]:
+        for peer in dict.fromkeys([*self._fixed_peers, *self._peers]):  # a learned peer may be the fixed target
             if self._drop():
                 continue
             # nobody listening (ICMP port unreachable) or a full buffer: UDP, carry on

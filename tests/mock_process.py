@@ -23,7 +23,14 @@ from collections.abc import Iterator
 from dataclasses import dataclass
 from typing import Any
 
-__all__ = ["MockProcess", "start_mock"]
+__all__ = ["MockProcess", "free_udp_port", "start_mock"]
+
+
+def free_udp_port() -> int:
+    """A UDP port free right now (for a client that must listen, e.g. MAVSDK's udpin)."""
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
 
 
 def _host_port(url: str) -> tuple[str, int]:
@@ -91,9 +98,11 @@ class MockProcess:
 
 
 @contextlib.contextmanager
-def start_mock(*args: str, timeout_s: float = 15.0) -> Iterator[MockProcess]:
-    """The mock on a free UDP port (plus free camera and control ports); stopped on exit."""
-    cmd = [sys.executable, "-m", "px4_sitl_mock.cli", "--bind", "127.0.0.1:0", *args]
+def start_mock(*args: str, timeout_s: float = 15.0, bind: bool = True) -> Iterator[MockProcess]:
+    """The mock on a free UDP port (plus free camera and control ports); stopped on exit.
+
+    bind=False leaves the networking to args (e.g. "--target", "127.0.0.1:PORT": PX4 SITL's way)."""
+    cmd = [sys.executable, "-m", "px4_sitl_mock.cli", *(["--bind", "127.0.0.1:0"] if bind else []), *args]
     env = dict(os.environ, PYTHONUNBUFFERED="1")
     # a file, not a pipe: a chatty mock can never block on a full pipe
     err_file = tempfile.TemporaryFile()  # noqa: SIM115 (closed in the finally below)

@@ -16,7 +16,7 @@ from typing import Any
 
 import numpy as np
 import pytest
-from mock_process import MockProcess, start_mock
+from mock_process import MockProcess, free_udp_port, start_mock
 from pymavlink.dialects.v20 import common as mav
 
 from companion.adapters.mavsdk_link import LinkError, LinkEventKind, LinkParams, MavsdkLink, OffboardState, VehicleMode
@@ -315,6 +315,80 @@ def test_watchdog_stops_refreshing_when_the_event_loop_freezes_so_px4_holds() ->
                 # an explicit restart gives control back
                 await link.start_offboard()
                 assert mock.state()["mode"] == "OFFBOARD"
+            finally:
+                await link.close()
+
+    run(body)
+
+
+def test_default_networking_sends_to_the_target_like_px4_sitl() -> None:
+    """Without --bind the mock sends to --target (PX4 SITL: 14540; here a free port) and MAVSDK listens there."""
+    port = free_udp_port()
+
+    async def body() -> None:
+        with start_mock("--no-camera", "--target", f"127.0.0.1:{port}", bind=False) as mock:
+            assert mock.endpoints["mavlink_target"] == f"udp://127.0.0.1:{port}"
+            link = MavsdkLink(LinkParams(url=f"udpin://127.0.0.1:{port}"))
+            try:
+                await link.connect()
+                await link.arm()
+                assert mock.state()["armed"]
+            finally:
+                await link.close()
+
+    run(body)
+
+
+def test_no_autopilot_is_a_link_error_within_the_timeout() -> None:
+    async def body() -> None:
+        link = MavsdkLink(LinkParams(url=f"udpout://127.0.0.1:{free_udp_port()}", connect_timeout_s=1.0))
+        t0 = time.monotonic()
+        try:
+            with pytest.raises(LinkError, match="no autopilot"):
+                await link.connect()
+            assert time.monotonic() - t0 < 3.0
+        finally:
+            await link.close()
+
+    run(body)
+
+
+def test_close_with_a_command_still_pending_does_not_hang() -> None:
+    """destroy() while a call waits hangs MAVSDK for good; the link waits for the pending callback first."""
+
+    async def body() -> None:
+        with start_mock("--no-camera", "--withhold-acks") as mock:
+            link = MavsdkLink(LinkParams(url=mock.mavsdk_url, command_timeout_s=0.3))
+            await link.connect()
+            with pytest.raises(LinkError, match="no answer"):
+                await link.arm()  # our timeout, MAVSDK is still retrying
+            t0 = time.monotonic()
+            await link.close()
+            assert time.monotonic() - t0 < link.params.close_timeout_s + 2.5
+
+    run(body)
+
+
+def test_stalled_tick_with_a_live_event_loop_trips_the_watchdog_and_reports_disconnect() -> None:
+    async def body() -> None:
+        with start_mock("--no-camera") as mock:
+            link = await flying_link(mock)
+            try:
+                await link.start_offboard()
+                await stream_velocity(link, (0.0, 0.0, 0.0), 0.3)
+                link.drain_events()
+                await asyncio.sleep(1.6)  # the tracker stops ticking; the loop (and telemetry) keep running
+                kinds = [e.kind for e in link.drain_events()]
+                assert LinkEventKind.WATCHDOG_TRIPPED in kinds
+                assert mock.state()["mode"] == "HOLD"
+                await link.wait_until(lambda s: s.mode is VehicleMode.HOLD, 1.0, "hold seen by the link")
+                # the autopilot goes away: the link says so
+                mock.stop()
+                deadline = time.monotonic() + 5.0
+                while time.monotonic() < deadline and link.status().connected:
+                    await asyncio.sleep(0.1)
+                assert not link.status().connected
+                assert LinkEventKind.DISCONNECTED in [e.kind for e in link.drain_events()]
             finally:
                 await link.close()
 

@@ -170,12 +170,12 @@ def blur_vector_px(
     return np.array([vel[0] * exposure_s, vel[1] * exposure_s])
 
 
-def _motion_kernel(d_px: F64, psf_sigma_px: float) -> NDArray[np.float32] | None:
-    """A line kernel along d_px (sampled densely, bilinear), convolved with the PSF Gaussian; None if trivial."""
+def _motion_kernel(d_px: F64) -> NDArray[np.float32] | None:
+    """A line kernel along d_px (sampled densely, bilinear), normalised; None below a third of a pixel."""
     length = float(np.hypot(d_px[0], d_px[1]))
-    if length < 0.3 and psf_sigma_px < 0.2:
+    if length < 0.3:
         return None
-    r = math.ceil(length / 2.0 + 3.0 * psf_sigma_px) + 1
+    r = math.ceil(length / 2.0) + 1
     k = np.zeros((2 * r + 1, 2 * r + 1), dtype=np.float32)
     n = max(2, math.ceil(length * 3) + 1)
     ts = np.linspace(-0.5, 0.5, n)
@@ -186,8 +186,6 @@ def _motion_kernel(d_px: F64, psf_sigma_px: float) -> NDArray[np.float32] | None
     np.add.at(k, (y0, x0 + 1), fx * (1 - fy))
     np.add.at(k, (y0 + 1, x0), (1 - fx) * fy)
     np.add.at(k, (y0 + 1, x0 + 1), fx * fy)
-    if psf_sigma_px >= 0.2:
-        k = np.asarray(cv2.GaussianBlur(k, (0, 0), psf_sigma_px), dtype=np.float32)
     k /= k.sum()
     return k
 
@@ -298,9 +296,15 @@ class RenderedCamera:
             tex.levels[k], Hm, (x1 - x0, y1 - y0), dst=patch, flags=cv2.INTER_LINEAR,
             borderMode=cv2.BORDER_TRANSPARENT,
         )  # fmt: skip
-        kernel = _motion_kernel(blur_px, self.params.psf_sigma_px)
+        # Motion blur (a line kernel), then the lens PSF (separable, so cheaper than folding it into the kernel).
+        kernel = _motion_kernel(blur_px)
         if kernel is not None:
             patch = np.asarray(cv2.filter2D(patch, -1, kernel, borderType=cv2.BORDER_REPLICATE), dtype=np.uint8)
+        if self.params.psf_sigma_px >= 0.2:
+            patch = np.asarray(
+                cv2.GaussianBlur(patch, (0, 0), self.params.psf_sigma_px, borderType=cv2.BORDER_REPLICATE),
+                dtype=np.uint8,
+            )
         img[y0:y1, x0:x1] = patch
 
     # --- the step ----------------------------------------------------------------------------------------------

@@ -389,18 +389,18 @@ class DetectionModel:
 # and its check against the rendered camera). Re-run after changing the renderer or the observer and paste the
 # printed constructor here.
 FITTED_MODEL = DetectionModel(
-    b0=-11.44,
-    b1=4.338,
-    b2=0.6862,
-    b3=-4.866,
-    r0_px=-0.1565,
-    r1_px2=-1.205,
-    r2=0.01025,
-    s0_px=-0.1379,
-    s1=0.1205,
-    s2_px2=1.591,
-    kb=0.8822,
-    kn=0.7629,
+    b0=-10.65,
+    b1=4.062,
+    b2=0.1854,
+    b3=-4.319,
+    r0_px=-0.1543,
+    r1_px2=-1.208,
+    r2=0.009296,
+    s0_px=-0.1377,
+    s1=0.1211,
+    s2_px2=1.579,
+    kb=0.8856,
+    kn=0.7966,
     min_side_px=13.9,
 )
 

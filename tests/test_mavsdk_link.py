@@ -207,7 +207,8 @@ class _SecondClient:
         self.sock.close()
 
 
-def test_mode_change_from_a_second_client_ends_offboard_and_the_link_stops_commanding() -> None:
+@pytest.mark.parametrize("via", ["do_set_mode", "set_mode"])
+def test_mode_change_from_a_second_client_ends_offboard_and_the_link_stops_commanding(via: str) -> None:
     async def body() -> None:
         with start_mock("--no-camera") as mock:
             link = await flying_link(mock)
@@ -217,7 +218,10 @@ def test_mode_change_from_a_second_client_ends_offboard_and_the_link_stops_comma
                 await stream_velocity(link, (0.0, 0.0, 0.0), 0.5)
                 link.drain_events()
                 # the pilot flips the switch to Position mode
-                gcs.mav.command_long_send(1, 1, mav.MAV_CMD_DO_SET_MODE, 0, 1, 3, 0, 0, 0, 0, 0)
+                if via == "do_set_mode":
+                    gcs.mav.command_long_send(1, 1, mav.MAV_CMD_DO_SET_MODE, 0, 1, 3, 0, 0, 0, 0, 0)
+                else:  # the legacy message some RC bridges and ground stations still send
+                    gcs.mav.set_mode_send(1, mav.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, 3 << 16)
                 t_switch = time.monotonic()
                 ended = False
                 while time.monotonic() - t_switch < 3.0 and not ended:
@@ -247,6 +251,7 @@ def test_geofence_breach_switches_to_hold() -> None:
             link = await flying_link(mock)
             try:
                 await link.start_offboard()
+                link.drain_events()
                 t_end = time.monotonic() + 5.0
                 while link.commanding and time.monotonic() < t_end:
                     await link.set_velocity_ned((0.8, 0.0, 0.0))
@@ -254,8 +259,9 @@ def test_geofence_breach_switches_to_hold() -> None:
                 st = mock.state()
                 assert st["mode"] == "HOLD"
                 assert 1.2 <= st["p_ned_m"][0] < 1.8  # crossed the fence, then braked
-                kinds = [e.kind for e in link.drain_events()]
-                assert LinkEventKind.OFFBOARD_ENDED in kinds
+                ev = await link.next_event(1.0)
+                assert ev is not None and ev.kind is LinkEventKind.OFFBOARD_ENDED and "hold" in ev.detail
+                assert await link.next_event(0.1) is None
             finally:
                 await link.close()
 

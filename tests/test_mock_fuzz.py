@@ -116,6 +116,7 @@ def test_malformed_packet_storm_then_it_still_answers_and_flies() -> None:
         assert st["p_ned_m"][0] - p0[0] > 0.2  # it answered the link and flew the setpoints
 
 
+@pytest.mark.integration
 @pytest.mark.parametrize(
     ("args", "needle"),
     [

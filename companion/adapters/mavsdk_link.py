@@ -392,6 +392,23 @@ class MavsdkLink:
             out.append(self._events.popleft())
         return out
 
+    async def next_event(self, timeout_s: float) -> LinkEvent | None:
+        """The oldest undrained event, waiting up to timeout_s; None on timeout."""
+        deadline = time.monotonic() + timeout_s
+        while not self._events:
+            sig = self._event_signal
+            remaining = deadline - time.monotonic()
+            if sig is None or remaining <= 0:
+                return None
+            sig.clear()
+            if self._events:
+                break
+            try:
+                await asyncio.wait_for(sig.wait(), remaining)
+            except TimeoutError:
+                return None
+        return self._events.popleft()
+
     async def wait_until(self, pred: Callable[[LinkStatus], bool], timeout_s: float, what: str) -> LinkStatus:
         """Poll the status until pred holds; LinkError naming `what` on timeout."""
         deadline = time.monotonic() + timeout_s

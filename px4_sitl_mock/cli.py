@@ -81,8 +81,8 @@ def build_parser() -> argparse.ArgumentParser:
     a.add_argument("--fence-action", choices=("hold", "land"), default="hold", help="what a fence breach does")
     a.add_argument("--home", metavar="LAT,LON,ALT", default="47.397742,8.545594,488.0", help="home position")
     f = p.add_argument_group("fault injection (also at runtime on the control port)")
-    f.add_argument("--loss", type=float, default=0.0, help="drop this fraction of datagrams, both directions")
-    f.add_argument("--latency-s", type=float, default=0.0, help="delay every datagram this long, each direction")
+    f.add_argument("--packet-loss", type=float, default=0.0, help="drop this fraction of datagrams, both directions")
+    f.add_argument("--link-latency-s", type=float, default=0.0, help="delay every datagram this long, each direction")
     f.add_argument("--withhold-acks", action="store_true", help="execute commands but never send COMMAND_ACK")
     return p
 
@@ -93,10 +93,10 @@ def _build(args: argparse.Namespace) -> tuple[World, CameraServer | None, MockAu
     _positive("--camera-fps", args.camera_fps)
     if not (math.isfinite(args.speed) and 0 < args.speed <= 20):
         raise _UsageError(f"--speed must be within (0, 20], got {args.speed}")
-    if not 0.0 <= args.loss <= 1.0:
-        raise _UsageError(f"--loss must be within [0, 1], got {args.loss}")
-    if not (math.isfinite(args.latency_s) and 0 <= args.latency_s <= 5):
-        raise _UsageError(f"--latency-s must be within [0, 5], got {args.latency_s}")
+    if not 0.0 <= args.packet_loss <= 1.0:
+        raise _UsageError(f"--packet-loss must be within [0, 1], got {args.packet_loss}")
+    if not (math.isfinite(args.link_latency_s) and 0 <= args.link_latency_s <= 5):
+        raise _UsageError(f"--link-latency-s must be within [0, 5], got {args.link_latency_s}")
     fence_ne: tuple[float, float, float, float] | None = None
     fence_alt: float | None = None
     if args.geofence.strip().lower() != "none":
@@ -142,7 +142,7 @@ def _build(args: argparse.Namespace) -> tuple[World, CameraServer | None, MockAu
             camera,
             bind=bind,
             target=tgt,
-            faults=Faults(args.loss, args.latency_s, args.withhold_acks),
+            faults=Faults(args.packet_loss, args.link_latency_s, args.withhold_acks),
             rng=np.random.default_rng(args.seed + 1),
             home_lat_lon_alt=(lat, lon, alt),
         )

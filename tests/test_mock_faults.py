@@ -59,7 +59,7 @@ def test_frozen_vehicle_keeps_reporting_the_same_state_then_moves_again() -> Non
 
 def test_lossy_slow_link_still_arms_and_takes_off() -> None:
     async def body() -> None:
-        with start_mock("--no-camera", "--loss", "0.2", "--latency-s", "0.1") as mock:
+        with start_mock("--no-camera", "--packet-loss", "0.2", "--link-latency-s", "0.1") as mock:
             link = MavsdkLink(LinkParams(url=mock.mavsdk_url))
             try:
                 await link.connect()

@@ -123,7 +123,7 @@ def test_malformed_packet_storm_then_it_still_answers_and_flies() -> None:
         (["--bind", "nonsense"], "--bind"),
         (["--offset", "-1"], "--offset"),
         (["--speed", "0"], "--speed"),
-        (["--loss", "2"], "--loss"),
+        (["--packet-loss", "2"], "--packet-loss"),
         (["--geofence=1,2,3"], "geofence"),
         (["--target-csv", "/nonexistent/t.csv"], "cannot read"),
         (["--scenario", "zigzag"], "scenario"),

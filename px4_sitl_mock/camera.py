@@ -390,9 +390,9 @@ class DetectionModel:
 # printed constructor here.
 FITTED_MODEL = DetectionModel(
     b0=-10.65,
-    b1=4.062,
-    b2=0.1854,
-    b3=-4.319,
+    b1=4.063,
+    b2=0.1885,
+    b3=-4.323,
     r0_px=-0.1543,
     r1_px2=-1.208,
     r2=0.009296,

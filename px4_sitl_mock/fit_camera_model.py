@@ -21,7 +21,6 @@ from dataclasses import dataclass, fields
 import cv2
 import numpy as np
 from numpy.typing import NDArray
-from scipy.optimize import minimize
 
 from companion.core.geometry import CameraModel, Pose, default_camera
 from companion.core.observer import MarkerObserver
@@ -150,6 +149,22 @@ def sample_frames(
     )
 
 
+def _logistic_fit(X: F64, y: F64, ridge: float = 1e-3, iters: int = 50) -> F64:
+    """Logistic regression by Newton's method (IRLS), a small ridge on all but the intercept."""
+    b = np.zeros(X.shape[1])
+    reg = np.full(X.shape[1], ridge)
+    reg[0] = 0.0
+    for _ in range(iters):
+        p = 1.0 / (1.0 + np.exp(-np.clip(X @ b, -50.0, 50.0)))
+        grad = X.T @ (p - y) + reg * b
+        H = (X * (p * (1.0 - p))[:, None]).T @ X + np.diag(reg) + 1e-9 * np.eye(X.shape[1])
+        step = np.linalg.solve(H, grad)
+        b = b - step
+        if float(np.max(np.abs(step))) < 1e-8:
+            break
+    return b
+
+
 def fit_model(s: Samples) -> DetectionModel:
     """Logistic regression for detection; least squares for corner bias and noise."""
     m = s.side_px / 6.0
@@ -157,11 +172,7 @@ def fit_model(s: Samples) -> DetectionModel:
     X = np.column_stack([np.ones_like(m), np.log(s.side_px), bm, bm * bm])
     y = s.detected.astype(float)
 
-    def nll(b: F64) -> float:
-        z = X @ b
-        return float(np.sum(np.logaddexp(0.0, z) - y * z) + 1e-3 * float(b[1:] @ b[1:]))
-
-    b = minimize(nll, np.array([0.0, 1.0, -1.0, 0.0]), method="BFGS").x
+    b = _logistic_fit(X, y)
     det = s.detected
     min_side = float(np.min(s.side_px[det])) * 0.95 if np.any(det) else 10.0
     A = np.column_stack([np.ones(int(det.sum())), 1.0 / m[det], s.blur_px[det]])

@@ -183,6 +183,12 @@ def cmd_solve(a: argparse.Namespace) -> int:
         f"fx {c.fx_px:.2f} fy {c.fy_px:.2f} cx {c.cx_px:.2f} cy {c.cy_px:.2f} px, {c.distortion_model} "
         + " ".join(f"{d:+.5f}" for d in c.dist)
     )
+    if cal.intrinsics_std_px is not None:
+        sfx, sfy, scx, scy = cal.intrinsics_std_px
+        print(
+            f"standard deviations: fx {sfx:.2f} fy {sfy:.2f} cx {scx:.2f} cy {scy:.2f} px "
+            f"(a focal error of {100 * sfx / c.fx_px:.2f} % is a range error of {sfx / c.fx_px * 1000:.1f} mm at 1 m)"
+        )
     if cal.rms_px > 1.0:
         print("warning: RMS above 1 px: check the square size, the flatness of the board and the focus")
     stamp = datetime.datetime.now(datetime.timezone.utc).strftime("%Y-%m-%d %H:%M UTC")

@@ -96,6 +96,8 @@ class Calibration:
     rms_px: float  # over every corner of the views used
     views: tuple[ViewResult, ...]  # used and rejected views, in input order
     skipped: tuple[tuple[str, str], ...] = field(default=())  # (view, why) not used at all
+    # Standard deviations of fx, fy, cx, cy (px) from the solver's covariance; None for the fisheye model.
+    intrinsics_std_px: tuple[float, float, float, float] | None = None
 
     @property
     def used(self) -> tuple[ViewResult, ...]:
@@ -196,7 +198,8 @@ def _per_view_rms(
 
 def _solve(
     params: SolveParams, obj: list[F64], img: list[F64], size: tuple[int, int]
-) -> tuple[float, F64, F64, list[float]]:
+) -> tuple[float, F64, F64, list[float], F64 | None]:
+    std: F64 | None = None
     try:
         if params.model == "fisheye":
             flags = cv2.fisheye.CALIB_RECOMPUTE_EXTRINSIC | cv2.fisheye.CALIB_FIX_SKEW
@@ -208,9 +211,13 @@ def _solve(
             )
         else:
             flags = cv2.CALIB_FIX_K3 if params.k_coefficients == 2 else 0
-            o32 = [o.astype(np.float32) for o in obj]
-            i32 = [i.astype(np.float32) for i in img]
-            rms, K, D, rvecs, tvecs = cv2.calibrateCamera(o32, i32, size, None, None, flags=flags)
+            of = [o.astype(np.float32) for o in obj]
+            imf = [i.astype(np.float32) for i in img]
+            # Without CALIB_USE_INTRINSIC_GUESS the matrices passed in are outputs only.
+            rms, K, D, rvecs, tvecs, std_i, _std_e, _per = cv2.calibrateCameraExtended(
+                of, imf, size, np.eye(3), np.zeros(5), flags=flags
+            )
+            std = np.asarray(std_i, dtype=np.float64).reshape(-1)[:4]  # fx, fy, cx, cy
     except cv2.error as exc:
         last = str(exc).strip().splitlines()[-1] if str(exc).strip() else "cv2.error"
         raise CalibrationError(f"the {params.model} solver failed ({last}): capture more varied views") from None
@@ -221,7 +228,7 @@ def _solve(
     rv = [np.asarray(r, dtype=np.float64) for r in rvecs]
     tv = [np.asarray(t, dtype=np.float64) for t in tvecs]
     per_view = _per_view_rms(params.model, obj, img, K64, D64, rv, tv)
-    return float(rms), K64, D64, per_view
+    return float(rms), K64, D64, per_view, std
 
 
 def calibrate(
@@ -251,7 +258,7 @@ def calibrate(
     while True:
         obj = [usable[k].obj_m for k in active]
         img = [usable[k].corners_px for k in active]
-        rms, K, D, per_view = _solve(params, obj, img, image_size)
+        rms, K, D, per_view, std = _solve(params, obj, img, image_size)
         median = float(np.median(per_view))
         worst = int(np.argmax(per_view))
         limit = max(params.outlier_factor * median, params.outlier_floor_px)
@@ -265,7 +272,8 @@ def calibrate(
         for k, v in enumerate(usable)
     )
     camera = _camera_model(params.model, K, D, image_size)
-    return Calibration(camera, rms, results, tuple(board_skip))
+    std_t = None if std is None else (float(std[0]), float(std[1]), float(std[2]), float(std[3]))
+    return Calibration(camera, rms, results, tuple(board_skip), std_t)
 
 
 def _collinear(obj_m: F64) -> bool:

@@ -175,6 +175,7 @@ def main(argv: list[str] | None = None) -> int:
     table.add_argument("--duration", type=float, default=60.0)
     table.add_argument("--jobs", type=int, default=0, help="worker processes (default: all cores)")
     table.add_argument("--only", help="comma-separated subset: I,II,III,IV,stress")
+    table.add_argument("--no-roi", action="store_true", help="full-frame marker detection on every frame")
     try:
         a = parser.parse_args(argv)
         if a.cmd == "run":

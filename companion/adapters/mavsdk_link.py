@@ -192,6 +192,7 @@ class MavsdkLink:
         self.params = params or LinkParams()
         self.pose_buffer = PoseBuffer(self.params.pose)
         self._lock = threading.Lock()  # guards everything the C callback threads and the watchdog touch
+        self._ob_lock = threading.Lock()  # held around calls into the Offboard plugin and its destruction
         self._loop: asyncio.AbstractEventLoop | None = None
         self._mavsdk: Mavsdk | None = None
         self._system: Any = None
@@ -472,21 +473,24 @@ class MavsdkLink:
             self._ob_state = state
 
     def _send_locked(self, sp: VelocityNedYaw | VelocityBodyYawspeed) -> OffboardResult:
-        """Runs on the setpoint thread."""
-        with self._lock:
-            ob = self._offboard
-            if ob is None or self._ob_state not in (OffboardState.PRESTREAM, OffboardState.COMMANDING):
-                return OffboardResult.NO_SETPOINT_SET
+        """Runs on the setpoint thread. The C call happens under the plugin lock only, never under the state lock
+        that MAVSDK's callback threads take, so the two can never wait on each other."""
+        with self._ob_lock:
+            with self._lock:
+                ob = self._offboard
+                if ob is None or self._ob_state not in (OffboardState.PRESTREAM, OffboardState.COMMANDING):
+                    return OffboardResult.NO_SETPOINT_SET
             try:
                 if isinstance(sp, VelocityNedYaw):
                     ob.set_velocity_ned(sp)
                 else:
                     ob.set_velocity_body(sp)
-            except Exception as exc:  # OffboardError or a destroyed plugin
+            except Exception as exc:  # OffboardError
                 raise LinkError(f"setpoint: {exc}") from None
+        with self._lock:
             self._t_setpoint = time.monotonic()
             self.setpoints_sent += 1
-            return OffboardResult.SUCCESS
+        return OffboardResult.SUCCESS
 
     async def _send(self, sp: VelocityNedYaw | VelocityBodyYawspeed) -> bool:
         loop = asyncio.get_running_loop()
@@ -509,8 +513,13 @@ class MavsdkLink:
             raise LinkError("start_offboard: the initial setpoint must be finite")
         system = self._require(self._system, "start_offboard")
         with self._lock:
+            ob_new = None if self._offboard is not None else system
+        fresh = Offboard(ob_new) if ob_new is not None else None  # outside the lock: a call into MAVSDK
+        with self._lock:
             if self._offboard is None:
-                self._offboard = Offboard(system)
+                self._offboard = fresh
+            elif fresh is not None:
+                self._offboard_to_destroy.append(fresh)
             self._ob_state = OffboardState.PRESTREAM
             self._seen_offboard = False
             yaw = self._yaw_deg
@@ -580,7 +589,8 @@ class MavsdkLink:
                     tripped = True
                 doomed, self._offboard_to_destroy = self._offboard_to_destroy, []
             for ob in doomed:
-                ob.destroy()  # stops MAVSDK's 20 Hz re-sending, without a mode change
+                with self._ob_lock:
+                    ob.destroy()  # stops MAVSDK's 20 Hz re-sending, without a mode change
             if tripped:
                 self._event(LinkEventKind.WATCHDOG_TRIPPED, f"no setpoint for {stale_s:.2f} s: stopped refreshing")
 
@@ -606,7 +616,8 @@ class MavsdkLink:
                 doomed.append(self._offboard)
                 self._offboard = None
         for ob in doomed:
-            ob.destroy()
+            with self._ob_lock:
+                ob.destroy()
         self._setpoint_pool.shutdown(wait=False)
         md, self._mavsdk = self._mavsdk, None
         self._action = self._telemetry = None

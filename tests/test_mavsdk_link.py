@@ -399,3 +399,41 @@ def test_stalled_tick_with_a_live_event_loop_trips_the_watchdog_and_reports_disc
                 await link.close()
 
     run(body)
+
+
+def test_mavsdk_logs_and_autopilot_statustexts_reach_python_logging() -> None:
+    import logging
+
+    from mavsdk import log_unsubscribe
+
+    from companion.adapters.mavsdk_link import route_mavsdk_logs
+
+    records: list[logging.LogRecord] = []
+
+    class _Keep(logging.Handler):
+        def emit(self, record: logging.LogRecord) -> None:
+            records.append(record)
+
+    logger = logging.getLogger("test.mavsdk")
+    logger.setLevel(logging.DEBUG)
+    logger.propagate = False
+    handler = _Keep()
+    logger.addHandler(handler)
+
+    async def body() -> None:
+        with start_mock("--no-camera") as mock:
+            link = MavsdkLink(LinkParams(url=mock.mavsdk_url))
+            try:
+                await link.connect()
+                await link.arm()
+                await asyncio.sleep(0.3)
+            finally:
+                await link.close()
+
+    route_mavsdk_logs(logger)
+    try:
+        run(body)
+    finally:
+        log_unsubscribe()
+        logger.removeHandler(handler)
+    assert any("Armed by external command" in r.getMessage() for r in records)

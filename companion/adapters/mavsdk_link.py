@@ -25,6 +25,7 @@ import asyncio
 import concurrent.futures
 import contextlib
 import enum
+import logging
 import math
 import threading
 import time
@@ -55,6 +56,7 @@ __all__ = [
     "MavsdkLink",
     "OffboardState",
     "VehicleMode",
+    "route_mavsdk_logs",
 ]
 
 F64 = NDArray[np.float64]
@@ -180,6 +182,24 @@ def _landed_from_mavsdk(s: Any) -> LandedState:
         return LandedState[_MavLandedState(s).name]
     except (ValueError, KeyError):
         return LandedState.UNKNOWN
+
+
+_MAVSDK_LOG_LEVELS = (logging.DEBUG, logging.INFO, logging.WARNING, logging.ERROR)
+
+
+def route_mavsdk_logs(logger: logging.Logger | None = None) -> None:
+    """Send MAVSDK's own log lines (including the autopilot's STATUSTEXTs) to a Python logger instead of stderr.
+
+    Process-wide (MAVSDK has one log sink): call it once at start-up, from the service, not from a library."""
+    from mavsdk import log_subscribe
+
+    log = logger or logging.getLogger("mavsdk")
+
+    def sink(level: Any, message: str, file: str | None, line: int) -> bool:
+        log.log(_MAVSDK_LOG_LEVELS[min(max(int(level), 0), 3)], "%s", message)
+        return True  # handled: MAVSDK does not print it
+
+    log_subscribe(sink)
 
 
 def _resolve(fut: asyncio.Future[Any], value: Any) -> None:

@@ -193,9 +193,8 @@ def run_flight(cfg: SimConfig) -> FlightResult:
         t = min(t_frame, t_tick, t_ready)
         if t > t_end + 1e-9:
             break
-        pursuer.advance(t)
 
-        if t == t_ready:
+        if t == t_ready:  # uses the pose stored at exposure: the vehicle need not be advanced
             _, t_c, pose_c, p_t_c, motion = pending.popleft()
             counters["frames"] += 1
             frames_since += 1
@@ -227,9 +226,10 @@ def run_flight(cfg: SimConfig) -> FlightResult:
                 tracker.notify_frame(t_c, False)
             continue
 
+        pursuer.advance(t)
         if t == t_frame:
-            pose = pursuer.pose()
             st = pursuer.state()
+            pose = Pose.from_euler(st.p_ned_m, st.roll_rad, st.pitch_rad, st.yaw_rad)
             motion = ExposureMotion(st.v_ned_m_s, _body_rates(prev_pose, pose, frame_dt), traj.velocity(t))
             prev_pose = pose
             pending.append((t + latency, t, pose, traj.position(t), motion))

@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 from mock_process import start_mock
 
-from companion.adapters.frames import FrameSource
+from companion.adapters.frames import FrameSource, open_source
 from companion.adapters.tcp_camera import HEADER, TcpFrameSource, WireError, decode_frame, decode_header, encode_frame
 
 
@@ -63,8 +63,9 @@ def test_source_survives_a_garbage_server_and_reconnects() -> None:
 def test_mock_camera_streams_monotonic_frames_and_stops_and_resumes_on_command() -> None:
     with start_mock("--camera-fps", "50") as mock:
         assert mock.camera is not None
-        src = TcpFrameSource(*mock.camera)
-        assert isinstance(src, FrameSource)
+        host, port = mock.camera
+        src = open_source(f"tcp://{host}:{port}")  # the same entry point the service uses for any camera
+        assert isinstance(src, FrameSource) and isinstance(src, TcpFrameSource)
         src.start()
         try:
             frames = []

@@ -17,6 +17,7 @@ from companion.adapters.frames import (
     FrameSourceError,
     ImageFolderSource,
     OpenCVSource,
+    driver_time_s,
     open_source,
     to_gray_u8,
 )
@@ -193,3 +194,12 @@ def test_to_gray_u8_handles_common_layouts() -> None:
     assert to_gray_u8(bgr).shape == (4, 5)
     assert to_gray_u8(np.full((4, 5), 65535, np.uint16)).max() == 255
     assert to_gray_u8(np.zeros((4, 5, 4), np.uint8)).dtype == np.uint8
+
+
+def test_driver_timestamp_used_only_when_plausible() -> None:
+    now = 1000.0
+    assert driver_time_s(999_980.0, now) == pytest.approx(999.98)  # 20 ms before grab returned: the driver's stamp
+    assert driver_time_s(0.0, now) == now  # no timestamp
+    assert driver_time_s(1_700_000_000_000.0, now) == now  # a wall-clock stamp, not CLOCK_MONOTONIC
+    assert driver_time_s(1_000_500.0, now) == now  # in the future
+    assert driver_time_s(float("nan"), now) == now

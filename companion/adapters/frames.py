@@ -40,6 +40,7 @@ __all__ = [
     "ImageFolderSource",
     "OpenCVSource",
     "SourceStats",
+    "driver_time_s",
     "expand_images",
     "open_source",
     "to_gray_u8",
@@ -120,6 +121,18 @@ class FrameSource(Protocol):
         ...
 
 
+def driver_time_s(pos_msec: float, now_s: float, max_age_s: float = 1.0) -> float:
+    """A V4L2 buffer timestamp (ms, CLOCK_MONOTONIC) if plausible: not in the future, under max_age_s old; else now_s.
+
+    OpenCV reports the kernel's buffer timestamp as CAP_PROP_POS_MSEC. Drivers that stamp with another clock (or not
+    at all) give values far from CLOCK_MONOTONIC, and then the time grab() returned is the better estimate.
+    """
+    t = pos_msec / 1000.0
+    if math.isfinite(t) and now_s - max_age_s <= t <= now_s:
+        return t
+    return now_s
+
+
 def to_gray_u8(image: NDArray[np.generic]) -> U8:
     """Any OpenCV image (gray, BGR, BGRA, 16-bit) -> gray uint8."""
     img = np.asarray(image)
@@ -156,8 +169,9 @@ class _RateMeter:
 class OpenCVSource:
     """A V4L2 device, a GStreamer pipeline or a video file, read by cv2.VideoCapture in a thread.
 
-    The capture time is `time.monotonic()` when `grab()` returns, i.e. when the driver handed the frame over; the
-    exposure happened one frame period or less before that.
+    The capture time of a V4L2 frame is the driver's buffer timestamp (CLOCK_MONOTONIC, taken when the frame
+    started arriving) when OpenCV reports one that is plausible; otherwise, and for other sources, it is
+    `time.monotonic()` when `grab()` returns, i.e. when the driver handed the frame over.
     """
 
     def __init__(self, kind: str, target: str | int, params: CameraSourceParams | None = None) -> None:
@@ -281,6 +295,8 @@ class OpenCVSource:
                     time.sleep(0.01)
                     continue
                 t_capture = time.monotonic()
+                if self.kind == "v4l2":
+                    t_capture = driver_time_s(float(cap.get(cv2.CAP_PROP_POS_MSEC)), t_capture)
                 ok, img = cap.retrieve()
                 if not ok or img is None:
                     failures += 1

@@ -106,6 +106,7 @@ class Mosquitto:
             "per_listener_settings false",
             f"listener {self.port} 127.0.0.1",
             "persistence false",
+            "set_tcp_nodelay true",  # else Nagle + delayed ACK add ~40 ms to every QoS 1 exchange
             # As root, mosquitto drops to user "mosquitto", which cannot read this test's private tmp directory.
             *([f"user {pwd.getpwuid(os.geteuid()).pw_name}"] if os.geteuid() == 0 else []),
             f"log_dest file {self.log_file}",

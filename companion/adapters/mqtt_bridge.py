@@ -24,6 +24,7 @@ import inspect
 import json
 import logging
 import math
+import socket
 import ssl
 import time
 from collections.abc import Awaitable, Callable, Sequence
@@ -336,6 +337,8 @@ class MqttBridge:
             keepalive=cfg.keepalive_s,
             timeout=cfg.timeout_s,
             clean_session=True,  # no queued commands from an earlier session are replayed
+            # Nagle + delayed ACK would add ~40 ms to every QoS 1 exchange (acks, events).
+            socket_options=((socket.IPPROTO_TCP, socket.TCP_NODELAY, 1),),
         )
 
     async def _session(self) -> None:
@@ -372,6 +375,7 @@ class MqttBridge:
                 await client.publish(self.topics.availability, b"offline", qos=1, retain=True, timeout=1.0)
             raise
         finally:
+            self._n.connected = False
             with contextlib.suppress(aiomqtt.MqttError, asyncio.TimeoutError, OSError):
                 await asyncio.wait_for(client.__aexit__(None, None, None), cfg.timeout_s)
 

@@ -15,14 +15,17 @@ import argparse
 import datetime
 import math
 import sys
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from pathlib import Path
-from typing import NoReturn
+from typing import TYPE_CHECKING, NoReturn
 
 from calibration.board import PAGE_SIZES_MM, BoardSpec, write_board, write_marker
 from calibration.solve import CalibrationError, SolveParams, calibrate, detect_views, load_images
 
-__all__ = ["main"]
+if TYPE_CHECKING:
+    from companion.adapters.frames import FrameSource
+
+__all__ = ["build_parser", "main"]
 
 PROG = "svt-calibrate"
 
@@ -38,8 +41,10 @@ class UserError(Exception):
     """Bad input: one line on stderr, exit code 2."""
 
 
-def _positive(kind: type[float] | type[int], name: str):  # type: ignore[no-untyped-def]
-    def parse(text: str) -> float | int:
+def _positive(kind: Callable[[str], float], name: str) -> Callable[[str], float]:
+    """An argparse type: a finite number > 0 (int or float, as `kind` parses it)."""
+
+    def parse(text: str) -> float:
         try:
             v = kind(text)
         except ValueError:
@@ -78,7 +83,7 @@ def _camera_args(p: argparse.ArgumentParser, required: bool) -> None:
     g.add_argument("--fourcc", default="MJPG", help="pixel format, four characters (default MJPG; '' for default)")
 
 
-def _open(a: argparse.Namespace, realtime: bool):  # type: ignore[no-untyped-def]
+def _open(a: argparse.Namespace, realtime: bool) -> FrameSource:
     from companion.adapters.frames import CameraSourceParams, open_source
 
     params = CameraSourceParams(a.width, a.height, a.fps, a.fourcc, realtime=realtime)
@@ -218,9 +223,11 @@ def cmd_check(a: argparse.Namespace) -> int:
     if bool(a.images) == bool(a.source):
         raise UserError("give either images or --source, not both and not neither")
     names: list[str] | None = None
+    src: FrameSource
     if a.images:
-        src = ImageFolderSource(_expand(a.images))
-        names = [p.name for p in src.paths]
+        folder = ImageFolderSource(_expand(a.images))
+        names = [p.name for p in folder.paths]
+        src = folder
     else:
         src = _open(a, realtime=True)
     src.start()

@@ -26,6 +26,9 @@ TRUE_CAMERA = CameraModel(640, 480, 460.0, 455.0, 322.5, 236.0, (-0.30, 0.10, 0.
 SPEC = BoardSpec(7, 5, 0.04, 0.03, "DICT_5X5_100")
 BOARD_ARGS = ["--board-squares", "7x5", "--square-m", "0.04", "--marker-m", "0.03", "--dict", "DICT_5X5_100"]
 
+# The rendered views are cached per process: keep this module's tests on one xdist worker (make test: loadgroup).
+pytestmark = pytest.mark.xdist_group("calibration_solve")
+
 
 @functools.cache
 def _views(n: int = 20, seed: int = 2) -> tuple[np.ndarray, ...]:

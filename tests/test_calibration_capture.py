@@ -21,6 +21,9 @@ CAMERA = CameraModel(640, 480, 460.0, 455.0, 322.5, 236.0, (-0.30, 0.10, 0.001, 
 SPEC = BoardSpec()
 BOARD_ARGS = ["--board-squares", "7x5", "--square-m", "0.04", "--marker-m", "0.03", "--dict", "DICT_5X5_100"]
 
+# The rendered views are cached per process: keep this module's tests on one xdist worker (make test: loadgroup).
+pytestmark = pytest.mark.xdist_group("calibration_capture")
+
 
 @functools.cache
 def _poses_images() -> tuple[np.ndarray, ...]:

@@ -35,6 +35,9 @@ BOARD_ARGS = ["--board-squares", "7x5", "--square-m", "0.04", "--marker-m", "0.0
 MARKER = MarkerParams("DICT_4X4_50", 0, 0.16)
 PX_PER_M = 3000.0
 
+# The rendered views are cached per process: keep this module's tests on one xdist worker (make test: loadgroup).
+pytestmark = pytest.mark.xdist_group("calibration_check")
+
 
 @functools.cache
 def _renderer() -> LensRenderer:

@@ -70,6 +70,9 @@ def test_video_file_lossless_delivers_every_frame_in_order(tmp_path: Path) -> No
     ts = [f.t_capture_s for f in frames]
     assert ts == sorted(ts) and abs(ts[-1] - time.monotonic()) < 60  # monotonic clock, not wall clock
     assert stats.frames == 20 and stats.dropped == 0 and stats.ended and stats.error == ""
+    assert isinstance(src, OpenCVSource) and src.negotiated is not None
+    assert (src.negotiated.width_px, src.negotiated.height_px, src.negotiated.fps) == (W, H, 30.0)
+    assert src.negotiated.fourcc in ("MJPG", "")
 
 
 def test_video_file_realtime_paces_at_file_rate_and_counts_drops(tmp_path: Path) -> None:

@@ -192,6 +192,7 @@ class OpenCVSource:
         self._cap: cv2.VideoCapture | None = None
         self._rate = _RateMeter()
         self._lossless = kind == "file" and not self.params.realtime
+        self.negotiated: CameraSourceParams | None = None  # what the device agreed to, read back after start()
 
     def __repr__(self) -> str:
         return f"OpenCVSource({self.kind}:{self.target})"
@@ -241,6 +242,7 @@ class OpenCVSource:
                 f"camera {self.target} delivers {gray.shape[1]}x{gray.shape[0]}, asked for {p.width_px}x{p.height_px}"
             )
         self._cap = cap
+        self.negotiated = _read_back(cap, gray, self.params)
         self._publish(Frame(t0, gray, 0))
         self._thread = threading.Thread(target=self._run, name=f"frames-{self.kind}", daemon=True)
         self._thread.start()
@@ -350,6 +352,23 @@ class OpenCVSource:
 
     def __exit__(self, *exc: object) -> None:
         self.close()
+
+
+def _read_back(cap: cv2.VideoCapture, first: U8, asked: CameraSourceParams) -> CameraSourceParams:
+    """The format the device reports after opening (drivers silently substitute what they cannot do)."""
+    code = int(cap.get(cv2.CAP_PROP_FOURCC))
+    fourcc = "".join(chr((code >> (8 * i)) & 0xFF) for i in range(4)) if code > 0 else ""
+    if not (fourcc.isprintable() and len(fourcc.strip()) == 4):
+        fourcc = ""
+    fps = float(cap.get(cv2.CAP_PROP_FPS))
+    return CameraSourceParams(
+        width_px=int(first.shape[1]),
+        height_px=int(first.shape[0]),
+        fps=fps if math.isfinite(fps) and fps > 0 else 0.0,
+        fourcc=fourcc,
+        realtime=asked.realtime,
+        buffer_frames=asked.buffer_frames,
+    )
 
 
 class ImageFolderSource:

@@ -148,7 +148,12 @@ def view_features(det: ViewDetection, spec: BoardSpec, width_px: int, height_px:
     return ViewFeatures(float(centre[0] / width_px), float(centre[1] / height_px), size, skew)
 
 
-_REGIONS = (("top", "middle", "bottom"), ("left", "centre", "right"))
+# The image in 3 x 3 regions, as a hint names them.
+_REGIONS = (
+    ("top left", "top edge", "top right"),
+    ("left edge", "centre", "right edge"),
+    ("bottom left", "bottom edge", "bottom right"),
+)
 
 
 class CaptureSession:
@@ -226,14 +231,7 @@ class CaptureSession:
             counts = np.zeros((3, 3), int)
             np.add.at(counts, (ry, rx), 1)
             iy, ix = np.unravel_index(int(np.argmax(counts)), counts.shape)
-            where = (
-                "the centre"
-                if (iy, ix) == (1, 1)
-                else f"the {_REGIONS[0][iy]} {_REGIONS[1][ix]}".replace("middle centre", "centre")
-            )
-            where = where.replace("top centre", "top edge").replace("bottom centre", "bottom edge")
-            where = where.replace("middle left", "left edge").replace("middle right", "right edge")
-            return f"move the board towards {where} of the image"
+            return f"move the board towards the {_REGIONS[int(iy)][int(ix)]} of the image"
         if skew < p.skew_goal:
             return "tilt the board more (30-45 degrees) left, right, up and down"
         if span < p.size_span_goal:

@@ -114,10 +114,11 @@ def test_connect_arm_takeoff_offboard_ned_and_body_land_disarm() -> None:
                 assert abs(st["yaw_deg"] - 90.0) < 2.0
                 p0 = p_of(st)
                 t_move = await stream_velocity(link, (0.5, 0.0, 0.0), 2.0, body=True)
-                await stream_velocity(link, (0.0, 0.0, 0.0), 1.5, body=True)
+                t_stop = await stream_velocity(link, (0.0, 0.0, 0.0), 1.5, body=True)
                 p1 = p_of(mock.state())
                 d = p1 - p0
-                assert abs(d[1] - 0.5 * (t_move[-1] - t_move[0] + 1 / RATE_HZ)) < 0.10, d
+                # the forward setpoint held from its first to the first zero one (a late tick lengthens it)
+                assert abs(d[1] - 0.5 * (t_stop[0] - t_move[0])) < 0.10, (d, t_stop[0] - t_move[0])
                 assert abs(d[0]) < 0.05 and abs(d[2]) < 0.05, d
 
                 await link.land()

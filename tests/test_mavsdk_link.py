@@ -82,7 +82,9 @@ def test_connect_arm_takeoff_offboard_ned_and_body_land_disarm() -> None:
             try:
                 st = mock.state()
                 assert st["mode"] == "HOLD" and st["landed"] == "IN_AIR" and st["armed"]
-                assert abs(st["p_ned_m"][2] + 1.5) < 0.1
+                # takeoff is declared done near the altitude; Hold then settles on it
+                st = mock.wait_for(lambda s: abs(s["p_ned_m"][2] + 1.5) < 0.03, 5.0)
+                assert st["mode"] == "HOLD"
                 status = link.status()
                 assert status.in_air and status.health_ok and status.mode is VehicleMode.HOLD
 

@@ -440,3 +440,24 @@ def test_mavsdk_logs_and_autopilot_statustexts_reach_python_logging() -> None:
         log_unsubscribe()
         logger.removeHandler(handler)
     assert any("Armed by external command" in r.getMessage() for r in records)
+
+
+def test_takeoff_altitude_is_read_and_set_through_px4_parameters() -> None:
+    async def body() -> None:
+        with start_mock("--no-camera", "--takeoff-alt", "1.5") as mock:
+            link = MavsdkLink(LinkParams(url=mock.mavsdk_url))
+            try:
+                await link.connect()
+                assert await link.takeoff_altitude() == pytest.approx(1.5)
+                await link.set_takeoff_altitude(1.0)
+                assert await link.takeoff_altitude() == pytest.approx(1.0)
+                await link.arm()
+                await link.takeoff()
+                st = mock.wait_for(lambda s: abs(s["p_ned_m"][2] + 1.0) < 0.03, 5.0)
+                assert st["mode"] == "HOLD"
+                with pytest.raises(LinkError, match="> 0"):
+                    await link.set_takeoff_altitude(math.nan)
+            finally:
+                await link.close()
+
+    run(body)

@@ -460,6 +460,36 @@ class MavsdkLink:
     async def disarm(self) -> None:
         await self._action_call("disarm")
 
+    async def set_takeoff_altitude(self, alt_m: float) -> None:
+        """MIS_TAKEOFF_ALT (metres above home), through MAVSDK's parameter protocol."""
+        if not (math.isfinite(alt_m) and alt_m > 0):
+            raise LinkError(f"takeoff altitude must be > 0 m, got {alt_m}")
+        action = self._require(self._action, "set takeoff altitude")
+        result = await self._call(
+            lambda cb: action.set_takeoff_altitude_async(float(alt_m), cb),
+            "set takeoff altitude",
+            self.params.command_timeout_s,
+        )
+        if result != ActionResult.SUCCESS:
+            raise LinkError(f"set takeoff altitude refused by the autopilot: {ActionResult(result).name}")
+
+    async def takeoff_altitude(self) -> float:
+        """The autopilot's MIS_TAKEOFF_ALT, metres."""
+        action = self._require(self._action, "get takeoff altitude")
+        box: list[float] = []
+
+        def start(cb: Callable[..., None]) -> None:
+            def got(result: Any, alt: Any, *_: Any) -> None:
+                box.append(float(alt))
+                cb(result)
+
+            action.get_takeoff_altitude_async(got)
+
+        result = await self._call(start, "get takeoff altitude", self.params.command_timeout_s)
+        if result != ActionResult.SUCCESS or not box:
+            raise LinkError(f"get takeoff altitude failed: {ActionResult(result).name}")
+        return box[0]
+
     async def takeoff(self, wait: bool = True) -> None:
         """Take off to the autopilot's takeoff altitude (MIS_TAKEOFF_ALT); with wait, until it holds there."""
         await self._action_call("takeoff")

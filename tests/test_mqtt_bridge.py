@@ -127,8 +127,9 @@ async def running(bridge: MqttBridge) -> AsyncIterator[MqttBridge]:
         yield bridge
     finally:
         task.cancel()
-        with contextlib.suppress(asyncio.CancelledError):
-            await asyncio.wait_for(task, 10)
+        done, _ = await asyncio.wait({task}, timeout=10)
+        assert done, "the bridge did not stop within 10 s of its cancellation"
+        assert task.cancelled() or task.exception() is None
 
 
 def run(coro: Awaitable[None]) -> None:

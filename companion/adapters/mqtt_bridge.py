@@ -194,6 +194,42 @@ class _Counters:
     dropped_unreported: int = field(default=0)
 
 
+def _check_cancelled() -> None:
+    """Raise CancelledError if this task has a pending cancel request.
+
+    Python 3.11's asyncio.wait_for (used inside aiomqtt too) can swallow a cancellation that arrives as its inner
+    future completes; a loop would then run on and a shutdown would hang. Each loop here checks at every turn.
+    """
+    task = asyncio.current_task()
+    cancelling = getattr(task, "cancelling", None)  # Python >= 3.11
+    if cancelling is not None and cancelling():
+        raise asyncio.CancelledError
+
+
+async def _wait_for_event(event: asyncio.Event, timeout_s: float) -> None:
+    """Wait until `event` is set or `timeout_s` passed, without wait_for's cancellation race."""
+    waiter = asyncio.ensure_future(event.wait())
+    try:
+        await asyncio.wait({waiter}, timeout=timeout_s)
+    finally:
+        waiter.cancel()
+
+
+async def _stop_tasks(tasks: Sequence[asyncio.Future[None]], timeout_s: float = 2.0) -> None:
+    """Cancel tasks and wait for them, cancelling again if one swallowed the request (see _check_cancelled)."""
+    deadline = time.monotonic() + timeout_s
+    pending = {t for t in tasks if not t.done()}
+    while pending and time.monotonic() < deadline:
+        for t in pending:
+            t.cancel()
+        _, pending = await asyncio.wait(pending, timeout=0.1)
+    for t in tasks:
+        if t.done() and not t.cancelled():
+            t.exception()  # retrieved: no "exception was never retrieved" noise
+    if pending:
+        log.error("mqtt: %d task(s) did not stop within %.1f s", len(pending), timeout_s)
+
+
 def read_password(path: Path) -> str:
     """The first line of the password file (read once at start-up); ConfigError naming mqtt.password_file."""
     try:
@@ -309,6 +345,7 @@ class MqttBridge:
         """Connect, serve, reconnect with back-off; returns only by cancellation."""
         backoff = self._cfg.reconnect_min_s
         while True:
+            _check_cancelled()
             connects_before = self._n.connects
             try:
                 await self._session()
@@ -361,14 +398,11 @@ class MqttBridge:
             ]
             try:
                 done, _ = await asyncio.wait(tasks, return_when=asyncio.FIRST_EXCEPTION)
+                failed = [t.exception() for t in done if not t.cancelled() and t.exception() is not None]
             finally:
-                for t in tasks:
-                    t.cancel()
-                await asyncio.gather(*tasks, return_exceptions=True)
-            for t in done:
-                exc = t.exception()
-                if exc is not None:
-                    raise exc
+                await _stop_tasks(tasks)
+            if failed:
+                raise failed[0]  # type: ignore[misc]
         except asyncio.CancelledError:
             # A clean stop: say so, since a graceful disconnect does not fire the will.
             with contextlib.suppress(aiomqtt.MqttError, asyncio.TimeoutError):
@@ -383,6 +417,7 @@ class MqttBridge:
         period_s = 1.0 / self._cfg.status_rate_hz
         next_s = self._clock()
         while True:
+            _check_cancelled()
             snap = self._snapshot()
             if snap is not None:
                 payload = json.dumps(snap.to_payload(), separators=(",", ":"), allow_nan=False)
@@ -402,6 +437,7 @@ class MqttBridge:
 
     async def _event_loop(self, client: aiomqtt.Client) -> None:
         while True:
+            _check_cancelled()
             self._wake.clear()
             while self._events:
                 event = self._events[0]  # removed only once published, so a lost connection loses nothing
@@ -412,25 +448,36 @@ class MqttBridge:
                     self._events.popleft()
                 self._n.dropped_unreported -= dropped
                 self._n.events_sent += 1
-            with contextlib.suppress(asyncio.TimeoutError):
-                await asyncio.wait_for(self._wake.wait(), 1.0)
+            await _wait_for_event(self._wake, 1.0)
 
     async def _command_loop(self, client: aiomqtt.Client) -> None:
         messages = client.messages
-        while True:
-            try:
-                msg = await asyncio.wait_for(messages.__anext__(), 1.0)
-            except asyncio.TimeoutError:
-                continue
-            if not msg.topic.matches(self.topics.cmd):
-                continue
-            cid, error = await self._handle(msg)
-            if error is None:
-                self._n.commands_accepted += 1
-            else:
-                self._n.commands_rejected += 1
-                log.warning("mqtt: command %s rejected: %s", cid, error)
-            await client.publish(self.topics.ack, ack_json(cid, error), qos=1, timeout=self._cfg.timeout_s)
+        next_msg: asyncio.Future[aiomqtt.Message] | None = None
+        try:
+            while True:
+                _check_cancelled()
+                if next_msg is None:
+                    next_msg = asyncio.ensure_future(messages.__anext__())
+                # asyncio.wait leaves the pending read in place on timeout: no message is lost between turns.
+                done, _ = await asyncio.wait({next_msg}, timeout=1.0)
+                if not done:
+                    continue
+                msg, next_msg = next_msg.result(), None
+                await self._answer(client, msg)
+        finally:
+            if next_msg is not None:
+                next_msg.cancel()
+
+    async def _answer(self, client: aiomqtt.Client, msg: aiomqtt.Message) -> None:
+        if not msg.topic.matches(self.topics.cmd):
+            return
+        cid, error = await self._handle(msg)
+        if error is None:
+            self._n.commands_accepted += 1
+        else:
+            self._n.commands_rejected += 1
+            log.warning("mqtt: command %s rejected: %s", cid, error)
+        await client.publish(self.topics.ack, ack_json(cid, error), qos=1, timeout=self._cfg.timeout_s)
 
     async def _handle(self, msg: aiomqtt.Message) -> tuple[str | None, str | None]:
         payload = msg.payload

@@ -604,3 +604,21 @@ def test_post_event_drops_the_oldest_when_full() -> None:
     assert results == [True, True, True, False, False]
     s = bridge.stats()
     assert (s.events_pending, s.events_dropped) == (3, 2)
+
+
+@needs_broker
+def test_a_cancel_at_any_moment_stops_the_bridge(broker: Mosquitto) -> None:
+    """The service's TaskGroup shutdown must never hang on the bridge, whatever the bridge is doing just then."""
+
+    async def main() -> None:
+        async with ground(broker) as (client, _):
+            for i in range(16):
+                bridge = MqttBridge(mqtt_cfg(broker.port, status_rate_hz=50.0), "v1", snapshot, lambda c: None)
+                async with running(bridge):  # asserts the stop within 10 s
+                    if i % 2:
+                        assert await bridge.wait_connected(10)
+                        await send(client, {"id": f"c{i}", "command": "hold"})
+                    bridge.post_event(Event.make(float(i), EventKind.INFO, "x"))
+                    await asyncio.sleep(0.013 * i)
+
+    run(main())

@@ -7,6 +7,12 @@ Detection runs in a region of interest (ROI) around where the caller predicts th
 100 fps. The ROI is searched first; if the marker is not found there the full frame is searched, and always when
 there is no prediction. Corners found in the ROI are offset back to full-image pixels, so a Detection means the same
 whichever way it was found.
+
+`FullFrameSearch.BUDGETED` (the pipeline's policy, docs/perception.md) makes the full-frame search cheap: one
+adaptive-threshold scale instead of three and no candidates under 16 px a side (~1/5 of the cost), then the full
+detector again on a crop around what it found, so the corners are the ones a full-frame `detectMarkers` would give.
+The full detector runs on the whole frame only after `full_search_interval` frames in a row without the marker, and
+then once per that many frames while it stays lost.
 """
 
 from __future__ import annotations
@@ -24,6 +30,7 @@ from companion.core.params import MarkerParams
 from companion.core.types import Detection, TargetObservation
 
 __all__ = [
+    "ROI_SIGMAS",
     "FullFrameSearch",
     "MarkerObserver",
     "ObserverStats",
@@ -79,6 +86,11 @@ class Roi:
 
 
 _DECIMATE_SIDE_PX = 32.0
+# The filter's prediction lags a hard-turning target by up to ~5 of its own sigmas (Ellip at x2.5: centre error
+# median 2.2 sigma, p99 4.9); 3 sigma plus the margin covers all but reacquisitions, at ~5 % of the frame's area.
+ROI_SIGMAS = 3.0
+_FAST_MIN_SIDE_PX = 16.0  # the cheap search's smallest marker: 0.16 m at ~4.5 m with the reference camera
+_CROP_MARGIN_PX = 24  # around a found marker: beyond the largest threshold window (23 px) and the border rule
 
 
 class FullFrameSearch(enum.Enum):
@@ -87,6 +99,9 @@ class FullFrameSearch(enum.Enum):
     FULL = "full"  # search the full frame at full resolution (~5-6 ms on a cluttered 640x480 frame, one thread)
     COARSE = "coarse"  # only at half resolution (~1/4 of the cost; a marker under ~30 px a side, ~2.4 m, is missed)
     COARSE_THEN_FULL = "coarse_then_full"  # half resolution first, the full frame if that finds nothing
+    # One threshold scale at full resolution (~1/5 of the cost), the marker re-detected by the full detector on a
+    # crop; the full detector on the whole frame only every `full_search_interval` frames while the marker is lost.
+    BUDGETED = "budgeted"
 
 
 @dataclass(slots=True)
@@ -99,6 +114,9 @@ class ObserverStats:
     roi_misses: int = 0  # a ROI was given but the marker was not found in it
     full_frame_searches: int = 0
     coarse_searches: int = 0  # half-resolution full-frame searches (FullFrameSearch.COARSE*)
+    fast_searches: int = 0  # one-scale full-frame searches (FullFrameSearch.BUDGETED)
+    fast_hits: int = 0  # ... that found the marker
+    full_searches_skipped: int = 0  # frames where BUDGETED left the marker unfound rather than search in full
     other_ids_ignored: int = 0  # markers of the dictionary with another id
 
 
@@ -154,12 +172,17 @@ class MarkerObserver:
         *,
         use_roi: bool = True,
         full_frame: FullFrameSearch = FullFrameSearch.FULL,
+        full_search_interval: int = 50,
     ) -> None:
+        if full_search_interval < 1:
+            raise ValueError(f"full_search_interval must be >= 1 frame, got {full_search_interval}")
         self.camera = camera
         self.marker = marker
         self.use_roi = use_roi
         self.full_frame = full_frame
+        self.full_search_interval = full_search_interval
         self.stats = ObserverStats()
+        self._frames_unfound = 0  # BUDGETED: misses since the marker was last found or the frame searched in full
         dictionary = cv2.aruco.getPredefinedDictionary(_dictionary_id(marker.dictionary))
         params = cv2.aruco.DetectorParameters()
         # SUBPIX: ~3 mm at 1 m instead of corners ~0.55 px inside and a 2-6 % range bias (vision-and-libs.md).
@@ -170,6 +193,14 @@ class MarkerObserver:
         params.minMarkerDistanceRate = 0.05
         self._params = params
         self._detector = cv2.aruco.ArucoDetector(dictionary, params, cv2.aruco.RefineParameters())
+        # The cheap search: the 3 px threshold window is what makes noise and clutter into thousands of contours;
+        # 13 px alone still outlines markers of 16-100 px, and the 16 px floor drops the clutter's small squares.
+        fast = cv2.aruco.DetectorParameters()
+        fast.cornerRefinementMethod = cv2.aruco.CORNER_REFINE_NONE  # corners come from the full detector's re-run
+        fast.minMarkerDistanceRate = params.minMarkerDistanceRate
+        fast.adaptiveThreshWinSizeMin = fast.adaptiveThreshWinSizeMax = 13
+        fast.minMarkerPerimeterRate = 4.0 * _FAST_MIN_SIDE_PX / max(camera.width_px, camera.height_px)
+        self._fast_detector = cv2.aruco.ArucoDetector(dictionary, fast, cv2.aruco.RefineParameters())
         self._obj_pts = marker_object_points(marker.size_m)
         self._marker_modules = dictionary.markerSize + 2
         self._K = camera.K
@@ -180,24 +211,64 @@ class MarkerObserver:
         self._c_px = np.array([camera.cx_px, camera.cy_px])
 
     # --- detection ---------------------------------------------------------------------------------------------
-    def _search(self, image_gray: U8, x0: int, y0: int) -> F64 | None:
+    @property
+    def detector(self) -> cv2.aruco.ArucoDetector:
+        """The full detector (the reference: a full-frame `detectMarkers` with it is what every search must match)."""
+        return self._detector
+
+    def _search(self, image_gray: U8, x0: int, y0: int, *, fast: bool = False) -> F64 | None:
         """detectMarkers on image_gray (a crop whose top-left is (x0, y0)); the wanted marker's corners in full px."""
-        corners, ids, _ = self._detector.detectMarkers(image_gray)
+        corners, ids, _ = (self._fast_detector if fast else self._detector).detectMarkers(image_gray)
         if ids is None or len(ids) == 0:
             return None
         found: F64 | None = None
         for c, i in zip(corners, ids.ravel(), strict=True):
             if int(i) == self.marker.marker_id and found is None:
                 found = np.asarray(c, dtype=float).reshape(4, 2) + np.array([x0, y0], dtype=float)
-            else:
+            elif not fast:  # the fast search's ids are seen again by the full one or not at all
                 self.stats.other_ids_ignored += 1
         return found
+
+    def _search_fast(self, image_gray: U8) -> F64 | None:
+        """The one-scale search of the whole frame, then the full detector on a crop around the marker it found."""
+        self.stats.fast_searches += 1
+        rough = self._search(image_gray, 0, 0, fast=True)
+        if rough is None:
+            return None
+        self.stats.fast_hits += 1
+        h, w = image_gray.shape
+        side = float(np.max(np.linalg.norm(rough - np.roll(rough, 1, axis=0), axis=1)))
+        m = max(_CROP_MARGIN_PX, 0.5 * side)
+        x0, y0 = max(0, math.floor(rough[:, 0].min() - m)), max(0, math.floor(rough[:, 1].min() - m))
+        x1, y1 = min(w, math.ceil(rough[:, 0].max() + m) + 1), min(h, math.ceil(rough[:, 1].max() + m) + 1)
+        exact = self._search(image_gray[y0:y1, x0:x1], x0, y0)
+        # The full detector rejecting what the one-scale one accepted is rare (a marker cut by the image border at
+        # another threshold); its corners are still full-resolution detectMarkers corners, only unrefined.
+        return exact if exact is not None else rough
+
+    def _search_budgeted(self, image_gray: U8) -> F64 | None:
+        found = self._search_fast(image_gray)
+        if found is not None:
+            return found
+        self._frames_unfound += 1
+        if self._frames_unfound < self.full_search_interval:
+            self.stats.full_searches_skipped += 1
+            return None
+        self._frames_unfound = 0
+        self.stats.full_frame_searches += 1
+        return self._search(image_gray, 0, 0)
 
     def find_corners(self, image_gray: U8, roi: Roi | None) -> F64 | None:
         """The wanted marker's corners TL, TR, BR, BL in full-image pixels: ROI first, then the full frame (as
         `full_frame` says). Corners found at reduced resolution are refined at full resolution."""
         if image_gray.ndim != 2 or image_gray.dtype != np.uint8:
             raise ValueError(f"observer wants a 2-D uint8 grey image, got {image_gray.dtype} {image_gray.shape}")
+        corners = self._find_corners(image_gray, roi)
+        if corners is not None:
+            self._frames_unfound = 0
+        return corners
+
+    def _find_corners(self, image_gray: U8, roi: Roi | None) -> F64 | None:
         if roi is not None and self.use_roi:
             h, w = image_gray.shape
             bounds = roi.clip(w, h)
@@ -209,6 +280,8 @@ class MarkerObserver:
                         self.stats.roi_hits += 1
                         return corners
                     self.stats.roi_misses += 1
+        if self.full_frame is FullFrameSearch.BUDGETED:
+            return self._search_budgeted(image_gray)
         if self.full_frame is not FullFrameSearch.FULL:
             self.stats.coarse_searches += 1
             h, w = image_gray.shape
@@ -315,7 +388,8 @@ class MarkerObserver:
         return self.to_observation(t_capture_s, det, pose_at_capture)
 
     def roi_from_prediction(
-        self, p_target_ned_m: F64, sigma_m: float, pose: Pose, margin_px: float = 12.0
+        self, p_target_ned_m: F64, sigma_m: float, pose: Pose, margin_px: float = 12.0, n_sigma: float = ROI_SIGMAS
     ) -> Roi | None:
-        """`roi_from_prediction` with this observer's camera and marker."""
-        return roi_from_prediction(self.camera, self.marker, p_target_ned_m, sigma_m, pose, margin_px)
+        """`roi_from_prediction` with this observer's camera and marker; `sigma_m` is one standard deviation of the
+        predicted position, the window spans `n_sigma` of them."""
+        return roi_from_prediction(self.camera, self.marker, p_target_ned_m, n_sigma * sigma_m, pose, margin_px)

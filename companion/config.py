@@ -281,7 +281,10 @@ _CORE_LIMITS: dict[type, dict[str, Limit]] = {
         "v_max_h_m_s": Limit(lo=0.0, lo_open=True, hi=20.0),
         "v_max_up_m_s": Limit(lo=0.0, lo_open=True, hi=10.0),
         "v_max_down_m_s": Limit(lo=0.0, lo_open=True, hi=10.0),
-        "fence_brake_m": Limit(lo=0.0, lo_open=True, hi=20.0),
+        "response_lag_s": Limit(lo=0.0, lo_open=True, hi=5.0),
+        "brake_accel_m_s2": Limit(lo=0.0, lo_open=True, hi=20.0),
+        "wall_margin_m": Limit(lo=0.0, hi=10.0),
+        "return_speed_m_s": Limit(lo=0.0, lo_open=True, hi=5.0),
         "stale_pursuer_s": Limit(lo=0.0, lo_open=True, hi=10.0),
     },
     Geofence: {

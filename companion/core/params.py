@@ -195,7 +195,12 @@ class SafetyParams:
     v_max_h_m_s: float = 3.0  # horizontal speed limit
     v_max_up_m_s: float = 1.5
     v_max_down_m_s: float = 1.0
-    fence_brake_m: float = 0.5  # inside this distance of a fence wall, the speed towards it is ramped down
+    # The geofence brake: the speed toward a wall is limited so that a vehicle with this velocity response lag
+    # stops before it (see companion/core/safety.py). PX4 multirotors: 0.2-0.4 s.
+    response_lag_s: float = 0.3
+    brake_accel_m_s2: float = 2.0  # deceleration counted on near a wall (below MPC_ACC_HOR, leaving room for wind)
+    wall_margin_m: float = 0.05  # distance kept from a wall
+    return_speed_m_s: float = 0.3  # speed back inside when outside the fence
     stale_pursuer_s: float = 0.2  # pursuer telemetry older than this -> hold
 
     def __post_init__(self) -> None:
@@ -203,4 +208,6 @@ class SafetyParams:
             all(_finite(v) and v > 0 for v in (self.v_max_h_m_s, self.v_max_up_m_s, self.v_max_down_m_s)),
             "speed limits must be > 0 m/s",
         )
-        _require(_finite(self.fence_brake_m) and self.fence_brake_m > 0, "fence brake distance must be > 0 m")
+        for name in ("response_lag_s", "brake_accel_m_s2", "return_speed_m_s"):
+            _require(_finite(getattr(self, name)) and getattr(self, name) > 0, f"safety {name} must be > 0")
+        _require(_finite(self.wall_margin_m) and self.wall_margin_m >= 0, "safety wall_margin_m must be >= 0")

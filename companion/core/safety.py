@@ -77,16 +77,21 @@ class SafetyFilter:
         self,
         params: SafetyParams,
         *,
-        response_lag_s: float = 0.3,
-        brake_accel_m_s2: float = 2.0,
-        wall_margin_m: float = 0.05,
-        return_speed_m_s: float = 0.3,
+        response_lag_s: float | None = None,
+        brake_accel_m_s2: float | None = None,
+        wall_margin_m: float | None = None,
+        return_speed_m_s: float | None = None,
         excess_gain: float = 2.0,
     ) -> None:
         """response_lag_s: the vehicle's velocity time constant (PX4 multirotors: 0.2-0.4 s); brake_accel_m_s2: the
         deceleration counted on near a wall (below PX4's MPC_ACC_HOR 3 m/s^2, so a tilt limit or wind leaves room);
         wall_margin_m: distance kept from the wall; return_speed_m_s: speed back in when outside; excess_gain: how
-        much below the braking curve a vehicle that is faster than the curve is commanded (see the module doc)."""
+        much below the braking curve a vehicle that is faster than the curve is commanded (see the module doc).
+        The keyword arguments override the SafetyParams fields of the same name."""
+        response_lag_s = params.response_lag_s if response_lag_s is None else response_lag_s
+        brake_accel_m_s2 = params.brake_accel_m_s2 if brake_accel_m_s2 is None else brake_accel_m_s2
+        wall_margin_m = params.wall_margin_m if wall_margin_m is None else wall_margin_m
+        return_speed_m_s = params.return_speed_m_s if return_speed_m_s is None else return_speed_m_s
         for name, val in (
             ("response lag", response_lag_s),
             ("brake acceleration", brake_accel_m_s2),
@@ -173,9 +178,9 @@ class SafetyFilter:
         return SafetyOutput(np.array(v, dtype=np.float64), frozenset(reasons))
 
     def clamp_point(self, p_ned_m: F64, margin_m: float | None = None) -> F64:
-        """The point clamped into the fence shrunk by margin_m (default: params.fence_brake_m), e.g. for recovery
+        """The point clamped into the fence shrunk by margin_m (default: the wall margin), e.g. for recovery
         poses. If the fence is narrower than twice the margin on an axis, that axis is clamped to its centre."""
-        m = self._params.fence_brake_m if margin_m is None else float(margin_m)
+        m = self._margin if margin_m is None else float(margin_m)
         lo = self._lo + m
         hi = self._hi - m
         mid = 0.5 * (self._lo + self._hi)

@@ -15,6 +15,7 @@ too with every corner within 1 px of (a)'s.
 
 from __future__ import annotations
 
+import gc
 import math
 import os
 import platform
@@ -239,6 +240,13 @@ def run_latency_bench(frames: int, seed: int = 0) -> dict[str, Any]:
     rec = record_flight(cfg, max_frames=frames)
     ref = MarkerObserver(cfg.camera, cfg.marker, use_roi=False)
     pipe = _Pipeline(cfg, FullFrameSearch.BUDGETED)
+    # The recording is the bench's own heap, not the service's: keep the collector from walking it mid-frame (a
+    # service would freeze what it built at start-up the same way).
+    gc.collect()
+    gc.freeze()
+    # A fixed piece of work timed alongside: what the machine alone does to a constant cost (its p99 vs its median).
+    control_img = np.random.default_rng(seed).integers(0, 256, (120, 160), dtype=np.uint8)
+    t_control: list[float] = []
     t_full: list[float] = []
     t_pipe: list[float] = []
     with_marker = agree = 0
@@ -263,6 +271,9 @@ def run_latency_bench(frames: int, seed: int = 0) -> dict[str, Any]:
             t2 = clock()
             t_pipe.append(t1 - t0)
             t_full.append(t2 - t1)
+        t0 = clock()
+        cv2.GaussianBlur(control_img, (0, 0), 2.0)
+        t_control.append(clock() - t0)
         path = (
             "roi_hit"
             if pipe.observer.stats.roi_hits > hits0
@@ -285,6 +296,7 @@ def run_latency_bench(frames: int, seed: int = 0) -> dict[str, Any]:
         "pipeline_frames_over_3ms": int(sum(t > 3e-3 for t in t_pipe)),
         "detection_agreement": agree / with_marker if with_marker else math.nan,
         "roi_hit_rate": st.roi_hits / with_marker if with_marker else math.nan,
+        "control_workload_ms": _stats_ms(t_control),
         "pipeline_ms_by_path": {k: _stats_ms(v) for k, v in paths.items()},
         "observer": {
             "roi_hits": st.roi_hits,

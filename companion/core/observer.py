@@ -89,7 +89,12 @@ _DECIMATE_SIDE_PX = 32.0
 # The filter's prediction lags a hard-turning target by up to ~5 of its own sigmas (Ellip at x2.5: centre error
 # median 2.2 sigma, p99 4.9); 3 sigma plus the margin covers all but reacquisitions, at ~5 % of the frame's area.
 ROI_SIGMAS = 3.0
+_ROI_TWO_SCALE_MIN_SIDE_PX = 32.0
 _FAST_MIN_SIDE_PX = 16.0  # the cheap search's smallest marker: 0.16 m at ~4.5 m with the reference camera
+_FAST_INSTEAD_OF_ROI_AREA = 0.2  # of the frame: above it, BUDGETED searches the whole frame the cheap way instead
+_LOST_AFTER_MISSES = 3  # frames in a row without the marker after which BUDGETED counts it lost
+_LOST_ROI_AREA = 0.05  # the largest window around the prediction still searched once the marker is lost
+_BAND_OVERLAP_PX = 64
 _CROP_MARGIN_PX = 24  # around a found marker: beyond the largest threshold window (23 px) and the border rule
 
 
@@ -172,7 +177,7 @@ class MarkerObserver:
         *,
         use_roi: bool = True,
         full_frame: FullFrameSearch = FullFrameSearch.FULL,
-        full_search_interval: int = 50,
+        full_search_interval: int = 100,
     ) -> None:
         if full_search_interval < 1:
             raise ValueError(f"full_search_interval must be >= 1 frame, got {full_search_interval}")
@@ -183,6 +188,7 @@ class MarkerObserver:
         self.full_search_interval = full_search_interval
         self.stats = ObserverStats()
         self._frames_unfound = 0  # BUDGETED: misses since the marker was last found or the frame searched in full
+        self._misses = 0  # frames in a row without the marker
         dictionary = cv2.aruco.getPredefinedDictionary(_dictionary_id(marker.dictionary))
         params = cv2.aruco.DetectorParameters()
         # SUBPIX: ~3 mm at 1 m instead of corners ~0.55 px inside and a 2-6 % range bias (vision-and-libs.md).
@@ -201,6 +207,16 @@ class MarkerObserver:
         fast.adaptiveThreshWinSizeMin = fast.adaptiveThreshWinSizeMax = 13
         fast.minMarkerPerimeterRate = 4.0 * _FAST_MIN_SIDE_PX / max(camera.width_px, camera.height_px)
         self._fast_detector = cv2.aruco.ArucoDetector(dictionary, fast, cv2.aruco.RefineParameters())
+        # BUDGETED's ROI search: the full detector without its 3 px threshold scale, which only a marker of a few px
+        # a module needs; used when the predicted marker is >= 32 px a side. Half the cost of a ROI. Below that
+        # (beyond ~2.3 m) OpenCV's 3x3 corner refinement lets the corners depend on the threshold scale that found
+        # the contour (1.3-1.5 px apart on 3 of ~800 such frames), so far markers get the full detector.
+        roi_p = cv2.aruco.DetectorParameters()
+        roi_p.cornerRefinementMethod = params.cornerRefinementMethod
+        roi_p.minMarkerDistanceRate = params.minMarkerDistanceRate
+        roi_p.adaptiveThreshWinSizeMin = 13
+        roi_p.adaptiveThreshWinSizeMax = params.adaptiveThreshWinSizeMax
+        self._roi_detector = cv2.aruco.ArucoDetector(dictionary, roi_p, cv2.aruco.RefineParameters())
         self._obj_pts = marker_object_points(marker.size_m)
         self._marker_modules = dictionary.markerSize + 2
         self._K = camera.K
@@ -216,9 +232,12 @@ class MarkerObserver:
         """The full detector (the reference: a full-frame `detectMarkers` with it is what every search must match)."""
         return self._detector
 
-    def _search(self, image_gray: U8, x0: int, y0: int, *, fast: bool = False) -> F64 | None:
+    def _search(
+        self, image_gray: U8, x0: int, y0: int, *, fast: bool = False, detector: cv2.aruco.ArucoDetector | None = None
+    ) -> F64 | None:
         """detectMarkers on image_gray (a crop whose top-left is (x0, y0)); the wanted marker's corners in full px."""
-        corners, ids, _ = (self._fast_detector if fast else self._detector).detectMarkers(image_gray)
+        det = detector if detector is not None else (self._fast_detector if fast else self._detector)
+        corners, ids, _ = det.detectMarkers(image_gray)
         if ids is None or len(ids) == 0:
             return None
         found: F64 | None = None
@@ -229,14 +248,16 @@ class MarkerObserver:
                 self.stats.other_ids_ignored += 1
         return found
 
-    def _search_fast(self, image_gray: U8) -> F64 | None:
-        """The one-scale search of the whole frame, then the full detector on a crop around the marker it found."""
+    def _search_fast(self, image_gray: U8, band: tuple[int, int] | None = None) -> F64 | None:
+        """The one-scale search of the whole frame (or of rows band[0]:band[1]), then the full detector on a crop
+        around the marker it found."""
         self.stats.fast_searches += 1
-        rough = self._search(image_gray, 0, 0, fast=True)
+        h, w = image_gray.shape
+        r0, r1 = band if band is not None else (0, h)
+        rough = self._search(image_gray[r0:r1], 0, r0, fast=True)
         if rough is None:
             return None
         self.stats.fast_hits += 1
-        h, w = image_gray.shape
         side = float(np.max(np.linalg.norm(rough - np.roll(rough, 1, axis=0), axis=1)))
         m = max(_CROP_MARGIN_PX, 0.5 * side)
         x0, y0 = max(0, math.floor(rough[:, 0].min() - m)), max(0, math.floor(rough[:, 1].min() - m))
@@ -247,7 +268,17 @@ class MarkerObserver:
         return exact if exact is not None else rough
 
     def _search_budgeted(self, image_gray: U8) -> F64 | None:
-        found = self._search_fast(image_gray)
+        h = image_gray.shape[0]
+        if self._misses < _LOST_AFTER_MISSES:
+            found = self._search_fast(image_gray)
+        else:
+            # Lost: the top and the bottom band (each 0.63 of the frame, overlapping by 128 rows, more than a
+            # marker this search finds at range) on alternate frames; a reappearing marker is found a frame later
+            # at worst, and no lost frame pays for a whole-frame search.
+            top = self._misses % 2 == 0
+            found = self._search_fast(
+                image_gray, (0, h // 2 + _BAND_OVERLAP_PX) if top else (h // 2 - _BAND_OVERLAP_PX, h)
+            )
         if found is not None:
             return found
         self._frames_unfound += 1
@@ -265,7 +296,9 @@ class MarkerObserver:
             raise ValueError(f"observer wants a 2-D uint8 grey image, got {image_gray.dtype} {image_gray.shape}")
         corners = self._find_corners(image_gray, roi)
         if corners is not None:
-            self._frames_unfound = 0
+            self._frames_unfound = self._misses = 0
+        else:
+            self._misses += 1
         return corners
 
     def _find_corners(self, image_gray: U8, roi: Roi | None) -> F64 | None:
@@ -274,8 +307,20 @@ class MarkerObserver:
             bounds = roi.clip(w, h)
             if bounds is not None:
                 x0, y0, x1, y1 = bounds
-                if x1 - x0 < w or y1 - y0 < h:
-                    corners = self._search_roi(image_gray, bounds, roi.decimation)
+                # BUDGETED: a window over a fifth of the frame costs the full detector more than the one-scale
+                # search of the whole frame does (unless the marker is big enough for the decimated search), and
+                # once the marker is lost a wide window around a stale prediction is not worth its cost.
+                limit = _LOST_ROI_AREA if self._misses >= _LOST_AFTER_MISSES else _FAST_INSTEAD_OF_ROI_AREA
+                big = (x1 - x0) * (y1 - y0) > limit * w * h and roi.decimation == 1
+                if (x1 - x0 < w or y1 - y0 < h) and not (big and self.full_frame is FullFrameSearch.BUDGETED):
+                    if (
+                        self.full_frame is FullFrameSearch.BUDGETED
+                        and roi.decimation == 1
+                        and roi.marker_side_px >= _ROI_TWO_SCALE_MIN_SIDE_PX
+                    ):
+                        corners = self._search(image_gray[y0:y1, x0:x1], x0, y0, detector=self._roi_detector)
+                    else:
+                        corners = self._search_roi(image_gray, bounds, roi.decimation)
                     if corners is not None and self._clear_of_edges(corners, bounds, w, h):
                         self.stats.roi_hits += 1
                         return corners

@@ -64,6 +64,12 @@ def build_parser() -> argparse.ArgumentParser:
     w.add_argument("--target-csv", metavar="PATH", help="replay this t_s,north_m,east_m,down_m trajectory instead")
     w.add_argument("--speed-scale", type=float, default=1.0, help="play the target's trajectory this much faster")
     w.add_argument("--speed", type=float, default=1.0, help="world seconds per real second")
+    w.add_argument(
+        "--target-start",
+        choices=("offboard", "now"),
+        default="offboard",
+        help="the target hovers at its start until the pursuer first enters OFFBOARD (default), or starts now",
+    )
     w.add_argument("--camera-fps", type=float, default=100.0, help="camera frame rate")
     w.add_argument("--camera-render", choices=("rendered", "flat"), default="rendered", help="frame content")
     w.add_argument("--no-camera", action="store_true", help="serve no camera")
@@ -124,7 +130,7 @@ def _build(args: argparse.Namespace) -> tuple[World, CameraServer | None, MockAu
             fence_alt_max_m=fence_alt,
             fence_action=FenceAction(args.fence_action),
         )
-        params = WorldParams(offset_m=args.offset, speed=args.speed, autopilot=ap)
+        params = WorldParams(offset_m=args.offset, speed=args.speed, autopilot=ap, target_start=args.target_start)
     except ValueError as exc:
         raise _UsageError(str(exc)) from None
     bind = parse_host_port(args.bind, "--bind") if args.bind else None

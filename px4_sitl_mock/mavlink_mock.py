@@ -491,6 +491,9 @@ class MockAutopilot:
                     "frames_sent": self.camera.frames_sent if self.camera else 0,
                 }
                 return out
+            if cmd == "target" and args == ["start"]:
+                self.world.start_target(time.monotonic())
+                return {"ok": True}
             if cmd == "camera" and args and args[0] in ("stop", "start"):
                 if self.camera is None:
                     return {"ok": False, "error": "no camera"}

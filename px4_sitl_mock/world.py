@@ -81,6 +81,9 @@ def make_renderer(kind: str, camera: CameraModel, rng: np.random.Generator, fps:
 class WorldParams:
     offset_m: float = 1.0  # the pursuer starts this far south of the target's start
     speed: float = 1.0  # world seconds per monotonic second
+    # When the target starts its trajectory: "offboard" (it hovers at its start point until the pursuer first
+    # enters OFFBOARD, as a target pilot waits for the pursuer to be ready), or "now" (at the mock's start).
+    target_start: str = "offboard"
     pursuer: PursuerParams = field(default_factory=PursuerParams)
     autopilot: AutopilotParams = field(default_factory=AutopilotParams)
 
@@ -89,6 +92,8 @@ class WorldParams:
             raise ValueError(f"offset must be > 0 m, got {self.offset_m}")
         if not (math.isfinite(self.speed) and 0 < self.speed <= 20):
             raise ValueError(f"speed factor must be within (0, 20], got {self.speed}")
+        if self.target_start not in ("offboard", "now"):
+            raise ValueError(f"target start must be 'offboard' or 'now', got {self.target_start!r}")
 
 
 @dataclass(frozen=True)
@@ -135,11 +140,22 @@ class World:
         self._yaw_ref = 0.0
         self._yaw_rate_mode = False
         self.frozen = False
+        self.t_target_start_s: float | None = 0.0 if params.target_start == "now" else None
         self.ap.step(0.0, self._vehicle_state())
 
     # --- time --------------------------------------------------------------------------------------------------
     def world_time(self, t_mono_s: float) -> float:
         return (t_mono_s - self.t0_mono_s) * self.params.speed
+
+    def target_position(self, t_world_s: float) -> F64:
+        """The target where it is at world time t: at its start point until its trajectory has started."""
+        t0 = self.t_target_start_s
+        return np.asarray(self.target.position(0.0 if t0 is None else max(0.0, t_world_s - t0)), dtype=float)
+
+    def start_target(self, t_mono_s: float) -> None:
+        with self._lock:
+            if self.t_target_start_s is None:
+                self.t_target_start_s = self.world_time(t_mono_s)
 
     def _vehicle_state(self) -> VehicleState:
         return VehicleState(self.sim.p.copy(), self.sim.v.copy(), self.sim.yaw)
@@ -156,6 +172,8 @@ class World:
                 self.ap.step(t, self._vehicle_state())
                 return
             demand = self.ap.step(t, self._vehicle_state())
+            if self.t_target_start_s is None and self.ap.mode is FlightMode.OFFBOARD:
+                self.t_target_start_s = t
             sim = self.sim
             if demand.kind is DemandKind.IDLE:
                 sim.freeze()
@@ -230,7 +248,7 @@ class World:
                 t_mono_s,
                 self.sim.state(),
                 self.sim.pose(),
-                np.asarray(self.target.position(t), dtype=float),
+                self.target_position(t),
                 self.ap.armed,
                 self.ap.mode,
                 self.ap.landed_state,

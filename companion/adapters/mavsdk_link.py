@@ -500,6 +500,16 @@ class MavsdkLink:
                 "takeoff",
             )
 
+    def stop_commanding(self) -> None:
+        """Stop sending setpoints and leave the vehicle's mode to whoever changed it (the pilot, a failsafe)."""
+        self._stop_commanding(OffboardState.IDLE)
+
+    async def hold(self) -> None:
+        """Stop commanding and put the vehicle in Hold (PX4 AUTO.LOITER), waiting until it shows Hold."""
+        self._stop_commanding(OffboardState.IDLE)
+        await self._action_call("hold")
+        await self.wait_until(lambda s: s.mode is VehicleMode.HOLD, self.params.command_timeout_s, "hold")
+
     async def land(self, wait: bool = True) -> None:
         """Land; with wait, until the autopilot has disarmed on the ground. Ends our offboard control."""
         self._stop_commanding(OffboardState.IDLE)

@@ -202,7 +202,7 @@ def test_the_policy_is_deterministic(rendered: RenderedCamera) -> None:
         for img in frames:
             c = obs.find_corners(img, roi)
             out.append(c)
-            roi = None if c is None else Roi(*c.mean(axis=0), 60.0, 60.0, 30.0)
+            roi = None if c is None else Roi(float(c[:, 0].mean()), float(c[:, 1].mean()), 60.0, 60.0, 30.0)
         s = obs.stats
         return out, (s.roi_hits, s.roi_misses, s.fast_searches, s.fast_hits, s.full_frame_searches)
 
@@ -211,5 +211,5 @@ def test_the_policy_is_deterministic(rendered: RenderedCamera) -> None:
     # THEN two runs give the same corners bit for bit and the same counts
     assert sa == sb
     assert [x is None for x in a] == [x is None for x in b]
-    assert all(x is None or np.array_equal(x, y) for x, y in zip(a, b, strict=True))
+    assert all(x is None or (y is not None and np.array_equal(x, y)) for x, y in zip(a, b, strict=True))
     assert sa[0] >= 4 and sa[4] >= 1

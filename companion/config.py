@@ -192,6 +192,9 @@ class SupervisorConfig:
     auto_takeoff: bool = False  # arm and take off by itself once ready (simulation)
     auto_start: bool = False  # start tracking by itself once airborne
     lost_action: StopAction = field(default=StopAction.HOLD)  # when the tracker reports the target lost
+    # The tracker holds in place once its search has timed out and reacquires by itself if the target comes back;
+    # only after this long without the target does the supervisor carry out lost_action.
+    lost_timeout_s: float = 20.0
     low_battery_fraction: float = 0.2  # remaining charge below this -> land
     ready_timeout_s: float = 60.0  # autopilot not ready this long -> failsafe
 
@@ -233,6 +236,7 @@ _SERVICE_LIMITS: dict[type, dict[str, Limit]] = {
         "takeoff_alt_m": Limit(lo=0.3, hi=50.0),
         "low_battery_fraction": Limit(lo=0.0, hi=1.0),
         "ready_timeout_s": Limit(lo=1.0, hi=3600.0),
+        "lost_timeout_s": Limit(lo=0.0, hi=3600.0),
     },
 }
 
@@ -254,6 +258,7 @@ _CORE_LIMITS: dict[type, dict[str, Limit]] = {
         "feedforward": Limit(lo=0.0, hi=1.5),
         "loss_confirm_s": Limit(lo=0.0, hi=5.0),
         "detection_timeout_s": Limit(lo=0.0, lo_open=True, hi=10.0),
+        "frame_timeout_s": Limit(lo=0.0, lo_open=True, hi=10.0),
         "image_margin_px": Limit(lo=0.0, hi=500.0),
         "recovery_margin_px": Limit(lo=0.0, hi=500.0),
         "recovery_timeout_factor": Limit(lo=0.0, lo_open=True, hi=20.0),

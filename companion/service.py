@@ -20,6 +20,8 @@ from __future__ import annotations
 import asyncio
 import collections
 import contextlib
+import dataclasses
+import json
 import logging
 import math
 import os
@@ -207,6 +209,7 @@ class Service:
         self._ftv_frames = 0
         self._ftv_detected = 0
         self._last_mode = Mode.IDLE
+        self._t_lost_s = math.inf
         self._yaw_rad = 0.0
         self._seen_t_capture_s = -math.inf
         self.bridge: MqttBridge | None = None
@@ -338,8 +341,10 @@ class Service:
                 self._event(
                     EventKind.MODE_SWITCH, f"{self._last_mode.value} -> {out.mode.value}", reason=out.switch.value
                 )
-            if tracking and out.mode is Mode.LOST and self._last_mode is not Mode.LOST:
-                self._trigger(Trigger.TARGET_LOST_TOO_LONG, "search timed out")
+            if out.mode is Mode.LOST and self._last_mode is not Mode.LOST:
+                self._t_lost_s = t
+            if tracking and out.mode is Mode.LOST and t - self._t_lost_s >= self.cfg.supervisor.lost_timeout_s:
+                self._trigger(Trigger.TARGET_LOST_TOO_LONG, f"target lost for {t - self._t_lost_s:.0f} s")
             self._last_mode = out.mode
             if tracking:
                 safe = self.safety.apply(t, out.v_cmd_ned_m_s, pursuer)
@@ -477,10 +482,13 @@ class Service:
             code = EXIT_FAILED if failures else EXIT_OK
         finally:
             self.notifier.stopping("stopping")
-            log.info("run summary: %s", self.summary())
+            summary = self.summary()
+            log.info("run summary: %s", json.dumps(summary))
             self.perception.stop()
             if self.flight_log is not None:
                 self.flight_log.close()
+                with contextlib.suppress(OSError):
+                    self.flight_log.path.with_suffix(".summary.json").write_text(json.dumps(summary, indent=1))
             try:
                 await asyncio.wait_for(self.link.close(), 10.0)
             except (LinkError, TimeoutError) as e:
@@ -489,18 +497,37 @@ class Service:
         return code
 
     def summary(self) -> dict[str, Any]:
+        """Counters and timing of this run (also written beside the flight log as *.summary.json)."""
         ob = self.observer.stats
+        iv = np.array(self.stats.tick_intervals_s)
+        lat = np.array(self.stats.frame_to_setpoint_s)
+
+        def pct(a: np.ndarray, q: float) -> float | None:
+            return float(np.percentile(a, q)) if len(a) else None
+
         return {
+            "tick_interval_ms": {"median": _ms(pct(iv, 50)), "p99": _ms(pct(iv, 99)), "max": _ms(pct(iv, 100))},
+            "frame_to_setpoint_ms": {"median": _ms(pct(lat, 50)), "p99": _ms(pct(lat, 99)), "n": len(lat)},
             "ticks": self.stats.ticks,
             "late_ticks": self.stats.late_ticks,
             "setpoints": self.stats.setpoints,
             "frames": self.stats.frames,
             "frames_detected": self.stats.frames_detected,
             "frames_no_pose": self.stats.frames_no_pose,
-            "observer": dict(ob.__dict__) if hasattr(ob, "__dict__") else str(ob),
-            "estimator": str(self.estimator.counters),
-            "camera": str(self.source.stats()),
+            "observer": dataclasses.asdict(ob),
+            "estimator": dataclasses.asdict(self.estimator.counters),
+            "camera_fps": _finite_or_none(self.source.stats().fps),
+            "camera_dropped": self.source.stats().dropped,
+            "flight_log_dropped": self.flight_log.dropped if self.flight_log is not None else 0,
         }
+
+
+def _ms(x: float | None) -> float | None:
+    return None if x is None else round(1000.0 * x, 3)
+
+
+def _finite_or_none(x: float) -> float | None:
+    return x if math.isfinite(x) else None
 
 
 class _Exit(Exception):

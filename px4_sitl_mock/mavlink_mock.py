@@ -11,6 +11,7 @@ raised, and commands for another system id are ignored like PX4 does.
 
 from __future__ import annotations
 
+import collections
 import contextlib
 import heapq
 import json
@@ -142,6 +143,8 @@ class MockAutopilot:
         self.received = 0
         self.setpoints_rejected = 0
         self.setpoints = 0
+        # arrival times (monotonic) of accepted setpoints: the setpoint rate and jitter as the autopilot sees them
+        self.setpoint_times: collections.deque[float] = collections.deque(maxlen=30000)
         self._running = True
         self._control = socket.create_server((control_host, 0))
         self._control.setblocking(False)
@@ -261,6 +264,7 @@ class MockAutopilot:
                 self.setpoints_rejected += 1
             else:
                 self.setpoints += 1
+                self.setpoint_times.append(now)
         elif t == "SET_MODE":
             if msg.target_system not in (0, SYSID):
                 return
@@ -491,6 +495,9 @@ class MockAutopilot:
                     "frames_sent": self.camera.frames_sent if self.camera else 0,
                 }
                 return out
+            if cmd == "setpoint_times":
+                since = float(args[0]) if args else -math.inf
+                return {"ok": True, "t_mono_s": [round(x, 6) for x in self.setpoint_times if x >= since]}
             if cmd == "target" and args == ["start"]:
                 self.world.start_target(time.monotonic())
                 return {"ok": True}

@@ -148,3 +148,13 @@ def test_yawed_camera_axis_sets_the_offset_direction():
     yaw = math.radians(90)
     tr = Tracker(TrackerParams(offset_m=1.5), TargetModelParams(), default_camera(), Geofence(), yaw_rad=yaw)
     assert np.allclose(tr.offset_ned_m, [0.0, 1.5, 0.0], atol=1e-12)
+
+
+def test_a_stalled_camera_counts_as_not_seeing_the_target():
+    """No frames at all (camera stopped): the target is not 'still visible' just because no frame said otherwise."""
+    tr = make(detection_timeout_s=0.3, frame_timeout_s=0.25)
+    see(tr, 0.0)
+    out = tr.update(0.2, PURSUER, est(0.2, IN_VIEW, t_upd=0.0))  # no frame for 0.2 s: within the timeouts
+    assert out.mode is Mode.VISUAL
+    out = tr.update(0.35, PURSUER, est(0.35, IN_VIEW, t_upd=0.0))  # 0.35 s without a frame
+    assert out.mode is Mode.RECOVERY and out.switch is SwitchReason.DETECTION_TIMEOUT

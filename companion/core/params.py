@@ -154,6 +154,7 @@ class TrackerParams:
     feedforward: float = 1.0  # fraction of the target's estimated velocity fed forward
     loss_confirm_s: float = 0.05  # predicted out of view and undetected for this long -> recovery
     detection_timeout_s: float = 0.3  # undetected this long, even if predicted in view -> recovery
+    frame_timeout_s: float = 0.25  # no frame at all this long (camera stalled): the time counts as undetected
     image_margin_px: float = 4.0  # a prediction this close to the image border counts as leaving view
     recovery_margin_px: float = 20.0  # the recovery pose keeps the reach box this far inside the image
     recovery_timeout_factor: float = 1.5  # recovery ends after this many t_R without reacquiring

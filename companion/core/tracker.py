@@ -111,6 +111,8 @@ class Tracker:
                 assert estimate is not None
                 in_view = self._predicted_in_view(estimate, pursuer)
                 gap = self._t_last_frame_s - self._t_last_det_s
+                if t_s - self._t_last_frame_s > self.p.frame_timeout_s:  # a stalled camera sees nothing
+                    gap = max(gap, t_s - self._t_last_det_s)
                 if not in_view and gap >= self.p.loss_confirm_s:
                     switch = SwitchReason.TARGET_LEFT_VIEW
                     self._lose(t_s, pursuer, estimate)

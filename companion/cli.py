@@ -15,6 +15,7 @@ import inspect
 import logging
 import sys
 from collections.abc import Sequence
+from pathlib import Path
 from typing import NoReturn
 
 from companion.config import CompanionConfig, ConfigError, load_config
@@ -55,7 +56,49 @@ def build_parser() -> argparse.ArgumentParser:
     run = sub.add_parser("run", help="run the service")
     run.add_argument("--config", required=True, metavar="FILE")
     _add_overrides(run)
+    rep = sub.add_parser("log-report", help="a flight log's metrics (as svt-sim prints them) and its plot")
+    rep.add_argument("log", metavar="LOG", help="a flight log CSV written by the service or svt-sim --log")
+    rep.add_argument("--plot", metavar="PNG", help="write the figure here")
+    rep.add_argument("--json", action="store_true", help="print one JSON object")
     return parser
+
+
+def _log_report(path: str, plot: str | None, as_json: bool) -> int:
+    import json
+
+    from companion.core.metrics import compute_metrics
+    from companion.flightlog import FlightLogError, read_flight_log
+
+    try:
+        log = read_flight_log(path)
+    except (FlightLogError, OSError) as e:
+        print(f"svt-companion: error: {e}", file=sys.stderr)
+        return EXIT_BAD_INPUT
+    if not log.ticks:
+        print(f"svt-companion: error: {path}: the log has no ticks", file=sys.stderr)
+        return EXIT_BAD_INPUT
+    m = compute_metrics(log.ticks).to_dict()
+    if plot:
+        from companion.plot import plot_run
+
+        plot_run(log.ticks, plot, Path(path).stem)
+    if as_json:
+        print(json.dumps(m, sort_keys=True))
+    else:
+
+        def f(k: str, fmt: str, scale: float = 1.0) -> str:
+            v = m.get(k)
+            return "n/a" if not isinstance(v, int | float) else format(scale * v, fmt)
+
+        print(f"{path}: {len(log.ticks)} ticks, {log.ticks[-1].t_s - log.ticks[0].t_s:.1f} s")
+        print(
+            f"  AE {f('ae_m', '.3f')} m   FTV {f('ftv', '.1f', 100)} %   tau_as {f('tau_as_s', '.2f')} s   "
+            f"d_max {f('d_max_m', '.2f')} m"
+        )
+        print(f"  switches {m.get('switches')}   loss episodes {m.get('loss_episodes')}")
+        if plot:
+            print(f"  plot: {plot}")
+    return 0
 
 
 def _load(path: str, overrides: Sequence[str], check_files: bool = True) -> CompanionConfig | None:
@@ -106,6 +149,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         if cfg is None:
             return EXIT_BAD_INPUT
         return _run(cfg)
+    if args.command == "log-report":
+        return _log_report(args.log, args.plot, args.json)
     raise AssertionError(args.command)  # argparse allows only the commands above
 
 

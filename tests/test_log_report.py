@@ -1,0 +1,35 @@
+"""`svt-companion log-report`: a flight log gives back the metrics and the plot of the run that wrote it."""
+
+from __future__ import annotations
+
+import json
+
+import pytest
+
+from companion.cli import main as companion_main
+from svt_sim.cli import main as sim_main
+
+
+def test_log_report_reproduces_the_simulators_metrics(tmp_path, capsys):
+    log = tmp_path / "run.csv"
+    assert (
+        sim_main(["run", "--camera", "geometric", "--duration", "8", "--speed-scale", "3", "--json", "--log", str(log)])
+        == 0
+    )
+    sim = json.loads(capsys.readouterr().out)
+    png = tmp_path / "run.png"
+    assert companion_main(["log-report", str(log), "--json", "--plot", str(png)]) == 0
+    rep = json.loads(capsys.readouterr().out)
+    for k in ("ae_m", "ftv", "switches", "loss_episodes", "d_max_m"):
+        assert rep[k] == pytest.approx(sim[k], rel=1e-9, abs=1e-12), k
+    assert png.stat().st_size > 10_000
+
+
+@pytest.mark.parametrize("content", [None, "garbage\n", "t_s,mode\n1,visual\n"])
+def test_a_bad_log_is_one_line_and_exit_2(tmp_path, capsys, content):
+    p = tmp_path / "bad.csv"
+    if content is not None:
+        p.write_text(content)
+    assert companion_main(["log-report", str(p)]) == 2
+    err = capsys.readouterr().err
+    assert len(err.strip().splitlines()) == 1 and "Traceback" not in err

@@ -311,6 +311,24 @@ def _plots(results: dict[Cell, list[dict[str, Any]]], out_dir: Path) -> None:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
+    t1 = [(s, o) for s, o in SCEN if _get(results, Cell(s, o, "svt")) and _get(results, Cell(s, o, "baseline"))]
+    if t1:
+        fig, axes = plt.subplots(1, 2, figsize=(10, 3.6))
+        x = np.arange(len(t1))
+        for k, (tr, dx) in enumerate((("svt", -0.2), ("baseline", 0.2))):
+            ftv = [100 * _mean(_get(results, Cell(s, o, tr)), "ftv") for s, o in t1]
+            ae = [_mean(_get(results, Cell(s, o, tr)), "ae_m") for s, o in t1]
+            axes[0].bar(x + dx, ftv, 0.4, label=tr, color=("tab:green", "tab:gray")[k])
+            axes[1].bar(x + dx, ae, 0.4, label=tr, color=("tab:green", "tab:gray")[k])
+        for ax, lbl in zip(axes, ("FTV (%)", "AE (m)"), strict=True):
+            ax.set_xticks(x, [Cell(s, o).name for s, o in t1], fontsize=8)
+            ax.set_ylabel(lbl)
+        axes[0].legend(fontsize=8)
+        axes[0].set_title("Table I: fraction of time visible")
+        axes[1].set_title("Table I: average tracking error")
+        fig.tight_layout()
+        fig.savefig(out_dir / "table1.png", dpi=110)
+        plt.close(fig)
     stress = [
         (c, rs)
         for c, rs in results.items()

@@ -244,8 +244,9 @@ def run_latency_bench(frames: int, seed: int = 0) -> dict[str, Any]:
     # service would freeze what it built at start-up the same way).
     gc.collect()
     gc.freeze()
-    # A fixed piece of work timed alongside: what the machine alone does to a constant cost (its p99 vs its median).
-    control_img = np.random.default_rng(seed).integers(0, 256, (120, 160), dtype=np.uint8)
+    # A fixed piece of work about as long as the pipeline's median, timed alongside: its p99 against its median is
+    # what the machine alone (preemption by other processes) does to a constant ~1 ms cost.
+    control_img = np.random.default_rng(seed).integers(0, 256, (480, 640), dtype=np.uint8)
     t_control: list[float] = []
     t_full: list[float] = []
     t_pipe: list[float] = []
@@ -272,7 +273,7 @@ def run_latency_bench(frames: int, seed: int = 0) -> dict[str, Any]:
             t_pipe.append(t1 - t0)
             t_full.append(t2 - t1)
         t0 = clock()
-        cv2.GaussianBlur(control_img, (0, 0), 2.0)
+        cv2.GaussianBlur(cv2.GaussianBlur(control_img, (0, 0), 2.0), (0, 0), 2.0)
         t_control.append(clock() - t0)
         path = (
             "roi_hit"
@@ -297,6 +298,7 @@ def run_latency_bench(frames: int, seed: int = 0) -> dict[str, Any]:
         "detection_agreement": agree / with_marker if with_marker else math.nan,
         "roi_hit_rate": st.roi_hits / with_marker if with_marker else math.nan,
         "control_workload_ms": _stats_ms(t_control),
+        "control_frames_over_3ms": int(sum(t > 3e-3 for t in t_control)),
         "pipeline_ms_by_path": {k: _stats_ms(v) for k, v in paths.items()},
         "observer": {
             "roi_hits": st.roi_hits,

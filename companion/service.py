@@ -253,6 +253,11 @@ class Service:
             return f"'{cmd.kind.value}' does nothing in state {self.supervisor.state.value}"
         return None
 
+    def request_stop(self, reason: str = "stop requested") -> None:
+        """The clean stop SIGTERM gives (the configured on_stop action, then exit), for a caller that embeds the
+        service; call it on the service's event loop (loop.call_soon_threadsafe from another thread)."""
+        self._trigger(Trigger.SHUTDOWN, reason)
+
     @property
     def _actions_log(self) -> list[Any]:
         return self.supervisor.history

@@ -16,6 +16,7 @@ import subprocess
 import sys
 import threading
 import time
+from collections.abc import Iterator
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
@@ -30,7 +31,19 @@ from px4_sitl_mock.scenarios import make_scenario
 from .mock_process import MockProcess, start_mock
 from .mosquitto import Mosquitto, mosquitto_available
 
-__all__ = ["FullStackConfig", "FullStackResult", "StatusListener", "run_fullstack", "start_service"]
+__all__ = [
+    "Flight",
+    "FullStackConfig",
+    "FullStackResult",
+    "StatusListener",
+    "fly",
+    "interval_stats",
+    "publish",
+    "run_fullstack",
+    "start_service",
+    "stop_service",
+    "wait_state",
+]
 
 REPO = Path(__file__).resolve().parent.parent
 SIM_CONFIG = REPO / "examples" / "sim.toml"
@@ -70,6 +83,7 @@ class StatusListener:
     def __init__(self, host: str, port: int, topic: str) -> None:
         self.host, self.port, self.topic = host, port, topic
         self.messages: list[tuple[float, str, Any]] = []
+        self.error: str | None = None  # why the subscription ended early (e.g. the broker went away)
         self._stop = threading.Event()
         self._ready = threading.Event()
         self._thread = threading.Thread(target=self._run, name="status-listener", daemon=True)
@@ -84,7 +98,16 @@ class StatusListener:
         self._thread.join(timeout=5.0)
 
     def _run(self) -> None:
-        asyncio.run(self._main())
+        import aiomqtt
+
+        try:
+            asyncio.run(self._main())
+        except (aiomqtt.MqttError, OSError) as e:  # the broker went away: keep what arrived, say why it ended
+            self.error = f"{type(e).__name__}: {e}"
+
+    @property
+    def alive(self) -> bool:
+        return self._thread.is_alive()
 
     async def _main(self) -> None:
         import aiomqtt
@@ -93,20 +116,60 @@ class StatusListener:
             await client.subscribe(self.topic, qos=1)
             self._ready.set()
             msgs = client.messages
-            while not self._stop.is_set():
-                try:
-                    m = await asyncio.wait_for(msgs.__anext__(), 0.2)
-                except (TimeoutError, asyncio.TimeoutError):
-                    continue
-                payload = m.payload if isinstance(m.payload, bytes | bytearray) else str(m.payload).encode()
-                try:
-                    body: Any = json.loads(payload)
-                except ValueError:
-                    body = payload.decode(errors="replace")
-                self.messages.append((time.monotonic(), str(m.topic), body))
+            # One pending read kept across turns: cancelling aiomqtt's __anext__ on a timeout (wait_for) can drop
+            # the message it had just taken from the queue.
+            pending: asyncio.Future[aiomqtt.Message] | None = None
+            try:
+                while not self._stop.is_set():
+                    if pending is None:
+                        pending = asyncio.ensure_future(msgs.__anext__())
+                    done, _ = await asyncio.wait({pending}, timeout=0.2)
+                    if not done:
+                        continue
+                    m, pending = pending.result(), None
+                    self._record(m)
+            finally:
+                if pending is not None:
+                    pending.cancel()
+                    with contextlib.suppress(asyncio.CancelledError, aiomqtt.MqttError):
+                        await pending
+
+    def _record(self, m: Any) -> None:
+        payload = m.payload if isinstance(m.payload, bytes | bytearray) else str(m.payload).encode()
+        try:
+            body: Any = json.loads(payload)
+        except ValueError:
+            body = payload.decode(errors="replace")
+        self.messages.append((time.monotonic(), str(m.topic), body))
 
     def of(self, suffix: str) -> list[Any]:
         return [b for _, t, b in self.messages if t.endswith("/" + suffix)]
+
+    def timed(self, suffix: str) -> list[tuple[float, Any]]:
+        """(arrival time, body) of the messages on topics ending in /suffix."""
+        return [(ta, b) for ta, t, b in list(self.messages) if t.endswith("/" + suffix)]
+
+    def wait_for(self, suffix: str, pred: Any, timeout_s: float, since: int = 0) -> Any:
+        """The first message on .../suffix, from the `since`-th message on, whose body satisfies pred."""
+        deadline = time.monotonic() + timeout_s
+        while True:
+            for _, t, b in list(self.messages)[since:]:
+                if t.endswith("/" + suffix) and pred(b):
+                    return b
+            if time.monotonic() > deadline:
+                raise TimeoutError(f"no matching message on .../{suffix} within {timeout_s:g} s")
+            time.sleep(0.02)
+
+
+def publish(host: str, port: int, topic: str, payload: bytes, *, qos: int = 1, timeout_s: float = 5.0) -> None:
+    """Publish one message from a short-lived client of its own (a ground station sending a command)."""
+    import aiomqtt
+
+    async def main() -> None:
+        async with aiomqtt.Client(host, port, timeout=timeout_s) as client:
+            await client.publish(topic, payload, qos=qos, timeout=timeout_s)
+
+    asyncio.run(asyncio.wait_for(main(), timeout_s))
 
 
 def start_service(mock: MockProcess, out_dir: Path, sets: list[str]) -> subprocess.Popen[bytes]:
@@ -128,8 +191,8 @@ def start_service(mock: MockProcess, out_dir: Path, sets: list[str]) -> subproce
     ]
     for s in sets:
         cmd += ["--set", s]
-    log = (out_dir / "service.log").open("ab")
-    return subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT)
+    with (out_dir / "service.log").open("ab") as log:  # the child keeps its own descriptor
+        return subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT)
 
 
 def _kill_if_running(proc: subprocess.Popen[bytes]) -> None:
@@ -278,6 +341,75 @@ def run_fullstack(cfg: FullStackConfig) -> FullStackResult:
             "availability": listener.of("availability") if listener is not None else [],
         },
     )
+
+
+@dataclass
+class Flight:
+    """A flight in progress: the mock, the service (a subprocess), and the broker and its listener when MQTT is on."""
+
+    mock: MockProcess
+    proc: subprocess.Popen[bytes]
+    out_dir: Path
+    broker: Mosquitto | None
+    listener: StatusListener | None
+    sets: list[str]
+    t_offboard_s: float = math.nan
+
+    @property
+    def prefix(self) -> str:
+        return "svt/sim1"
+
+    def command(self, payload: bytes | dict[str, Any], timeout_s: float = 5.0) -> dict[str, Any]:
+        """Send one command on .../cmd and return the next ack (commands are sent one at a time)."""
+        assert self.broker is not None and self.listener is not None, "MQTT is off in this flight"
+        raw = json.dumps(payload).encode() if isinstance(payload, dict) else payload
+        n = len(self.listener.messages)
+        publish(self.broker.host, self.broker.port, f"{self.prefix}/cmd", raw)
+        ack: dict[str, Any] = self.listener.wait_for("ack", lambda b: isinstance(b, dict), timeout_s, since=n)
+        return ack
+
+    def service_log(self, n: int = 40) -> str:
+        p = self.out_dir / "service.log"
+        return "\n".join(p.read_text(errors="replace").splitlines()[-n:]) if p.exists() else "(no service log)"
+
+    def flight_log(self) -> Path:
+        logs = sorted(self.out_dir.glob("flight-*.csv"))
+        if not logs:
+            raise RuntimeError(f"the service wrote no flight log (see {self.out_dir / 'service.log'})")
+        return logs[-1]
+
+
+@contextlib.contextmanager
+def fly(
+    out_dir: Path,
+    sets: tuple[str, ...] | list[str] = (),
+    mock_args: tuple[str, ...] | list[str] = ("--scenario", "ellip", "--offset", "1.0"),
+    *,
+    mqtt: bool = True,
+    until_offboard_s: float | None = 90.0,
+) -> Iterator[Flight]:
+    """Broker (if mqtt) + listener + mock + `svt-companion run` (examples/sim.toml); waits for OFFBOARD unless
+    until_offboard_s is None. Everything started here is stopped on exit (the service with SIGTERM, then SIGKILL)."""
+    out_dir.mkdir(parents=True, exist_ok=True)
+    all_sets = list(sets)
+    with contextlib.ExitStack() as stack:
+        broker: Mosquitto | None = None
+        listener: StatusListener | None = None
+        if mqtt:
+            broker = stack.enter_context(Mosquitto(out_dir))
+            all_sets += [f"mqtt.host={broker.host}", f"mqtt.port={broker.port}"]
+            listener = StatusListener(broker.host, broker.port, "svt/sim1/#")
+            listener.start()
+            stack.callback(listener.stop)
+        mock = stack.enter_context(start_mock(*mock_args))
+        proc = start_service(mock, out_dir, all_sets)
+        stack.callback(_kill_if_running, proc)
+        stack.callback(stop_service, proc)
+        f = Flight(mock, proc, out_dir, broker, listener, all_sets)
+        if until_offboard_s is not None:
+            wait_state(mock, lambda s: s["mode"] == "OFFBOARD", until_offboard_s, "the service starting OFFBOARD")
+            f.t_offboard_s = time.monotonic()
+        yield f
 
 
 def _fmt(v: Any, f: str) -> str:

@@ -38,7 +38,7 @@ import numpy as np
 
 from companion.adapters.camera_info import read_camera_info
 from companion.adapters.frames import CameraSourceParams, FrameSource, open_source
-from companion.adapters.mavsdk_link import LinkError, LinkEventKind, LinkParams, MavsdkLink
+from companion.adapters.mavsdk_link import LandedState, LinkError, LinkEventKind, LinkParams, MavsdkLink
 from companion.adapters.mqtt_bridge import Event, EventKind, MqttBridge, StatusSnapshot
 from companion.adapters.sdnotify import NotifyEnv, SdNotifier, TickRateGate
 from companion.commands import Command, CommandError, CommandKind, apply_set
@@ -462,7 +462,23 @@ class Service:
             print(f"svt-companion: error: {e}", flush=True)
             await self.link.close()
             return EXIT_FAILED
-        st = await self.link.wait_until(lambda s: s.t_last_telemetry_s > -math.inf, 10.0, "first telemetry")
+        # Whether the vehicle is flying decides everything after (a restart in the air must not arm and take off),
+        # and the landed state arrives in its own message, after the first position: wait for both.
+        try:
+            st = await self.link.wait_until(
+                lambda s: s.t_last_telemetry_s > -math.inf and s.landed is not LandedState.UNKNOWN,
+                10.0,
+                "first telemetry with the landed state",
+            )
+        except LinkError as e:
+            st = self.link.status()
+            if st.t_last_telemetry_s == -math.inf:
+                log.error("autopilot: %s", e)
+                print(f"svt-companion: error: {e}", flush=True)
+                await self.link.close()
+                return EXIT_FAILED
+            log.warning("autopilot: no landed state; treating the vehicle as possibly in the air")
+        in_air = st.in_air or st.landed is not LandedState.ON_GROUND
         if self.cfg.log.flight_log:
             self.cfg.log.dir.mkdir(parents=True, exist_ok=True)
             name = time.strftime("flight-%Y%m%d-%H%M%S.csv")
@@ -470,7 +486,7 @@ class Service:
                 self.cfg.log.dir / name, {"vehicle": self.cfg.vehicle.id, "tracker": self.cfg.tracker.kind}
             )
         self.perception.start()
-        self._trigger(Trigger.AUTOPILOT_CONNECTED_IN_AIR if st.in_air else Trigger.AUTOPILOT_CONNECTED)
+        self._trigger(Trigger.AUTOPILOT_CONNECTED_IN_AIR if in_air else Trigger.AUTOPILOT_CONNECTED)
         self.notifier.ready(f"{self.supervisor.state.value}")
         code = EXIT_OK
         try:

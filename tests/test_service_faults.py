@@ -201,15 +201,17 @@ def test_camera_stall_recovers_searches_holds_and_resumes_when_frames_return(tmp
         assert st["mode"] == "OFFBOARD" and np.linalg.norm(st["v_ned_m_s"]) < 0.1, st
         assert f.proc.poll() is None
         t_lost = time.monotonic()
-        f.mock.control("camera start")
         n2 = len(f.listener.messages)
+        f.mock.control("camera start")
         back = f.listener.wait_for("status", lambda b: b["mode"] == "visual" and b["visible"], 25.0, since=n2)
         assert back["state"] == "tracking" and back["target_ned_m"] is not None
         assert f.mock.state()["mode"] == "OFFBOARD"
-        switches = [e for e in f.listener.of("event") if isinstance(e, dict) and e["kind"] == "mode_switch"]
-        assert any(e["message"] == "lost -> visual" for e in switches) or any(
-            e["message"].endswith("-> visual") for e in switches[-3:]
-        ), switches
+        f.listener.wait_for(
+            "event",
+            lambda e: e["kind"] == "mode_switch" and e["data"].get("reason") == "reacquired",
+            3.0,
+            since=n2,
+        )
         time.sleep(1.0)
         code = stop_service(f.proc)
         assert code == 0, f.service_log()

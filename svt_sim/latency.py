@@ -252,26 +252,34 @@ def run_latency_bench(frames: int, seed: int = 0) -> dict[str, Any]:
     t_pipe: list[float] = []
     with_marker = agree = 0
     paths: dict[str, list[float]] = {"roi_hit": [], "marker_found_outside_roi": [], "marker_not_found": []}
-    clock = time.perf_counter
+    clock, cpu = time.perf_counter, time.thread_time
+    cpu_full: list[float] = []
+    cpu_pipe: list[float] = []
     for k, (fr, img) in enumerate(replay_frames(rec)):
         v = fr.motion.v_pursuer_ned_m_s if fr.motion is not None else np.zeros(3)
         hits0 = pipe.observer.stats.roi_hits
+        # Wall time is the figure; this thread's CPU time beside it shows what the work itself cost, without the
+        # time the scheduler gave to other processes.
         if k % 2 == 0:
-            t0 = clock()
+            t0, c0 = clock(), cpu()
             c_ref = _full_frame_corners(ref, img)
-            t1 = clock()
+            t1, c1 = clock(), cpu()
             c_pipe = pipe.step(fr.t_capture_s, img, fr.pose, v)
-            t2 = clock()
+            t2, c2 = clock(), cpu()
             t_full.append(t1 - t0)
             t_pipe.append(t2 - t1)
+            cpu_full.append(c1 - c0)
+            cpu_pipe.append(c2 - c1)
         else:
-            t0 = clock()
+            t0, c0 = clock(), cpu()
             c_pipe = pipe.step(fr.t_capture_s, img, fr.pose, v)
-            t1 = clock()
+            t1, c1 = clock(), cpu()
             c_ref = _full_frame_corners(ref, img)
-            t2 = clock()
+            t2, c2 = clock(), cpu()
             t_pipe.append(t1 - t0)
             t_full.append(t2 - t1)
+            cpu_pipe.append(c1 - c0)
+            cpu_full.append(c2 - c1)
         t0 = clock()
         cv2.GaussianBlur(cv2.GaussianBlur(control_img, (0, 0), 2.0), (0, 0), 2.0)
         t_control.append(clock() - t0)
@@ -297,6 +305,8 @@ def run_latency_bench(frames: int, seed: int = 0) -> dict[str, Any]:
         "pipeline_frames_over_3ms": int(sum(t > 3e-3 for t in t_pipe)),
         "detection_agreement": agree / with_marker if with_marker else math.nan,
         "roi_hit_rate": st.roi_hits / with_marker if with_marker else math.nan,
+        "full_frame_detect_cpu_ms": _stats_ms(cpu_full),
+        "pipeline_cpu_ms": _stats_ms(cpu_pipe),
         "control_workload_ms": _stats_ms(t_control),
         "control_frames_over_3ms": int(sum(t > 3e-3 for t in t_control)),
         "pipeline_ms_by_path": {k: _stats_ms(v) for k, v in paths.items()},

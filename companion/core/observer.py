@@ -9,7 +9,7 @@ there is no prediction. Corners found in the ROI are offset back to full-image p
 whichever way it was found.
 
 `FullFrameSearch.BUDGETED` (the pipeline's policy, docs/perception.md) makes the full-frame search cheap: one
-adaptive-threshold scale instead of three and no candidates under 16 px a side (~1/5 of the cost), then the full
+adaptive-threshold scale instead of three and no candidates under 16 px a side (~1/4 of the cost), then the full
 detector again on a crop around what it found, so the corners are the ones a full-frame `detectMarkers` would give.
 The full detector runs on the whole frame only after `full_search_interval` frames in a row without the marker, and
 then once per that many frames while it stays lost.
@@ -87,7 +87,7 @@ class Roi:
 
 _DECIMATE_SIDE_PX = 32.0
 # The filter's prediction lags a hard-turning target by up to ~5 of its own sigmas (Ellip at x2.5: centre error
-# median 2.2 sigma, p99 4.9); 3 sigma plus the margin covers all but reacquisitions, at ~5 % of the frame's area.
+# median 2.2 sigma, p99 4.9); 3 sigma plus the margin covers all but reacquisitions, a window of ~4 % of the frame.
 ROI_SIGMAS = 3.0
 _ROI_TWO_SCALE_MIN_SIDE_PX = 32.0
 _FAST_MIN_SIDE_PX = 16.0  # the cheap search's smallest marker: 0.16 m at ~4.5 m with the reference camera
@@ -104,7 +104,7 @@ class FullFrameSearch(enum.Enum):
     FULL = "full"  # search the full frame at full resolution (~5-6 ms on a cluttered 640x480 frame, one thread)
     COARSE = "coarse"  # only at half resolution (~1/4 of the cost; a marker under ~30 px a side, ~2.4 m, is missed)
     COARSE_THEN_FULL = "coarse_then_full"  # half resolution first, the full frame if that finds nothing
-    # One threshold scale at full resolution (~1/5 of the cost), the marker re-detected by the full detector on a
+    # One threshold scale at full resolution (~1/4 of the cost), the marker re-detected by the full detector on a
     # crop; the full detector on the whole frame only every `full_search_interval` frames while the marker is lost.
     BUDGETED = "budgeted"
 
@@ -262,10 +262,9 @@ class MarkerObserver:
         m = max(_CROP_MARGIN_PX, 0.5 * side)
         x0, y0 = max(0, math.floor(rough[:, 0].min() - m)), max(0, math.floor(rough[:, 1].min() - m))
         x1, y1 = min(w, math.ceil(rough[:, 0].max() + m) + 1), min(h, math.ceil(rough[:, 1].max() + m) + 1)
-        exact = self._search(image_gray[y0:y1, x0:x1], x0, y0)
-        # The full detector rejecting what the one-scale one accepted is rare (a marker cut by the image border at
-        # another threshold); its corners are still full-resolution detectMarkers corners, only unrefined.
-        return exact if exact is not None else rough
+        # Only the full detector's corners leave the observer (the one-scale ones are unrefined, ~0.5 px inside). A
+        # crop is at least as permissive as the whole frame for it (its size limits are relative to the image).
+        return self._search(image_gray[y0:y1, x0:x1], x0, y0)
 
     def _search_budgeted(self, image_gray: U8) -> F64 | None:
         h = image_gray.shape[0]

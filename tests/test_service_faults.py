@@ -77,6 +77,9 @@ def test_kill_9_in_flight_holds_and_a_restart_does_not_resume_until_commanded(tm
             assert setpoints_between(f.mock, t_restart, time.monotonic()) == []
             restarted = [b for b in f.listener.of("status")[n:] if isinstance(b, dict)]
             assert {b["state"] for b in restarted} == {"holding"}
+            # the new session said online after the old one's will (if any) said offline
+            avail = [b for _, t, b in f.listener.messages[n:] if t.endswith("/availability")]
+            assert avail and avail[-1] == "online", avail
 
             # only a command brings it back into OFFBOARD
             ack = f.command({"id": "resume-1", "command": "start"})
@@ -302,3 +305,19 @@ def test_a_bad_config_exits_2_with_one_line_before_anything_connects(tmp_path: P
         assert not (tmp_path / "logs").exists() or not any((tmp_path / "logs").iterdir())
     finally:
         broker.close()
+
+
+@pytest.mark.xfail(
+    strict=True,
+    reason="companion.config._resolve maps an absolute path to None: an absolute mqtt.password_file or "
+    "mqtt.tls.*_file (as in examples/drone.toml) is silently dropped, so a bad one passes and the service connects",
+)
+def test_absolute_mqtt_secret_paths_are_kept_and_checked(tmp_path: Path) -> None:
+    from companion.config import ConfigError
+
+    empty = tmp_path / "password"
+    empty.write_text("")
+    cfg = load_config(SIM_CONFIG, ["mqtt.host=127.0.0.1", "mqtt.username=svt", f"mqtt.password_file={empty}"])
+    assert cfg.mqtt.password_file == empty
+    with pytest.raises(ConfigError):
+        load_config(SIM_CONFIG, ["mqtt.host=127.0.0.1", "mqtt.username=svt", f"mqtt.password_file={tmp_path / 'no'}"])

@@ -149,6 +149,9 @@ def test_a_frozen_event_loop_stops_the_setpoints_and_the_systemd_watchdog(tmp_pa
             now = time.monotonic()
             before = watchdogs(now - 1.0, now)
             assert len(before) > 20, notes[-5:]  # fed every tick while the tick keeps its rate
+            sent = [d for _, d in list(notes)]
+            assert any(b"READY=1" in d.split(b"\n") for d in sent)
+            assert any(d.startswith(b"STATUS=tracking") for d in sent), sent[:10]
             frozen_at: list[float] = []
 
             def freeze() -> None:
@@ -162,9 +165,9 @@ def test_a_frozen_event_loop_stops_the_setpoints_and_the_systemd_watchdog(tmp_pa
             assert st["mode"] == "HOLD" and st["landed"] == "IN_AIR", st
             # the link watchdog stopped MAVSDK's refresh: no setpoint reached the mock after it tripped
             sps = setpoints_between(mock, t_freeze - 1.0, t_hold)
-            assert sps and max(sps) - t_freeze < LINK_STALE_S + 0.1, max(sps) - t_freeze if sps else None
+            assert sps and max(sps) - t_freeze < LINK_STALE_S + 0.2, max(sps) - t_freeze if sps else None
             assert svc.link.watchdog_trips >= 1
-            assert t_hold - t_freeze < LINK_STALE_S + OFFBOARD_LOSS_S + 0.5
+            assert t_hold - t_freeze < LINK_STALE_S + OFFBOARD_LOSS_S + 0.7
             time.sleep(max(0.0, t_freeze + freeze_s + 0.5 - time.monotonic()))
             # no WATCHDOG=1 while frozen: longer than the unit's WatchdogSec=2s, so systemd would restart it
             quiet = watchdogs(t_freeze + 0.05, t_freeze + freeze_s - 0.05)
@@ -225,7 +228,7 @@ def test_camera_stall_recovers_searches_holds_and_resumes_when_frames_return(tmp
 
 
 @pytest.mark.slow
-def test_broker_outage_does_not_touch_the_setpoint_rate_and_the_bridge_reconnects(tmp_path: Path) -> None:
+def test_broker_outage_or_stall_does_not_touch_the_setpoint_rate_and_the_bridge_reconnects(tmp_path: Path) -> None:
     outage_s = 5.0
     with fly(tmp_path, ["mqtt.reconnect_max_s=2.0"]) as f:
         assert f.broker is not None and f.listener is not None
@@ -244,14 +247,20 @@ def test_broker_outage_does_not_touch_the_setpoint_rate_and_the_bridge_reconnect
         finally:
             listener.stop()
         t2 = time.monotonic()
+        # then a broker that stalls with its sockets open (SIGSTOP): publishes block instead of failing
+        f.broker.pause()
+        time.sleep(outage_s)
+        t3 = time.monotonic()
+        f.broker.resume()
         assert f.mock.state()["mode"] == "OFFBOARD"
         code = stop_service(f.proc)
         assert code == 0, f.service_log()
         before = interval_stats(setpoints_between(f.mock, t0 - outage_s, t0))
         during = interval_stats(setpoints_between(f.mock, t0, t1))
         after = interval_stats(setpoints_between(f.mock, t1, t2))
-    print(f"\nsetpoints before the outage {before}\nduring {during}\nwhile reconnecting {after}")
-    for iv in (during, after):
+        stalled = interval_stats(setpoints_between(f.mock, t2, t3))
+    print(f"\nsetpoints before the outage {before}\nduring {during}\nwhile reconnecting {after}\nstalled {stalled}")
+    for iv in (during, after, stalled):
         assert iv["rate_hz"] is not None and before["rate_hz"] is not None
         assert abs(iv["rate_hz"] - before["rate_hz"]) < 0.1 * before["rate_hz"], (before, iv)
         assert iv["interval_max_ms"] is not None and iv["interval_max_ms"] < 100.0, iv

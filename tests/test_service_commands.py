@@ -100,6 +100,7 @@ def test_bad_commands_change_nothing_a_valid_set_moves_the_standoff_and_hold_hol
     assert after and set(np.round(after, 6)) == {1.5}
 
 
+@pytest.mark.slow
 def test_commands_disabled_in_the_config_are_refused_and_nothing_moves(tmp_path: Path) -> None:
     sets = ["mqtt.commands_enabled=false", "supervisor.auto_takeoff=false", "supervisor.auto_start=false"]
     with fly(tmp_path, sets, until_offboard_s=None) as f:

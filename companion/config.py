@@ -603,13 +603,13 @@ def _resolve(cfg: CompanionConfig, base: Path) -> CompanionConfig:
     """Relative paths are relative to the config file's directory."""
 
     def r(p: Path | None) -> Path | None:
-        return None if p is None or p.is_absolute() else base / p
+        return p if p is None or p.is_absolute() else base / p
 
     tls = dataclasses.replace(cfg.mqtt.tls, ca_file=r(cfg.mqtt.tls.ca_file), cert_file=r(cfg.mqtt.tls.cert_file))
     tls = dataclasses.replace(tls, key_file=r(cfg.mqtt.tls.key_file))
     mqtt = dataclasses.replace(cfg.mqtt, password_file=r(cfg.mqtt.password_file), tls=tls)
-    camera = dataclasses.replace(cfg.camera, calibration=r(cfg.camera.calibration) or cfg.camera.calibration)
-    log = dataclasses.replace(cfg.log, dir=r(cfg.log.dir) or cfg.log.dir)
+    camera = dataclasses.replace(cfg.camera, calibration=base / cfg.camera.calibration)
+    log = dataclasses.replace(cfg.log, dir=base / cfg.log.dir)
     return dataclasses.replace(cfg, mqtt=mqtt, camera=camera, log=log)
 
 

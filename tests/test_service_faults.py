@@ -316,11 +316,6 @@ def test_a_bad_config_exits_2_with_one_line_before_anything_connects(tmp_path: P
         broker.close()
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="companion.config._resolve maps an absolute path to None: an absolute mqtt.password_file or "
-    "mqtt.tls.*_file (as in examples/drone.toml) is silently dropped, so a bad one passes and the service connects",
-)
 def test_absolute_mqtt_secret_paths_are_kept_and_checked(tmp_path: Path) -> None:
     from companion.config import ConfigError
 

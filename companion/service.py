@@ -343,8 +343,22 @@ class Service:
             mode = out.mode
             recovery = out.recovery
             if out.switch is not None:
+                extra: dict[str, Any] = {}
+                if out.recovery is not None and out.mode is Mode.RECOVERY:
+                    # the paper's Definition 1, reported with every recovery
+                    rp = out.recovery
+                    extra = {
+                        "recoverable": rp.recoverable,
+                        "time_to_reach_s": round(rp.time_to_reach_s, 3),
+                        "clamped": rp.clamped,
+                        "shortfall_m": round(rp.shortfall_m, 3),
+                        "corners_in_view": rp.corners_in_view,
+                    }
                 self._event(
-                    EventKind.MODE_SWITCH, f"{self._last_mode.value} -> {out.mode.value}", reason=out.switch.value
+                    EventKind.MODE_SWITCH,
+                    f"{self._last_mode.value} -> {out.mode.value}",
+                    reason=out.switch.value,
+                    **extra,
                 )
             if out.mode is Mode.LOST and self._last_mode is not Mode.LOST:
                 self._t_lost_s = t

@@ -95,6 +95,8 @@ _FAST_INSTEAD_OF_ROI_AREA = 0.2  # of the frame: above it, BUDGETED searches the
 _LOST_AFTER_MISSES = 3  # frames in a row without the marker after which BUDGETED counts it lost
 _LOST_ROI_AREA = 0.05  # the largest window around the prediction still searched once the marker is lost
 _BAND_OVERLAP_PX = 64
+_TRACK_FRAMES = 10  # frames after the last sighting during which its neighbourhood is searched
+_TRACK_GROWTH_PX = 12.0  # ... grown by this much per frame since (a marker moves a few px a frame in the image)
 _CROP_MARGIN_PX = 24  # around a found marker: beyond the largest threshold window (23 px) and the border rule
 
 
@@ -121,6 +123,7 @@ class ObserverStats:
     coarse_searches: int = 0  # half-resolution full-frame searches (FullFrameSearch.COARSE*)
     fast_searches: int = 0  # one-scale full-frame searches (FullFrameSearch.BUDGETED)
     fast_hits: int = 0  # ... that found the marker
+    track_hits: int = 0  # BUDGETED: found around where it was last seen after the ROI missed
     full_searches_skipped: int = 0  # frames where BUDGETED left the marker unfound rather than search in full
     other_ids_ignored: int = 0  # markers of the dictionary with another id
 
@@ -189,6 +192,7 @@ class MarkerObserver:
         self.stats = ObserverStats()
         self._frames_unfound = 0  # BUDGETED: misses since the marker was last found or the frame searched in full
         self._misses = 0  # frames in a row without the marker
+        self._last_corners: F64 | None = None
         dictionary = cv2.aruco.getPredefinedDictionary(_dictionary_id(marker.dictionary))
         params = cv2.aruco.DetectorParameters()
         # SUBPIX: ~3 mm at 1 m instead of corners ~0.55 px inside and a 2-6 % range bias (vision-and-libs.md).
@@ -266,6 +270,27 @@ class MarkerObserver:
         # crop is at least as permissive as the whole frame for it (its size limits are relative to the image).
         return self._search(image_gray[y0:y1, x0:x1], x0, y0)
 
+    def _search_track(self, image_gray: U8) -> F64 | None:
+        """A window around where the marker was last seen, grown with the frames since: the image-space track
+        catches what a lagging prediction misses (a hard-turning target seen blurred at range, where the cheap
+        search is weakest)."""
+        last = self._last_corners
+        if last is None or self._misses >= _TRACK_FRAMES:
+            return None
+        h, w = image_gray.shape
+        side = float(np.max(np.linalg.norm(last - np.roll(last, 1, axis=0), axis=1)))
+        m = side + _TRACK_GROWTH_PX * (self._misses + 1)
+        x0, y0 = max(0, math.floor(last[:, 0].min() - m)), max(0, math.floor(last[:, 1].min() - m))
+        x1, y1 = min(w, math.ceil(last[:, 0].max() + m) + 1), min(h, math.ceil(last[:, 1].max() + m) + 1)
+        if x1 - x0 < 8 or y1 - y0 < 8:
+            return None
+        det = self._roi_detector if side >= _ROI_TWO_SCALE_MIN_SIDE_PX else self._detector
+        corners = self._search(image_gray[y0:y1, x0:x1], x0, y0, detector=det)
+        if corners is None or not self._clear_of_edges(corners, (x0, y0, x1, y1), w, h):
+            return None
+        self.stats.track_hits += 1
+        return corners
+
     def _search_budgeted(self, image_gray: U8) -> F64 | None:
         h = image_gray.shape[0]
         if self._misses < _LOST_AFTER_MISSES:
@@ -296,6 +321,7 @@ class MarkerObserver:
         corners = self._find_corners(image_gray, roi)
         if corners is not None:
             self._frames_unfound = self._misses = 0
+            self._last_corners = corners
         else:
             self._misses += 1
         return corners
@@ -325,6 +351,9 @@ class MarkerObserver:
                         return corners
                     self.stats.roi_misses += 1
         if self.full_frame is FullFrameSearch.BUDGETED:
+            tracked = self._search_track(image_gray)
+            if tracked is not None:
+                return tracked
             return self._search_budgeted(image_gray)
         if self.full_frame is not FullFrameSearch.FULL:
             self.stats.coarse_searches += 1

@@ -213,3 +213,22 @@ def test_the_policy_is_deterministic(rendered: RenderedCamera) -> None:
     assert [x is None for x in a] == [x is None for x in b]
     assert all(x is None or (y is not None and np.array_equal(x, y)) for x, y in zip(a, b, strict=True))
     assert sa[0] >= 4 and sa[4] >= 1
+
+
+def test_a_lagging_prediction_is_caught_around_the_last_sighting(rendered: RenderedCamera) -> None:
+    # GIVEN the marker found at (300, 240), then 30 px further on while the prediction lags 90 px behind
+    pose = looking_north((-1.0, 0.0, -1.5))
+    first = rendered.render(pose, target_at_pixel(pose, 300.0, 240.0, 2.6))
+    moved_p = target_at_pixel(pose, 330.0, 250.0, 2.6)
+    moved = rendered.render(pose, moved_p)
+    obs = MarkerObserver(CAM, MARKER, full_frame=BUDGETED)
+    assert obs.find_corners(first, None) is not None
+    lagging = obs.roi_from_prediction(target_at_pixel(pose, 240.0, 240.0, 2.6), 0.01, pose)
+    # WHEN the next frame is searched with the lagging ROI
+    got = obs.find_corners(moved, lagging)
+    ref = full_frame(moved)
+    # THEN the window around the last sighting finds it, at the full frame's corners, without a frame-wide search
+    assert got is not None and ref is not None
+    assert np.max(np.abs(got - ref)) < 1.0
+    s = obs.stats
+    assert (s.roi_misses, s.track_hits, s.fast_searches) == (1, 1, 1)  # the one fast search was the first frame's

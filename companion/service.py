@@ -190,7 +190,9 @@ class Service:
         self.observer = MarkerObserver(self.camera, cfg.marker, use_roi=True)
         self.perception = Perception(self.source, self.observer, self.link)
         self.estimator = TargetEstimator(cfg.estimator)
-        self.tracker = Tracker(cfg.tracker, cfg.target_model, self.camera, cfg.safety.geofence)
+        self.tracker = Tracker(
+            cfg.tracker, cfg.target_model, self.camera, cfg.safety.geofence, marker_size_m=cfg.marker.size_m
+        )
         self.safety = SafetyFilter(cfg.safety)
         dt = 1.0 / cfg.control.rate_hz
         self.shaper = VelocityShaper(replace(cfg.shaper, dt_s=dt))
@@ -277,7 +279,12 @@ class Service:
                 st = link.latest_pose()
                 self._yaw_rad = st.yaw_rad if st is not None else 0.0
                 self.tracker = Tracker(
-                    self.tracker.p, self.tracker.tm, self.camera, self.cfg.safety.geofence, yaw_rad=self._yaw_rad
+                    self.tracker.p,
+                    self.tracker.tm,
+                    self.camera,
+                    self.cfg.safety.geofence,
+                    yaw_rad=self._yaw_rad,
+                    marker_size_m=self.cfg.marker.size_m,
                 )
                 self._last_mode = Mode.IDLE
                 self.shaper.reset(np.zeros(3), np.zeros(3))

@@ -157,7 +157,7 @@ def run_flight(cfg: SimConfig) -> FlightResult:
 
     pursuer = PursuerSim(cfg.pursuer, p0, yaw_rad=yaw)
     estimator = TargetEstimator(cfg.estimator)
-    tracker = Tracker(tracker_params, cfg.target_model, cfg.camera, fence, yaw_rad=yaw)
+    tracker = Tracker(tracker_params, cfg.target_model, cfg.camera, fence, yaw_rad=yaw, marker_size_m=cfg.marker.size_m)
     safety = SafetyFilter(cfg.safety)
     shaper = VelocityShaper(ShaperParams(dt_ctrl, cfg.shaper_a_max_m_s2, cfg.shaper_j_max_m_s3))
     observer = MarkerObserver(cfg.camera, cfg.marker, use_roi=cfg.use_roi)

@@ -153,7 +153,7 @@ class TrackerParams:
     gain_1_s: float = 1.5  # proportional gain on the position error, 1/s
     feedforward: float = 1.0  # fraction of the target's estimated velocity fed forward
     loss_confirm_s: float = 0.05  # predicted out of view and undetected for this long -> recovery
-    detection_timeout_s: float = 0.3  # undetected this long, even if predicted in view -> recovery
+    detection_timeout_s: float = 1.0  # undetected this long -> recovery, even if its reach still fits the image
     frame_timeout_s: float = 0.25  # no frame at all this long (camera stalled): the time counts as undetected
     image_margin_px: float = 4.0  # a prediction this close to the image border counts as leaving view
     recovery_margin_px: float = 20.0  # the recovery pose keeps the reach box this far inside the image
@@ -176,11 +176,13 @@ class TrackerParams:
 
 @dataclass(frozen=True)
 class ShaperParams:
-    """Ruckig velocity shaping. Defaults: PX4's MPC_ACC_HOR (3 m/s^2) and MPC_JERK_AUTO-like jerk."""
+    """Ruckig velocity shaping. Defaults: PX4's multicopter defaults MPC_ACC_HOR = 3 m/s^2 and MPC_ACC_DOWN_MAX =
+    3 m/s^2 (up: 4) on every axis, so the companion is not the vehicle's bottleneck; jerk 15 m/s^3 reaches full
+    acceleration in 0.2 s."""
 
     dt_s: float = 0.02  # the control period
-    a_max_m_s2: tuple[float, float, float] = (3.0, 3.0, 2.0)
-    j_max_m_s3: tuple[float, float, float] = (15.0, 15.0, 10.0)
+    a_max_m_s2: tuple[float, float, float] = (3.0, 3.0, 3.0)
+    j_max_m_s3: tuple[float, float, float] = (15.0, 15.0, 15.0)
 
     def __post_init__(self) -> None:
         _require(_finite(self.dt_s) and self.dt_s > 0, f"shaper dt must be > 0 s, got {self.dt_s}")

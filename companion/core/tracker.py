@@ -1,10 +1,11 @@
 """The Switched Visual Tracker's mode machine, and the Baseline it is compared with (paper section 2).
 
 VISUAL: fly to target - offset along the camera axis, feeding the estimated target velocity forward; the speed
-along the camera axis is limited to vmax (the paper's tracking-rate parameter). A frame or two without a detection
-is not a loss: the filter's prediction carries the pursuer through it. The target counts as lost when its
-prediction leaves the image and no frame has confirmed it for `loss_confirm_s`, or when no frame has detected it
-for `detection_timeout_s`.
+along the camera axis is limited to vmax (the paper's tracking-rate parameter). Frames without a detection are not
+a loss by themselves: the filter's prediction carries the pursuer through them. The target counts as lost, after
+`loss_confirm_s` without a detection, when its prediction leaves the image, or when the reach box of everywhere it
+can have gone since its last detection no longer fits the image (the paper's visibility criterion applied to what
+is known); and in any case after `detection_timeout_s` without a detection.
 
 RECOVERY (SVT): from the estimate at the loss, the target's reach box over t_R; fly to the pose from which the whole
 box is in view (clamped to the geofence), at the pursuer's own speed limit. A detection switches back to VISUAL.
@@ -55,12 +56,14 @@ class Tracker:
         camera: CameraModel,
         geofence: Geofence,
         yaw_rad: float = 0.0,
+        marker_size_m: float = 0.16,
     ) -> None:
         self.p = params
         self.tm = target_model
         self.camera = camera
         self.geofence = geofence
         self.yaw_rad = yaw_rad
+        self.marker_size_m = marker_size_m
         self.axis_ned = np.array([math.cos(yaw_rad), math.sin(yaw_rad), 0.0])  # horizontal camera axis
         self.mode = Mode.IDLE
         self._t_mode_s = -math.inf
@@ -115,6 +118,11 @@ class Tracker:
                     gap = max(gap, t_s - self._t_last_det_s)
                 if not in_view and gap >= self.p.loss_confirm_s:
                     switch = SwitchReason.TARGET_LEFT_VIEW
+                    self._lose(t_s, pursuer, estimate)
+                elif gap >= self.p.loss_confirm_s and not self._reach_in_view(t_s, estimate, pursuer):
+                    # Undetected frames alone (blur, range) are no reason to back away while everywhere the
+                    # target can have gone since its last detection is still in the image; once it is not, it is.
+                    switch = SwitchReason.REACH_LEFT_VIEW
                     self._lose(t_s, pursuer, estimate)
                 elif gap >= self.p.detection_timeout_s:
                     switch = SwitchReason.DETECTION_TIMEOUT
@@ -197,6 +205,29 @@ class Tracker:
         x0, x1, y0, y1 = self._bounds
         # compare in normalized coordinates: distortion is small at the margin this test uses
         return bool(x0 <= q[0] / q[2] <= x1 and y0 <= q[1] / q[2] <= y1)
+
+    def _reach_in_view(self, t_s: float, est: TargetEstimate, pursuer: PursuerState) -> bool:
+        """Does the box of positions the target can have reached since its last detection lie inside the image?"""
+        dt = max(0.0, t_s - est.t_last_update_s)
+        sig = np.sqrt(np.clip(np.diag(est.P), 0.0, None))
+        box = reach_box(
+            est.p_ned_m - est.v_ned_m_s * dt,
+            est.v_ned_m_s,
+            self.tm.a_max_m_s2,
+            dt,
+            sigma_p_m=sig[:3],
+            sigma_v_m_s=sig[3:],
+            n_sigma=self.tm.sigma_widen,
+        )
+        pose = Pose(pursuer.p_ned_m, rot_ned_from_body(pursuer.roll_rad, pursuer.pitch_rad, pursuer.yaw_rad))
+        q = self.camera.ned_to_cam(box.corners(), pose)
+        if np.any(q[:, 2] <= 1e-6):
+            return False
+        x0, x1, y0, y1 = self._bounds
+        # the whole marker must fit: shrink the image by the marker's half size at each corner's depth
+        hx = 0.5 * self.marker_size_m / q[:, 2]
+        x, y = q[:, 0] / q[:, 2], q[:, 1] / q[:, 2]
+        return bool(np.all((x - hx >= x0) & (x + hx <= x1) & (y - hx >= y0) & (y + hx <= y1)))
 
     def _visual_command(self, t_s: float, pursuer: PursuerState, est: TargetEstimate) -> F64:
         p_want = est.p_ned_m - self.offset_ned_m

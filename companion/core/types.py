@@ -86,6 +86,7 @@ class SwitchReason(enum.Enum):
     FIRST_DETECTION = "first_detection"
     REACQUIRED = "reacquired"
     TARGET_LEFT_VIEW = "target_left_view"  # prediction leaves the image and no detection confirms it
+    REACH_LEFT_VIEW = "reach_left_view"  # undetected, and where it can have gone since no longer fits the image
     DETECTION_TIMEOUT = "detection_timeout"  # no detection for too long although predicted in view
     RECOVERY_TIMEOUT = "recovery_timeout"
     SEARCH_TIMEOUT = "search_timeout"

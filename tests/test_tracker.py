@@ -158,3 +158,34 @@ def test_a_stalled_camera_counts_as_not_seeing_the_target():
     assert out.mode is Mode.VISUAL
     out = tr.update(0.35, PURSUER, est(0.35, IN_VIEW, t_upd=0.0))  # 0.35 s without a frame
     assert out.mode is Mode.RECOVERY and out.switch is SwitchReason.DETECTION_TIMEOUT
+
+
+def test_undetected_frames_are_coasted_through_while_the_reach_fits_the_image():
+    """Blur or range can make the detector miss a target that is in view: no recovery for that alone."""
+    tr = make()
+    see(tr, 0.0)
+    for i in range(1, 30):  # 0.29 s of frames without a detection, target straight ahead, small uncertainty
+        tr.notify_frame(0.01 * i, False)
+        out = tr.update(0.01 * i, PURSUER, est(0.01 * i, IN_VIEW, t_upd=0.0))
+        assert out.mode is Mode.VISUAL and out.switch is None
+
+
+def test_a_recovery_starts_once_the_target_can_have_left_the_image():
+    """The same gap, but an estimate so uncertain that the target may be anywhere: it may have left the view."""
+    tr = make()
+    see(tr, 0.0)
+    tr.notify_frame(0.1, False)
+    wide = TargetEstimate(0.1, IN_VIEW, np.zeros(3), np.eye(6) * 1.0, 0.0)  # 1 m standard deviation
+    out = tr.update(0.1, PURSUER, wide)
+    assert out.mode is Mode.RECOVERY and out.switch is SwitchReason.REACH_LEFT_VIEW
+
+
+def test_the_baseline_coasts_and_loses_by_the_same_rule():
+    tr = make("baseline")
+    see(tr, 0.0)
+    tr.notify_frame(0.1, False)
+    assert tr.update(0.1, PURSUER, est(0.1, IN_VIEW, t_upd=0.0)).mode is Mode.VISUAL
+    wide = TargetEstimate(0.2, IN_VIEW, np.zeros(3), np.eye(6) * 1.0, 0.0)
+    tr.notify_frame(0.2, False)
+    out = tr.update(0.2, PURSUER, wide)
+    assert out.mode is Mode.HOLD and out.switch is SwitchReason.REACH_LEFT_VIEW

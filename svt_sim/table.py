@@ -54,7 +54,8 @@ T3_TR = (0.75, 1.5, 2.5)
 # At the paper's speed our simulated pursuer never loses the target (Table I), so vmax, t_R and the recovery have
 # nothing to act on; Tables II-IV play the target twice as fast, where recoveries happen.
 T2_SPEED = 2.0
-T3_SPEED = 2.0
+# Table III's rows: (scenario, offset, vmax, speed). Ellip-1.5 keeps the target in view at x2, so it runs at x3.
+T3_ROWS = (("ellip", 1.5, 1.0, 3.0), ("ellip", 1.0, 0.5, 2.0), ("ellip", 1.0, 1.0, 2.0))
 
 
 @dataclass(frozen=True)
@@ -102,8 +103,8 @@ def _cells(only: set[str]) -> list[Cell]:
             Cell(s, o, vmax_m_s=v, speed_scale=T2_SPEED) for s, o in (("ellip", 1.0), ("slem", 1.5)) for v in T2_VMAX
         ]
     if "III" in only or "IV" in only:
-        for s, o, v in (("ellip", 1.5, 1.0), ("ellip", 1.0, 0.5), ("ellip", 1.0, 1.0)):
-            cells += [Cell(s, o, vmax_m_s=v, t_recovery_s=tr, speed_scale=T3_SPEED) for tr in T3_TR]
+        for s, o, v, x in T3_ROWS:
+            cells += [Cell(s, o, vmax_m_s=v, t_recovery_s=tr, speed_scale=x) for tr in T3_TR]
     if "stress" in only:
         cells += [
             Cell(s, o, tr, speed_scale=x) for s, o in STRESS_SCEN for x in STRESS_SPEEDS for tr in ("svt", "baseline")
@@ -245,16 +246,16 @@ def _table_sections(results: dict[Cell, list[dict[str, Any]]], only: set[str]) -
         out.append("")
     if "III" in only:
         out += [
-            "### Table III: maximum recovery distance d_max, varied through t_R (SVT, target at x2 speed)",
+            "### Table III: maximum recovery distance d_max, varied through t_R (SVT)",
             "",
-            "| scenario | vmax (m/s) | t_R (s) | d_max (m) | AE (m) | FTV | recoveries | reach misses |",
-            "|---|---|---|---|---|---|---|---|",
+            "| scenario | speed | vmax (m/s) | t_R (s) | d_max (m) | AE (m) | FTV | recoveries | reach misses |",
+            "|---|---|---|---|---|---|---|---|---|",
         ]
-        for s, o, v in (("ellip", 1.5, 1.0), ("ellip", 1.0, 0.5), ("ellip", 1.0, 1.0)):
+        for s, o, v, x in T3_ROWS:
             for tr in T3_TR:
-                rs = _get(results, Cell(s, o, vmax_m_s=v, t_recovery_s=tr, speed_scale=T3_SPEED))
+                rs = _get(results, Cell(s, o, vmax_m_s=v, t_recovery_s=tr, speed_scale=x))
                 out.append(
-                    f"| {Cell(s, o).name} | {v} | {tr} | {_f(_mean(rs, 'd_max_m'))} | {_f(_mean(rs, 'ae_m'))} | "
+                    f"| {Cell(s, o).name} | x{x:g} | {v} | {tr} | {_f(_mean(rs, 'd_max_m'))} | {_f(_mean(rs, 'ae_m'))} | "
                     f"{_f(100 * _mean(rs, 'ftv'), '.1f')}% | {_f(_mean(rs, 'loss_episodes'), '.1f')} | "
                     f"{_f(_mean(rs, 'reach_misses'), '.1f')} |"
                 )
@@ -276,7 +277,7 @@ def _table_sections(results: dict[Cell, list[dict[str, Any]]], only: set[str]) -
         rows.sort(key=lambda r: -r["tau_as_s"])
         for r in rows[:16]:
             c = r["cell"]
-            cond = r.get("theorem_condition_holds")
+            cond = r.get("theorem_holds")
             out.append(
                 f"| {Cell(c['scenario'], c['offset_m']).name} | x{c['speed_scale']:g} | {c['t_recovery_s']} | "
                 f"{_f(r.get('d_max_m'))} | {_f(r['tau_as_s'])} | {_f(r['ae_m'], '.3f')} | {100 * r['ftv']:.1f}% | "

@@ -255,7 +255,8 @@ def _table_sections(results: dict[Cell, list[dict[str, Any]]], only: set[str]) -
             for tr in T3_TR:
                 rs = _get(results, Cell(s, o, vmax_m_s=v, t_recovery_s=tr, speed_scale=x))
                 out.append(
-                    f"| {Cell(s, o).name} | x{x:g} | {v} | {tr} | {_f(_mean(rs, 'd_max_m'))} | {_f(_mean(rs, 'ae_m'))} | "
+                    f"| {Cell(s, o).name} | x{x:g} | {v} | {tr} | {_f(_mean(rs, 'd_max_m'))} | "
+                    f"{_f(_mean(rs, 'ae_m'))} | "
                     f"{_f(100 * _mean(rs, 'ftv'), '.1f')}% | {_f(_mean(rs, 'loss_episodes'), '.1f')} | "
                     f"{_f(_mean(rs, 'reach_misses'), '.1f')} |"
                 )

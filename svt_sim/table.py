@@ -52,8 +52,9 @@ STRESS_SPEEDS = (1.0, 2.0, 3.0)
 T2_VMAX = (0.1, 0.5, 1.0)
 T3_TR = (0.75, 1.5, 2.5)
 # At the paper's speed our simulated pursuer never loses the target (Table I), so vmax, t_R and the recovery have
-# nothing to act on; Tables II-IV play the target twice as fast, where recoveries happen.
-T2_SPEED = 2.0
+# nothing to act on; Tables II-IV play the target faster, where recoveries happen.
+# Table II's rows: (scenario, offset, speed); SLem-1.5 keeps the target in view at x2, so it runs at x3.
+T2_ROWS = (("ellip", 1.0, 2.0), ("slem", 1.5, 3.0))
 # Table III's rows: (scenario, offset, vmax, speed). Ellip-1.5 keeps the target in view at x2, so it runs at x3.
 T3_ROWS = (("ellip", 1.5, 1.0, 3.0), ("ellip", 1.0, 0.5, 2.0), ("ellip", 1.0, 1.0, 2.0))
 
@@ -99,9 +100,7 @@ def _cells(only: set[str]) -> list[Cell]:
     if "I" in only or "IV" in only:
         cells += [Cell(s, o, tr) for s, o in SCEN for tr in ("svt", "baseline")]
     if "II" in only:
-        cells += [
-            Cell(s, o, vmax_m_s=v, speed_scale=T2_SPEED) for s, o in (("ellip", 1.0), ("slem", 1.5)) for v in T2_VMAX
-        ]
+        cells += [Cell(s, o, vmax_m_s=v, speed_scale=x) for s, o, x in T2_ROWS for v in T2_VMAX]
     if "III" in only or "IV" in only:
         for s, o, v, x in T3_ROWS:
             cells += [Cell(s, o, vmax_m_s=v, t_recovery_s=tr, speed_scale=x) for tr in T3_TR]
@@ -232,16 +231,16 @@ def _table_sections(results: dict[Cell, list[dict[str, Any]]], only: set[str]) -
         out += [
             "### Table II: tracking rate vmax (SVT)",
             "",
-            "| scenario | vmax (m/s) | AE (m) | FTV | paper AE | paper FTV |",
-            "|---|---|---|---|---|---|",
+            "| scenario | speed | vmax (m/s) | AE (m) | FTV | switches | paper AE (x1) | paper FTV (x1) |",
+            "|---|---|---|---|---|---|---|---|",
         ]
-        for s, o in (("ellip", 1.0), ("slem", 1.5)):
+        for s, o, x in T2_ROWS:
             for v in T2_VMAX:
-                rs = _get(results, Cell(s, o, vmax_m_s=v))
+                rs = _get(results, Cell(s, o, vmax_m_s=v, speed_scale=x))
                 pa = PAPER_T2[(Cell(s, o).name, v)]
                 out.append(
-                    f"| {Cell(s, o).name} | {v} | {_f(_mean(rs, 'ae_m'))} | {_f(100 * _mean(rs, 'ftv'), '.1f')}% | "
-                    f"{pa[0]} | {pa[1]}% |"
+                    f"| {Cell(s, o).name} | x{x:g} | {v} | {_f(_mean(rs, 'ae_m'))} | {_f(100 * _mean(rs, 'ftv'), '.1f')}% | "
+                    f"{_f(_mean(rs, 'switches'), '.1f')} | {pa[0]} | {pa[1]}% |"
                 )
         out.append("")
     if "III" in only:

@@ -239,7 +239,8 @@ def _table_sections(results: dict[Cell, list[dict[str, Any]]], only: set[str]) -
                 rs = _get(results, Cell(s, o, vmax_m_s=v, speed_scale=x))
                 pa = PAPER_T2[(Cell(s, o).name, v)]
                 out.append(
-                    f"| {Cell(s, o).name} | x{x:g} | {v} | {_f(_mean(rs, 'ae_m'))} | {_f(100 * _mean(rs, 'ftv'), '.1f')}% | "
+                    f"| {Cell(s, o).name} | x{x:g} | {v} | {_f(_mean(rs, 'ae_m'))} | "
+                    f"{_f(100 * _mean(rs, 'ftv'), '.1f')}% | "
                     f"{_f(_mean(rs, 'switches'), '.1f')} | {pa[0]} | {pa[1]}% |"
                 )
         out.append("")

@@ -97,6 +97,7 @@ _LOST_ROI_AREA = 0.05  # the largest window around the prediction still searched
 _BAND_OVERLAP_PX = 64
 _TRACK_FRAMES = 10  # frames after the last sighting during which its neighbourhood is searched
 _TRACK_GROWTH_PX = 12.0  # ... grown by this much per frame since (a marker moves a few px a frame in the image)
+_TRACK_MAX_AREA = 0.1  # of the frame: the window's cost stays under a third of the cheap whole-frame search
 _CROP_MARGIN_PX = 24  # around a found marker: beyond the largest threshold window (23 px) and the border rule
 
 
@@ -197,6 +198,12 @@ class MarkerObserver:
         params = cv2.aruco.DetectorParameters()
         # SUBPIX: ~3 mm at 1 m instead of corners ~0.55 px inside and a 2-6 % range bias (vision-and-libs.md).
         params.cornerRefinementMethod = cv2.aruco.CORNER_REFINE_SUBPIX
+        # OpenCV's default SUBPIX window is 0.3 module (3x3 px beyond ~2 m), where a blurred corner pulls the
+        # refined point inwards and the range reads long. 0.8 module still stays within the marker's one-module
+        # black border and the quiet zone around it, and halves the range error on rendered frames
+        # (1.1 / 9.9 / 20 mm at 1 / 2 / 3 m, from 2.9 / 17.8 / 44 mm, 0.5 px lens blur).
+        params.relativeCornerRefinmentWinSize = 0.8
+        params.cornerRefinementWinSize = 10
         # OpenCV groups candidates whose corners lie within 0.125 perimeter of each other and decodes one per group.
         # The marker's border and the edge of a 2-module white quiet zone are 0.06 perimeter apart, so the default
         # sometimes picks the quiet zone and loses the marker (seen in ~10 % of ROI crops); 0.05 keeps them apart.
@@ -217,6 +224,8 @@ class MarkerObserver:
         # the contour (1.3-1.5 px apart on 3 of ~800 such frames), so far markers get the full detector.
         roi_p = cv2.aruco.DetectorParameters()
         roi_p.cornerRefinementMethod = params.cornerRefinementMethod
+        roi_p.relativeCornerRefinmentWinSize = params.relativeCornerRefinmentWinSize
+        roi_p.cornerRefinementWinSize = params.cornerRefinementWinSize
         roi_p.minMarkerDistanceRate = params.minMarkerDistanceRate
         roi_p.adaptiveThreshWinSizeMin = 13
         roi_p.adaptiveThreshWinSizeMax = params.adaptiveThreshWinSizeMax
@@ -282,7 +291,7 @@ class MarkerObserver:
         m = side + _TRACK_GROWTH_PX * (self._misses + 1)
         x0, y0 = max(0, math.floor(last[:, 0].min() - m)), max(0, math.floor(last[:, 1].min() - m))
         x1, y1 = min(w, math.ceil(last[:, 0].max() + m) + 1), min(h, math.ceil(last[:, 1].max() + m) + 1)
-        if x1 - x0 < 8 or y1 - y0 < 8:
+        if x1 - x0 < 8 or y1 - y0 < 8 or (x1 - x0) * (y1 - y0) > _TRACK_MAX_AREA * w * h:
             return None
         det = self._roi_detector if side >= _ROI_TWO_SCALE_MIN_SIDE_PX else self._detector
         corners = self._search(image_gray[y0:y1, x0:x1], x0, y0, detector=det)

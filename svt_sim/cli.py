@@ -10,6 +10,7 @@ from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
+from companion.core.observer import FullFrameSearch
 from companion.core.params import Geofence, SafetyParams, TargetModelParams, TrackerParams
 from px4_sitl_mock.camera import CameraSimParams
 from px4_sitl_mock.dynamics import PursuerParams
@@ -60,6 +61,12 @@ def add_flight_args(p: argparse.ArgumentParser) -> None:
         "--geofence", help="N_MIN,N_MAX,E_MIN,E_MAX,ALT_MIN,ALT_MAX in metres (default: the room less 0.3 m)"
     )
     p.add_argument("--no-roi", action="store_true", help="full-frame marker detection on every frame")
+    p.add_argument(
+        "--full-frame-search",
+        default="full",
+        choices=[m.name.lower() for m in FullFrameSearch],
+        help="when the ROI misses: full (default), coarse, coarse_then_full, budgeted",
+    )
 
 
 def build_config(a: argparse.Namespace) -> SimConfig:
@@ -99,6 +106,7 @@ def build_config(a: argparse.Namespace) -> SimConfig:
             camera_mode=a.camera,
             camera_sim=cam_sim,
             use_roi=not a.no_roi,
+            full_frame_search=FullFrameSearch[a.full_frame_search.upper()],
             pursuer=replace(PursuerParams(), tau_v_s=a.tau_v),
             duration_s=a.duration,
             seed=a.seed,

@@ -21,7 +21,7 @@ from numpy.typing import NDArray
 from companion.core.estimator import TargetEstimator, UpdateResult
 from companion.core.geometry import CameraModel, Pose, default_camera
 from companion.core.metrics import compute_metrics
-from companion.core.observer import MarkerObserver
+from companion.core.observer import FullFrameSearch, MarkerObserver
 from companion.core.params import (
     EstimatorParams,
     Geofence,
@@ -75,6 +75,8 @@ class SimConfig:
     camera_mode: str = "rendered"  # or "geometric"
     camera_sim: CameraSimParams = field(default_factory=CameraSimParams)
     use_roi: bool = True
+    # what the observer does when the ROI misses or there is none (companion/core/observer.py, docs/perception.md)
+    full_frame_search: FullFrameSearch = FullFrameSearch.FULL
     pursuer: PursuerParams = field(default_factory=PursuerParams)
     control_rate_hz: float = 50.0
     duration_s: float = 60.0
@@ -160,7 +162,12 @@ def run_flight(cfg: SimConfig) -> FlightResult:
     tracker = Tracker(tracker_params, cfg.target_model, cfg.camera, fence, yaw_rad=yaw, marker_size_m=cfg.marker.size_m)
     safety = SafetyFilter(cfg.safety)
     shaper = VelocityShaper(ShaperParams(dt_ctrl, cfg.shaper_a_max_m_s2, cfg.shaper_j_max_m_s3))
-    observer = MarkerObserver(cfg.camera, cfg.marker, use_roi=cfg.use_roi)
+    observer = MarkerObserver(
+        cfg.camera,
+        cfg.marker,
+        use_roi=cfg.use_roi,
+        full_frame=cfg.full_frame_search if cfg.use_roi else FullFrameSearch.FULL,
+    )
     rendered = RenderedCamera(cfg.camera, cfg.marker, cfg.camera_sim, rng) if cfg.camera_mode == "rendered" else None
     geometric = GeometricCamera(cfg.camera, cfg.marker, cfg.camera_sim, rng) if rendered is None else None
 

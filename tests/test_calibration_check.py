@@ -104,11 +104,11 @@ IDEAL_LENS_PSF = 0.0  # pixel-area sampling only: the conditions under which the
 def test_observer_with_the_written_file_measures_range(camera_yaml: Path, range_m: float) -> None:
     camera = read_camera_info(camera_yaml)
     ref = reference_accuracy_m(range_m)  # ~3 mm at 1 m, ~14 mm at 2 m (shared/reference/vision-and-libs.md)
-    # The renders reproduce the reference: the observer with the TRUE camera measures 2.4 mm at 1 m, 14.6 mm at 2 m.
+    # The observer with the TRUE camera measures 1.1 mm at 1 m, 7.3 mm at 2 m (reference: ~3 / ~14 mm).
     err_true = _range_errors_m(TRUE_CAMERA, range_m, IDEAL_LENS_PSF)
     assert np.abs(err_true).mean() < 1.25 * ref  # "~": the reference figures are rounded
     # With the written file the observer is within that accuracy plus what the calibration's focal error costs
-    # (measured: 3.6 mm at 1 m, 17.3 mm at 2 m; the file's fx is 0.14 % long).
+    # (measured: 2.0 mm at 1 m, 9.9 mm at 2 m; the file's fx is 0.14 % long).
     err_file = _range_errors_m(camera, range_m, IDEAL_LENS_PSF)
     assert np.abs(err_file).mean() < ref + FOCAL_REL_ERR * range_m
     # The same holds through a softer lens (0.5 px PSF): the file adds only its focal error to the observer's own.

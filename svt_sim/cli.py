@@ -184,6 +184,12 @@ def main(argv: list[str] | None = None) -> int:
     table.add_argument("--jobs", type=int, default=0, help="worker processes (default: all cores)")
     table.add_argument("--only", help="comma-separated subset: I,II,III,IV,stress")
     table.add_argument("--no-roi", action="store_true", help="full-frame marker detection on every frame")
+    table.add_argument(
+        "--full-frame-search",
+        default="full",
+        choices=[m.name.lower() for m in FullFrameSearch],
+        help="when the ROI misses: full (default), coarse, coarse_then_full, budgeted",
+    )
     try:
         a = parser.parse_args(argv)
         if a.cmd == "run":

@@ -45,7 +45,7 @@ from companion.commands import Command, CommandError, CommandKind, apply_set
 from companion.config import CompanionConfig
 from companion.core.estimator import TargetEstimator, UpdateResult
 from companion.core.geometry import CameraModel, Pose, rot_y
-from companion.core.observer import MarkerObserver
+from companion.core.observer import FullFrameSearch, MarkerObserver
 from companion.core.safety import SafetyFilter
 from companion.core.shaper import VelocityShaper
 from companion.core.tracker import Tracker
@@ -187,7 +187,9 @@ class Service:
         )
         src_params = CameraSourceParams(cfg.camera.width, cfg.camera.height, cfg.camera.fps, cfg.camera.fourcc)
         self.source = open_source(cfg.camera.source, src_params)
-        self.observer = MarkerObserver(self.camera, cfg.marker, use_roi=True)
+        # the budgeted search keeps perception at camera rate: no lost frame pays for a whole-frame search
+        # (docs/perception.md)
+        self.observer = MarkerObserver(self.camera, cfg.marker, use_roi=True, full_frame=FullFrameSearch.BUDGETED)
         self.perception = Perception(self.source, self.observer, self.link)
         self.estimator = TargetEstimator(cfg.estimator)
         self.tracker = Tracker(

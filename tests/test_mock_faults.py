@@ -7,19 +7,20 @@ import asyncio
 import pytest
 from mock_process import start_mock
 
-from companion.adapters.mavsdk_link import LinkError, LinkParams, MavsdkLink
+from companion.adapters.mavsdk_link import LinkParams, MavsdkLink
 
 pytestmark = [pytest.mark.integration, pytest.mark.slow, pytest.mark.timeout(90)]
 
 
-def test_withheld_acks_time_out_in_the_link_although_the_command_ran() -> None:
+def test_withheld_acks_are_confirmed_by_the_vehicles_state() -> None:
+    """An unanswered command that ran (only its ACK was lost) counts once telemetry shows its effect."""
+
     async def body() -> None:
         with start_mock("--no-camera", "--withhold-acks") as mock:
-            link = MavsdkLink(LinkParams(url=mock.mavsdk_url))
+            link = MavsdkLink(LinkParams(url=mock.mavsdk_url, command_timeout_s=3.0))
             try:
                 await link.connect()
-                with pytest.raises(LinkError, match="arm"):
-                    await link.arm()
+                await link.arm()  # no ACK, but the vehicle shows armed
                 assert mock.state()["armed"]  # executed, only the answer was lost
                 mock.control("acks send")
                 await link.takeoff()

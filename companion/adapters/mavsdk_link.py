@@ -67,6 +67,13 @@ class LinkError(RuntimeError):
     """The autopilot link failed; the message says what and why in one line."""
 
 
+_log = logging.getLogger("svt.link")
+
+
+class CommandTimeout(LinkError):
+    """A command got no answer: it may still have run (on a lossy link the ACK is what got lost)."""
+
+
 class VehicleMode(enum.Enum):
     """The vehicle's flight mode as MAVSDK reports it."""
 
@@ -450,11 +457,25 @@ class MavsdkLink:
         result = await self._call(
             getattr(action, f"{name}_async"), f"{name}", timeout_s or self.params.command_timeout_s
         )
+        if result == ActionResult.TIMEOUT:
+            raise CommandTimeout(f"{name}: no answer from the autopilot (TIMEOUT)")
         if result != ActionResult.SUCCESS:
             raise LinkError(f"{name} refused by the autopilot: {ActionResult(result).name}")
 
+    async def _confirmed_call(self, name: str, pred: Callable[[LinkStatus], bool], timeout_s: float) -> None:
+        """A command whose effect telemetry shows: an unanswered one counts if the vehicle then shows the effect."""
+        try:
+            await self._action_call(name)
+        except CommandTimeout as e:
+            _log.warning("%s; checking the vehicle's state instead", e)
+            if not pred(self.status()):
+                try:
+                    await self.wait_until(pred, timeout_s, name)
+                except LinkError:
+                    raise e from None
+
     async def arm(self) -> None:
-        await self._action_call("arm")
+        await self._confirmed_call("arm", lambda s: s.armed, self.params.command_timeout_s)
         await self.wait_until(lambda s: s.armed, self.params.command_timeout_s, "arm")
 
     async def disarm(self) -> None:
@@ -492,7 +513,9 @@ class MavsdkLink:
 
     async def takeoff(self, wait: bool = True) -> None:
         """Take off to the autopilot's takeoff altitude (MIS_TAKEOFF_ALT); with wait, until it holds there."""
-        await self._action_call("takeoff")
+        await self._confirmed_call(
+            "takeoff", lambda s: s.in_air or s.mode is VehicleMode.TAKEOFF, self.params.command_timeout_s
+        )
         if wait:
             await self.wait_until(
                 lambda s: s.in_air and s.landed is LandedState.IN_AIR and s.mode is VehicleMode.HOLD,
@@ -507,13 +530,17 @@ class MavsdkLink:
     async def hold(self) -> None:
         """Stop commanding and put the vehicle in Hold (PX4 AUTO.LOITER), waiting until it shows Hold."""
         self._stop_commanding(OffboardState.IDLE)
-        await self._action_call("hold")
+        await self._confirmed_call("hold", lambda s: s.mode is VehicleMode.HOLD, self.params.command_timeout_s)
         await self.wait_until(lambda s: s.mode is VehicleMode.HOLD, self.params.command_timeout_s, "hold")
 
     async def land(self, wait: bool = True) -> None:
         """Land; with wait, until the autopilot has disarmed on the ground. Ends our offboard control."""
         self._stop_commanding(OffboardState.IDLE)
-        await self._action_call("land")
+        await self._confirmed_call(
+            "land",
+            lambda s: s.mode is VehicleMode.LAND or s.landed is LandedState.ON_GROUND,
+            self.params.command_timeout_s,
+        )
         if wait:
             await self.wait_until(
                 lambda s: s.landed is LandedState.ON_GROUND and not s.armed, self.params.land_timeout_s, "land"

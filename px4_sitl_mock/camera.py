@@ -195,6 +195,15 @@ def _check_pinhole(camera: CameraModel) -> None:
         raise ValueError("the simulated camera renders a pinhole image: use a camera model without distortion")
 
 
+def _blur_px(
+    camera: CameraModel, params: CameraSimParams, pose: Pose, p_target_ned_m: F64, motion: ExposureMotion | None
+) -> F64:
+    """The marker's blur vector over the exposure, or none when the camera models no motion blur."""
+    if not params.motion_blur:
+        return np.zeros(2)
+    return blur_vector_px(camera, pose, p_target_ned_m, motion, params.exposure_s)
+
+
 class RenderedCamera:
     """Renders the pursuer's camera frame of the target in the room. See the module docstring."""
 
@@ -309,9 +318,7 @@ class RenderedCamera:
 
     # --- the step ----------------------------------------------------------------------------------------------
     def blur_px(self, pose: Pose, p_target_ned_m: F64, motion: ExposureMotion | None) -> F64:
-        if not self.params.motion_blur:
-            return np.zeros(2)
-        return blur_vector_px(self.camera, pose, p_target_ned_m, motion, self.params.exposure_s)
+        return _blur_px(self.camera, self.params, pose, p_target_ned_m, motion)
 
     def render(
         self,
@@ -508,9 +515,7 @@ class GeometricCamera:
         return None if g is None else np.array(g[0]).reshape(4, 2)
 
     def blur_px(self, pose: Pose, p_target_ned_m: F64, motion: ExposureMotion | None) -> F64:
-        if not self.params.motion_blur:
-            return np.zeros(2)
-        return blur_vector_px(self.camera, pose, p_target_ned_m, motion, self.params.exposure_s)
+        return _blur_px(self.camera, self.params, pose, p_target_ned_m, motion)
 
     def measure(
         self,

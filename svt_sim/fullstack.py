@@ -410,7 +410,3 @@ def fly(
             wait_state(mock, lambda s: s["mode"] == "OFFBOARD", until_offboard_s, "the service starting OFFBOARD")
             f.t_offboard_s = time.monotonic()
         yield f
-
-
-def _fmt(v: Any, f: str) -> str:
-    return "n/a" if v is None or (isinstance(v, float) and not math.isfinite(v)) else format(v, f)

@@ -151,7 +151,7 @@ def to_gray_u8(image: NDArray[np.generic]) -> U8:
     return np.ascontiguousarray(img)
 
 
-class _RateMeter:
+class RateMeter:
     """Delivered rate from the capture times of the last frames handed out."""
 
     def __init__(self) -> None:
@@ -190,7 +190,7 @@ class OpenCVSource:
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
         self._cap: cv2.VideoCapture | None = None
-        self._rate = _RateMeter()
+        self._rate = RateMeter()
         self._lossless = kind == "file" and not self.params.realtime
         self.negotiated: CameraSourceParams | None = None  # what the device agreed to, read back after start()
 
@@ -383,7 +383,7 @@ class ImageFolderSource:
         self._next = 0
         self._delivered = 0
         self._started = False
-        self._rate = _RateMeter()
+        self._rate = RateMeter()
 
     def __repr__(self) -> str:
         return f"ImageFolderSource({len(self.paths)} images)"

@@ -18,12 +18,11 @@ import socket
 import struct
 import threading
 import time
-from collections import deque
 
 import numpy as np
 from numpy.typing import NDArray
 
-from companion.adapters.frames import Frame, FrameSourceError, SourceStats
+from companion.adapters.frames import Frame, FrameSourceError, RateMeter, SourceStats
 
 __all__ = ["HEADER", "MAGIC", "TcpFrameSource", "WireError", "decode_frame", "decode_header", "encode_frame"]
 
@@ -33,7 +32,6 @@ MAGIC = b"SVTF"
 HEADER = struct.Struct("<4sQdHHI")
 _MAX_SIDE = 8192
 _RECONNECT_S = 0.25
-_FPS_WINDOW = 60
 
 
 class WireError(ValueError):
@@ -107,7 +105,7 @@ class TcpFrameSource:
         self._dropped = 0
         self._ended = False
         self._error = ""
-        self._t_read: deque[float] = deque(maxlen=_FPS_WINDOW)
+        self._rate = RateMeter()
         self._sock: socket.socket | None = None
 
     def __repr__(self) -> str:
@@ -182,14 +180,12 @@ class TcpFrameSource:
             assert frame is not None
             self._unread = False
             self._delivered += 1
-            self._t_read.append(frame.t_capture_s)
+            self._rate.add(frame.t_capture_s)
             return frame
 
     def stats(self) -> SourceStats:
         with self._cond:
-            t = self._t_read
-            fps = (len(t) - 1) / (t[-1] - t[0]) if len(t) >= 2 and t[-1] > t[0] else math.nan
-            return SourceStats(fps, self._delivered, self._dropped, self._ended, self._error)
+            return SourceStats(self._rate.fps(), self._delivered, self._dropped, self._ended, self._error)
 
     def close(self) -> None:
         self._stop.set()

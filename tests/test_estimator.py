@@ -188,3 +188,41 @@ def test_fast_query_matches_filterpy_predict() -> None:
     kf.predict(F=F, Q=Q)
     np.testing.assert_allclose(e.P, kf.P, rtol=1e-9, atol=1e-15)
     np.testing.assert_allclose(e.p_ned_m, kf.x[:3, 0], rtol=1e-12)
+
+
+def test_update_matches_filterpy_update() -> None:
+    """The H = [I 0] update equals filterpy's generic KalmanFilter.update (Joseph form) over a whole run, with
+    anisotropic covariance from unequal steps, gate rejections and a range-dependent R."""
+    from filterpy.kalman import KalmanFilter
+
+    p = EstimatorParams()
+    est = TargetEstimator(p)
+    ref = KalmanFilter(dim_x=6, dim_z=3)
+    ref.H = np.hstack([np.eye(3), np.zeros((3, 3))])
+    rng = np.random.default_rng(11)
+    t, t_ref = 0.0, 0.0
+    fused = 0
+    for k in range(200):
+        t += float(rng.choice([0.01, 0.02, 0.05]))
+        rng_m = float(rng.uniform(0.8, 3.0))
+        z = np.array([0.3 * t, np.sin(t), -1.5]) + rng.normal(0.0, 0.01, 3)
+        if k % 37 == 36:
+            z = z + 5.0  # an outlier: gated, not fused, by both
+        res = est.update(obs(t, z, range_m=rng_m))
+        if k == 0:
+            assert res is UpdateResult.INITIALISED
+            ref.x, ref.P, t_ref = est._kf.x.copy(), est._kf.P.copy(), t
+            continue
+        F, Q = est._fq(t - t_ref)
+        ref.predict(F=F, Q=Q)  # the estimator predicts to the capture time before it gates
+        t_ref = t
+        if res is not UpdateResult.FUSED:
+            assert res is UpdateResult.REJECTED_GATE
+            continue
+        sigma = est.meas_sigma_m(rng_m)
+        ref.update(z.reshape(3, 1), R=np.eye(3) * sigma**2)
+        fused += 1
+        np.testing.assert_allclose(est._kf.x, ref.x, rtol=1e-9, atol=1e-12)
+        np.testing.assert_allclose(est._kf.P, ref.P, rtol=1e-8, atol=1e-15)
+    assert fused > 150
+    assert est.counters.rejected_gate >= 5

@@ -26,35 +26,22 @@ __all__ = ["EstimatorCounters", "TargetEstimator", "UpdateResult"]
 F64 = NDArray[np.float64]
 
 _H: F64 = np.hstack([np.eye(3), np.zeros((3, 3))])
-_EYE3: F64 = np.eye(3)
 _CACHE_MAX = 256  # distinct dt values kept; frame and tick periods repeat, so this rarely overflows
 
 
-def _mahalanobis2_3(y: F64, S: F64) -> float:
-    """y^T S^-1 y for a symmetric 3x3 S, by the adjugate: a few microseconds instead of a LAPACK call."""
-    a, b, c = float(S[0, 0]), float(S[0, 1]), float(S[0, 2])
-    d, e, f = float(S[1, 1]), float(S[1, 2]), float(S[2, 2])
+def _inv_sym3(
+    a: float, b: float, c: float, d: float, e: float, f: float
+) -> tuple[F64, float, float, float, float, float, float] | None:
+    """Inverse of the symmetric 3x3 [[a b c] [b d e] [c e f]] by the adjugate (a few microseconds instead of a LAPACK
+    call), with its six distinct entries as floats for the gate; None unless positive definite."""
     A, B, C = d * f - e * e, c * e - b * f, b * e - c * d
     det = a * A + b * B + c * C
-    if not det > 0.0:
-        return math.inf
-    D, E, G = a * f - c * c, b * c - a * e, a * d - b * b
-    y0, y1, y2 = float(y[0]), float(y[1]), float(y[2])
-    q = A * y0 * y0 + D * y1 * y1 + G * y2 * y2 + 2.0 * (B * y0 * y1 + C * y0 * y2 + E * y1 * y2)
-    return q / det
-
-
-def _inv_sym3(S: F64) -> F64:
-    """Inverse of a symmetric positive-definite 3x3 by the adjugate (S = H P H^T + R, R > 0)."""
-    a, b, c = float(S[0, 0]), float(S[0, 1]), float(S[0, 2])
-    d, e, f = float(S[1, 1]), float(S[1, 2]), float(S[2, 2])
-    A, B, C = d * f - e * e, c * e - b * f, b * e - c * d
-    det = a * A + b * B + c * C
-    if not det > 0.0:
-        return np.asarray(np.linalg.inv(S), dtype=np.float64)  # raises LinAlgError as filterpy's own inverse would
-    D, E, G = a * f - c * c, b * c - a * e, a * d - b * b
+    if not (det > 0.0 and math.isfinite(det)):
+        return None
     k = 1.0 / det
-    return np.array([[A * k, B * k, C * k], [B * k, D * k, E * k], [C * k, E * k, G * k]])
+    A, B, C = A * k, B * k, C * k
+    D, E, G = (a * f - c * c) * k, (b * c - a * e) * k, (a * d - b * b) * k
+    return np.array([[A, B, C], [B, D, E], [C, E, G]]), A, B, C, D, E, G
 
 
 class UpdateResult(enum.Enum):
@@ -81,7 +68,6 @@ class TargetEstimator:
         self._params = params
         self._kf = KalmanFilter(dim_x=6, dim_z=3)
         self._kf.H = _H.copy()
-        self._kf.inv = _inv_sym3  # filterpy lets the inverse be replaced; S is always a symmetric 3x3 here
         self._fq_cache: dict[int, tuple[F64, F64]] = {}
         self._initialised = False
         self._t_s = -math.inf  # the time the filter's state refers to
@@ -123,7 +109,7 @@ class TargetEstimator:
     def update(self, obs: TargetObservation) -> UpdateResult:
         z = np.asarray(obs.p_ned_m, dtype=np.float64).reshape(3)
         t = float(obs.t_capture_s)
-        z0, z1, z2 = float(z[0]), float(z[1]), float(z[2])
+        z0, z1, z2 = z.tolist()
         finite = math.isfinite(t) and math.isfinite(z0) and math.isfinite(z1) and math.isfinite(z2)
         if not (finite and math.isfinite(obs.range_m) and obs.range_m >= 0):
             self._rejected_invalid += 1
@@ -145,10 +131,18 @@ class TargetEstimator:
             F, Q = self._fq(t - self._t_s)
             self._kf.predict(F=F, Q=Q)
             self._t_s = t
-        R = _EYE3 * (sigma * sigma)
-        x = self._kf.x
-        y = z - x[:3, 0]
-        d2 = _mahalanobis2_3(y, self._kf.P[:3, :3] + R)
+        kf = self._kf
+        P = kf.P
+        # S = H P H^T + R with H = [I 0] and R = sigma^2 I
+        r2 = sigma * sigma
+        (a, b, c), (_, d, e), (_, _, f) = P[:3, :3].tolist()
+        x0, x1, x2 = kf.x[:3, 0].tolist()
+        y0, y1, y2 = z0 - x0, z1 - x1, z2 - x2
+        inv = _inv_sym3(a + r2, b, c, d + r2, e, f + r2)
+        d2 = math.inf
+        if inv is not None:
+            _, A, B, C, D, E, G = inv
+            d2 = A * y0 * y0 + D * y1 * y1 + G * y2 * y2 + 2.0 * (B * y0 * y1 + C * y0 * y2 + E * y1 * y2)
         if not math.isfinite(d2) or d2 > self._params.gate_chi2:
             if self._gate_streak >= self._params.max_gate_rejections:
                 # This many detections in a row disagree with the prediction: the target really moved.
@@ -159,7 +153,15 @@ class TargetEstimator:
             self._rejected_gate += 1
             return UpdateResult.REJECTED_GATE
 
-        self._kf.update(z.reshape(3, 1), R=R)
+        assert inv is not None
+        # filterpy's update, specialised to H = [I 0]: the same gain and posterior (tests/test_estimator.py checks
+        # it against KalmanFilter.update), without the generic 6x6 products that cost a quarter of the geometric
+        # simulator's time per frame. K S K^T = K P[:3, :] since K S = P H^T.
+        K = P[:, :3] @ inv[0]
+        kf.x = kf.x + K @ np.array([[y0], [y1], [y2]])
+        KP = K @ P[:3, :]
+        kf.P = P - 0.5 * (KP + KP.T)
+        kf.K, kf.SI = K, inv[0]
         self._gate_streak = 0
         self._t_last_update_s = t
         self._fused += 1
@@ -174,12 +176,12 @@ class TargetEstimator:
             return None
         x = self._kf.x[:, 0]
         dt = t_s - self._t_s
-        P = self._kf.P.copy()
+        P = self._kf.P
         if dt > 0.0:
-            # F P F^T for F = [[I, dt I], [0, I]] by rows then columns, far cheaper than two 6x6 products.
-            P[:3, :] += dt * P[3:, :]
-            P[:, :3] += dt * P[:, 3:]
-            P += self._fq(dt)[1]
+            F, Q = self._fq(dt)
+            P = F @ P @ F.T + Q  # two 6x6 products: at this size cheaper than structured slicing
+        else:
+            P = P.copy()
         return TargetEstimate(
             t_s=float(t_s),
             p_ned_m=x[:3] + dt * x[3:],  # backwards for dt < 0: mean only, no negative process noise

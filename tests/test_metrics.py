@@ -230,3 +230,20 @@ def test_geofence_violations_count_ticks_outside() -> None:
     ticks += [tick((5 + i) * DT, Mode.VISUAL, p_pursuer=(2.6, 0.0, -1.5)) for i in range(3)]
     assert compute_metrics(ticks, geofence=fence).geofence_violations == 3
     assert compute_metrics(ticks).geofence_violations is None
+
+
+def test_vectorised_tracking_errors_equal_the_per_tick_definition() -> None:
+    """compute_metrics computes V for all ticks at once; it must agree with tracking_error_m tick by tick, including
+    ticks with only the estimate, with neither (NaN, left out of AE) and with a partly NaN truth."""
+    from companion.core.metrics import _tracking_errors_m
+
+    ticks = [tick(i * DT, Mode.VISUAL, err_m=0.1 * i, true_target=i % 2 == 0) for i in range(6)]
+    ticks.append(tick(0.6, Mode.RECOVERY, true_target=False))
+    ticks[-1] = TickRecord(**{**{f: getattr(ticks[-1], f) for f in ticks[-1].__slots__}, "p_target_est_ned_m": NAN3})
+    half = np.array([1.0, math.nan, -1.5])
+    ticks.append(TickRecord(**{**{f: getattr(ticks[1], f) for f in ticks[1].__slots__}, "p_target_true_ned_m": half}))
+    got = _tracking_errors_m(ticks)
+    want = np.array([tracking_error_m(tk) for tk in ticks])
+    np.testing.assert_allclose(got, want, rtol=1e-12, equal_nan=True)
+    assert math.isnan(got[6]) and math.isfinite(got[7])  # the estimate stands in for a partly NaN truth
+    assert _tracking_errors_m([]).shape == (0,)

@@ -91,6 +91,19 @@ def tracking_error_m(tick: TickRecord) -> float:
     return v if math.isfinite(v) else math.nan
 
 
+def _tracking_errors_m(ticks: Sequence[TickRecord]) -> F64:
+    """`tracking_error_m` of every tick, as one array operation (a per-tick loop costs milliseconds per run)."""
+
+    def stack(attr: str) -> F64:
+        return np.array([getattr(tk, attr) for tk in ticks], dtype=np.float64).reshape(-1, 3)
+
+    p_true, p_est = stack("p_target_true_ned_m"), stack("p_target_est_ned_m")
+    p_t = np.where(np.all(np.isfinite(p_true), axis=1)[:, None], p_true, p_est)
+    v: F64 = np.linalg.norm(p_t - stack("p_pursuer_ned_m") - stack("offset_ned_m"), axis=1)
+    v[~np.isfinite(v)] = np.nan
+    return v
+
+
 def fit_jump_envelope(v_prev: Sequence[float], v_next: Sequence[float]) -> tuple[float, float] | None:
     """The tightest (mu >= 1, c >= 0) with v_next[i] <= mu v_prev[i] + c for all i: minimise the total slack
     sum(mu v_prev + c - v_next), i.e. mu sum(v_prev) + n c, as a linear programme. Ties go to the smaller mu."""
@@ -115,7 +128,7 @@ def compute_metrics(ticks: Sequence[TickRecord], *, delta: float = 0.1, geofence
     t = np.array([tk.t_s for tk in ticks], dtype=np.float64)
     modes = [tk.mode for tk in ticks]
     w = _tick_weights(t)
-    v = np.array([tracking_error_m(tk) for tk in ticks], dtype=np.float64)
+    v = _tracking_errors_m(ticks)
 
     known = np.isfinite(v)
     ae: float | None = None

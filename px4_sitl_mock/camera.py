@@ -133,25 +133,40 @@ def project_marker_corners(
     return uv, bool(np.all(front))
 
 
+def _floats3(v: Vec3 | F64) -> list[float] | tuple[float, ...]:
+    if isinstance(v, np.ndarray):
+        return v.tolist()  # type: ignore[no-any-return]
+    return v if type(v) is tuple else tuple(float(x) for x in v)
+
+
 def _image_velocity_px_s(
-    camera: CameraModel, R_ned_cam: F64, p_rel_ned_m: F64, motion: ExposureMotion
+    camera: CameraModel,
+    R_ned_cam: F64 | list[list[float]],
+    p_rel_ned_m: Vec3 | F64,
+    motion: ExposureMotion,
+    R_body_cam_rows: list[list[float]] | None = None,
 ) -> tuple[float, float] | None:
     """d(u, v)/dt of a point at p_rel (from the camera, NED) for the given motion; None if behind the camera.
 
     First order is exact enough over a few ms of exposure. The camera's lever arm on the body rates is ignored
-    (a few cm at a few rad/s: well under a pixel of blur).
+    (a few cm at a few rad/s: well under a pixel of blur). Plain floats: the geometric camera calls this per frame.
     """
-    X, Y, Z = p_rel_ned_m @ R_ned_cam
+    R = R_ned_cam.tolist() if isinstance(R_ned_cam, np.ndarray) else R_ned_cam
+    (a0, a1, a2), (b0, b1, b2), (c0, c1, c2) = R  # rows; the columns are the camera axes in NED
+    rx, ry, rz = _floats3(p_rel_ned_m)
+    Z = a2 * rx + b2 * ry + c2 * rz
     if Z <= 1e-6:
         return None
-    w_cam = camera.R_body_cam.T @ np.asarray(motion.omega_body_rad_s, dtype=float)
-    v_rel = (np.asarray(motion.v_target_ned_m_s, dtype=float) - np.asarray(motion.v_pursuer_ned_m_s, dtype=float)) @ (
-        R_ned_cam
-    )
+    X, Y = a0 * rx + b0 * ry + c0 * rz, a1 * rx + b1 * ry + c1 * rz
+    (m0, m1, m2), (n0, n1, n2), (o0, o1, o2) = R_body_cam_rows or camera.R_body_cam.tolist()
+    w0, w1, w2 = _floats3(motion.omega_body_rad_s)
+    wx, wy, wz = m0 * w0 + n0 * w1 + o0 * w2, m1 * w0 + n1 * w1 + o1 * w2, m2 * w0 + n2 * w1 + o2 * w2
+    vt, vp = _floats3(motion.v_target_ned_m_s), _floats3(motion.v_pursuer_ned_m_s)
+    dx, dy, dz = vt[0] - vp[0], vt[1] - vp[1], vt[2] - vp[2]
     # Velocity of the point in the (rotating) camera frame: v_rel - w x p.
-    vx = v_rel[0] - (w_cam[1] * Z - w_cam[2] * Y)
-    vy = v_rel[1] - (w_cam[2] * X - w_cam[0] * Z)
-    vz = v_rel[2] - (w_cam[0] * Y - w_cam[1] * X)
+    vx = a0 * dx + b0 * dy + c0 * dz - (wy * Z - wz * Y)
+    vy = a1 * dx + b1 * dy + c1 * dz - (wz * X - wx * Z)
+    vz = a2 * dx + b2 * dy + c2 * dz - (wx * Y - wy * X)
     return camera.fx_px * (vx * Z - X * vz) / (Z * Z), camera.fy_px * (vy * Z - Y * vz) / (Z * Z)
 
 
@@ -440,18 +455,38 @@ class GeometricCamera:
         self._rng = rng
         self._h = marker.size_m / 2.0
         self._axes_key: tuple[float, ...] = ()
-        self._axes: tuple[F64, F64, F64] = (NORTH, NORTH, NORTH)
+        self._axes: tuple[list[float], list[float], list[float]] = ([], [], [])
+        self._axes_src: tuple[object, object] = (None, None)
+        self._draw_buf: list[float] = []
+        self._draw_pos = 0
+        self._R_bc_rows: list[list[float]] = camera.R_body_cam.tolist()
+        self._no_lever = not np.any(camera.t_body_cam_m)
         m = params.border_margin_px
         self._lim = (m, camera.width_px - 1 - m, m, camera.height_px - 1 - m)
         self._R_bc = camera.R_body_cam
         self._t_bc = camera.t_body_cam_m
         self._exposure_s = params.exposure_s if params.motion_blur else 0.0
 
-    def _marker_axes_cached(self, normal: Vec3, up: Vec3) -> tuple[F64, F64, F64]:
+    def _draws12(self) -> list[float]:
+        """The next 12 standard normals. Drawn 64 frames at a time (one generator call instead of 64: the stream
+        is the same as drawing 12 per frame when the generator is not shared)."""
+        if self._draw_pos >= len(self._draw_buf):
+            self._draw_buf = self._rng.standard_normal(12 * 64).tolist()
+            self._draw_pos = 0
+        k = self._draw_pos
+        self._draw_pos = k + 12
+        return self._draw_buf[k : k + 12]
+
+    def _marker_axes_cached(self, normal: Vec3, up: Vec3) -> tuple[list[float], list[float], list[float]]:
+        """The marker's normal, up and right as float lists (the geometry below is plain float arithmetic)."""
+        if normal is self._axes_src[0] and up is self._axes_src[1] and type(normal) is tuple and type(up) is tuple:
+            return self._axes  # the same immutable objects as last frame (the defaults): no key to rebuild
+        self._axes_src = (normal, up)
         key = (*(float(x) for x in normal), *(float(x) for x in up))
         if key != self._axes_key:
             self._axes_key = key
-            self._axes = _marker_axes(np.asarray(normal, dtype=float), np.asarray(up, dtype=float))
+            n, u, r = _marker_axes(np.asarray(normal, dtype=float), np.asarray(up, dtype=float))
+            self._axes = (n.tolist(), u.tolist(), r.tolist())
         return self._axes
 
     def _geometry(
@@ -463,41 +498,52 @@ class GeometricCamera:
         cam = self.camera
         n, u, r = self._marker_axes_cached(normal, up)
         R = (pose.R_ned_body @ self._R_bc).tolist()  # NED <- camera
-        c = (pose.p_ned_m + pose.R_ned_body @ self._t_bc).tolist()
+        c = pose.p_ned_m.tolist() if self._no_lever else (pose.p_ned_m + pose.R_ned_body @ self._t_bc).tolist()
         p = p_target_ned_m.tolist() if isinstance(p_target_ned_m, np.ndarray) else list(p_target_ned_m)
         rx, ry, rz = p[0] - c[0], p[1] - c[1], p[2] - c[2]
         if n[0] * rx + n[1] * ry + n[2] * rz >= 0.0:  # the face points away from the camera
             return None
-        # Into the camera frame: v_cam = R^T v_ned.
+        # Into the camera frame: v_cam = R^T v_ned; the marker's half-size right and up vectors too.
         (a0, a1, a2), (b0, b1, b2), (c0, c1, c2) = R
         X, Y, Z = a0 * rx + b0 * ry + c0 * rz, a1 * rx + b1 * ry + c1 * rz, a2 * rx + b2 * ry + c2 * rz
         h = self._h
-        rv, uv_ = r.tolist(), u.tolist()
-        Rx = (a0 * rv[0] + b0 * rv[1] + c0 * rv[2]) * h, (a1 * rv[0] + b1 * rv[1] + c1 * rv[2]) * h
-        Rz = (a2 * rv[0] + b2 * rv[1] + c2 * rv[2]) * h
-        Ux = (a0 * uv_[0] + b0 * uv_[1] + c0 * uv_[2]) * h, (a1 * uv_[0] + b1 * uv_[1] + c1 * uv_[2]) * h
-        Uz = (a2 * uv_[0] + b2 * uv_[1] + c2 * uv_[2]) * h
+        RX = (a0 * r[0] + b0 * r[1] + c0 * r[2]) * h
+        RY = (a1 * r[0] + b1 * r[1] + c1 * r[2]) * h
+        RZ = (a2 * r[0] + b2 * r[1] + c2 * r[2]) * h
+        UX = (a0 * u[0] + b0 * u[1] + c0 * u[2]) * h
+        UY = (a1 * u[0] + b1 * u[1] + c1 * u[2]) * h
+        UZ = (a2 * u[0] + b2 * u[1] + c2 * u[2]) * h
+        # Corners TL, TR, BR, BL = centre + (sx right + sy up) with (sx, sy) = (-1, 1), (1, 1), (1, -1), (-1, -1).
+        zs = (Z - RZ + UZ, Z + RZ + UZ, Z + RZ - UZ, Z - RZ - UZ)
+        if min(zs) <= 1e-6:
+            return None
         fx, fy, cx, cy = cam.fx_px, cam.fy_px, cam.cx_px, cam.cy_px
         x_lo, x_hi, y_lo, y_hi = self._lim
-        px: list[float] = []
-        for sx, sy in ((-1.0, 1.0), (1.0, 1.0), (1.0, -1.0), (-1.0, -1.0)):  # TL, TR, BR, BL
-            zc = Z + sx * Rz + sy * Uz
-            if zc <= 1e-6:
-                return None
-            uc = fx * (X + sx * Rx[0] + sy * Ux[0]) / zc + cx
-            vc = fy * (Y + sx * Rx[1] + sy * Ux[1]) / zc + cy
-            if not (x_lo <= uc <= x_hi and y_lo <= vc <= y_hi):
-                return None
-            px += (uc, vc)
-        side = 0.25 * (
-            math.hypot(px[2] - px[0], px[3] - px[1])
-            + math.hypot(px[4] - px[2], px[5] - px[3])
-            + math.hypot(px[6] - px[4], px[7] - px[5])
-            + math.hypot(px[0] - px[6], px[1] - px[7])
+        z0, z1, z2, z3 = zs
+        us = (
+            fx * (X - RX + UX) / z0 + cx,
+            fx * (X + RX + UX) / z1 + cx,
+            fx * (X + RX - UX) / z2 + cx,
+            fx * (X - RX - UX) / z3 + cx,
         )
+        if not (x_lo <= min(us) and max(us) <= x_hi):
+            return None
+        vs = (
+            fy * (Y - RY + UY) / z0 + cy,
+            fy * (Y + RY + UY) / z1 + cy,
+            fy * (Y + RY - UY) / z2 + cy,
+            fy * (Y - RY - UY) / z3 + cy,
+        )
+        if not (y_lo <= min(vs) and max(vs) <= y_hi):
+            return None
+        u0, u1, u2, u3 = us
+        v0, v1, v2, v3 = vs
+        px = [u0, v0, u1, v1, u2, v2, u3, v3]
+        hyp = math.hypot
+        side = 0.25 * (hyp(u1 - u0, v1 - v0) + hyp(u2 - u1, v2 - v1) + hyp(u3 - u2, v3 - v2) + hyp(u0 - u3, v0 - v3))
         blur = 0.0
         if motion is not None and self._exposure_s > 0.0:
-            vel = _image_velocity_px_s(cam, np.asarray(R), np.array([rx, ry, rz]), motion)
+            vel = _image_velocity_px_s(cam, R, (rx, ry, rz), motion, self._R_bc_rows)
             if vel is not None:
                 blur = math.hypot(vel[0], vel[1]) * self._exposure_s
         return px, side, blur, (X, Y, Z)
@@ -532,7 +578,7 @@ class GeometricCamera:
             return None
         px, side, blur, (X, Y, Z) = g
         # The same draws for every visible frame: the random stream does not depend on the model's outcome.
-        draws = self._rng.standard_normal(12).tolist()
+        draws = self._draws12()
         m = self.model
         # A normal draw through its CDF is a uniform one: one call to the generator per frame.
         if 0.5 * math.erfc(-draws[11] / _SQRT2) >= m.p_detect(side, blur):

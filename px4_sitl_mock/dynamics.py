@@ -63,24 +63,24 @@ class PursuerSim:
         self.a = np.zeros(3)
         self.yaw = float(yaw_rad)
         self._yaw_target = float(yaw_rad)
-        # (t_effective, kind, vector): kind "v" velocity setpoint, "p" position setpoint
-        self._queue: deque[tuple[float, str, F64]] = deque()
-        self._active: tuple[str, F64] = ("v", np.zeros(3))
+        # (t_effective, kind, vector as floats): kind "v" velocity setpoint, "p" position setpoint
+        self._queue: deque[tuple[float, str, tuple[float, float, float]]] = deque()
+        self._active: tuple[str, tuple[float, float, float]] = ("v", (0.0, 0.0, 0.0))
 
     # --- inputs ------------------------------------------------------------------------------------------------
     def command_velocity(self, t_s: float, v_ned_m_s: F64, yaw_rad: float | None = None) -> None:
-        v = np.asarray(v_ned_m_s, dtype=float)
-        if not np.all(np.isfinite(v)):
+        x, y, z = np.asarray(v_ned_m_s, dtype=float).reshape(3).tolist()
+        if not (math.isfinite(x) and math.isfinite(y) and math.isfinite(z)):
             return  # PX4 ignores non-finite setpoints
-        self._queue.append((t_s + self.params.cmd_delay_s, "v", v.copy()))
+        self._queue.append((t_s + self.params.cmd_delay_s, "v", (x, y, z)))
         if yaw_rad is not None and math.isfinite(yaw_rad):
             self._yaw_target = float(yaw_rad)
 
     def command_position(self, t_s: float, p_ned_m: F64, yaw_rad: float | None = None) -> None:
-        p = np.asarray(p_ned_m, dtype=float)
-        if not np.all(np.isfinite(p)):
+        x, y, z = np.asarray(p_ned_m, dtype=float).reshape(3).tolist()
+        if not (math.isfinite(x) and math.isfinite(y) and math.isfinite(z)):
             return
-        self._queue.append((t_s + self.params.cmd_delay_s, "p", p.copy()))
+        self._queue.append((t_s + self.params.cmd_delay_s, "p", (x, y, z)))
         if yaw_rad is not None and math.isfinite(yaw_rad):
             self._yaw_target = float(yaw_rad)
 
@@ -89,7 +89,7 @@ class PursuerSim:
         self.v[:] = 0.0
         self.a[:] = 0.0
         self._queue.clear()
-        self._active = ("v", np.zeros(3))
+        self._active = ("v", (0.0, 0.0, 0.0))
 
     # --- integration -------------------------------------------------------------------------------------------
     def advance(self, t_s: float) -> None:
@@ -98,45 +98,44 @@ class PursuerSim:
         pr = self.params
         if self.t_s >= t_s - 1e-12:
             return
-        px, py, pz = (float(x) for x in self.p)
-        vx, vy, vz = (float(x) for x in self.v)
-        ax, ay, az = (float(x) for x in self.a)
+        px, py, pz = self.p.tolist()
+        vx, vy, vz = self.v.tolist()
+        ax, ay, az = self.a.tolist()
         yaw = self.yaw
         ah_max, up_max, down_max = pr.a_max_h_m_s2, pr.a_max_up_m_s2, pr.a_max_down_m_s2
         inv_tau = 1.0 / pr.tau_v_s
+        k_full = 1.0 - math.exp(-pr.max_step_s / pr.tau_att_s)  # the attitude lag's factor for a full sub-step
         t = self.t_s
+        queue = self._queue
+        max_step = pr.max_step_s
         while t < t_s - 1e-12:
-            dt = min(pr.max_step_s, t_s - t)
-            while self._queue and self._queue[0][0] <= t + 1e-12:
-                _, kind, vec = self._queue.popleft()
+            dt = min(max_step, t_s - t)
+            while queue and queue[0][0] <= t + 1e-12:
+                _, kind, vec = queue.popleft()
                 self._active = (kind, vec)
-            kind, vec = self._active
+            kind, (sx, sy, sz) = self._active
             if kind == "p":
-                sx, sy, sz = (
-                    pr.pos_gain_1_s * (float(vec[0]) - px),
-                    pr.pos_gain_1_s * (float(vec[1]) - py),
-                    pr.pos_gain_1_s * (float(vec[2]) - pz),
-                )
+                g = pr.pos_gain_1_s
+                sx, sy, sz = g * (sx - px), g * (sy - py), g * (sz - pz)
                 n = math.sqrt(sx * sx + sy * sy + sz * sz)
                 if n > pr.pos_v_max_m_s:
                     k = pr.pos_v_max_m_s / n
                     sx, sy, sz = sx * k, sy * k, sz * k
-            else:
-                sx, sy, sz = float(vec[0]), float(vec[1]), float(vec[2])
             dx, dy, dz = (sx - vx) * inv_tau, (sy - vy) * inv_tau, (sz - vz) * inv_tau
             h = math.hypot(dx, dy)
             if h > ah_max:
                 dx, dy = dx * ah_max / h, dy * ah_max / h
             dz = min(max(dz, -up_max), down_max)
             # attitude loop lag: the realised acceleration follows the demand (exact first-order discretisation)
-            k = 1.0 - math.exp(-dt / pr.tau_att_s)
+            k = k_full if dt == max_step else 1.0 - math.exp(-dt / pr.tau_att_s)
             ax, ay, az = ax + k * (dx - ax), ay + k * (dy - ay), az + k * (dz - az)
             hdt2 = 0.5 * dt * dt
             px, py, pz = px + vx * dt + ax * hdt2, py + vy * dt + ay * hdt2, pz + vz * dt + az * hdt2
             vx, vy, vz = vx + ax * dt, vy + ay * dt, vz + az * dt
-            dyaw = (self._yaw_target - yaw + math.pi) % (2 * math.pi) - math.pi
-            step = pr.yaw_rate_max_rad_s * dt
-            yaw += max(-step, min(step, dyaw))
+            if yaw != self._yaw_target:
+                dyaw = (self._yaw_target - yaw + math.pi) % (2 * math.pi) - math.pi
+                step = pr.yaw_rate_max_rad_s * dt
+                yaw += max(-step, min(step, dyaw))
             t += dt
         self.p = np.array([px, py, pz])
         self.v = np.array([vx, vy, vz])
@@ -148,9 +147,10 @@ class PursuerSim:
     def attitude(self) -> tuple[float, float, float]:
         """(roll, pitch, yaw) that realise the current acceleration: thrust along -body z balances a - g."""
         cy, sy = math.cos(self.yaw), math.sin(self.yaw)
-        a_fwd = self.a[0] * cy + self.a[1] * sy
-        a_right = -self.a[0] * sy + self.a[1] * cy
-        up = GRAVITY_M_S2 - self.a[2]
+        ax, ay, az = self.a.tolist()
+        a_fwd = ax * cy + ay * sy
+        a_right = -ax * sy + ay * cy
+        up = GRAVITY_M_S2 - az
         pitch = -math.atan2(a_fwd, up)
         roll = math.atan2(a_right, math.hypot(a_fwd, up))
         return roll, pitch, self.yaw

@@ -136,13 +136,15 @@ class CameraModel:
 
     def cam_to_ned(self, p_cam_m: F64, pose: Pose) -> F64:
         """A point in the camera frame -> NED, with the pursuer's pose at the frame's capture time."""
-        return self.camera_position_ned(pose) + self.R_ned_cam(pose) @ np.asarray(p_cam_m, dtype=float)
+        # p + R_nb (t_bc + R_bc p_cam): the same as camera_position_ned + R_ned_cam @ p_cam in fewer small products
+        return pose.p_ned_m + pose.R_ned_body @ (self.t_body_cam_m + self.R_body_cam @ np.asarray(p_cam_m, dtype=float))
 
     def ned_to_cam(self, p_ned_m: F64, pose: Pose) -> F64:
         """NED point(s) (shape (3,) or (N, 3)) -> camera frame."""
         p = np.asarray(p_ned_m, dtype=float)
-        d = p - self.camera_position_ned(pose)
-        return d @ self.R_ned_cam(pose)  # row-vector form of R^T d
+        # Row-vector form of R_bc^T (R_nb^T (p - p_body) - t_bc), which equals R_ned_cam^T (p - camera position)
+        # because R_nb is a rotation; fewer small numpy products than forming both first.
+        return ((p - pose.p_ned_m) @ pose.R_ned_body - self.t_body_cam_m) @ self.R_body_cam
 
     def project_cam(self, p_cam_m: F64) -> tuple[F64, NDArray[np.bool_]]:
         """Camera-frame points (N, 3) -> pixels (N, 2) with OpenCV's distortion, and an in-front mask."""

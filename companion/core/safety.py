@@ -126,13 +126,13 @@ class SafetyFilter:
 
     def apply(self, t_s: float, v_cmd_ned_m_s: F64, pursuer: PursuerState | None) -> SafetyOutput:
         # Scalar floats throughout: this runs every control tick, thousands of times a second in the lockstep sim.
-        v = [float(x) for x in np.asarray(v_cmd_ned_m_s, dtype=np.float64).reshape(3)]
+        v = np.asarray(v_cmd_ned_m_s, dtype=np.float64).reshape(3).tolist()
         if not all(map(math.isfinite, v)):
             return _hold(SafetyReason.NAN_COMMAND)
         if pursuer is None:
             return _hold(SafetyReason.NO_PURSUER_STATE)
-        p = [float(x) for x in np.asarray(pursuer.p_ned_m, dtype=np.float64).reshape(3)]
-        vp = [float(x) for x in np.asarray(pursuer.v_ned_m_s, dtype=np.float64).reshape(3)]
+        p = np.asarray(pursuer.p_ned_m, dtype=np.float64).reshape(3).tolist()
+        vp = np.asarray(pursuer.v_ned_m_s, dtype=np.float64).reshape(3).tolist()
         if not (all(map(math.isfinite, p)) and all(map(math.isfinite, vp)) and math.isfinite(pursuer.t_s)):
             return _hold(SafetyReason.NAN_PURSUER_STATE)
         age_s = t_s - pursuer.t_s

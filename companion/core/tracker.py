@@ -65,6 +65,7 @@ class Tracker:
         self.yaw_rad = yaw_rad
         self.marker_size_m = marker_size_m
         self.axis_ned = np.array([math.cos(yaw_rad), math.sin(yaw_rad), 0.0])  # horizontal camera axis
+        self._axis = (math.cos(yaw_rad), math.sin(yaw_rad), 0.0)
         self.mode = Mode.IDLE
         self._t_mode_s = -math.inf
         self._t_last_frame_s = -math.inf  # capture time of the newest processed frame
@@ -230,13 +231,17 @@ class Tracker:
         return bool(np.all((x - hx >= x0) & (x + hx <= x1) & (y - hx >= y0) & (y + hx <= y1)))
 
     def _visual_command(self, t_s: float, pursuer: PursuerState, est: TargetEstimate) -> F64:
-        p_want = est.p_ned_m - self.offset_ned_m
-        v = self.p.feedforward * est.v_ned_m_s + self.p.gain_1_s * (p_want - pursuer.p_ned_m)
-        along = float(v @ self.axis_ned)
+        # v = ff v_target + k (p_target - offset - p_pursuer), in floats: this runs every tick in the simulators
+        ff, k, off = self.p.feedforward, self.p.gain_1_s, self.p.offset_m
+        axis = self._axis
+        pt, vt, pp = est.p_ned_m.tolist(), est.v_ned_m_s.tolist(), pursuer.p_ned_m.tolist()
+        v = [ff * vt[i] + k * (pt[i] - off * axis[i] - pp[i]) for i in range(3)]
+        along = v[0] * axis[0] + v[1] * axis[1] + v[2] * axis[2]
         lim = self.p.vmax_axis_m_s
         if abs(along) > lim:
-            v = v - (along - math.copysign(lim, along)) * self.axis_ned
-        return v
+            excess = along - math.copysign(lim, along)
+            v = [v[i] - excess * axis[i] for i in range(3)]
+        return np.array(v)
 
     def _goto_command(self, pursuer: PursuerState, p_goal: F64) -> F64:
         """Straight at the goal, as fast as the pursuer may, slowing so as to stop there (sqrt(2 a d) profile)."""

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import enum
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -68,7 +69,8 @@ class TargetEstimate:
         return self.t_s - self.t_last_update_s
 
     def is_finite(self) -> bool:
-        return bool(np.all(np.isfinite(self.p_ned_m)) and np.all(np.isfinite(self.v_ned_m_s)))
+        # Floats, not np.isfinite: this runs every control tick, and numpy's per-call cost dominates on 3-vectors.
+        return all(map(math.isfinite, self.p_ned_m.tolist())) and all(map(math.isfinite, self.v_ned_m_s.tolist()))
 
 
 class Mode(enum.Enum):

@@ -42,6 +42,7 @@ from px4_sitl_mock.scenarios import CsvTrajectory, TargetTrajectory, make_scenar
 __all__ = ["FlightResult", "SimConfig", "run_flight"]
 
 F64 = NDArray[np.float64]
+_NAN3 = np.full(3, np.nan)
 
 
 @dataclass(frozen=True)
@@ -132,11 +133,16 @@ def make_trajectory(cfg: SimConfig) -> TargetTrajectory:
 
 
 def _body_rates(prev: Pose | None, now: Pose, dt_s: float) -> F64:
-    """Body rates from two attitudes dt apart (small-angle log map)."""
+    """Body rates from two attitudes dt apart (small-angle log map of dR = R_prev^T R_now)."""
     if prev is None or dt_s <= 0:
         return np.zeros(3)
-    dR = prev.R_ned_body.T @ now.R_ned_body
-    return np.array([dR[2, 1] - dR[1, 2], dR[0, 2] - dR[2, 0], dR[1, 0] - dR[0, 1]]) / (2.0 * dt_s)
+    P, N = prev.R_ned_body.tolist(), now.R_ned_body.tolist()  # floats: three entries of dR are all that is needed
+
+    def dr(i: int, j: int) -> float:
+        return P[0][i] * N[0][j] + P[1][i] * N[1][j] + P[2][i] * N[2][j]
+
+    k = 1.0 / (2.0 * dt_s)
+    return np.array([(dr(2, 1) - dr(1, 2)) * k, (dr(0, 2) - dr(2, 0)) * k, (dr(1, 0) - dr(0, 1)) * k])
 
 
 def run_flight(cfg: SimConfig) -> FlightResult:
@@ -175,16 +181,9 @@ def run_flight(cfg: SimConfig) -> FlightResult:
     latency = cfg.camera_sim.latency_s
     pending: deque[tuple[float, float, Pose, F64, ExposureMotion]] = deque()
     ticks: list[TickRecord] = []
-    counters = dict(
-        frames=0,
-        detections=0,
-        fused=0,
-        gate_rejections=0,
-        reach_misses=0,
-        recoveries_checked=0,
-        shaper_fallbacks=0,
-        safety_interventions=0,
-    )
+    # counters as plain locals: the loop below runs ~250 times per simulated second
+    n_frames = n_detections = n_fused = n_gate_rejections = n_reach_misses = n_recoveries_checked = 0
+    n_safety_interventions = 0
     frames_since = det_since = 0
     fused_since = False
     recovery_checks: deque[tuple[float, Any]] = deque()
@@ -192,6 +191,7 @@ def run_flight(cfg: SimConfig) -> FlightResult:
     prev_mode = Mode.IDLE
 
     k_frame, k_tick = 0, 0
+    st, st_t = pursuer.state(), math.nan
     t_end = cfg.duration_s
     while True:
         t_frame = k_frame * frame_dt
@@ -203,7 +203,7 @@ def run_flight(cfg: SimConfig) -> FlightResult:
 
         if t == t_ready:  # uses the pose stored at exposure: the vehicle need not be advanced
             _, t_c, pose_c, p_t_c, motion = pending.popleft()
-            counters["frames"] += 1
+            n_frames += 1
             frames_since += 1
             det = None
             if rendered is not None:
@@ -218,24 +218,25 @@ def run_flight(cfg: SimConfig) -> FlightResult:
                 assert geometric is not None
                 det = geometric.measure(pose_c, p_t_c, motion=motion)
             if det is not None:
-                counters["detections"] += 1
+                n_detections += 1
                 obs = observer.to_observation(t_c, det, pose_c)
                 res = estimator.update(obs)
                 if res in (UpdateResult.FUSED, UpdateResult.INITIALISED):
-                    counters["fused"] += 1
+                    n_fused += 1
                     det_since += 1
                     fused_since = True
                     tracker.notify_frame(t_c, True)
                 else:
-                    counters["gate_rejections"] += res is UpdateResult.REJECTED_GATE
+                    n_gate_rejections += res is UpdateResult.REJECTED_GATE
                     tracker.notify_frame(t_c, False)
             else:
                 tracker.notify_frame(t_c, False)
             continue
 
         pursuer.advance(t)
+        if st_t != t:  # a control tick at a frame's exposure time reuses the frame's state
+            st, st_t = pursuer.state(), t
         if t == t_frame:
-            st = pursuer.state()
             pose = Pose.from_euler(st.p_ned_m, st.roll_rad, st.pitch_rad, st.yaw_rad)
             motion = ExposureMotion(st.v_ned_m_s, _body_rates(prev_pose, pose, frame_dt), traj.velocity(t))
             prev_pose = pose
@@ -244,22 +245,21 @@ def run_flight(cfg: SimConfig) -> FlightResult:
             continue
 
         # control tick
-        st = pursuer.state()
         est = estimator.estimate(t)
         out = tracker.update(t, st, est)
         safe = safety.apply(t, out.v_cmd_ned_m_s, st)
         shaped = shaper.step(safe.v_ned_m_s)
         pursuer.command_velocity(t, shaped.v_ned_m_s, yaw)
         p_true = traj.position(t)
-        counters["safety_interventions"] += bool(safe.reasons)
+        n_safety_interventions += bool(safe.reasons)
         if out.mode is Mode.RECOVERY and prev_mode is not Mode.RECOVERY and out.recovery is not None:
             recovery_checks.append((t + cfg.target_model.t_recovery_s, out.recovery.box))
         while recovery_checks and recovery_checks[0][0] <= t:
             _, box = recovery_checks.popleft()
-            counters["recoveries_checked"] += 1
-            counters["reach_misses"] += not box.contains(p_true, tol_m=1e-6)
+            n_recoveries_checked += 1
+            n_reach_misses += not box.contains(p_true, tol_m=1e-6)
         prev_mode = out.mode
-        nan3 = np.full(3, np.nan)
+        nan3 = _NAN3.copy()
         ticks.append(
             TickRecord(
                 t_s=t,
@@ -283,6 +283,15 @@ def run_flight(cfg: SimConfig) -> FlightResult:
         fused_since = False
         k_tick += 1
 
-    counters["shaper_fallbacks"] = shaper.fallbacks
+    counters = dict(
+        frames=n_frames,
+        detections=n_detections,
+        fused=n_fused,
+        gate_rejections=n_gate_rejections,
+        reach_misses=n_reach_misses,
+        recoveries_checked=n_recoveries_checked,
+        shaper_fallbacks=shaper.fallbacks,
+        safety_interventions=n_safety_interventions,
+    )
     metrics = compute_metrics(ticks, geofence=fence).to_dict()
     return FlightResult(cfg, ticks, metrics, time.perf_counter() - wall0, counters)

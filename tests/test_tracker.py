@@ -189,3 +189,39 @@ def test_the_baseline_coasts_and_loses_by_the_same_rule():
     tr.notify_frame(0.2, False)
     out = tr.update(0.2, PURSUER, wide)
     assert out.mode is Mode.HOLD and out.switch is SwitchReason.REACH_LEFT_VIEW
+
+
+def test_predicted_in_view_agrees_with_the_camera_model_for_a_tilted_offset_camera() -> None:
+    """The per-tick view check (float arithmetic) against CameraModel.ned_to_cam, for a camera pitched down 20 deg
+    with a lever arm, from tilted and yawed poses: same in-view answer wherever the point is clearly in or out."""
+    from dataclasses import replace
+
+    from companion.core.geometry import R_BODY_FROM_CAM_FORWARD, Pose, rot_ned_from_body, rot_y
+
+    cam = replace(
+        default_camera(),
+        R_body_cam=rot_y(math.radians(-20.0)) @ R_BODY_FROM_CAM_FORWARD,
+        t_body_cam_m=np.array([0.08, 0.01, 0.03]),
+    )
+    tr = Tracker(TrackerParams(), TargetModelParams(), cam, Geofence())
+    x0, x1, y0, y1 = cam.normalized_bounds(TrackerParams().image_margin_px)
+    rng = np.random.default_rng(4)
+    agree = checked = inside = 0
+    for _ in range(400):
+        roll, pitch, yaw = rng.uniform(-0.3, 0.3), rng.uniform(-0.3, 0.3), rng.uniform(-math.pi, math.pi)
+        st = PursuerState(0.0, rng.uniform(-2, 2, 3), np.zeros(3), roll, pitch, yaw)
+        p_t = st.p_ned_m + rng.uniform(-3, 3, 3)
+        q = cam.ned_to_cam(p_t, Pose(st.p_ned_m, rot_ned_from_body(roll, pitch, yaw)))
+        if q[2] > 1e-6:
+            x, y = q[0] / q[2], q[1] / q[2]
+            margin = min(abs(x - x0), abs(x - x1), abs(y - y0), abs(y - y1))
+            if margin < 1e-9:
+                continue  # on the border: either answer is right
+            want = bool(x0 <= x <= x1 and y0 <= y <= y1)
+        else:
+            want = False
+        got = tr._predicted_in_view(est(0.0, p_t), st)
+        checked += 1
+        agree += got == want
+        inside += want
+    assert agree == checked and inside >= 20 and checked - inside >= 20

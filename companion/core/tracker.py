@@ -66,6 +66,8 @@ class Tracker:
         self.marker_size_m = marker_size_m
         self.axis_ned = np.array([math.cos(yaw_rad), math.sin(yaw_rad), 0.0])  # horizontal camera axis
         self._axis = (math.cos(yaw_rad), math.sin(yaw_rad), 0.0)
+        self._R_bc: list[list[float]] = camera.R_body_cam.tolist()
+        self._t_bc: list[float] = camera.t_body_cam_m.tolist()
         self.mode = Mode.IDLE
         self._t_mode_s = -math.inf
         self._t_last_frame_s = -math.inf  # capture time of the newest processed frame
@@ -199,13 +201,23 @@ class Tracker:
         )
 
     def _predicted_in_view(self, est: TargetEstimate, pursuer: PursuerState) -> bool:
-        pose = Pose(pursuer.p_ned_m, rot_ned_from_body(pursuer.roll_rad, pursuer.pitch_rad, pursuer.yaw_rad))
-        q = self.camera.ned_to_cam(est.p_ned_m, pose)
-        if q[2] <= 1e-6:
+        # Plain floats (every tick): q = R_bc^T (R_nb^T (p_target - p_pursuer) - t_bc), as CameraModel.ned_to_cam.
+        (a0, a1, a2), (b0, b1, b2), (c0, c1, c2) = rot_ned_from_body(
+            pursuer.roll_rad, pursuer.pitch_rad, pursuer.yaw_rad
+        ).tolist()
+        pt, pp = est.p_ned_m.tolist(), pursuer.p_ned_m.tolist()
+        dx, dy, dz = pt[0] - pp[0], pt[1] - pp[1], pt[2] - pp[2]
+        t0, t1, t2 = self._t_bc
+        bx = a0 * dx + b0 * dy + c0 * dz - t0
+        by = a1 * dx + b1 * dy + c1 * dz - t1
+        bz = a2 * dx + b2 * dy + c2 * dz - t2
+        (m0, m1, m2), (n0, n1, n2), (o0, o1, o2) = self._R_bc
+        qx, qy, qz = m0 * bx + n0 * by + o0 * bz, m1 * bx + n1 * by + o1 * bz, m2 * bx + n2 * by + o2 * bz
+        if qz <= 1e-6:
             return False
         x0, x1, y0, y1 = self._bounds
         # compare in normalized coordinates: distortion is small at the margin this test uses
-        return bool(x0 <= q[0] / q[2] <= x1 and y0 <= q[1] / q[2] <= y1)
+        return x0 <= qx / qz <= x1 and y0 <= qy / qz <= y1
 
     def _reach_in_view(self, t_s: float, est: TargetEstimate, pursuer: PursuerState) -> bool:
         """Does the box of positions the target can have reached since its last detection lie inside the image?"""

@@ -174,7 +174,7 @@ class TargetEstimator:
         """
         if not self._initialised or not math.isfinite(t_s):
             return None
-        x = self._kf.x[:, 0]
+        x = self._kf.x[:, 0].tolist()
         dt = t_s - self._t_s
         P = self._kf.P
         if dt > 0.0:
@@ -184,8 +184,9 @@ class TargetEstimator:
             P = P.copy()
         return TargetEstimate(
             t_s=float(t_s),
-            p_ned_m=x[:3] + dt * x[3:],  # backwards for dt < 0: mean only, no negative process noise
-            v_ned_m_s=x[3:].copy(),
+            # backwards for dt < 0: mean only, no negative process noise
+            p_ned_m=np.array([x[0] + dt * x[3], x[1] + dt * x[4], x[2] + dt * x[5]]),
+            v_ned_m_s=np.array(x[3:]),
             P=P,
             t_last_update_s=self._t_last_update_s,
         )

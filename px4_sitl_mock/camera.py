@@ -587,14 +587,13 @@ class GeometricCamera:
         sigma = m.corner_sigma_px(side, blur)
         mu = 0.25 * (px[0] + px[2] + px[4] + px[6])
         mv = 0.25 * (px[1] + px[3] + px[5] + px[7])
-        out: list[float] = []
-        for k in range(4):
-            du, dv = px[2 * k] - mu, px[2 * k + 1] - mv
-            inv = 1.0 / max(math.hypot(du, dv), 1e-9)
-            out += (
-                px[2 * k] + bias * du * inv + sigma * draws[2 * k],
-                px[2 * k + 1] + bias * dv * inv + sigma * draws[2 * k + 1],
-            )
+        out: list[list[float]] = []
+        hyp = math.hypot
+        for k in (0, 2, 4, 6):  # each corner moves by the bias along its direction from the centre, plus noise
+            u, v = px[k], px[k + 1]
+            du, dv = u - mu, v - mv
+            b = bias / max(hyp(du, dv), 1e-9)
+            out.append([u + b * du + sigma * draws[k], v + b * dv + sigma * draws[k + 1]])
         e = (-m.kb * _SQRT2 * bias + m.kn * sigma * draws[8]) / side
         lat = 0.5 * sigma * Z
         p_cam = np.array(
@@ -604,4 +603,4 @@ class GeometricCamera:
                 Z * (1.0 + e),
             ]
         )
-        return Detection(self.marker.marker_id, np.array(out).reshape(4, 2), p_cam, sigma)
+        return Detection(self.marker.marker_id, np.array(out), p_cam, sigma)

@@ -458,9 +458,9 @@ class MarkerObserver:
 
     def to_observation(self, t_capture_s: float, det: Detection, pose_at_capture: Pose) -> TargetObservation:
         """Camera-frame detection -> NED with the pursuer's pose at the frame's capture time."""
-        p_ned = self.camera.cam_to_ned(det.p_cam_m, pose_at_capture)
-        x, y, z = np.asarray(det.p_cam_m, dtype=np.float64).reshape(3).tolist()
-        return TargetObservation(t_capture_s, p_ned, math.sqrt(x * x + y * y + z * z), det)
+        p_cam = np.asarray(det.p_cam_m, dtype=np.float64)
+        p_ned = self.camera.cam_to_ned(p_cam, pose_at_capture)
+        return TargetObservation(t_capture_s, p_ned, math.sqrt(float(p_cam @ p_cam)), det)
 
     def observe(
         self, t_capture_s: float, image_gray: U8, pose_at_capture: Pose, roi: Roi | None = None

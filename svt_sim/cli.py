@@ -63,9 +63,9 @@ def add_flight_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--no-roi", action="store_true", help="full-frame marker detection on every frame")
     p.add_argument(
         "--full-frame-search",
-        default="full",
+        default="budgeted",
         choices=[m.name.lower() for m in FullFrameSearch],
-        help="when the ROI misses: full (default), coarse, coarse_then_full, budgeted",
+        help="when the ROI misses: budgeted (default, as the service), full, coarse, coarse_then_full",
     )
 
 
@@ -186,9 +186,9 @@ def main(argv: list[str] | None = None) -> int:
     table.add_argument("--no-roi", action="store_true", help="full-frame marker detection on every frame")
     table.add_argument(
         "--full-frame-search",
-        default="full",
+        default="budgeted",
         choices=[m.name.lower() for m in FullFrameSearch],
-        help="when the ROI misses: full (default), coarse, coarse_then_full, budgeted",
+        help="when the ROI misses: budgeted (default, as the service), full, coarse, coarse_then_full",
     )
     try:
         a = parser.parse_args(argv)

@@ -76,8 +76,9 @@ class SimConfig:
     camera_mode: str = "rendered"  # or "geometric"
     camera_sim: CameraSimParams = field(default_factory=CameraSimParams)
     use_roi: bool = True
-    # what the observer does when the ROI misses or there is none (companion/core/observer.py, docs/perception.md)
-    full_frame_search: FullFrameSearch = FullFrameSearch.FULL
+    # What the observer does when the ROI misses or there is none (companion/core/observer.py, docs/perception.md).
+    # The service's policy by default, so that the simulator flies the perception the drone flies.
+    full_frame_search: FullFrameSearch = FullFrameSearch.BUDGETED
     pursuer: PursuerParams = field(default_factory=PursuerParams)
     control_rate_hz: float = 50.0
     duration_s: float = 60.0

@@ -163,7 +163,7 @@ def run_tables(a: argparse.Namespace) -> int:
         return 2
     cells = _cells(only)
     use_roi = not getattr(a, "no_roi", False)
-    full_frame = getattr(a, "full_frame_search", "full")
+    full_frame = getattr(a, "full_frame_search", "budgeted")
     jobs = [(c, seed, a.camera, a.duration, use_roi, full_frame) for c in cells for seed in range(a.runs)]
     n_workers = a.jobs or os.cpu_count() or 1
     results: dict[Cell, list[dict[str, Any]]] = {c: [] for c in cells}

@@ -156,11 +156,12 @@ class TargetEstimator:
         assert inv is not None
         # filterpy's update, specialised to H = [I 0]: the same gain and posterior (tests/test_estimator.py checks
         # it against KalmanFilter.update), without the generic 6x6 products that cost a quarter of the geometric
-        # simulator's time per frame. K S K^T = K P[:3, :] since K S = P H^T.
+        # simulator's time per frame. P - K S K^T = P - K P[:3, :] since K S = P H^T; its asymmetry stays at
+        # rounding level (filterpy's Joseph form is not exactly symmetric either), and only P's upper triangle is
+        # read for S.
         K = P[:, :3] @ inv[0]
         kf.x = kf.x + K @ np.array([[y0], [y1], [y2]])
-        KP = K @ P[:3, :]
-        kf.P = P - 0.5 * (KP + KP.T)
+        kf.P = P - K @ P[:3, :]
         kf.K, kf.SI = K, inv[0]
         self._gate_streak = 0
         self._t_last_update_s = t

@@ -10,7 +10,9 @@ from __future__ import annotations
 import argparse
 import contextlib
 import json
+import math
 import os
+import platform
 import statistics
 import sys
 import time
@@ -25,38 +27,59 @@ def _one_core() -> None:
     cv2.setNumThreads(1)
     if hasattr(os, "sched_setaffinity"):
         with contextlib.suppress(OSError):
-            os.sched_setaffinity(0, {sorted(os.sched_getaffinity(0))[0]})
+            # The last core: the first one takes most of a VM's device interrupts.
+            os.sched_setaffinity(0, {sorted(os.sched_getaffinity(0))[-1]})
+
+
+def _machine() -> dict[str, Any]:
+    """What the figures were measured on: they mean nothing without it."""
+    cpu = platform.processor() or platform.machine()
+    with contextlib.suppress(OSError):
+        with open("/proc/cpuinfo", encoding="utf-8") as f:
+            names = [ln.split(":", 1)[1].strip() for ln in f if ln.startswith("model name")]
+        if names:
+            cpu = names[0]
+    load = os.getloadavg() if hasattr(os, "getloadavg") else (math.nan,) * 3
+    return {
+        "cpu": cpu,
+        "cores": os.cpu_count(),
+        "python": platform.python_version(),
+        "load_avg_1_5_15": [round(x, 2) for x in load],
+    }
 
 
 def bench_speed(duration_s: float, repeats: int, scenarios: list[tuple[str, float, float]]) -> dict[str, Any]:
+    """Real-time factor (simulated s / wall s of `run_flight`, imports excluded) per scenario and camera mode.
+
+    The repeats are interleaved (each round runs every configuration once, seed = round) so that a slow spell of a
+    shared machine falls on all configurations alike rather than on one.
+    """
     from .lockstep import SimConfig, run_flight
 
-    out: dict[str, Any] = {"duration_s": duration_s, "repeats": repeats, "fps": 100, "runs": []}
-    for scen, offset, speed in scenarios:
-        for mode in ("rendered", "geometric"):
-            factors = []
-            for seed in range(repeats):
-                cfg = SimConfig(
-                    scenario=scen,
-                    offset_m=offset,
-                    speed_scale=speed,
-                    camera_mode=mode,
-                    duration_s=duration_s,
-                    seed=seed,
-                )
-                t0 = time.perf_counter()
-                run_flight(cfg)
-                factors.append(duration_s / (time.perf_counter() - t0))
-            out["runs"].append(
-                {
-                    "scenario": scen,
-                    "offset_m": offset,
-                    "speed_scale": speed,
-                    "camera": mode,
-                    "realtime_factor_median": statistics.median(factors),
-                    "realtime_factor_min": min(factors),
-                }
+    configs = [(scen, offset, speed, mode) for scen, offset, speed in scenarios for mode in ("rendered", "geometric")]
+    factors: dict[tuple[str, float, float, str], list[float]] = {c: [] for c in configs}
+    out: dict[str, Any] = {"duration_s": duration_s, "repeats": repeats, "fps": 100, "machine_before": _machine()}
+    for seed in range(repeats):
+        for scen, offset, speed, mode in configs:
+            cfg = SimConfig(
+                scenario=scen, offset_m=offset, speed_scale=speed, camera_mode=mode, duration_s=duration_s, seed=seed
             )
+            t0 = time.perf_counter()
+            run_flight(cfg)
+            factors[(scen, offset, speed, mode)].append(duration_s / (time.perf_counter() - t0))
+    out["machine_after"] = _machine()
+    out["runs"] = [
+        {
+            "scenario": scen,
+            "offset_m": offset,
+            "speed_scale": speed,
+            "camera": mode,
+            "realtime_factor_median": statistics.median(f),
+            "realtime_factor_min": min(f),
+            "realtime_factor_max": max(f),
+        }
+        for (scen, offset, speed, mode), f in factors.items()
+    ]
     return out
 
 
@@ -65,7 +88,7 @@ def main(argv: list[str] | None = None) -> int:
     sub = p.add_subparsers(dest="cmd")
     sp = sub.add_parser("speed", help="lockstep simulator speed, rendered and geometric camera, one core")
     sp.add_argument("--duration", type=float, default=20.0)
-    sp.add_argument("--repeats", type=int, default=3)
+    sp.add_argument("--repeats", type=int, default=5)
     sp.add_argument("--json", action="store_true")
     lat = sub.add_parser("latency", help="per-frame perception cost: full-frame detectMarkers vs the pipeline")
     lat.add_argument("--frames", type=int, default=2000)
@@ -81,11 +104,16 @@ def main(argv: list[str] | None = None) -> int:
         if a.json:
             print(json.dumps(res))
         else:
+            m0, m1 = res["machine_before"], res["machine_after"]
+            print(
+                f"{m0['cpu']}, {m0['cores']} cores, Python {m0['python']}, one core used; load average "
+                f"{m0['load_avg_1_5_15'][0]} before, {m1['load_avg_1_5_15'][0]} after"
+            )
             for r in res["runs"]:
                 print(
                     f"{r['scenario']}-{r['offset_m']:.1f} x{r['speed_scale']:g} {r['camera']:9s} "
-                    f"{r['realtime_factor_median']:6.1f}x real time (median of {a.repeats}, min "
-                    f"{r['realtime_factor_min']:.1f}x)"
+                    f"{r['realtime_factor_median']:6.1f}x real time (median of {a.repeats}, "
+                    f"{r['realtime_factor_min']:.1f}-{r['realtime_factor_max']:.1f}x)"
                 )
         return 0
     if a.cmd == "latency":

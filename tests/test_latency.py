@@ -3,6 +3,7 @@ accounting counts drops as companion.adapters.frames does. No speed is asserted 
 
 from __future__ import annotations
 
+import json
 import math
 from dataclasses import replace
 
@@ -60,3 +61,15 @@ def test_bench_cli_rejects_too_few_frames(capsys: pytest.CaptureFixture[str]) ->
     assert bench_main(["latency", "--frames", "5"]) == 2
     err = capsys.readouterr().err
     assert "--frames" in err and "Traceback" not in err
+
+
+def test_speed_bench_reports_every_configuration_with_the_machine(capsys: pytest.CaptureFixture[str]) -> None:
+    """A tiny speed bench: both cameras for both scenarios, each with its spread, and what it ran on."""
+    assert bench_main(["speed", "--duration", "0.2", "--repeats", "2", "--json"]) == 0
+    res = json.loads(capsys.readouterr().out)
+    runs = {(r["speed_scale"], r["camera"]): r for r in res["runs"]}
+    assert set(runs) == {(1.0, "rendered"), (1.0, "geometric"), (3.0, "rendered"), (3.0, "geometric")}
+    for r in runs.values():
+        assert 0 < r["realtime_factor_min"] <= r["realtime_factor_median"] <= r["realtime_factor_max"]
+    assert res["machine_before"]["cores"] >= 1 and res["machine_before"]["python"]
+    assert bench_main(["speed", "--repeats", "0"]) == 2

@@ -679,28 +679,18 @@ def _deep_copy(doc: Mapping[str, Any]) -> dict[str, Any]:
 
 
 def read_camera_info_size(path: Path) -> tuple[int, int]:
-    """(image_width, image_height) of a ROS camera_info YAML; raises ConfigError naming camera.calibration."""
-    import yaml  # only when a file is checked
+    """(image_width, image_height) of a ROS camera_info YAML, read and validated by the same loader the service uses
+    (companion.adapters.camera_info); any problem raises ConfigError naming camera.calibration."""
+    from companion.adapters.camera_info import read_camera_info  # OpenCV and YAML only when a file is checked
 
     where = "config: camera.calibration"
+    if not path.is_file():
+        raise ConfigError([f"{where}: file not found: {path}"])
     try:
-        doc = yaml.safe_load(path.read_text(encoding="utf-8"))
-    except FileNotFoundError:
-        raise ConfigError([f"{where}: file not found: {path}"]) from None
-    except (OSError, UnicodeDecodeError) as e:
-        raise ConfigError([f"{where}: cannot read {path}: {e}"]) from None
-    except yaml.YAMLError as e:
-        first = str(e).splitlines()[0] if str(e) else type(e).__name__
-        raise ConfigError([f"{where}: {path} is not valid YAML: {first}"]) from None
-    if not isinstance(doc, dict):
-        raise ConfigError([f"{where}: {path} is not a ROS camera_info file (no mapping at the top)"])
-    w, h = doc.get("image_width"), doc.get("image_height")
-    if not (isinstance(w, int) and isinstance(h, int) and w > 0 and h > 0):
-        raise ConfigError([f"{where}: {path} has no positive integer image_width / image_height"])
-    for k in ("camera_matrix", "distortion_coefficients"):
-        if not isinstance(doc.get(k), dict) or "data" not in doc[k]:
-            raise ConfigError([f"{where}: {path} has no {k}.data"])
-    return w, h
+        camera = read_camera_info(path)
+    except ValueError as e:
+        raise ConfigError([f"{where}: {e}"]) from None
+    return camera.width_px, camera.height_px
 
 
 def check_files(cfg: CompanionConfig) -> None:

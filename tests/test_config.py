@@ -204,7 +204,7 @@ def test_calibration_missing_or_mismatching_is_an_error(tmp_path: Path) -> None:
     with pytest.raises(ConfigError, match=r"camera.calibration: .* not valid YAML"):
         load_config(p, ["camera.calibration=broken.yaml"])
     (tmp_path / "other.yaml").write_text("image_width: 640\nimage_height: 480\n")
-    with pytest.raises(ConfigError, match=r"camera.calibration: .* has no camera_matrix.data"):
+    with pytest.raises(ConfigError, match=r"camera.calibration: .*other.yaml: missing key"):
         load_config(p, ["camera.calibration=other.yaml", "camera.width=640", "camera.height=480"])
 
 
@@ -342,3 +342,17 @@ def test_run_hands_the_validated_config_to_the_service(
     fake.run_service = failing_service  # type: ignore[attr-defined]
     assert main(["run", "--config", str(p)]) == 2
     assert capsys.readouterr().err == "config: mqtt.password_file: cannot read /x: Permission denied\n"
+
+
+def test_calibration_is_validated_as_the_service_will_load_it(tmp_path: Path) -> None:
+    """A file with the right size but a matrix the service would refuse (zero focal length) fails check-config too,
+    before anything flies, with one line naming camera.calibration."""
+    p = write(tmp_path, "")
+    bad = re.sub(
+        r"(camera_matrix:\s*\n\s*rows: 3\s*\n\s*cols: 3\s*\n\s*data: \[)\s*[-0-9.e+]+", r"\g<1>0.0", CAMERA_INFO
+    )
+    assert bad != CAMERA_INFO
+    (tmp_path / "camera_info.yaml").write_text(bad)
+    with pytest.raises(ConfigError, match=r"^config: camera.calibration: .*focal lengths must be > 0") as e:
+        load_config(p)
+    assert "\n" not in str(e.value)

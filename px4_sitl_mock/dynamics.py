@@ -66,6 +66,7 @@ class PursuerSim:
         # (t_effective, kind, vector as floats): kind "v" velocity setpoint, "p" position setpoint
         self._queue: deque[tuple[float, str, tuple[float, float, float]]] = deque()
         self._active: tuple[str, tuple[float, float, float]] = ("v", (0.0, 0.0, 0.0))
+        self._k_full = 1.0 - math.exp(-params.max_step_s / params.tau_att_s)  # attitude lag over a full sub-step
 
     # --- inputs ------------------------------------------------------------------------------------------------
     def command_velocity(self, t_s: float, v_ned_m_s: F64, yaw_rad: float | None = None) -> None:
@@ -104,16 +105,21 @@ class PursuerSim:
         yaw = self.yaw
         ah_max, up_max, down_max = pr.a_max_h_m_s2, pr.a_max_up_m_s2, pr.a_max_down_m_s2
         inv_tau = 1.0 / pr.tau_v_s
-        k_full = 1.0 - math.exp(-pr.max_step_s / pr.tau_att_s)  # the attitude lag's factor for a full sub-step
+        k_full = self._k_full
         t = self.t_s
         queue = self._queue
         max_step = pr.max_step_s
+        kind, (cx, cy, cz) = self._active
         while t < t_s - 1e-12:
-            dt = min(max_step, t_s - t)
-            while queue and queue[0][0] <= t + 1e-12:
-                _, kind, vec = queue.popleft()
-                self._active = (kind, vec)
-            kind, (sx, sy, sz) = self._active
+            dt = t_s - t
+            if dt > max_step:
+                dt = max_step
+            if queue and queue[0][0] <= t + 1e-12:
+                while queue and queue[0][0] <= t + 1e-12:
+                    _, kind, vec = queue.popleft()
+                    self._active = (kind, vec)
+                cx, cy, cz = vec
+            sx, sy, sz = cx, cy, cz
             if kind == "p":
                 g = pr.pos_gain_1_s
                 sx, sy, sz = g * (sx - px), g * (sy - py), g * (sz - pz)
@@ -125,7 +131,10 @@ class PursuerSim:
             h = math.hypot(dx, dy)
             if h > ah_max:
                 dx, dy = dx * ah_max / h, dy * ah_max / h
-            dz = min(max(dz, -up_max), down_max)
+            if dz < -up_max:
+                dz = -up_max
+            elif dz > down_max:
+                dz = down_max
             # attitude loop lag: the realised acceleration follows the demand (exact first-order discretisation)
             k = k_full if dt == max_step else 1.0 - math.exp(-dt / pr.tau_att_s)
             ax, ay, az = ax + k * (dx - ax), ay + k * (dy - ay), az + k * (dz - az)

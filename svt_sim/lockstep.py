@@ -197,6 +197,7 @@ def run_flight(cfg: SimConfig) -> FlightResult:
 
     k_frame, k_tick = 0, 0
     st, st_t = pursuer.state(), math.nan
+    p_t_frame, t_p_frame = p_target0, math.nan
     t_end = cfg.duration_s
     while True:
         t_frame = k_frame * frame_dt
@@ -245,7 +246,8 @@ def run_flight(cfg: SimConfig) -> FlightResult:
             pose = Pose.from_euler(st.p_ned_m, st.roll_rad, st.pitch_rad, st.yaw_rad)
             motion = ExposureMotion(st.v_ned_m_s, _body_rates(prev_pose, pose, frame_dt), traj.velocity(t))
             prev_pose = pose
-            pending.append((t + latency, t, pose, traj.position(t), motion))
+            p_t_frame, t_p_frame = traj.position(t), t
+            pending.append((t + latency, t, pose, p_t_frame, motion))
             k_frame += 1
             continue
 
@@ -255,7 +257,7 @@ def run_flight(cfg: SimConfig) -> FlightResult:
         safe = safety.apply(t, out.v_cmd_ned_m_s, st)
         shaped = shaper.step(safe.v_ned_m_s)
         pursuer.command_velocity(t, shaped.v_ned_m_s, yaw)
-        p_true = traj.position(t)
+        p_true = p_t_frame if t_p_frame == t else traj.position(t)  # ticks fall on every other frame
         n_safety_interventions += bool(safe.reasons)
         if out.mode is Mode.RECOVERY and prev_mode is not Mode.RECOVERY and out.recovery is not None:
             recovery_checks.append((t + cfg.target_model.t_recovery_s, out.recovery.box))
@@ -264,7 +266,7 @@ def run_flight(cfg: SimConfig) -> FlightResult:
             n_recoveries_checked += 1
             n_reach_misses += not box.contains(p_true, tol_m=1e-6)
         prev_mode = out.mode
-        nan3 = _NAN3.copy()
+        p_est, v_est = (est.p_ned_m, est.v_ned_m_s) if est is not None else (_NAN3.copy(), _NAN3.copy())
         ticks.append(
             TickRecord(
                 t_s=t,
@@ -272,8 +274,8 @@ def run_flight(cfg: SimConfig) -> FlightResult:
                 detected=fused_since,
                 p_pursuer_ned_m=st.p_ned_m,
                 v_pursuer_ned_m_s=st.v_ned_m_s,
-                p_target_est_ned_m=est.p_ned_m if est is not None else nan3,
-                v_target_est_ned_m_s=est.v_ned_m_s if est is not None else nan3,
+                p_target_est_ned_m=p_est,
+                v_target_est_ned_m_s=v_est,
                 v_cmd_ned_m_s=shaped.v_ned_m_s,
                 p_target_true_ned_m=p_true,
                 offset_ned_m=tracker.offset_ned_m,

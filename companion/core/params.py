@@ -73,7 +73,7 @@ class Geofence:
         return Geofence(*vals)
 
     def contains(self, p_ned_m: Sequence[float] | NDArray[np.float64], tol_m: float = 0.0) -> bool:
-        n, e, d = (float(v) for v in p_ned_m)
+        n, e, d = p_ned_m.tolist() if isinstance(p_ned_m, np.ndarray) else (float(v) for v in p_ned_m)
         alt = -d
         return (
             self.north_min_m - tol_m <= n <= self.north_max_m + tol_m

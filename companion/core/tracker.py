@@ -247,13 +247,16 @@ class Tracker:
         ff, k, off = self.p.feedforward, self.p.gain_1_s, self.p.offset_m
         axis = self._axis
         pt, vt, pp = est.p_ned_m.tolist(), est.v_ned_m_s.tolist(), pursuer.p_ned_m.tolist()
-        v = [ff * vt[i] + k * (pt[i] - off * axis[i] - pp[i]) for i in range(3)]
-        along = v[0] * axis[0] + v[1] * axis[1] + v[2] * axis[2]
+        a0, a1, a2 = axis
+        v0 = ff * vt[0] + k * (pt[0] - off * a0 - pp[0])
+        v1 = ff * vt[1] + k * (pt[1] - off * a1 - pp[1])
+        v2 = ff * vt[2] + k * (pt[2] - off * a2 - pp[2])
+        along = v0 * a0 + v1 * a1 + v2 * a2
         lim = self.p.vmax_axis_m_s
         if abs(along) > lim:
             excess = along - math.copysign(lim, along)
-            v = [v[i] - excess * axis[i] for i in range(3)]
-        return np.array(v)
+            v0, v1, v2 = v0 - excess * a0, v1 - excess * a1, v2 - excess * a2
+        return np.array([v0, v1, v2])
 
     def _goto_command(self, pursuer: PursuerState, p_goal: F64) -> F64:
         """Straight at the goal, as fast as the pursuer may, slowing so as to stop there (sqrt(2 a d) profile)."""

@@ -1,4 +1,5 @@
-"""`svt-bench`: how fast the lockstep simulator runs (`speed`) and what perception costs per frame (`latency`).
+"""`svt-bench`: how fast the lockstep simulator runs (`speed`, and `instructions` for a count that does not drift with
+the machine's load) and what perception costs per frame (`latency`).
 
 Timings are wall-clock on a shared machine: each figure is a median over repeats, and the two camera modes are
 measured side by side in one run. OpenCV is held to one thread and the process to one core (where the OS allows),
@@ -13,8 +14,11 @@ import json
 import math
 import os
 import platform
+import shutil
 import statistics
+import subprocess
 import sys
+import tempfile
 import time
 from typing import Any
 
@@ -83,6 +87,49 @@ def bench_speed(duration_s: float, repeats: int, scenarios: list[tuple[str, floa
     return out
 
 
+def _count_instructions(duration_s: float, scale: float, camera: str, seed: int) -> int:
+    """Instructions valgrind's callgrind counts for one `svt-bench _flight` process (imports included)."""
+    with tempfile.TemporaryDirectory() as tmp:
+        out = os.path.join(tmp, "callgrind.out")
+        cmd = [
+            "valgrind",
+            "--tool=callgrind",
+            f"--callgrind-out-file={out}",
+            sys.executable,
+            "-m",
+            "svt_sim.bench",
+            "_flight",
+            f"--duration={duration_s}",
+            f"--speed-scale={scale}",
+            f"--camera={camera}",
+            f"--seed={seed}",
+        ]
+        # One BLAS thread: idle OpenBLAS workers spin for a while after each call, and valgrind counts the spinning.
+        env = dict(os.environ, OPENBLAS_NUM_THREADS="1")
+        subprocess.run(cmd, check=True, capture_output=True, timeout=1800, env=env)
+        with open(out, encoding="utf-8") as f:
+            for line in f:
+                if line.startswith(("summary:", "totals:")):
+                    return int(line.split()[1])
+    raise RuntimeError("callgrind wrote no instruction total")
+
+
+def bench_instructions(scale: float, camera: str, seed: int) -> dict[str, Any]:
+    """Instructions per simulated second: a 12 s flight less a 2 s one, so that start-up cancels. Unlike wall time
+    this does not drift with what else the machine runs: the figure to compare two versions of the code by."""
+    short, long = 2.0, 12.0
+    n_short = _count_instructions(short, scale, camera, seed)
+    n_long = _count_instructions(long, scale, camera, seed)
+    return {
+        "camera": camera,
+        "speed_scale": scale,
+        "seed": seed,
+        "instructions_per_sim_s": (n_long - n_short) / (long - short),
+        "flights_s": [short, long],
+        "machine": _machine(),
+    }
+
+
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(prog="svt-bench", description=__doc__)
     sub = p.add_subparsers(dest="cmd")
@@ -90,6 +137,16 @@ def main(argv: list[str] | None = None) -> int:
     sp.add_argument("--duration", type=float, default=20.0)
     sp.add_argument("--repeats", type=int, default=5)
     sp.add_argument("--json", action="store_true")
+    ins = sub.add_parser("instructions", help="instructions per simulated second under valgrind (noise-free)")
+    ins.add_argument("--speed-scale", type=float, default=1.0)
+    ins.add_argument("--camera", default="geometric", choices=["geometric", "rendered"])
+    ins.add_argument("--seed", type=int, default=0)
+    ins.add_argument("--json", action="store_true")
+    fl = sub.add_parser("_flight")  # one flight and nothing else: what `instructions` runs under valgrind
+    fl.add_argument("--duration", type=float, required=True)
+    fl.add_argument("--speed-scale", type=float, required=True)
+    fl.add_argument("--camera", required=True)
+    fl.add_argument("--seed", type=int, required=True)
     lat = sub.add_parser("latency", help="per-frame perception cost: full-frame detectMarkers vs the pipeline")
     lat.add_argument("--frames", type=int, default=2000)
     lat.add_argument("--json", action="store_true")
@@ -115,6 +172,31 @@ def main(argv: list[str] | None = None) -> int:
                     f"{r['realtime_factor_median']:6.1f}x real time (median of {a.repeats}, "
                     f"{r['realtime_factor_min']:.1f}-{r['realtime_factor_max']:.1f}x)"
                 )
+        return 0
+    if a.cmd == "instructions":
+        if not (math.isfinite(a.speed_scale) and a.speed_scale > 0):
+            print("svt-bench: error: --speed-scale must be > 0", file=sys.stderr)
+            return 2
+        if shutil.which("valgrind") is None:
+            print("svt-bench: error: valgrind is not installed (Debian: apt install valgrind)", file=sys.stderr)
+            return 2
+        try:
+            res = bench_instructions(a.speed_scale, a.camera, a.seed)
+        except (subprocess.SubprocessError, RuntimeError, OSError) as e:
+            print(f"svt-bench: error: the flight under valgrind failed: {e}", file=sys.stderr)
+            return 1
+        if a.json:
+            print(json.dumps(res))
+        else:
+            print(
+                f"ellip-1.0 x{a.speed_scale:g} {a.camera}: {res['instructions_per_sim_s'] / 1e6:.1f} M instructions "
+                f"per simulated second (seed {a.seed}; 12 s flight less 2 s)"
+            )
+        return 0
+    if a.cmd == "_flight":
+        from .lockstep import SimConfig, run_flight
+
+        run_flight(SimConfig(camera_mode=a.camera, duration_s=a.duration, speed_scale=a.speed_scale, seed=a.seed))
         return 0
     if a.cmd == "latency":
         if a.frames < 10:

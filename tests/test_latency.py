@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import json
 import math
+import shutil
 from dataclasses import replace
 
 import pytest
@@ -73,3 +74,25 @@ def test_speed_bench_reports_every_configuration_with_the_machine(capsys: pytest
         assert 0 < r["realtime_factor_min"] <= r["realtime_factor_median"] <= r["realtime_factor_max"]
     assert res["machine_before"]["cores"] >= 1 and res["machine_before"]["python"]
     assert bench_main(["speed", "--repeats", "0"]) == 2
+
+
+def test_instructions_bench_rejects_bad_input(capsys: pytest.CaptureFixture[str]) -> None:
+    assert bench_main(["instructions", "--speed-scale", "0"]) == 2
+    err = capsys.readouterr().err
+    assert "--speed-scale" in err and "Traceback" not in err
+
+
+@pytest.mark.slow
+@pytest.mark.integration
+@pytest.mark.skipif(shutil.which("valgrind") is None, reason="valgrind is not installed")
+def test_instructions_bench_counts_a_positive_rate_that_grows_with_the_work(capsys: pytest.CaptureFixture[str]) -> None:
+    """Under valgrind (about a minute): a flight three times longer counts more instructions (the difference is the
+    per-second figure `svt-bench instructions` reports; the numbers themselves are reported, not asserted)."""
+    from svt_sim.bench import _count_instructions
+
+    geo = _count_instructions(0.5, 1.0, "geometric", 0)
+    geo_longer = _count_instructions(1.5, 1.0, "geometric", 0)
+    assert geo_longer > geo > 0
+    assert (
+        bench_main(["_flight", "--duration", "0.2", "--speed-scale", "1", "--camera", "geometric", "--seed", "0"]) == 0
+    )

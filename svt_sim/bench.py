@@ -22,6 +22,8 @@ import tempfile
 import time
 from typing import Any
 
+from .machine import cpu_name
+
 __all__ = ["main"]
 
 
@@ -37,15 +39,9 @@ def _one_core() -> None:
 
 def _machine() -> dict[str, Any]:
     """What the figures were measured on: they mean nothing without it."""
-    cpu = platform.processor() or platform.machine()
-    with contextlib.suppress(OSError):
-        with open("/proc/cpuinfo", encoding="utf-8") as f:
-            names = [ln.split(":", 1)[1].strip() for ln in f if ln.startswith("model name")]
-        if names:
-            cpu = names[0]
     load = os.getloadavg() if hasattr(os, "getloadavg") else (math.nan,) * 3
     return {
-        "cpu": cpu,
+        "cpu": cpu_name(),
         "cores": os.cpu_count(),
         "python": platform.python_version(),
         "load_avg_1_5_15": [round(x, 2) for x in load],

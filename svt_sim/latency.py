@@ -25,7 +25,6 @@ import zlib
 from collections.abc import Iterator, Sequence
 from contextlib import contextmanager
 from dataclasses import dataclass, replace
-from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -43,6 +42,7 @@ from px4_sitl_mock.camera import ExposureMotion, RenderedCamera
 
 from . import lockstep
 from .lockstep import SimConfig, run_flight
+from .machine import cpu_name
 
 __all__ = [
     "AGREEMENT_PX",
@@ -221,15 +221,7 @@ def _stats_ms(x_s: Sequence[float]) -> dict[str, float]:
 
 
 def machine() -> str:
-    cpu = platform.machine()
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                cpu = line.split(":", 1)[1].strip()
-                break
-    except OSError:
-        pass
-    return f"{cpu}, nproc {os.cpu_count()}, Python {platform.python_version()}"
+    return f"{cpu_name()}, nproc {os.cpu_count()}, Python {platform.python_version()}"
 
 
 def run_latency_bench(frames: int, seed: int = 0) -> dict[str, Any]:

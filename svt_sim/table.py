@@ -26,6 +26,7 @@ from companion.core.observer import FullFrameSearch
 from companion.core.params import TargetModelParams, TrackerParams
 
 from .lockstep import SimConfig, run_flight
+from .machine import cpu_name
 
 __all__ = ["Cell", "run_tables"]
 
@@ -126,17 +127,8 @@ def _f(v: float | None, fmt: str = ".2f") -> str:
 
 
 def _machine() -> str:
-    cpu = platform.processor() or platform.machine()
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                cpu = line.split(":", 1)[1].strip()
-                break
-    except OSError:
-        pass
-    return (
-        f"{cpu}, {os.cpu_count()} cores, Python {platform.python_version()}, {platform.system()} {platform.release()}"
-    )
+    py, system = platform.python_version(), f"{platform.system()} {platform.release()}"
+    return f"{cpu_name()}, {os.cpu_count()} cores, Python {py}, {system}"
 
 
 def _progress(done: int, total: int, t0: float) -> None:

@@ -152,7 +152,6 @@ class SafetyFilter:
 
         # Where the vehicle is now, not where telemetry last saw it.
         age = max(0.0, age_s)
-        t_stop, two_a, margin = self._t_stop_s, 2.0 * self._a_brake, self._margin
         for i in range(3):
             p_now = p[i] + vp[i] * age
             d_lo = p_now - self._lo_f[i]  # distance to the wall on the negative side of this axis
@@ -162,10 +161,7 @@ class SafetyFilter:
                 reasons.add(SafetyReason.OUTSIDE_GEOFENCE)
                 lo, hi = (0.0, self._v_return) if d_lo < 0.0 else (-self._v_return, 0.0)
             else:
-                # v_allow_m_s of both walls, inlined (six calls a tick)
-                m_lo, m_hi = max(0.0, d_lo - margin), max(0.0, d_hi - margin)
-                allow_lo = min(m_lo / t_stop, math.sqrt(two_a * m_lo))
-                allow_hi = min(m_hi / t_stop, math.sqrt(two_a * m_hi))
+                allow_lo, allow_hi = self.v_allow_m_s(d_lo), self.v_allow_m_s(d_hi)
                 # A vehicle already faster than the curve (it lagged, or its acceleration went to another axis) is
                 # commanded below the curve, so that this axis asks for more of the shared acceleration.
                 excess_hi = max(0.0, vp[i] - allow_hi)

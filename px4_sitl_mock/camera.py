@@ -24,7 +24,7 @@ import cv2
 import numpy as np
 from numpy.typing import NDArray
 
-from companion.core.geometry import CameraModel, Pose
+from companion.core.geometry import CameraModel, Pose, floats3
 from companion.core.observer import marker_object_points
 from companion.core.params import MarkerParams
 from companion.core.types import Detection
@@ -133,18 +133,11 @@ def project_marker_corners(
     return uv, bool(np.all(front))
 
 
-def _floats3(v: Vec3 | F64) -> list[float] | tuple[float, ...]:
-    if isinstance(v, np.ndarray):
-        return v.tolist()  # type: ignore[no-any-return]
-    return v if type(v) is tuple else tuple(float(x) for x in v)
-
-
 def _image_velocity_px_s(
     camera: CameraModel,
     R_ned_cam: F64 | list[list[float]],
     p_rel_ned_m: Vec3 | F64,
     motion: ExposureMotion,
-    R_body_cam_rows: list[list[float]] | None = None,
 ) -> tuple[float, float] | None:
     """d(u, v)/dt of a point at p_rel (from the camera, NED) for the given motion; None if behind the camera.
 
@@ -153,15 +146,15 @@ def _image_velocity_px_s(
     """
     R = R_ned_cam.tolist() if isinstance(R_ned_cam, np.ndarray) else R_ned_cam
     (a0, a1, a2), (b0, b1, b2), (c0, c1, c2) = R  # rows; the columns are the camera axes in NED
-    rx, ry, rz = _floats3(p_rel_ned_m)
+    rx, ry, rz = floats3(p_rel_ned_m)
     Z = a2 * rx + b2 * ry + c2 * rz
     if Z <= 1e-6:
         return None
     X, Y = a0 * rx + b0 * ry + c0 * rz, a1 * rx + b1 * ry + c1 * rz
-    (m0, m1, m2), (n0, n1, n2), (o0, o1, o2) = R_body_cam_rows or camera.R_body_cam.tolist()
-    w0, w1, w2 = _floats3(motion.omega_body_rad_s)
+    (m0, m1, m2), (n0, n1, n2), (o0, o1, o2) = camera.R_body_cam_rows
+    w0, w1, w2 = floats3(motion.omega_body_rad_s)
     wx, wy, wz = m0 * w0 + n0 * w1 + o0 * w2, m1 * w0 + n1 * w1 + o1 * w2, m2 * w0 + n2 * w1 + o2 * w2
-    vt, vp = _floats3(motion.v_target_ned_m_s), _floats3(motion.v_pursuer_ned_m_s)
+    vt, vp = floats3(motion.v_target_ned_m_s), floats3(motion.v_pursuer_ned_m_s)
     dx, dy, dz = vt[0] - vp[0], vt[1] - vp[1], vt[2] - vp[2]
     # Velocity of the point in the (rotating) camera frame: v_rel - w x p.
     vx = a0 * dx + b0 * dy + c0 * dz - (wy * Z - wz * Y)
@@ -459,7 +452,6 @@ class GeometricCamera:
         self._axes_src: tuple[object, object] = (None, None)
         self._draw_buf: list[float] = []
         self._draw_pos = 0
-        self._R_bc_rows: list[list[float]] = camera.R_body_cam.tolist()
         self._no_lever = not np.any(camera.t_body_cam_m)
         m = params.border_margin_px
         self._lim = (m, camera.width_px - 1 - m, m, camera.height_px - 1 - m)
@@ -543,7 +535,7 @@ class GeometricCamera:
         side = 0.25 * (hyp(u1 - u0, v1 - v0) + hyp(u2 - u1, v2 - v1) + hyp(u3 - u2, v3 - v2) + hyp(u0 - u3, v0 - v3))
         blur = 0.0
         if motion is not None and self._exposure_s > 0.0:
-            vel = _image_velocity_px_s(cam, R, (rx, ry, rz), motion, self._R_bc_rows)
+            vel = _image_velocity_px_s(cam, R, (rx, ry, rz), motion)
             if vel is not None:
                 blur = math.hypot(vel[0], vel[1]) * self._exposure_s
         return px, side, blur, (X, Y, Z)

@@ -12,7 +12,9 @@ Pure: numpy only, no I/O.
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 from dataclasses import dataclass, field
+from functools import cached_property
 
 import numpy as np
 from numpy.typing import NDArray
@@ -22,6 +24,7 @@ __all__ = [
     "CameraModel",
     "Pose",
     "default_camera",
+    "floats3",
     "rot_ned_from_body",
     "rot_x",
     "rot_y",
@@ -32,6 +35,16 @@ F64 = NDArray[np.float64]
 
 # Columns are the camera axes expressed in body FRD: cam x -> body y, cam y -> body z, cam z -> body x.
 R_BODY_FROM_CAM_FORWARD: F64 = np.array([[0.0, 0.0, 1.0], [1.0, 0.0, 0.0], [0.0, 1.0, 0.0]])
+
+
+def floats3(v: F64 | Sequence[float]) -> list[float]:
+    """A 3-vector as three floats, for per-tick arithmetic where numpy's per-call cost on 3-vectors dominates.
+    Anything else a 3-vector can be made of goes through numpy (and fails there if it is not one)."""
+    if type(v) is np.ndarray and v.shape == (3,) and v.dtype == np.float64:
+        return v.tolist()  # type: ignore[no-any-return]
+    if type(v) in (tuple, list) and len(v) == 3:
+        return [float(x) for x in v]
+    return np.asarray(v, dtype=np.float64).reshape(3).tolist()  # type: ignore[no-any-return]
 
 
 def rot_x(a: float) -> F64:
@@ -138,6 +151,29 @@ class CameraModel:
         """A point in the camera frame -> NED, with the pursuer's pose at the frame's capture time."""
         # p + R_nb (t_bc + R_bc p_cam): the same as camera_position_ned + R_ned_cam @ p_cam in fewer small products
         return pose.p_ned_m + pose.R_ned_body @ (self.t_body_cam_m + self.R_body_cam @ np.asarray(p_cam_m, dtype=float))
+
+    @cached_property
+    def R_body_cam_rows(self) -> list[list[float]]:
+        """`R_body_cam` as float rows, for the float forms of the conversions (the model is immutable)."""
+        return self.R_body_cam.tolist()  # type: ignore[no-any-return]
+
+    @cached_property
+    def t_body_cam_rows(self) -> list[float]:
+        return self.t_body_cam_m.tolist()  # type: ignore[no-any-return]
+
+    def ned_point_to_cam(
+        self, p_ned_m: Sequence[float], p_body_ned_m: Sequence[float], R_ned_body_rows: Sequence[Sequence[float]]
+    ) -> tuple[float, float, float]:
+        """`ned_to_cam` of one point in plain floats, for checks that run every control tick: the same transform,
+        R_bc^T (R_nb^T (p - p_body) - t_bc)."""
+        (a0, a1, a2), (b0, b1, b2), (c0, c1, c2) = R_ned_body_rows
+        dx, dy, dz = p_ned_m[0] - p_body_ned_m[0], p_ned_m[1] - p_body_ned_m[1], p_ned_m[2] - p_body_ned_m[2]
+        t0, t1, t2 = self.t_body_cam_rows
+        bx = a0 * dx + b0 * dy + c0 * dz - t0
+        by = a1 * dx + b1 * dy + c1 * dz - t1
+        bz = a2 * dx + b2 * dy + c2 * dz - t2
+        (m0, m1, m2), (n0, n1, n2), (o0, o1, o2) = self.R_body_cam_rows
+        return m0 * bx + n0 * by + o0 * bz, m1 * bx + n1 * by + o1 * bz, m2 * bx + n2 * by + o2 * bz
 
     def ned_to_cam(self, p_ned_m: F64, pose: Pose) -> F64:
         """NED point(s) (shape (3,) or (N, 3)) -> camera frame."""

@@ -32,6 +32,7 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import NDArray
 
+from companion.core.geometry import floats3
 from companion.core.params import SafetyParams
 from companion.core.types import PursuerState
 
@@ -126,12 +127,12 @@ class SafetyFilter:
 
     def apply(self, t_s: float, v_cmd_ned_m_s: F64, pursuer: PursuerState | None) -> SafetyOutput:
         # Scalar floats throughout: this runs every control tick, thousands of times a second in the lockstep sim.
-        v = _floats3(v_cmd_ned_m_s)
+        v = floats3(v_cmd_ned_m_s)
         if not all(map(math.isfinite, v)):
             return _hold(SafetyReason.NAN_COMMAND)
         if pursuer is None:
             return _hold(SafetyReason.NO_PURSUER_STATE)
-        p, vp = _floats3(pursuer.p_ned_m), _floats3(pursuer.v_ned_m_s)
+        p, vp = floats3(pursuer.p_ned_m), floats3(pursuer.v_ned_m_s)
         if not (all(map(math.isfinite, p)) and all(map(math.isfinite, vp)) and math.isfinite(pursuer.t_s)):
             return _hold(SafetyReason.NAN_PURSUER_STATE)
         age_s = t_s - pursuer.t_s
@@ -188,13 +189,6 @@ class SafetyFilter:
 
     def contains(self, p_ned_m: F64, tol_m: float = 0.0) -> bool:
         return self._params.geofence.contains(p_ned_m, tol_m)
-
-
-def _floats3(v: F64) -> list[float]:
-    """A 3-vector as floats; anything else a 3-vector can be made of goes through numpy (and fails if it is not)."""
-    if type(v) is np.ndarray and v.shape == (3,) and v.dtype == np.float64:
-        return v.tolist()  # type: ignore[no-any-return]
-    return np.asarray(v, dtype=np.float64).reshape(3).tolist()  # type: ignore[no-any-return]
 
 
 def _hold(reason: SafetyReason) -> SafetyOutput:

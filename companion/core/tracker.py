@@ -25,7 +25,7 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import NDArray
 
-from .geometry import CameraModel, Pose, rot_ned_from_body
+from .geometry import CameraModel, Pose, floats3, rot_ned_from_body
 from .params import Geofence, TargetModelParams, TrackerParams
 from .reach import RecoveryPlan, plan_recovery, reach_box
 from .types import Mode, PursuerState, SwitchReason, TargetEstimate
@@ -65,9 +65,7 @@ class Tracker:
         self.yaw_rad = yaw_rad
         self.marker_size_m = marker_size_m
         self.axis_ned = np.array([math.cos(yaw_rad), math.sin(yaw_rad), 0.0])  # horizontal camera axis
-        self._axis = (math.cos(yaw_rad), math.sin(yaw_rad), 0.0)
-        self._R_bc: list[list[float]] = camera.R_body_cam.tolist()
-        self._t_bc: list[float] = camera.t_body_cam_m.tolist()
+        self._axis: list[float] = self.axis_ned.tolist()  # the same axis, as floats for the per-tick command
         self.mode = Mode.IDLE
         self._t_mode_s = -math.inf
         self._t_last_frame_s = -math.inf  # capture time of the newest processed frame
@@ -201,18 +199,8 @@ class Tracker:
         )
 
     def _predicted_in_view(self, est: TargetEstimate, pursuer: PursuerState) -> bool:
-        # Plain floats (every tick): q = R_bc^T (R_nb^T (p_target - p_pursuer) - t_bc), as CameraModel.ned_to_cam.
-        (a0, a1, a2), (b0, b1, b2), (c0, c1, c2) = rot_ned_from_body(
-            pursuer.roll_rad, pursuer.pitch_rad, pursuer.yaw_rad
-        ).tolist()
-        pt, pp = est.p_ned_m.tolist(), pursuer.p_ned_m.tolist()
-        dx, dy, dz = pt[0] - pp[0], pt[1] - pp[1], pt[2] - pp[2]
-        t0, t1, t2 = self._t_bc
-        bx = a0 * dx + b0 * dy + c0 * dz - t0
-        by = a1 * dx + b1 * dy + c1 * dz - t1
-        bz = a2 * dx + b2 * dy + c2 * dz - t2
-        (m0, m1, m2), (n0, n1, n2), (o0, o1, o2) = self._R_bc
-        qx, qy, qz = m0 * bx + n0 * by + o0 * bz, m1 * bx + n1 * by + o1 * bz, m2 * bx + n2 * by + o2 * bz
+        R_nb = rot_ned_from_body(pursuer.roll_rad, pursuer.pitch_rad, pursuer.yaw_rad).tolist()
+        qx, qy, qz = self.camera.ned_point_to_cam(floats3(est.p_ned_m), floats3(pursuer.p_ned_m), R_nb)
         if qz <= 1e-6:
             return False
         x0, x1, y0, y1 = self._bounds
@@ -246,7 +234,7 @@ class Tracker:
         # v = ff v_target + k (p_target - offset - p_pursuer), in floats: this runs every tick in the simulators
         ff, k, off = self.p.feedforward, self.p.gain_1_s, self.p.offset_m
         axis = self._axis
-        pt, vt, pp = est.p_ned_m.tolist(), est.v_ned_m_s.tolist(), pursuer.p_ned_m.tolist()
+        pt, vt, pp = floats3(est.p_ned_m), floats3(est.v_ned_m_s), floats3(pursuer.p_ned_m)
         a0, a1, a2 = axis
         v0 = ff * vt[0] + k * (pt[0] - off * a0 - pp[0])
         v1 = ff * vt[1] + k * (pt[1] - off * a1 - pp[1])

@@ -7,30 +7,19 @@ import math
 import cv2
 import numpy as np
 import pytest
+from scene import CAM, MARKER, looking_north, target_at_pixel
 
-from companion.core.geometry import Pose, default_camera
+from companion.core.geometry import Pose
 from companion.core.observer import FullFrameSearch, MarkerObserver, Roi, roi_from_prediction
 from companion.core.params import MarkerParams
 from companion.core.types import Detection
 from px4_sitl_mock.camera import CameraSimParams, RenderedCamera, project_marker_corners
 from px4_sitl_mock.textures import make_wall_texture
 
-CAM = default_camera()
-MARKER = MarkerParams()
-
 
 @pytest.fixture(scope="module")
 def rendered() -> RenderedCamera:
     return RenderedCamera(CAM, MARKER, CameraSimParams(), np.random.default_rng(7))
-
-
-def looking_north(p_ned: tuple[float, float, float], roll: float = 0.0, pitch: float = 0.0, yaw: float = 0.0) -> Pose:
-    return Pose.from_euler(np.array(p_ned), roll, pitch, yaw)
-
-
-def target_at_pixel(pose: Pose, u: float, v: float, depth_m: float) -> np.ndarray:
-    ray = np.array([(u - CAM.cx_px) / CAM.fx_px, (v - CAM.cy_px) / CAM.fy_px, 1.0])
-    return CAM.cam_to_ned(ray * depth_m, pose)
 
 
 @pytest.mark.parametrize(("range_m", "max_rms_m"), [(1.0, 0.008), (2.0, 0.030), (3.0, 0.080)])

@@ -5,29 +5,18 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from scene import CAM, MARKER, looking_north, target_at_pixel
 
-from companion.core.geometry import Pose, default_camera
+from companion.core.geometry import Pose
 from companion.core.observer import ROI_SIGMAS, FullFrameSearch, MarkerObserver, Roi, roi_from_prediction
-from companion.core.params import MarkerParams
 from px4_sitl_mock.camera import CameraSimParams, RenderedCamera
 
-CAM = default_camera()
-MARKER = MarkerParams()
 BUDGETED = FullFrameSearch.BUDGETED
 
 
 @pytest.fixture(scope="module")
 def rendered() -> RenderedCamera:
     return RenderedCamera(CAM, MARKER, CameraSimParams(), np.random.default_rng(21))
-
-
-def looking_north(p_ned: tuple[float, float, float], roll: float = 0.0, pitch: float = 0.0, yaw: float = 0.0) -> Pose:
-    return Pose.from_euler(np.array(p_ned), roll, pitch, yaw)
-
-
-def target_at_pixel(pose: Pose, u: float, v: float, depth_m: float) -> np.ndarray:
-    ray = np.array([(u - CAM.cx_px) / CAM.fx_px, (v - CAM.cy_px) / CAM.fy_px, 1.0])
-    return CAM.cam_to_ned(ray * depth_m, pose)
 
 
 def full_frame(img: np.ndarray) -> np.ndarray | None:

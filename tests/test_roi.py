@@ -43,11 +43,16 @@ def away(pose: Pose) -> np.ndarray:
 def test_roi_finds_the_marker_where_the_full_frame_does(
     rendered: RenderedCamera, u: float, v: float, depth_m: float
 ) -> None:
-    # GIVEN a frame with the marker at (u, v) and a prediction 3 cm off with a 2 cm sigma
+    # GIVEN a frame with the marker at (u, v) that the full-frame detector finds, and a prediction 3 cm off with a
+    # 2 cm sigma. The frame's noise comes from the module's camera, whose state depends on the tests that ran
+    # before in this worker; at 0.45 m the full frame misses ~7 % of noise draws, so a few frames are allowed.
     pose = looking_north((-1.0, 0.1, -1.4), 0.04, -0.03, 0.08)
     p_t = target_at_pixel(pose, u, v, depth_m)
-    img = rendered.render(pose, p_t)
-    ref = full_frame(img)
+    for _ in range(5):
+        img = rendered.render(pose, p_t)
+        ref = full_frame(img)
+        if ref is not None:
+            break
     assert ref is not None
     obs = MarkerObserver(CAM, MARKER, full_frame=BUDGETED)
     roi = obs.roi_from_prediction(p_t + np.array([0.0, 0.02, -0.02]), 0.02, pose)

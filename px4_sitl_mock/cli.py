@@ -22,8 +22,8 @@ from companion.core.params import Geofence
 from px4_sitl_mock.autopilot import AutopilotParams, FenceAction
 from px4_sitl_mock.camera_server import CameraServer
 from px4_sitl_mock.mavlink_mock import Faults, MockAutopilot
-from px4_sitl_mock.scenarios import SCENARIOS, CsvTrajectory, TargetTrajectory, make_scenario
 from px4_sitl_mock.world import World, WorldParams, make_renderer
+from svt_world.scenarios import SCENARIOS, CsvTrajectory, TargetTrajectory, make_scenario
 
 __all__ = ["main", "parse_host_port"]
 

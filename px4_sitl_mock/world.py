@@ -32,8 +32,8 @@ from px4_sitl_mock.autopilot import (
     Setpoint,
     VehicleState,
 )
-from px4_sitl_mock.dynamics import PursuerParams, PursuerSim
-from px4_sitl_mock.scenarios import TargetTrajectory
+from svt_world.dynamics import PursuerParams, PursuerSim
+from svt_world.scenarios import TargetTrajectory
 
 __all__ = ["FrameRenderer", "PlaceholderCamera", "World", "WorldParams", "WorldSnapshot", "make_renderer"]
 
@@ -58,10 +58,10 @@ class PlaceholderCamera:
 
 
 class _Rendered:
-    """px4_sitl_mock.camera.RenderedCamera behind the FrameRenderer shape."""
+    """svt_world.camera.RenderedCamera behind the FrameRenderer shape."""
 
     def __init__(self, camera: CameraModel, rng: np.random.Generator, fps: float) -> None:
-        from px4_sitl_mock.camera import CameraSimParams, RenderedCamera
+        from svt_world.camera import CameraSimParams, RenderedCamera
 
         self._cam = RenderedCamera(camera, MarkerParams(), CameraSimParams(fps=fps), rng)
 

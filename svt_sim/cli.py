@@ -12,9 +12,9 @@ from typing import Any
 
 from companion.core.observer import FullFrameSearch
 from companion.core.params import Geofence, SafetyParams, TargetModelParams, TrackerParams
-from px4_sitl_mock.camera import CameraSimParams
-from px4_sitl_mock.dynamics import PursuerParams
-from px4_sitl_mock.scenarios import SCENARIOS
+from svt_world.camera import CameraSimParams
+from svt_world.dynamics import PursuerParams
+from svt_world.scenarios import SCENARIOS
 
 from .lockstep import SimConfig, run_flight
 
@@ -118,7 +118,7 @@ def build_config(a: argparse.Namespace) -> SimConfig:
 def _cmd_run(a: argparse.Namespace) -> int:
     cfg = build_config(a)
     if a.target_csv is not None:  # validate the file before flying
-        from px4_sitl_mock.scenarios import CsvTrajectory
+        from svt_world.scenarios import CsvTrajectory
 
         try:
             CsvTrajectory.load(a.target_csv)

@@ -15,7 +15,7 @@ from typing import Any
 
 from companion.core.params import TrackerParams
 from companion.plot import plot_run
-from px4_sitl_mock.scenarios import SCENARIOS
+from svt_world.scenarios import SCENARIOS
 
 from .fullstack import FullStackConfig, run_fullstack
 from .lockstep import SimConfig, run_flight

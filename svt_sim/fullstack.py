@@ -26,7 +26,7 @@ import numpy as np
 from companion.core.metrics import compute_metrics
 from companion.core.types import TickRecord
 from companion.flightlog import read_flight_log
-from px4_sitl_mock.scenarios import make_scenario
+from svt_world.scenarios import make_scenario
 
 from .mock_process import MockProcess, start_mock
 from .mosquitto import Mosquitto, mosquitto_available

@@ -38,7 +38,7 @@ from companion.core.safety import SafetyFilter
 from companion.core.shaper import VelocityShaper
 from companion.core.tracker import Tracker
 from companion.core.types import PursuerState
-from px4_sitl_mock.camera import ExposureMotion, RenderedCamera
+from svt_world.camera import ExposureMotion, RenderedCamera
 
 from . import lockstep
 from .lockstep import SimConfig, run_flight

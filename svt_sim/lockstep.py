@@ -35,9 +35,9 @@ from companion.core.safety import SafetyFilter
 from companion.core.shaper import VelocityShaper
 from companion.core.tracker import Tracker
 from companion.core.types import Mode, TickRecord
-from px4_sitl_mock.camera import CameraSimParams, ExposureMotion, GeometricCamera, RenderedCamera
-from px4_sitl_mock.dynamics import PursuerParams, PursuerSim
-from px4_sitl_mock.scenarios import CsvTrajectory, TargetTrajectory, make_scenario, scenario_name
+from svt_world.camera import CameraSimParams, ExposureMotion, GeometricCamera, RenderedCamera
+from svt_world.dynamics import PursuerParams, PursuerSim
+from svt_world.scenarios import CsvTrajectory, TargetTrajectory, make_scenario, scenario_name
 
 __all__ = ["FlightResult", "SimConfig", "run_flight"]
 

@@ -11,7 +11,7 @@ import pytest
 from companion.core.geometry import CameraModel, Pose, default_camera
 from companion.core.observer import MarkerObserver
 from companion.core.params import MarkerParams
-from px4_sitl_mock.camera import (
+from svt_world.camera import (
     FITTED_MODEL,
     CameraSimParams,
     DetectionModel,
@@ -21,7 +21,7 @@ from px4_sitl_mock.camera import (
     blur_vector_px,
     project_marker_corners,
 )
-from px4_sitl_mock.fit_camera_model import compare, sample_frames
+from svt_world.fit_camera_model import compare, sample_frames
 
 CAM = default_camera()
 MARKER = MarkerParams()

@@ -20,7 +20,7 @@ from mock_process import MockProcess, free_udp_port, start_mock
 from pymavlink.dialects.v20 import common as mav
 
 from companion.adapters.mavsdk_link import LinkError, LinkEventKind, LinkParams, MavsdkLink, OffboardState, VehicleMode
-from px4_sitl_mock.dynamics import PursuerParams, PursuerSim
+from svt_world.dynamics import PursuerParams, PursuerSim
 
 pytestmark = [pytest.mark.integration, pytest.mark.slow, pytest.mark.timeout(90)]
 

@@ -5,8 +5,8 @@ from __future__ import annotations
 import numpy as np
 
 from px4_sitl_mock.autopilot import CommandResult, FlightMode
-from px4_sitl_mock.scenarios import make_scenario
 from px4_sitl_mock.world import World, WorldParams
+from svt_world.scenarios import make_scenario
 
 
 def _fly(world: World, t0: float, dur: float, dt: float = 0.005) -> float:

@@ -13,8 +13,8 @@ from companion.core.geometry import Pose
 from companion.core.observer import FullFrameSearch, MarkerObserver, Roi, roi_from_prediction
 from companion.core.params import MarkerParams
 from companion.core.types import Detection
-from px4_sitl_mock.camera import CameraSimParams, RenderedCamera, project_marker_corners
-from px4_sitl_mock.textures import make_wall_texture
+from svt_world.camera import CameraSimParams, RenderedCamera, project_marker_corners
+from svt_world.textures import make_wall_texture
 
 
 @pytest.fixture(scope="module")

@@ -9,7 +9,7 @@ from scene import CAM, MARKER, looking_north, target_at_pixel
 
 from companion.core.geometry import Pose
 from companion.core.observer import ROI_SIGMAS, FullFrameSearch, MarkerObserver, Roi, roi_from_prediction
-from px4_sitl_mock.camera import CameraSimParams, RenderedCamera
+from svt_world.camera import CameraSimParams, RenderedCamera
 
 BUDGETED = FullFrameSearch.BUDGETED
 

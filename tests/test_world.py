@@ -7,8 +7,8 @@ import math
 import numpy as np
 import pytest
 
-from px4_sitl_mock.dynamics import GRAVITY_M_S2, PursuerParams, PursuerSim
-from px4_sitl_mock.scenarios import MEAN_SPEED_M_S, CsvTrajectory, make_scenario
+from svt_world.dynamics import GRAVITY_M_S2, PursuerParams, PursuerSim
+from svt_world.scenarios import MEAN_SPEED_M_S, CsvTrajectory, make_scenario
 
 IDEAL = PursuerParams(
     tau_v_s=0.3,

@@ -1,10 +1,10 @@
 """Fit the geometric camera's model to what the rendered camera + the real observer show.
 
-    python -m px4_sitl_mock.fit_camera_model [--frames N] [--seed S]
+    python -m svt_world.fit_camera_model [--frames N] [--seed S]
 
 Renders frames over ranges, positions across the image, marker tilts and motion blur, runs MarkerObserver (full
 frame, one thread) on each, fits `DetectionModel` (detection probability, corner bias and corner noise) and prints
-it as a constructor to paste into `px4_sitl_mock/camera.py` (FITTED_MODEL), then a side-by-side check of the
+it as a constructor to paste into `svt_world/camera.py` (FITTED_MODEL), then a side-by-side check of the
 geometric camera against the rendered one on a second, independent set of frames, and the per-frame costs.
 docs/camera-model.md records a run.
 """
@@ -25,7 +25,7 @@ from numpy.typing import NDArray
 from companion.core.geometry import CameraModel, Pose, default_camera
 from companion.core.observer import MarkerObserver
 from companion.core.params import MarkerParams
-from px4_sitl_mock.camera import (
+from svt_world.camera import (
     CameraSimParams,
     DetectionModel,
     ExposureMotion,
@@ -309,7 +309,7 @@ def _roi_costs(n: int, rng: np.random.Generator, camera: CameraModel, marker: Ma
 
 
 def main(argv: list[str] | None = None) -> int:
-    ap = argparse.ArgumentParser(prog="python -m px4_sitl_mock.fit_camera_model", description=__doc__.split("\n")[0])
+    ap = argparse.ArgumentParser(prog="python -m svt_world.fit_camera_model", description=__doc__.split("\n")[0])
     ap.add_argument("--frames", type=int, default=2000, help="frames for the fit (and as many again for the check)")
     ap.add_argument("--seed", type=int, default=1)
     ap.add_argument("--costs-only", action="store_true", help="only measure the per-frame costs (one thread)")

@@ -9,7 +9,7 @@ it. Two modes with one contract -- "what would the observer report for this fram
   real `MarkerObserver` on it.
 - `GeometricCamera.measure(...)` projects the marker's corners, decides visibility, draws a dropout from a detection
   probability and perturbs the corners and the position with a noise model, all FITTED to what RenderedCamera +
-  MarkerObserver show (`python -m px4_sitl_mock.fit_camera_model`, docs/camera-model.md). It returns the
+  MarkerObserver show (`python -m svt_world.fit_camera_model`, docs/camera-model.md). It returns the
   Detection the observer would have produced, at a few tens of microseconds a frame.
 
 Both are seeded by the numpy Generator passed in: a run is reproducible.
@@ -28,7 +28,7 @@ from companion.core.geometry import CameraModel, Pose, floats3
 from companion.core.observer import marker_object_points
 from companion.core.params import MarkerParams
 from companion.core.types import Detection
-from px4_sitl_mock.textures import TargetTexture, WallTexture, make_target_texture, make_wall_texture
+from svt_world.textures import TargetTexture, WallTexture, make_target_texture, make_wall_texture
 
 __all__ = [
     "CameraSimParams",
@@ -356,7 +356,7 @@ class RenderedCamera:
 
 @dataclass(frozen=True)
 class DetectionModel:
-    """The geometric camera's fitted model (coefficients from `python -m px4_sitl_mock.fit_camera_model`).
+    """The geometric camera's fitted model (coefficients from `python -m svt_world.fit_camera_model`).
 
     With side = the marker's mean side in pixels and blur = its motion blur length in pixels, m = side / 6 the module
     size and bm = blur / m the blur in modules:
@@ -400,7 +400,7 @@ class DetectionModel:
         return max(0.05, self.s0_px + self.s1 * blur_px + self.s2_px2 / max(side_px / 6.0, 0.5))
 
 
-# Fitted by `python -m px4_sitl_mock.fit_camera_model --frames 2000 --seed 1` (docs/camera-model.md gives the run
+# Fitted by `python -m svt_world.fit_camera_model --frames 2000 --seed 1` (docs/camera-model.md gives the run
 # and its check against the rendered camera). Re-run after changing the renderer or the observer and paste the
 # printed constructor here.
 FITTED_MODEL = DetectionModel(

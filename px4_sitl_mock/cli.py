@@ -1,4 +1,4 @@
-"""px4-sitl-mock: a PX4-like autopilot over MAVLink/UDP with a simulated world and camera, for tests and demos.
+"""px4-sitl-mock: a PX4-like autopilot over MAVLink (UDP, and a serial device) with a simulated world and camera.
 
 Once ready it prints one JSON line on stdout, e.g.
     {"mavlink": "udp://127.0.0.1:40123", "camera": "tcp://127.0.0.1:40124", "control": "tcp://127.0.0.1:40125"}
@@ -10,6 +10,7 @@ from __future__ import annotations
 import argparse
 import json
 import math
+import os
 import signal
 import sys
 import time
@@ -19,9 +20,9 @@ from types import FrameType
 import numpy as np
 
 from companion.core.params import Geofence
-from px4_sitl_mock.autopilot import AutopilotParams, FenceAction
+from px4_sitl_mock.autopilot import PX4_PARAM_BY_NAME, AutopilotParams, FenceAction, with_param
 from px4_sitl_mock.camera_server import CameraServer
-from px4_sitl_mock.mavlink_mock import Faults, MockAutopilot
+from px4_sitl_mock.mavlink_mock import Faults, MockAutopilot, open_serial
 from px4_sitl_mock.world import World, WorldParams, make_renderer
 from svt_world.scenarios import SCENARIOS, CsvTrajectory, TargetTrajectory, make_scenario
 
@@ -44,6 +45,16 @@ def parse_host_port(text: str, what: str) -> tuple[str, int]:
     return host.strip("[]"), int(port_s)
 
 
+def parse_serial(text: str) -> tuple[str, int]:
+    """PATH[:BAUD] -> (path, baud); the baud defaults to 921600 (a TELEM port's usual rate on a companion)."""
+    path, sep, baud = text.rpartition(":")
+    if sep and baud.isdigit() and path:
+        return path, int(baud)
+    if sep and not baud.isdigit() and path and not text.startswith("/"):
+        raise _UsageError(f"--serial must be PATH[:BAUD], got {text!r}")
+    return text, 921600
+
+
 def _positive(name: str, v: float) -> float:
     if not (math.isfinite(v) and v > 0):
         raise _UsageError(f"{name} must be > 0, got {v}")
@@ -56,6 +67,11 @@ def build_parser() -> argparse.ArgumentParser:
     net.add_argument("--bind", metavar="HOST:PORT", help="bind this UDP port (0: a free one) and talk to whoever sends")
     net.add_argument(
         "--target", metavar="HOST:PORT", default="127.0.0.1:14540", help="without --bind: send here, like PX4 SITL"
+    )
+    net.add_argument(
+        "--serial",
+        metavar="PATH[:BAUD]",
+        help="also speak MAVLink on this serial device (default baud 921600), as a drone's TELEM port does",
     )
     net.add_argument("--camera-bind", metavar="HOST:PORT", default="127.0.0.1:0", help="the camera's TCP port")
     w = p.add_argument_group("world")
@@ -84,7 +100,23 @@ def build_parser() -> argparse.ArgumentParser:
         default="-2.8,2.8,-2.7,2.7,0,3",
         help="the fence box (the room by default); ALT_MIN is not enforced (PX4 has no floor fence); 'none': off",
     )
-    a.add_argument("--fence-action", choices=("hold", "land"), default="hold", help="what a fence breach does")
+    a.add_argument(
+        "--fence-action", choices=("hold", "land"), default="hold", help="GF_ACTION: what a fence breach does"
+    )
+    a.add_argument(
+        "--battery-endurance-s",
+        type=float,
+        default=900.0,
+        help="the battery goes from full to empty in this much armed time (s)",
+    )
+    a.add_argument(
+        "--param",
+        dest="params",
+        action="append",
+        default=[],
+        metavar="NAME=VALUE",
+        help=f"set a PX4 parameter at boot (repeatable): {', '.join(sorted(PX4_PARAM_BY_NAME))}",
+    )
     a.add_argument("--home", metavar="LAT,LON,ALT", default="47.397742,8.545594,488.0", help="home position")
     f = p.add_argument_group("fault injection (also at runtime on the control port)")
     f.add_argument("--packet-loss", type=float, default=0.0, help="drop this fraction of datagrams, both directions")
@@ -128,18 +160,34 @@ def _build(args: argparse.Namespace) -> tuple[World, CameraServer | None, MockAu
             disarm_land_s=_positive("--disarm-land-s", args.disarm_land_s),
             fence_ne_m=fence_ne,
             fence_alt_max_m=fence_alt,
-            fence_action=FenceAction(args.fence_action),
+            fence_action=FenceAction[args.fence_action.upper()],
+            battery_endurance_s=_positive("--battery-endurance-s", args.battery_endurance_s),
         )
+        for item in args.params:
+            name, sep, value = item.partition("=")
+            if not sep:
+                raise _UsageError(f"--param must be NAME=VALUE, got {item!r}")
+            try:
+                ap = with_param(ap, name.strip().upper(), float(value))
+            except ValueError as exc:
+                raise _UsageError(f"--param {item}: {exc}") from None
         params = WorldParams(offset_m=args.offset, speed=args.speed, autopilot=ap, target_start=args.target_start)
     except ValueError as exc:
         raise _UsageError(str(exc)) from None
     bind = parse_host_port(args.bind, "--bind") if args.bind else None
     tgt = parse_host_port(args.target, "--target")
     cam_host, cam_port = parse_host_port(args.camera_bind, "--camera-bind")
+    serial_path, serial_baud = parse_serial(args.serial) if args.serial else ("", 0)
     rng = np.random.default_rng(args.seed)
     world = World(params, target, time.monotonic())
     camera = None
+    serial_fd = None
     try:
+        if serial_path:
+            try:
+                serial_fd = open_serial(serial_path, serial_baud)
+            except (OSError, ValueError) as exc:
+                raise _UsageError(f"--serial {args.serial}: {getattr(exc, 'strerror', None) or exc}") from None
         if not args.no_camera:
             renderer = make_renderer(args.camera_render, world.camera_model, rng, args.camera_fps)
             camera = CameraServer(world, renderer, args.camera_fps, cam_host, cam_port)
@@ -148,13 +196,19 @@ def _build(args: argparse.Namespace) -> tuple[World, CameraServer | None, MockAu
             camera,
             bind=bind,
             target=tgt,
+            serial_fd=serial_fd,
+            serial_path=serial_path,
             faults=Faults(args.packet_loss, args.link_latency_s, args.withhold_acks),
             rng=np.random.default_rng(args.seed + 1),
             home_lat_lon_alt=(lat, lon, alt),
         )
-    except OSError as exc:
+    except (OSError, _UsageError) as exc:
         if camera is not None:
             camera.close()
+        if isinstance(exc, _UsageError):
+            raise
+        if serial_fd is not None:
+            os.close(serial_fd)
         raise _UsageError(f"cannot open the network ports: {exc.strerror or exc}") from None
     return world, camera, mock
 
@@ -179,6 +233,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     if camera is not None:
         camera.start()
         endpoints["camera"] = f"tcp://{camera.address[0]}:{camera.address[1]}"
+    if mock.serial is not None:
+        endpoints["serial"] = f"serial://{mock.serial.path}"
     endpoints["control"] = f"tcp://{mock.control_address[0]}:{mock.control_address[1]}"
     print(json.dumps(endpoints), flush=True)
     try:

@@ -1,7 +1,9 @@
-"""The one pymavlink adapter: MAVLink over UDP in and out of the world, looking like PX4 SITL to a client.
+"""The one pymavlink adapter: MAVLink over UDP (and a serial device) in and out of the world, looking like PX4 SITL.
 
-A single-threaded loop (select with a short timeout) receives datagrams, decodes them robustly, turns them into
-World calls, steps the world and sends telemetry at fixed rates. Fault injection (packet loss, added latency,
+A single-threaded loop (select with a short timeout) receives datagrams and serial bytes, decodes them robustly,
+turns them into World calls, steps the world and sends telemetry at fixed rates. Each message is encoded once and
+written once to each link: on UDP once to each peer (without --bind: one peer, PX4's partner, see _UdpLink), on the
+serial device once. Fault injection (packet loss, added latency,
 withheld ACKs, a frozen vehicle, a camera stop) is set by flags and at runtime on the control port: a local TCP
 port taking one command per line and answering one JSON line (see docs/mock-autopilot.md).
 
@@ -16,20 +18,34 @@ import contextlib
 import heapq
 import json
 import math
+import os
 import select
 import socket
+import struct
+import termios
 import time
-from dataclasses import dataclass, replace
+import tty
+from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
 from pymavlink.dialects.v20 import common as mav
 
-from px4_sitl_mock.autopilot import CommandResult, FlightMode, Setpoint, SetpointFrame, mode_from_main_sub
+from px4_sitl_mock.autopilot import (
+    PX4_PARAM_BY_NAME,
+    PX4_PARAMS,
+    BatteryWarning,
+    CommandResult,
+    FlightMode,
+    Setpoint,
+    SetpointFrame,
+    mode_from_main_sub,
+    param_value,
+)
 from px4_sitl_mock.camera_server import CameraServer
 from px4_sitl_mock.world import World
 
-__all__ = ["Faults", "MockAutopilot"]
+__all__ = ["Faults", "MockAutopilot", "SerialLink", "UdpLink", "open_serial"]
 
 SYSID = 1
 COMPID = 1
@@ -44,6 +60,7 @@ _SENSORS = (
     | mav.MAV_SYS_STATUS_SENSOR_GPS
     | mav.MAV_SYS_STATUS_AHRS
     | mav.MAV_SYS_STATUS_PREARM_CHECK
+    | mav.MAV_SYS_STATUS_SENSOR_BATTERY
 )
 _CAPABILITIES = (
     mav.MAV_PROTOCOL_CAPABILITY_MISSION_FLOAT
@@ -52,6 +69,7 @@ _CAPABILITIES = (
     | mav.MAV_PROTOCOL_CAPABILITY_COMMAND_INT
     | mav.MAV_PROTOCOL_CAPABILITY_SET_POSITION_TARGET_LOCAL_NED
     | mav.MAV_PROTOCOL_CAPABILITY_MAVLINK2
+    | mav.MAV_PROTOCOL_CAPABILITY_PARAM_ENCODE_BYTEWISE  # PX4 sends INT32 parameters bytewise in the float
 )
 _PX4_VERSION = (1 << 24) | (15 << 16) | (0 << 8) | 255  # v1.15.0 release
 
@@ -70,7 +88,13 @@ _DEFAULT_RATES_HZ = {
     mav.MAVLINK_MSG_ID_LOCAL_POSITION_NED: 50.0,
     mav.MAVLINK_MSG_ID_GLOBAL_POSITION_INT: 10.0,
     mav.MAVLINK_MSG_ID_HOME_POSITION: 0.5,
+    mav.MAVLINK_MSG_ID_BATTERY_STATUS: 1.0,
 }
+
+# a 4S pack, PX4's BAT1_V_EMPTY / BAT1_V_CHARGED per cell: the voltage the charge is shown with
+_CELLS = 4
+_V_EMPTY, _V_CHARGED = 3.6, 4.05
+_BATTERY_BIT = mav.MAV_SYS_STATUS_SENSOR_BATTERY
 
 
 @dataclass
@@ -93,11 +117,135 @@ class _Sink:
         self.out.append(bytes(data))
 
 
-@dataclass(frozen=True)
-class _Param:
-    name: str
-    value: float
-    ptype: int
+def _encode_param(value: float, is_int: bool) -> float:
+    """PX4's bytewise encoding (MAV_PROTOCOL_CAPABILITY_PARAM_ENCODE_BYTEWISE): an INT32's bytes in the float."""
+    if not is_int:
+        return float(value)
+    return float(struct.unpack("<f", struct.pack("<i", int(value)))[0])
+
+
+def _decode_param(raw: float, is_int: bool) -> float:
+    if not is_int:
+        return float(raw)
+    return float(struct.unpack("<i", struct.pack("<f", raw))[0])
+
+
+class UdpLink:
+    """MAVLink over one UDP socket.
+
+    Without --bind (PX4 SITL's way): until a client sends, the mock sends to the target; after that to the address
+    the last valid message came from, one partner, as PX4's mavlink module does (mavlink_receiver.cpp takes the
+    sender's address as its partner). With --bind: every address that sent valid MAVLink in the last 10 s (the
+    mock's own convenience, so a test's ground station and the companion both see it). Addresses are compared
+    resolved (a host name and its IP are one peer), so each message goes to each peer exactly once."""
+
+    PEER_TIMEOUT_S = 10.0
+    MAX_PEERS = 16
+
+    def __init__(self, bind: tuple[str, int] | None, target: tuple[str, int]) -> None:
+        self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        self.sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 1 << 20)
+        self.multi = bind is not None
+        if bind is not None:
+            self.sock.bind(bind)
+            self._target: tuple[str, int] | None = None
+        else:
+            self.sock.bind(("0.0.0.0", 0))
+            host = socket.gethostbyname(target[0])  # resolved once: the learned peer compares equal to it
+            self._target = (host, target[1])
+        self.sock.setblocking(False)
+        self.address: tuple[str, int] = self.sock.getsockname()[:2]
+        self.peers: dict[tuple[str, int], float] = {}
+
+    def fileno(self) -> int:
+        return self.sock.fileno()
+
+    def destinations(self) -> list[tuple[str, int]]:
+        if self.multi:
+            return list(self.peers)
+        if self.peers:
+            return [max(self.peers, key=lambda a: self.peers[a])]  # the partner: the last one that sent
+        return [self._target] if self._target is not None else []
+
+    def send(self, data: bytes, drop: Any) -> None:
+        for peer in self.destinations():
+            if drop():
+                continue
+            # nobody listening (ICMP port unreachable) or a full buffer: UDP, carry on
+            with contextlib.suppress(OSError):
+                self.sock.sendto(data, peer)
+
+    def seen(self, addr: tuple[str, int], now: float) -> None:
+        """A valid message came from addr."""
+        if not self.multi:
+            self.peers = {addr: now}
+            return
+        if addr not in self.peers and len(self.peers) >= self.MAX_PEERS:
+            self.peers.pop(min(self.peers, key=lambda a: self.peers[a]))
+        self.peers[addr] = now
+
+    def expire(self, now: float) -> None:
+        if self.multi:
+            for addr, t_seen in list(self.peers.items()):
+                if now - t_seen > self.PEER_TIMEOUT_S:
+                    del self.peers[addr]
+
+    def close(self) -> None:
+        self.sock.close()
+
+
+def open_serial(path: str, baud: int) -> int:
+    """Open a serial device raw (8N1, no flow control) at baud; returns the non-blocking fd. OSError on failure."""
+    speed = getattr(termios, f"B{baud}", None)
+    if speed is None:
+        raise ValueError(f"unsupported baud rate {baud}")
+    fd = os.open(path, os.O_RDWR | os.O_NOCTTY | os.O_NONBLOCK)
+    try:
+        tty.setraw(fd)
+        attrs = termios.tcgetattr(fd)
+        attrs[4] = attrs[5] = speed  # ispeed, ospeed
+        attrs[2] &= ~termios.CRTSCTS
+        attrs[2] |= termios.CLOCAL | termios.CREAD
+        termios.tcsetattr(fd, termios.TCSANOW, attrs)
+    except (OSError, termios.error) as exc:
+        os.close(fd)
+        raise OSError(f"{path}: not a serial device ({exc})") from None
+    return fd
+
+
+class SerialLink:
+    """MAVLink over a serial device: a byte stream (the parser keeps its state between reads). A write that would
+    block is dropped, as a full UART buffer drops on a real link."""
+
+    def __init__(self, fd: int, path: str) -> None:
+        self.fd = fd
+        self.path = path
+        self.dropped_writes = 0
+
+    def fileno(self) -> int:
+        return self.fd
+
+    def send(self, data: bytes, drop: Any) -> None:
+        if drop():
+            return
+        try:
+            os.write(self.fd, data)
+        except (BlockingIOError, InterruptedError):
+            self.dropped_writes += 1
+        except OSError:
+            self.dropped_writes += 1  # the other end went away: keep running, it may come back
+
+    def read(self) -> bytes:
+        try:
+            return os.read(self.fd, 4096)
+        except (BlockingIOError, InterruptedError):
+            return b""
+        except OSError:
+            return b""
+
+    def close(self) -> None:
+        with contextlib.suppress(OSError):
+            os.close(self.fd)
 
 
 class MockAutopilot:
@@ -108,6 +256,8 @@ class MockAutopilot:
         *,
         bind: tuple[str, int] | None,
         target: tuple[str, int] = ("127.0.0.1", 14540),
+        serial_fd: int | None = None,
+        serial_path: str = "",
         faults: Faults | None = None,
         rng: np.random.Generator | None = None,
         home_lat_lon_alt: tuple[float, float, float] = (47.397742, 8.545594, 488.0),
@@ -118,22 +268,17 @@ class MockAutopilot:
         self.faults = faults or Faults()
         self.rng = rng or np.random.default_rng(0)
         self.home_lla = home_lat_lon_alt
-        self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-        self.sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 1 << 20)
-        if bind is not None:
-            self.sock.bind(bind)
-            self._fixed_peers: list[tuple[str, int]] = []
-        else:
-            self.sock.bind(("0.0.0.0", 0))
-            self._fixed_peers = [target]  # like PX4 SITL: send to the well-known GCS/offboard port
-        self.sock.setblocking(False)
-        self.address: tuple[str, int] = self.sock.getsockname()[:2]
-        self._peers: dict[tuple[str, int], float] = {}
+        self.udp = UdpLink(bind, target)
+        self.serial = SerialLink(serial_fd, serial_path) if serial_fd is not None else None
+        self.sock = self.udp.sock
+        self.address: tuple[str, int] = self.udp.address
         self._sink = _Sink()
         self._enc = mav.MAVLink(self._sink, srcSystem=SYSID, srcComponent=COMPID)
         self._enc.robust_parsing = True
         self._dec = self._new_decoder()
-        self._out_q: list[tuple[float, int, bytes]] = []  # (due, tie, datagram) for added latency
+        self._serial_dec = self._new_decoder()
+        # (due, tie, link, data) for added latency; link 0 = UDP, 1 = serial
+        self._out_q: list[tuple[float, int, int, bytes]] = []
         self._in_q: list[tuple[float, int, bytes, tuple[str, int]]] = []
         self._tie = 0
         self._next_send: dict[int, float] = {}
@@ -143,6 +288,7 @@ class MockAutopilot:
         self.received = 0
         self.setpoints_rejected = 0
         self.setpoints = 0
+        self.sent: collections.Counter[str] = collections.Counter()  # messages encoded, by type (once per message)
         # arrival times (monotonic) of accepted setpoints: the setpoint rate and jitter as the autopilot sees them
         self.setpoint_times: collections.deque[float] = collections.deque(maxlen=30000)
         self._running = True
@@ -150,19 +296,6 @@ class MockAutopilot:
         self._control.setblocking(False)
         self.control_address: tuple[str, int] = self._control.getsockname()[:2]
         self._control_clients: dict[socket.socket, bytearray] = {}
-        ap = world.ap.params
-        self._params: dict[str, _Param] = {
-            p.name: p
-            for p in (
-                _Param("MIS_TAKEOFF_ALT", ap.takeoff_alt_m, mav.MAV_PARAM_TYPE_REAL32),
-                _Param("COM_OF_LOSS_T", ap.offboard_loss_s, mav.MAV_PARAM_TYPE_REAL32),
-                _Param("COM_DISARM_LAND", ap.disarm_land_s, mav.MAV_PARAM_TYPE_REAL32),
-                _Param("MPC_LAND_SPEED", ap.land_speed_m_s, mav.MAV_PARAM_TYPE_REAL32),
-                _Param("COM_OBL_RC_ACT", 0.0, mav.MAV_PARAM_TYPE_INT32),
-                _Param("GF_ACTION", 1.0 if ap.fence_action.value == "hold" else 3.0, mav.MAV_PARAM_TYPE_INT32),
-                _Param("SYS_AUTOSTART", 4001.0, mav.MAV_PARAM_TYPE_INT32),
-            )
-        }
 
     @staticmethod
     def _new_decoder() -> mav.MAVLink:
@@ -174,23 +307,20 @@ class MockAutopilot:
     def _drop(self) -> bool:
         return self.faults.loss > 0 and float(self.rng.random()) < self.faults.loss
 
+    def _links(self) -> list[UdpLink | SerialLink]:
+        return [self.udp] if self.serial is None else [self.udp, self.serial]
+
     def _emit(self, msg: Any, now: float) -> None:
         self._enc.send(msg)
+        self.sent[msg.get_type()] += 1
         for data in self._sink.out:
-            if self.faults.latency_s > 0:
-                self._tie += 1
-                heapq.heappush(self._out_q, (now + self.faults.latency_s, self._tie, data))
-            else:
-                self._sendto_peers(data)
+            for i, link in enumerate(self._links()):
+                if self.faults.latency_s > 0:
+                    self._tie += 1
+                    heapq.heappush(self._out_q, (now + self.faults.latency_s, self._tie, i, data))
+                else:
+                    link.send(data, self._drop)
         self._sink.out.clear()
-
-    def _sendto_peers(self, data: bytes) -> None:
-        for peer in dict.fromkeys([*self._fixed_peers, *self._peers]):  # a learned peer may be the fixed target
-            if self._drop():
-                continue
-            # nobody listening (ICMP port unreachable) or a full buffer: UDP, carry on
-            with contextlib.suppress(OSError):
-                self.sock.sendto(data, peer)
 
     def _receive(self, now: float) -> None:
         for _ in range(256):  # bounded per pass, so a flood cannot starve the world and the telemetry
@@ -208,9 +338,25 @@ class MockAutopilot:
             else:
                 self._handle_datagram(data, addr, now)
 
+    def _receive_serial(self, now: float) -> None:
+        assert self.serial is not None
+        data = self.serial.read()
+        if not data:
+            return
+        try:
+            msgs = self._serial_dec.parse_buffer(data) or []
+        except Exception:
+            self.bad_packets += 1
+            self._serial_dec = self._new_decoder()
+            return
+        self._handle_messages(msgs, None, now)
+
     def _flush_delayed(self, now: float) -> None:
+        links = self._links()
         while self._out_q and self._out_q[0][0] <= now:
-            self._sendto_peers(heapq.heappop(self._out_q)[2])
+            _, _, i, data = heapq.heappop(self._out_q)
+            if i < len(links):
+                links[i].send(data, self._drop)
         while self._in_q and self._in_q[0][0] <= now:
             _, _, data, addr = heapq.heappop(self._in_q)
             self._handle_datagram(data, addr, now)
@@ -224,6 +370,9 @@ class MockAutopilot:
             return
         # One datagram carries whole messages: whatever is left in the parser is garbage.
         self._dec = self._new_decoder() if self._dec.buf_len() else self._dec
+        self._handle_messages(msgs, addr, now)
+
+    def _handle_messages(self, msgs: list[Any], addr: tuple[str, int] | None, now: float) -> None:
         for msg in msgs:
             if msg.get_type() == "BAD_DATA" or msg.get_msgId() < 0:
                 self.bad_packets += 1
@@ -231,9 +380,8 @@ class MockAutopilot:
             if msg.get_srcSystem() == SYSID and msg.get_srcComponent() == COMPID:
                 continue  # our own echo
             self.received += 1
-            if addr not in self._peers and len(self._peers) >= 16:
-                self._peers.pop(min(self._peers, key=lambda a: self._peers[a]))
-            self._peers[addr] = now
+            if addr is not None:
+                self.udp.seen(addr, now)
             try:
                 self._handle(msg, now)
             except Exception:
@@ -277,8 +425,8 @@ class MockAutopilot:
         elif t == "PARAM_REQUEST_LIST":
             if msg.target_system not in (0, SYSID):
                 return
-            for name in self._params:
-                self._send_param(name, now)
+            for prm in PX4_PARAMS:
+                self._send_param(prm.name, now)
         elif t == "PARAM_SET":
             if msg.target_system not in (0, SYSID):
                 return
@@ -313,6 +461,8 @@ class MockAutopilot:
             return w.takeoff(now, alt)
         if cmd == mav.MAV_CMD_NAV_LAND:
             return w.land(now)
+        if cmd == mav.MAV_CMD_DO_REPOSITION:
+            return w.reposition(now, self._reposition_target(p, now))
         if cmd == mav.MAV_CMD_DO_SET_MODE:
             if not all(math.isfinite(x) for x in p[:3]) or not int(p[0]) & mav.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED:
                 return CommandResult.DENIED
@@ -345,39 +495,47 @@ class MockAutopilot:
             return CommandResult.ACCEPTED
         return CommandResult.UNSUPPORTED
 
+    def _reposition_target(self, p: list[float], now: float) -> Any:
+        """DO_REPOSITION's lat, lon (degrees, or 1e7 degrees in COMMAND_INT) and AMSL altitude -> local NED; a NaN
+        field keeps the vehicle's current coordinate (navigator_main.cpp)."""
+        cur = self.world.snapshot(now).pursuer.p_ned_m.copy()
+        lat0, lon0, alt0 = self.home_lla
+        home = self.world.home_ned_m
+        lat, lon, alt = p[4], p[5], p[6]
+        if math.isfinite(lat) and math.isfinite(lon):
+            if abs(lat) > 90 or abs(lon) > 180:  # COMMAND_INT carries degrees * 1e7
+                lat, lon = lat / 1e7, lon / 1e7
+            cur[0] = home[0] + math.radians(lat - lat0) * EARTH_R_M
+            cur[1] = home[1] + math.radians(lon - lon0) * EARTH_R_M * math.cos(math.radians(lat0))
+        if math.isfinite(alt):
+            cur[2] = home[2] - (alt - alt0)
+        return cur
+
     def _param_read(self, param_id: str, index: int, now: float) -> None:
         if index >= 0:
-            names = list(self._params)
-            if index < len(names):
-                self._send_param(names[index], now)
+            if index < len(PX4_PARAMS):
+                self._send_param(PX4_PARAMS[index].name, now)
             return
         name = param_id.rstrip("\x00")
-        if name in self._params:
+        if name in PX4_PARAM_BY_NAME:
             self._send_param(name, now)
 
-    def _param_set(self, param_id: str, value: float, now: float) -> None:
+    def _param_set(self, param_id: str, raw: float, now: float) -> None:
         name = param_id.rstrip("\x00")
-        if name not in self._params or not math.isfinite(value):
-            return
-        fields = {
-            "MIS_TAKEOFF_ALT": "takeoff_alt_m",
-            "COM_OF_LOSS_T": "offboard_loss_s",
-            "MPC_LAND_SPEED": "land_speed_m_s",
-            "COM_DISARM_LAND": "disarm_land_s",
-        }
-        try:
-            if name in fields:
-                self.world.update_autopilot_params(**{fields[name]: value})
-        except ValueError:
-            self._send_param(name, now)  # refused: answer with the unchanged value
-            return
-        self._params[name] = replace(self._params[name], value=value)
+        p = PX4_PARAM_BY_NAME.get(name)
+        if p is None:
+            return  # PX4 ignores an unknown name (no PARAM_VALUE: the client times out)
+        # refused (read-only, invalid): the answer carries the unchanged value, as PX4 does
+        with contextlib.suppress(ValueError):
+            self.world.set_autopilot_param(name, _decode_param(raw, p.is_int))
         self._send_param(name, now)
 
     def _send_param(self, name: str, now: float) -> None:
-        names = list(self._params)
-        p = self._params[name]
-        self._emit(self._enc.param_value_encode(name.encode(), p.value, p.ptype, len(names), names.index(name)), now)
+        p = PX4_PARAM_BY_NAME[name]
+        value = _encode_param(param_value(self.world.autopilot_params(), p), p.is_int)
+        ptype = mav.MAV_PARAM_TYPE_INT32 if p.is_int else mav.MAV_PARAM_TYPE_REAL32
+        index = PX4_PARAMS.index(p)
+        self._emit(self._enc.param_value_encode(name.encode(), value, ptype, len(PX4_PARAMS), index), now)
 
     # --- outgoing telemetry ------------------------------------------------------------------------------------
     def _send_by_id(self, mid: int, now: float) -> bool:
@@ -390,7 +548,26 @@ class MockAutopilot:
             status = mav.MAV_STATE_ACTIVE if snap.armed else mav.MAV_STATE_STANDBY
             msg = e.heartbeat_encode(mav.MAV_TYPE_QUADROTOR, mav.MAV_AUTOPILOT_PX4, base, snap.mode.value, status, 3)
         elif mid == mav.MAVLINK_MSG_ID_SYS_STATUS:
-            msg = e.sys_status_encode(_SENSORS, _SENSORS, _SENSORS, 200, 16000, 500, 80, 0, 0, 0, 0, 0, 0)
+            healthy = _SENSORS if snap.battery_warning < BatteryWarning.CRITICAL else _SENSORS & ~_BATTERY_BIT
+            mv, ca, pct = self._battery_figures(snap.battery, snap.armed)
+            msg = e.sys_status_encode(_SENSORS, _SENSORS, healthy, 200, mv, ca, pct, 0, 0, 0, 0, 0, 0)
+        elif mid == mav.MAVLINK_MSG_ID_BATTERY_STATUS:
+            mv, ca, pct = self._battery_figures(snap.battery, snap.armed)
+            cell_mv = mv // _CELLS
+            voltages = [cell_mv] * _CELLS + [0xFFFF] * (10 - _CELLS)
+            msg = e.battery_status_encode(
+                0,
+                mav.MAV_BATTERY_FUNCTION_ALL,
+                mav.MAV_BATTERY_TYPE_LIPO,
+                0x7FFF,  # temperature unknown
+                voltages,
+                ca,
+                -1,
+                -1,
+                pct,
+                0,
+                int(snap.battery_warning) + 1,  # MAV_BATTERY_CHARGE_STATE: OK 1, LOW 2, CRITICAL 3, EMERGENCY 4
+            )
         elif mid == mav.MAVLINK_MSG_ID_EXTENDED_SYS_STATE:
             msg = e.extended_sys_state_encode(mav.MAV_VTOL_STATE_UNDEFINED, snap.landed.value)
         elif mid == mav.MAVLINK_MSG_ID_ATTITUDE:
@@ -418,6 +595,12 @@ class MockAutopilot:
             return False
         self._emit(msg, now)
         return True
+
+    @staticmethod
+    def _battery_figures(soc: float, armed: bool) -> tuple[int, int, int]:
+        """(pack mV, current cA, remaining %) for a state of charge: the voltage on PX4's default cell curve."""
+        mv = round(1000 * _CELLS * (_V_EMPTY + (_V_CHARGED - _V_EMPTY) * soc))
+        return mv, (1500 if armed else 50), round(100 * soc)
 
     def _lla(self, p_ned_m: Any) -> tuple[int, int, float]:
         """Local NED (relative to the room's origin) -> lat, lon (1e-7 deg) and AMSL altitude (m), flat earth."""
@@ -524,6 +707,18 @@ class MockAutopilot:
             if cmd == "freeze" and args and args[0] in ("on", "off"):
                 self.world.set_frozen(args[0] == "on")
                 return {"ok": True}
+            if cmd == "battery" and len(args) == 1:
+                self.world.set_battery(float(args[0]))
+                return {"ok": True}
+            if cmd == "param" and len(args) in (1, 2):
+                name = args[0].upper()
+                if len(args) == 2:
+                    self.world.set_autopilot_param(name, float(args[1]))
+                if name not in PX4_PARAM_BY_NAME:
+                    raise ValueError(f"unknown parameter {name!r}")
+                return {"ok": True, name: param_value(self.world.autopilot_params(), PX4_PARAM_BY_NAME[name])}
+            if cmd == "sent":
+                return {"ok": True, "sent": dict(self.sent)}
             if cmd == "quit":
                 self._running = False
                 return {"ok": True}
@@ -539,26 +734,30 @@ class MockAutopilot:
         """Until stop() or the control port's `quit`."""
         while self._running:
             now = time.monotonic()
+            watch: list[Any] = [self.sock, *self._control_poll()]
+            if self.serial is not None:
+                watch.append(self.serial)
             try:
-                readable, _, _ = select.select([self.sock, *self._control_poll()], [], [], step_s)
+                readable, _, _ = select.select(watch, [], [], step_s)
             except (InterruptedError, ValueError):
                 readable = []
             now = time.monotonic()
             for s in readable:
                 if s is self.sock:
                     self._receive(now)
+                elif s is self.serial:
+                    self._receive_serial(now)
                 else:
                     self._control_ready(s, now)
             self._flush_delayed(now)
             self.world.step(now)
             self._telemetry(now)
-            # forget clients that went quiet (the fixed target stays)
-            for addr, t_seen in list(self._peers.items()):
-                if now - t_seen > 10.0:
-                    del self._peers[addr]
+            self.udp.expire(now)  # forget clients that went quiet
 
     def close(self) -> None:
-        self.sock.close()
+        self.udp.close()
+        if self.serial is not None:
+            self.serial.close()
         self._control.close()
         for c in self._control_clients:
             c.close()

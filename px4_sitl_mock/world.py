@@ -25,14 +25,16 @@ from companion.core.types import PursuerState
 from px4_sitl_mock.autopilot import (
     Autopilot,
     AutopilotParams,
+    BatteryWarning,
     CommandResult,
     DemandKind,
     FlightMode,
     LandedState,
     Setpoint,
     VehicleState,
+    with_param,
 )
-from svt_world.dynamics import PursuerParams, PursuerSim
+from svt_world.dynamics import GRAVITY_M_S2, PursuerParams, PursuerSim
 from svt_world.scenarios import TargetTrajectory
 
 __all__ = ["FrameRenderer", "PlaceholderCamera", "World", "WorldParams", "WorldSnapshot", "make_renderer"]
@@ -107,6 +109,8 @@ class WorldSnapshot:
     mode: FlightMode
     landed: LandedState
     frozen: bool
+    battery: float = 1.0  # state of charge
+    battery_warning: BatteryWarning = BatteryWarning.NONE
 
     def to_json(self) -> dict[str, object]:
         s = self.pursuer
@@ -121,7 +125,18 @@ class WorldSnapshot:
             "mode": self.mode.name,
             "landed": self.landed.name,
             "frozen": self.frozen,
+            "battery": round(self.battery, 5),
+            "battery_warning": self.battery_warning.name,
         }
+
+
+def _envelope(pursuer: PursuerParams, ap: AutopilotParams) -> PursuerParams:
+    """The dynamics inside PX4's envelope: MPC_TILTMAX_AIR bounds the horizontal acceleration to g tan(tilt)
+    (PositionControl.cpp limits the thrust vector's tilt), and position moves (hold, takeoff) fly no faster than
+    MPC_XY_VEL_MAX / MPC_Z_VEL_MAX_UP / _DN."""
+    a_tilt = GRAVITY_M_S2 * math.tan(math.radians(ap.tilt_max_air_deg))
+    v_pos = min(pursuer.pos_v_max_m_s, ap.xy_vel_max_m_s, ap.z_vel_max_up_m_s, ap.z_vel_max_dn_m_s)
+    return replace(pursuer, a_max_h_m_s2=min(pursuer.a_max_h_m_s2, a_tilt), pos_v_max_m_s=v_pos)
 
 
 class World:
@@ -133,7 +148,7 @@ class World:
         p0 = np.asarray(target.position(0.0), dtype=float) - np.array([params.offset_m, 0.0, 0.0])
         p0[2] = 0.0  # on the floor below
         self.home_ned_m = p0.copy()
-        self.sim = PursuerSim(params.pursuer, p0, 0.0, 0.0)
+        self.sim = PursuerSim(_envelope(params.pursuer, params.autopilot), p0, 0.0, 0.0)
         self.ap = Autopilot(params.autopilot, 0.0)
         self._lock = threading.Lock()
         self._t = 0.0
@@ -178,6 +193,7 @@ class World:
             if demand.kind is DemandKind.IDLE:
                 sim.freeze()
                 sim.t_s = t
+                sim.p[2] = 0.0  # motors off: on the floor, or it drops there (a terminate in the air)
                 return
             if demand.yaw_rate_rad_s is not None:
                 if not self._yaw_rate_mode:
@@ -212,6 +228,10 @@ class World:
         with self._lock:
             return self.ap.takeoff(self.world_time(t_mono_s), alt_m)
 
+    def reposition(self, t_mono_s: float, p_ned_m: F64) -> CommandResult:
+        with self._lock:
+            return self.ap.reposition(self.world_time(t_mono_s), p_ned_m)
+
     def land(self, t_mono_s: float) -> CommandResult:
         with self._lock:
             return self.ap.land(self.world_time(t_mono_s))
@@ -224,10 +244,19 @@ class World:
         with self._lock:
             return self.ap.setpoint(self.world_time(t_mono_s), sp)
 
-    def update_autopilot_params(self, **changes: float) -> None:
-        """A PARAM_SET: raises ValueError (params unchanged) if the new value is invalid."""
+    def set_autopilot_param(self, name: str, value: float) -> None:
+        """A PARAM_SET (PX4's name): raises ValueError (params unchanged) if unknown, read-only or invalid."""
         with self._lock:
-            self.ap.params = replace(self.ap.params, **changes)  # type: ignore[arg-type]
+            self.ap.params = with_param(self.ap.params, name, value)
+            self.sim.params = _envelope(self.params.pursuer, self.ap.params)
+
+    def autopilot_params(self) -> AutopilotParams:
+        with self._lock:
+            return self.ap.params
+
+    def set_battery(self, fraction: float) -> None:
+        with self._lock:
+            self.ap.set_battery(fraction)
 
     def set_frozen(self, frozen: bool) -> None:
         with self._lock:
@@ -253,4 +282,6 @@ class World:
                 self.ap.mode,
                 self.ap.landed_state,
                 self.frozen,
+                self.ap.battery,
+                self.ap.battery_warning,
             )

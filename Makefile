@@ -4,7 +4,7 @@ PY ?= python3
 VENV := .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
-APT_PKGS := mosquitto systemd valgrind
+APT_PKGS := mosquitto systemd valgrind socat
 
 .PHONY: demo test test-fast lint deps sysdeps table clean
 

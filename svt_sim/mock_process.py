@@ -19,11 +19,16 @@ import subprocess
 import sys
 import tempfile
 import time
-from collections.abc import Iterator
+from collections.abc import Iterator, Sequence
 from dataclasses import dataclass
 from typing import Any
 
-__all__ = ["MockProcess", "free_udp_port", "start_mock"]
+__all__ = ["INSTALL_PX4_PARAMS", "MockProcess", "free_udp_port", "start_mock"]
+
+# What docs/install.md has a vehicle set before its first flight (PX4's defaults otherwise): the offboard-loss
+# failsafe holds (COM_OBL_RC_ACT 5) instead of handing a vehicle without RC to NAV_RCL_ACT's Return. The pre-flight
+# check refuses PX4's default; the mock keeps PX4's defaults unless told, so tests start it with these.
+INSTALL_PX4_PARAMS: tuple[str, ...] = ("COM_OBL_RC_ACT=5",)
 
 
 def free_udp_port() -> int:
@@ -98,11 +103,15 @@ class MockProcess:
 
 
 @contextlib.contextmanager
-def start_mock(*args: str, timeout_s: float = 15.0, bind: bool = True) -> Iterator[MockProcess]:
+def start_mock(
+    *args: str, timeout_s: float = 15.0, bind: bool = True, px4_params: Sequence[str] = INSTALL_PX4_PARAMS
+) -> Iterator[MockProcess]:
     """The mock on a free UDP port (plus free camera and control ports); stopped on exit.
 
-    bind=False leaves the networking to args (e.g. "--target", "127.0.0.1:PORT": PX4 SITL's way)."""
-    cmd = [sys.executable, "-m", "px4_sitl_mock.cli", *(["--bind", "127.0.0.1:0"] if bind else []), *args]
+    bind=False leaves the networking to args (e.g. "--target", "127.0.0.1:PORT": PX4 SITL's way). px4_params are
+    NAME=VALUE parameters set at boot (default: the install guide's; () keeps all of PX4's defaults)."""
+    params = [a for p in px4_params for a in ("--param", p)]
+    cmd = [sys.executable, "-m", "px4_sitl_mock.cli", *(["--bind", "127.0.0.1:0"] if bind else []), *params, *args]
     env = dict(os.environ, PYTHONUNBUFFERED="1")
     # a file, not a pipe: a chatty mock can never block on a full pipe
     err_file = tempfile.TemporaryFile()  # noqa: SIM115 (closed in the finally below)

@@ -71,6 +71,38 @@ def replay(p0: np.ndarray, segments: list[tuple[list[float], tuple[float, float,
     return sim.p.copy()
 
 
+class _SecondClient:
+    """A ground station / the pilot's switch, over plain pymavlink: sends, and reads what the mock sends it."""
+
+    def __init__(self, port: int) -> None:
+        import socket
+
+        self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        self.sock.bind(("127.0.0.1", 0))
+        self.addr = ("127.0.0.1", port)
+        self.mav = mav.MAVLink(self, srcSystem=250, srcComponent=190)
+        self._dec = mav.MAVLink(None)
+        self._dec.robust_parsing = True
+
+    def write(self, data: bytes) -> None:
+        self.sock.sendto(bytes(data), self.addr)
+
+    def recv(self, timeout_s: float) -> list[Any]:
+        """Messages received within timeout_s (at least one datagram's worth, if any arrives)."""
+        import select
+
+        out: list[Any] = []
+        ready, _, _ = select.select([self.sock], [], [], timeout_s)
+        while ready:
+            data = self.sock.recv(65535)
+            out += [m for m in (self._dec.parse_buffer(data) or []) if m.get_type() != "BAD_DATA"]
+            ready, _, _ = select.select([self.sock], [], [], 0)
+        return out
+
+    def close(self) -> None:
+        self.sock.close()
+
+
 def test_connect_arm_takeoff_offboard_ned_and_body_land_disarm() -> None:
     """Tolerances: the mock's position after each move is within 0.05 m of PursuerSim replayed with the same
     setpoint times, and within 0.10 m of the closed-form double integrator's v*T (the velocity loop's lag shifts the
@@ -133,19 +165,54 @@ def test_connect_arm_takeoff_offboard_ned_and_body_land_disarm() -> None:
     run(body)
 
 
-def test_offboard_refused_without_a_prior_setpoint_stream() -> None:
-    async def body() -> None:
-        with start_mock("--no-camera") as mock:
-            link = await flying_link(mock, prestream_s=0.05)
-            try:
-                with pytest.raises(LinkError, match="offboard start refused"):
-                    await link.start_offboard()
-                assert mock.state()["mode"] == "HOLD"
-                assert link.status().offboard is OffboardState.IDLE
-            finally:
-                await link.close()
+def _latest_by_type(msgs: list[Any]) -> dict[str, Any]:
+    return {m.get_type(): m for m in msgs}
 
-    run(body)
+
+def _ack(gcs: _SecondClient, command: int, timeout_s: float = 2.0) -> int:
+    """The COMMAND_ACK result for `command` that reaches the second client."""
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        for msg in gcs.recv(0.1):
+            if msg.get_type() == "COMMAND_ACK" and msg.command == command:
+                return int(msg.result)
+    raise AssertionError(f"no COMMAND_ACK for {command}")
+
+
+def test_offboard_needs_a_setpoint_younger_than_com_of_loss_t_and_nothing_more() -> None:
+    """offboardCheck.cpp, over plain MAVLink: no setpoint -> TEMPORARILY_REJECTED; one setpoint, then the switch at
+    once -> ACCEPTED; a setpoint older than COM_OF_LOSS_T -> rejected again."""
+
+    def setpoint(gcs: _SecondClient) -> None:
+        gcs.mav.set_position_target_local_ned_send(
+            0, 1, 1, mav.MAV_FRAME_LOCAL_NED, 0b0000_1111_1100_0111, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0
+        )
+
+    def offboard(gcs: _SecondClient) -> None:
+        gcs.mav.command_long_send(1, 1, mav.MAV_CMD_DO_SET_MODE, 0, 1, 6, 0, 0, 0, 0, 0)
+
+    def hold(gcs: _SecondClient) -> None:
+        gcs.mav.command_long_send(1, 1, mav.MAV_CMD_DO_SET_MODE, 0, 1, 4, 3, 0, 0, 0, 0)
+
+    with start_mock("--no-camera", "--offboard-loss-s", "0.5") as mock:
+        gcs = _SecondClient(mock.mavlink_port)
+        try:
+            gcs.mav.heartbeat_send(mav.MAV_TYPE_GCS, mav.MAV_AUTOPILOT_INVALID, 0, 0, 0)
+            offboard(gcs)
+            assert _ack(gcs, mav.MAV_CMD_DO_SET_MODE) == mav.MAV_RESULT_TEMPORARILY_REJECTED
+            setpoint(gcs)
+            offboard(gcs)
+            assert _ack(gcs, mav.MAV_CMD_DO_SET_MODE) == mav.MAV_RESULT_ACCEPTED
+            assert mock.state()["mode"] == "OFFBOARD"
+            hold(gcs)
+            assert _ack(gcs, mav.MAV_CMD_DO_SET_MODE) == mav.MAV_RESULT_ACCEPTED
+            setpoint(gcs)
+            time.sleep(0.7)  # older than COM_OF_LOSS_T = 0.5 s
+            offboard(gcs)
+            assert _ack(gcs, mav.MAV_CMD_DO_SET_MODE) == mav.MAV_RESULT_TEMPORARILY_REJECTED
+            assert mock.state()["mode"] == "HOLD"
+        finally:
+            gcs.close()
 
 
 _CLIENT = textwrap.dedent(
@@ -192,24 +259,6 @@ def test_killed_client_makes_the_vehicle_hold_about_one_second_later() -> None:
                 client.stdout.close()
 
 
-class _SecondClient:
-    """A ground station / the pilot's switch, over plain pymavlink."""
-
-    def __init__(self, port: int) -> None:
-        import socket
-
-        self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-        self.addr = ("127.0.0.1", port)
-        self.out: list[bytes] = []
-        self.mav = mav.MAVLink(self, srcSystem=250, srcComponent=190)
-
-    def write(self, data: bytes) -> None:
-        self.sock.sendto(bytes(data), self.addr)
-
-    def close(self) -> None:
-        self.sock.close()
-
-
 @pytest.mark.parametrize("via", ["do_set_mode", "set_mode"])
 def test_mode_change_from_a_second_client_ends_offboard_and_the_link_stops_commanding(via: str) -> None:
     async def body() -> None:
@@ -217,9 +266,18 @@ def test_mode_change_from_a_second_client_ends_offboard_and_the_link_stops_comma
             link = await flying_link(mock)
             gcs = _SecondClient(mock.mavlink_port)
             try:
+                gcs.mav.heartbeat_send(mav.MAV_TYPE_GCS, mav.MAV_AUTOPILOT_INVALID, 0, 0, 0)
                 await link.start_offboard()
                 await stream_velocity(link, (0.0, 0.0, 0.0), 0.5)
                 link.drain_events()
+                # the ground station sees what PX4 shows it: mode, armed, battery, position
+                seen = _latest_by_type(gcs.recv(0.1) + [m for _ in range(15) for m in gcs.recv(0.1)])
+                hb = seen["HEARTBEAT"]
+                assert hb.custom_mode == 6 << 16 and hb.base_mode & mav.MAV_MODE_FLAG_SAFETY_ARMED
+                assert seen["SYS_STATUS"].battery_remaining == round(100 * mock.state()["battery"])
+                assert 0 < seen["BATTERY_STATUS"].battery_remaining <= 100
+                assert seen["LOCAL_POSITION_NED"].z == pytest.approx(mock.state()["p_ned_m"][2], abs=0.05)
+                assert "GLOBAL_POSITION_INT" in seen
                 # the pilot flips the switch to Position mode
                 if via == "do_set_mode":
                     gcs.mav.command_long_send(1, 1, mav.MAV_CMD_DO_SET_MODE, 0, 1, 3, 0, 0, 0, 0, 0)
@@ -241,6 +299,8 @@ def test_mode_change_from_a_second_client_ends_offboard_and_the_link_stops_comma
                 st = mock.state()
                 assert st["counters"]["setpoints"] - n0 <= 2  # at most what was in flight
                 assert st["mode"] == "POSCTL"  # and the link did not fight back into OFFBOARD
+                hb = _latest_by_type([m for _ in range(5) for m in gcs.recv(0.1)])["HEARTBEAT"]
+                assert hb.custom_mode == 3 << 16  # and the ground station sees the mode it set
             finally:
                 gcs.close()
                 await link.close()

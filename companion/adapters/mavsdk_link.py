@@ -16,6 +16,9 @@ What it does, and why it is built this way (../shared/reference/mavsdk-v4.md):
   offboard-loss failsafe from firing. A watchdog thread (so it also works when the event loop itself is frozen)
   destroys the Offboard plugin when no fresh setpoint came for `setpoint_stale_s`: that stops MAVSDK's re-sending
   without a mode change (offboard.stop() would switch to Hold itself), and PX4's COM_OF_LOSS_T failsafe takes over.
+- Parameters: `get_params(names)` reads PX4 parameters by name (the pre-flight check uses it). MAVSDK's Param plugin
+  has only blocking calls: they run on their own one-thread executor, bounded by a timeout, and count as pending
+  calls so close() waits for them.
 - MAVSDK errors become LinkError with a one-line reason.
 """
 
@@ -30,7 +33,7 @@ import math
 import threading
 import time
 from collections import deque
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from typing import Any, TypeVar
 
@@ -38,6 +41,7 @@ import numpy as np
 from mavsdk import ComponentType, Configuration, Mavsdk
 from mavsdk.plugins.action import Action, ActionResult
 from mavsdk.plugins.offboard import Offboard, OffboardResult, VelocityBodyYawspeed, VelocityNedYaw
+from mavsdk.plugins.param import Param, ParamError, ParamResult
 from mavsdk.plugins.telemetry import FlightMode as _MavFlightMode
 from mavsdk.plugins.telemetry import LandedState as _MavLandedState
 from mavsdk.plugins.telemetry import Telemetry
@@ -139,6 +143,7 @@ class LinkParams:
     takeoff_timeout_s: float = 30.0
     land_timeout_s: float = 60.0
     close_timeout_s: float = 5.0
+    param_timeout_s: float = 10.0  # reading a set of parameters, all together
     pose: PoseBufferParams = field(default_factory=PoseBufferParams)
 
     def __post_init__(self) -> None:
@@ -155,6 +160,7 @@ class LinkParams:
             "takeoff_timeout_s",
             "land_timeout_s",
             "close_timeout_s",
+            "param_timeout_s",
         ):
             v = getattr(self, name)
             if not (math.isfinite(v) and v > 0):
@@ -172,6 +178,7 @@ class LinkStatus:
     health_ok: bool  # MAVSDK's is_armable and local position ok
     offboard: OffboardState
     t_last_telemetry_s: float  # arrival of the newest position sample (-inf: none yet)
+    battery_fraction: float | None = None  # the autopilot's remaining charge, 0..1 (None: not reported yet)
 
 
 _MODES = {m.value: m for m in VehicleMode}
@@ -226,6 +233,9 @@ class MavsdkLink:
         self._action: Action | None = None
         self._telemetry: Telemetry | None = None
         self._offboard: Offboard | None = None
+        self._param: Param | None = None
+        self._param_pool = concurrent.futures.ThreadPoolExecutor(1, thread_name_prefix="mavsdk-param")
+        self._battery: float | None = None
         self._offboard_to_destroy: list[Offboard] = []
         self._setpoint_pool = concurrent.futures.ThreadPoolExecutor(1, thread_name_prefix="mavsdk-setpoint")
         self._pending = 0  # MAVSDK callbacks still outstanding (destroy must wait for them)
@@ -317,6 +327,7 @@ class MavsdkLink:
         self._action = Action(system)
         self._telemetry = Telemetry(system)
         self._offboard = Offboard(system)
+        self._param = Param(system)
         self._subscribe(system, self._telemetry)
         self._connected = True
         self._watchdog = threading.Thread(target=self._watchdog_loop, name="link-watchdog", daemon=True)
@@ -359,6 +370,12 @@ class MavsdkLink:
             with self._lock:
                 self._health_ok = bool(h.is_armable and h.is_local_position_ok)
 
+        def battery(b: Any, _: Any = None) -> None:
+            pct = float(b.remaining_percent)
+            with self._lock:
+                # MAVSDK reports percent (0..100); NaN or out of range: not known
+                self._battery = pct / 100.0 if math.isfinite(pct) and 0.0 <= pct <= 100.0 else None
+
         def flight_mode(m: Any, _: Any = None) -> None:
             mode = _mode_from_mavsdk(m)
             ended = ""
@@ -389,6 +406,7 @@ class MavsdkLink:
         tel.subscribe_in_air(in_air)
         tel.subscribe_health(health)
         tel.subscribe_flight_mode(flight_mode)
+        tel.subscribe_battery(battery)
         system.subscribe_is_connected(connected)
 
     # --- status ------------------------------------------------------------------------------------------------
@@ -404,6 +422,7 @@ class MavsdkLink:
                 self._health_ok,
                 self._ob_state,
                 self._t_telemetry,
+                self._battery,
             )
 
     def pose_at(self, t_s: float) -> PursuerState | None:
@@ -510,6 +529,39 @@ class MavsdkLink:
         if result != ActionResult.SUCCESS or not box:
             raise LinkError(f"get takeoff altitude failed: {ActionResult(result).name}")
         return box[0]
+
+    def _read_params_blocking(self, param: Param, names: Sequence[str]) -> dict[str, float]:
+        """On the param thread. A PX4 parameter is INT32 or REAL32: try float, and int on WRONG_TYPE."""
+        out: dict[str, float] = {}
+        try:
+            for name in names:
+                try:
+                    out[name] = float(param.get_param_float(name))
+                except ParamError as e:
+                    if e.result != ParamResult.WRONG_TYPE:
+                        continue  # not there, or no answer: left out, the caller names it missing
+                    try:
+                        out[name] = float(param.get_param_int(name))
+                    except ParamError:
+                        continue
+        finally:
+            with self._lock:
+                self._pending -= 1
+        return out
+
+    async def get_params(self, names: Sequence[str], timeout_s: float | None = None) -> dict[str, float]:
+        """The autopilot's parameters by name (INT32 ones as whole floats). A name the autopilot does not answer is
+        left out of the result; LinkError if not connected or the whole read takes longer than timeout_s."""
+        param = self._require(self._param, "get parameters")
+        timeout = timeout_s or self.params.param_timeout_s
+        loop = asyncio.get_running_loop()
+        with self._lock:
+            self._pending += 1
+        fut = loop.run_in_executor(self._param_pool, self._read_params_blocking, param, list(names))
+        try:
+            return await asyncio.wait_for(fut, timeout)
+        except TimeoutError:
+            raise LinkError(f"get parameters: no complete answer within {timeout:.1f} s") from None
 
     async def takeoff(self, wait: bool = True) -> None:
         """Take off to the autopilot's takeoff altitude (MIS_TAKEOFF_ALT); with wait, until it holds there."""
@@ -706,8 +758,10 @@ class MavsdkLink:
             with self._ob_lock:
                 ob.destroy()
         self._setpoint_pool.shutdown(wait=False)
+        self._param_pool.shutdown(wait=False)
         md, self._mavsdk = self._mavsdk, None
         self._action = self._telemetry = None
+        self._param = None
         self._system = None
         if md is None:
             return

@@ -1,10 +1,12 @@
 """`svt-companion`: check a config, or run the service.
 
     svt-companion check-config FILE [--set section.key=value ...]
+    svt-companion preflight --config FILE [--set section.key=value ...]
     svt-companion run --config FILE [--set section.key=value ...]
 
 A bad config prints one line per problem (``config: tracker.offset_m: must be > 0 ...``) and exits with 2, before
-anything connects. Exit codes: 0 ok, 1 the service failed, 2 bad input.
+anything connects. Exit codes: 0 ok, 1 the service failed (preflight: the check failed, or no autopilot), 2 bad
+input.
 """
 
 from __future__ import annotations
@@ -53,6 +55,11 @@ def build_parser() -> argparse.ArgumentParser:
         "--no-files", action="store_true", help="skip checking the files it names (calibration, MQTT secrets)"
     )
     _add_overrides(check)
+    pre = sub.add_parser(
+        "preflight", help="read the autopilot's parameters the companion relies on and check them (a table)"
+    )
+    pre.add_argument("--config", required=True, metavar="FILE")
+    _add_overrides(pre)
     run = sub.add_parser("run", help="run the service")
     run.add_argument("--config", required=True, metavar="FILE")
     _add_overrides(run)
@@ -101,6 +108,36 @@ def _log_report(path: str, plot: str | None, as_json: bool) -> int:
     return 0
 
 
+def _preflight(cfg: CompanionConfig) -> int:
+    """Connect to the autopilot named in the config, read the parameters, print the table; 1 if any is wrong."""
+    from companion.adapters.mavsdk_link import LinkError, LinkParams, MavsdkLink
+    from companion.preflight import PREFLIGHT_PARAMS, evaluate, failures, format_table, limits_from_config
+
+    async def read() -> dict[str, float]:
+        link = MavsdkLink(
+            LinkParams(
+                url=cfg.autopilot.url,
+                connect_timeout_s=cfg.autopilot.connect_timeout_s,
+                command_timeout_s=cfg.autopilot.command_timeout_s,
+            )
+        )
+        try:
+            await link.connect()
+            return await link.get_params(PREFLIGHT_PARAMS)
+        finally:
+            await link.close()
+
+    try:
+        params = asyncio.run(read())
+    except LinkError as e:
+        print(f"svt-companion: error: {e}", file=sys.stderr)
+        return EXIT_FAILED
+    verdicts = evaluate(params, limits_from_config(cfg))
+    print(f"autopilot {cfg.autopilot.url}")
+    print(format_table(verdicts))
+    return EXIT_FAILED if failures(verdicts) else 0
+
+
 def _load(path: str, overrides: Sequence[str], check_files: bool = True) -> CompanionConfig | None:
     try:
         return load_config(path, overrides, check_files_exist=check_files)
@@ -144,6 +181,12 @@ def main(argv: Sequence[str] | None = None) -> int:
         print(f"OK {args.file}")
         print(cfg.summary())
         return 0
+    if args.command == "preflight":
+        # the camera calibration and MQTT secrets do not matter to this check (and may not exist yet)
+        cfg = _load(args.config, args.overrides, check_files=False)
+        if cfg is None:
+            return EXIT_BAD_INPUT
+        return _preflight(cfg)
     if args.command == "run":
         cfg = _load(args.config, args.overrides)
         if cfg is None:

@@ -195,8 +195,11 @@ class SupervisorConfig:
     # The tracker holds in place once its search has timed out and reacquires by itself if the target comes back;
     # only after this long without the target does the supervisor carry out lost_action.
     lost_timeout_s: float = 20.0
-    low_battery_fraction: float = 0.2  # remaining charge below this -> land
+    low_battery_fraction: float = 0.2  # remaining charge below this -> stop tracking and land
     ready_timeout_s: float = 60.0  # autopilot not ready this long -> failsafe
+    # Before the first arm, check the autopilot's parameters (companion/preflight.py); failed -> never ready.
+    preflight: bool = True
+    max_offboard_loss_s: float = 2.0  # the pre-flight check wants 0 < COM_OF_LOSS_T <= this
 
 
 _SERVICE_LIMITS: dict[type, dict[str, Limit]] = {
@@ -236,6 +239,7 @@ _SERVICE_LIMITS: dict[type, dict[str, Limit]] = {
         "takeoff_alt_m": Limit(lo=0.3, hi=50.0),
         "low_battery_fraction": Limit(lo=0.0, hi=1.0),
         "ready_timeout_s": Limit(lo=1.0, hi=3600.0),
+        "max_offboard_loss_s": Limit(lo=0.1, hi=10.0),
         "lost_timeout_s": Limit(lo=0.0, hi=3600.0),
     },
 }

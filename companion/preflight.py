@@ -25,7 +25,17 @@ import math
 from collections.abc import Mapping
 from dataclasses import dataclass
 
-__all__ = ["PREFLIGHT_PARAMS", "CompanionLimits", "ParamVerdict", "evaluate", "failures", "format_table"]
+from companion.config import CompanionConfig
+
+__all__ = [
+    "PREFLIGHT_PARAMS",
+    "CompanionLimits",
+    "ParamVerdict",
+    "evaluate",
+    "failures",
+    "format_table",
+    "limits_from_config",
+]
 
 # Every parameter the check reads, in the order the table prints them.
 PREFLIGHT_PARAMS: tuple[str, ...] = (
@@ -63,6 +73,17 @@ class CompanionLimits:
     v_max_up_m_s: float
     v_max_down_m_s: float
     a_max_h_m_s2: float  # the shaper's largest horizontal acceleration
+
+
+def limits_from_config(cfg: CompanionConfig) -> CompanionLimits:
+    return CompanionLimits(
+        max_offboard_loss_s=cfg.supervisor.max_offboard_loss_s,
+        low_battery_fraction=cfg.supervisor.low_battery_fraction,
+        v_max_h_m_s=cfg.safety.v_max_h_m_s,
+        v_max_up_m_s=cfg.safety.v_max_up_m_s,
+        v_max_down_m_s=cfg.safety.v_max_down_m_s,
+        a_max_h_m_s2=max(cfg.shaper.a_max_m_s2[:2]),
+    )
 
 
 @dataclass(frozen=True)

@@ -51,6 +51,7 @@ from companion.core.shaper import VelocityShaper
 from companion.core.tracker import Tracker
 from companion.core.types import Mode, PursuerState, TargetEstimate, TargetObservation, TickRecord
 from companion.flightlog import FlightLogWriter
+from companion.preflight import PREFLIGHT_PARAMS, evaluate, failures, limits_from_config
 from companion.supervisor import Action, State, Supervisor, Trigger
 
 if sys.version_info >= (3, 11):
@@ -203,6 +204,7 @@ class Service:
             auto_start=cfg.supervisor.auto_start,
             on_stop=cfg.supervisor.on_stop.value,
             lost_action=cfg.supervisor.lost_action.value,
+            low_battery_fraction=cfg.supervisor.low_battery_fraction,
         )
         self.gate = TickRateGate(cfg.control.rate_hz, cfg.control.watchdog_min_rate_fraction)
         self.stats = ServiceStats()
@@ -393,6 +395,9 @@ class Service:
         self._v_cmd = v_sp
         for ev in self.link.drain_events():
             if ev.kind is LinkEventKind.OFFBOARD_ENDED:
+                self._event(
+                    EventKind.FAILSAFE, f"offboard ended ({ev.detail}): stopped commanding", cause="mode_change"
+                )
                 self._trigger(Trigger.PILOT_TOOK_OVER, ev.detail)
             elif ev.kind is LinkEventKind.DISCONNECTED:
                 self._trigger(Trigger.AUTOPILOT_LOST, ev.detail)
@@ -421,6 +426,7 @@ class Service:
             self.flight_log.put(rec)
         total_f = max(1, self.stats.frames)
         st = self.link.status()
+        self._check_battery(st.battery_fraction)
         self._status = StatusSnapshot(
             t_s=t,
             state=self.supervisor.state,
@@ -434,8 +440,41 @@ class Service:
             flight_mode=st.mode.value,
             frame_rate_hz=self.source.stats().fps,
             tick_rate_hz=self._tick_rate(),
+            battery_fraction=st.battery_fraction,
         )
         self._ftv_frames = self._ftv_detected = 0
+
+    def _check_battery(self, fraction: float | None) -> None:
+        """The supervisor decides; this reports it (an event naming the charge) and carries it out."""
+        why = self.supervisor.low_battery(fraction)
+        if why is not None and fraction is not None:
+            self._event(
+                EventKind.FAILSAFE,
+                f"{why}: stop tracking and land",
+                cause="low_battery",
+                battery_fraction=round(fraction, 3),
+                threshold=self.supervisor.low_battery_fraction,
+            )
+            self._trigger(Trigger.LOW_BATTERY, why)
+
+    async def _preflight(self) -> bool:
+        """Read the parameters the companion's safety relies on; an event per wrong one. True when all are ok."""
+        try:
+            params = await self.link.get_params(PREFLIGHT_PARAMS)
+        except LinkError as e:
+            log.error("preflight: %s", e)
+            params = {}
+        bad = failures(evaluate(params, limits_from_config(self.cfg)))
+        for v in bad:
+            self._event(
+                EventKind.FAILSAFE,
+                f"preflight: {v.message()}",
+                cause="preflight",
+                parameter=v.name,
+                value=v.value,
+                expected=v.expected,
+            )
+        return not bad
 
     def _tick_rate(self) -> float | None:
         iv = self.stats.tick_intervals_s
@@ -509,7 +548,11 @@ class Service:
                 self.cfg.log.dir / name, {"vehicle": self.cfg.vehicle.id, "tracker": self.cfg.tracker.kind}
             )
         self.perception.start()
-        self._trigger(Trigger.AUTOPILOT_CONNECTED_IN_AIR if in_air else Trigger.AUTOPILOT_CONNECTED)
+        # before the first arm (a restart in the air has armed already: nothing to gate)
+        if not in_air and self.cfg.supervisor.preflight and not await self._preflight():
+            self._trigger(Trigger.PREFLIGHT_FAILED, "autopilot parameters make a companion failure unsafe")
+        else:
+            self._trigger(Trigger.AUTOPILOT_CONNECTED_IN_AIR if in_air else Trigger.AUTOPILOT_CONNECTED)
         self.notifier.ready(f"{self.supervisor.state.value}")
         code = EXIT_OK
         try:

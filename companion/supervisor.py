@@ -6,6 +6,9 @@ rules a pilot relies on are enforced here, where a test can pin them:
   own: only an explicit `start` command does;
 - a service that starts while the vehicle is already flying (a restart in flight) holds back and waits for a
   command; `auto_takeoff` applies only on the ground, and `auto_start` only to a flight this service took off.
+Two more protect the vehicle from the companion's own assumptions:
+- a failed pre-flight check (companion/preflight.py) keeps the service out of READY for good: nothing arms;
+- a battery below `low_battery_fraction` stops tracking and lands (once), and no new flight starts.
 """
 
 from __future__ import annotations
@@ -18,6 +21,7 @@ __all__ = ["Action", "State", "Supervisor", "Transition", "Trigger"]
 
 class State(enum.Enum):
     WAITING_FOR_AUTOPILOT = "waiting_for_autopilot"
+    PREFLIGHT_FAILED = "preflight_failed"  # the autopilot's parameters make a companion failure unsafe
     READY = "ready"
     ARMING = "arming"
     TAKING_OFF = "taking_off"
@@ -31,6 +35,7 @@ class State(enum.Enum):
 class Trigger(enum.Enum):
     AUTOPILOT_CONNECTED = "autopilot_connected"
     AUTOPILOT_CONNECTED_IN_AIR = "autopilot_connected_in_air"
+    PREFLIGHT_FAILED = "preflight_failed"
     AUTOPILOT_LOST = "autopilot_lost"
     CMD_START = "cmd_start"
     CMD_STOP = "cmd_stop"
@@ -43,6 +48,7 @@ class Trigger(enum.Enum):
     TARGET_LOST_TOO_LONG = "target_lost_too_long"
     GEOFENCE = "geofence"
     LOW_HEALTH = "low_health"
+    LOW_BATTERY = "low_battery"
     LANDED = "landed"
     ERROR = "error"
     SHUTDOWN = "shutdown"
@@ -73,10 +79,12 @@ class Supervisor:
     auto_start: bool = False  # start tracking by itself once airborne after its own takeoff
     on_stop: str = "hold"  # "hold" or "land": what SIGTERM / SIGINT or a `stop` command does to a flying vehicle
     lost_action: str = "hold"  # "hold" or "land": when the tracker has lost the target for good
+    low_battery_fraction: float = 0.0  # remaining charge below this -> stop tracking and land (0: never)
     state: State = State.WAITING_FOR_AUTOPILOT
     history: list[Transition] = field(default_factory=list)
     _start_requested: bool = False  # a `start` from the ground means: take off, then track
     _pilot_took_over: bool = False
+    _battery_low: bool = False
 
     def __post_init__(self) -> None:
         for name in ("on_stop", "lost_action"):
@@ -86,6 +94,17 @@ class Supervisor:
     @property
     def flying(self) -> bool:
         return self.state in (State.TAKING_OFF, State.TRACKING, State.HOLDING, State.LANDING, State.FAILSAFE)
+
+    @property
+    def battery_low(self) -> bool:
+        return self._battery_low
+
+    def low_battery(self, fraction: float | None) -> str | None:
+        """The autopilot's remaining charge (None: not known). The first time it is below low_battery_fraction,
+        the reason to hand to handle(Trigger.LOW_BATTERY, ...); None otherwise."""
+        if self._battery_low or fraction is None or not fraction < self.low_battery_fraction:
+            return None
+        return f"battery {100 * fraction:.0f} % below {100 * self.low_battery_fraction:.0f} %"
 
     def _go(self, t_s: float, dst: State, trig: Trigger, detail: str) -> None:
         if dst is not self.state:
@@ -110,10 +129,21 @@ class Supervisor:
             if s is State.TRACKING:
                 self._go(t_s, State.FAILSAFE, trig, detail or "autopilot link lost")
             return [Action.STOP_COMMANDING]
+        if trig is T.LOW_BATTERY:
+            self._battery_low = True
+            if self.flying and s is not State.LANDING:
+                self._go(t_s, State.LANDING, trig, detail)
+                return [Action.LAND]
+            return []
+        if s is State.PREFLIGHT_FAILED:
+            return []  # nothing flies: the parameters must be fixed and the service restarted
         if s is State.WAITING_FOR_AUTOPILOT:
+            if trig is T.PREFLIGHT_FAILED:
+                self._go(t_s, State.PREFLIGHT_FAILED, trig, detail)
+                return []
             if trig is T.AUTOPILOT_CONNECTED:
                 self._go(t_s, State.READY, trig, detail)
-                if self.auto_takeoff:
+                if self.auto_takeoff and not self._battery_low:
                     self._start_requested = self.auto_start
                     self._go(t_s, State.ARMING, T.CMD_START, "auto_takeoff")
                     return [Action.ARM]
@@ -138,7 +168,7 @@ class Supervisor:
                 self._go(t_s, State.FAILSAFE, trig, detail)
                 return [Action.HOLD]
             return []
-        if s in (State.READY, State.LANDED) and trig is T.CMD_START:
+        if s in (State.READY, State.LANDED) and trig is T.CMD_START and not self._battery_low:
             self._start_requested = True
             self._go(t_s, State.ARMING, trig, detail)
             return [Action.ARM]

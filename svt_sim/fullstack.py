@@ -16,7 +16,7 @@ import subprocess
 import sys
 import threading
 import time
-from collections.abc import Iterator
+from collections.abc import Iterator, Sequence
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
@@ -28,7 +28,7 @@ from companion.core.types import TickRecord
 from companion.flightlog import read_flight_log
 from svt_world.scenarios import make_scenario
 
-from .mock_process import MockProcess, start_mock
+from .mock_process import INSTALL_PX4_PARAMS, MockProcess, start_mock
 from .mosquitto import Mosquitto, mosquitto_available
 
 __all__ = [
@@ -387,9 +387,11 @@ def fly(
     *,
     mqtt: bool = True,
     until_offboard_s: float | None = 90.0,
+    px4_params: Sequence[str] = INSTALL_PX4_PARAMS,
 ) -> Iterator[Flight]:
     """Broker (if mqtt) + listener + mock + `svt-companion run` (examples/sim.toml); waits for OFFBOARD unless
-    until_offboard_s is None. Everything started here is stopped on exit (the service with SIGTERM, then SIGKILL)."""
+    until_offboard_s is None. The mock boots with px4_params (NAME=VALUE; default: the install guide's). Everything
+    started here is stopped on exit (the service with SIGTERM, then SIGKILL)."""
     out_dir.mkdir(parents=True, exist_ok=True)
     all_sets = list(sets)
     with contextlib.ExitStack() as stack:
@@ -401,7 +403,7 @@ def fly(
             listener = StatusListener(broker.host, broker.port, "svt/sim1/#")
             listener.start()
             stack.callback(listener.stop)
-        mock = stack.enter_context(start_mock(*mock_args))
+        mock = stack.enter_context(start_mock(*mock_args, px4_params=px4_params))
         proc = start_service(mock, out_dir, all_sets)
         stack.callback(_kill_if_running, proc)
         stack.callback(stop_service, proc)

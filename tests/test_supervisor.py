@@ -119,3 +119,35 @@ def test_landing_then_landed_then_a_new_start():
 def test_bad_settings_are_refused():
     with pytest.raises(ValueError, match="on_stop"):
         Supervisor(on_stop="explode")
+
+
+def test_a_failed_preflight_keeps_it_out_of_ready_and_nothing_arms():
+    sv = Supervisor(auto_takeoff=True, auto_start=True)
+    assert sv.handle(0, T.PREFLIGHT_FAILED, "COM_OBL_RC_ACT = 0") == []
+    assert sv.state is State.PREFLIGHT_FAILED
+    for trig in (T.AUTOPILOT_CONNECTED, T.CMD_START, T.ARMED, T.AIRBORNE):
+        assert sv.handle(1, trig) == [] and sv.state is State.PREFLIGHT_FAILED
+    assert sv.handle(2, T.SHUTDOWN) == [Action.STOP_COMMANDING, Action.EXIT]  # it can still stop
+
+
+def test_low_battery_while_tracking_stops_tracking_and_lands_once():
+    sv = flying(low_battery_fraction=0.2)
+    assert sv.low_battery(None) is None and sv.low_battery(0.2) is None  # unknown, or not below
+    why = sv.low_battery(0.19)
+    assert why == "battery 19 % below 20 %"
+    assert sv.handle(5, T.LOW_BATTERY, why) == [Action.LAND] and sv.state is State.LANDING
+    assert sv.low_battery(0.1) is None  # latched: reported once
+    assert sv.handle(6, T.LANDED) == [] and sv.state is State.LANDED
+    assert sv.handle(7, T.CMD_START) == []  # no new flight on a low battery
+    assert sv.state is State.LANDED
+
+
+def test_low_battery_on_the_ground_refuses_a_start_and_auto_takeoff():
+    sv = Supervisor(auto_takeoff=True, low_battery_fraction=0.3)
+    assert sv.handle(0, T.LOW_BATTERY, "battery 25 % below 30 %") == []
+    assert sv.handle(1, T.AUTOPILOT_CONNECTED) == [] and sv.state is State.READY
+    assert sv.handle(2, T.CMD_START) == [] and sv.state is State.READY
+
+
+def test_low_battery_threshold_zero_never_triggers():
+    assert Supervisor().low_battery(0.0) is None

@@ -102,7 +102,7 @@ def test_the_install_guides_parameters_pass_and_it_flies(tmp_path: Path) -> None
         preflight = [e for e in f.listener.of("event") if e["data"].get("cause") == "preflight"]
         assert preflight == []
         states = [e["message"] for e in f.listener.of("event") if e["kind"] == "state_change"]
-        assert "waiting_for_autopilot -> ready" in states, states
+        assert states[:2] == ["waiting_for_autopilot -> arming", "arming -> taking_off"], states  # ready, then on
 
 
 def test_low_battery_stops_tracking_and_lands_before_the_autopilot_failsafe(tmp_path: Path) -> None:
@@ -130,8 +130,9 @@ def test_low_battery_stops_tracking_and_lands_before_the_autopilot_failsafe(tmp_
         st = wait_state(f.mock, lambda s: s["mode"] == "LAND", 5.0, "the companion's land")
         assert st["battery_warning"] == "NONE"  # the autopilot had not warned yet: the companion came first
         st = wait_state(f.mock, lambda s: s["landed"] == "ON_GROUND" and not s["armed"], 30.0, "landed")
+        f.listener.wait_for("event", lambda b: b["message"] == "landing -> landed", 10.0)
         states = [e["message"] for e in f.listener.of("event") if e["kind"] == "state_change"]
-        assert "tracking -> landing" in states and "landing -> landed" in states, states
+        assert states[-2:] == ["tracking -> landing", "landing -> landed"], states
         status = f.listener.of("status")
         fractions = [s["battery_fraction"] for s in status if s.get("battery_fraction") is not None]
         assert fractions and min(fractions) < 0.2 and max(fractions) > 0.9  # the status carried the charge

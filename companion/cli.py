@@ -110,8 +110,12 @@ def _log_report(path: str, plot: str | None, as_json: bool) -> int:
 
 def _preflight(cfg: CompanionConfig) -> int:
     """Connect to the autopilot named in the config, read the parameters, print the table; 1 if any is wrong."""
-    from companion.adapters.mavsdk_link import LinkError, LinkParams, MavsdkLink
+    from companion.adapters.mavsdk_link import LinkError, LinkParams, MavsdkLink, route_mavsdk_logs
     from companion.preflight import PREFLIGHT_PARAMS, evaluate, failures, format_table, limits_from_config
+
+    # MAVSDK's chatter (connection, components) goes to logging: warnings and worse reach stderr, the rest not
+    logging.basicConfig(level=logging.WARNING, format="%(levelname)s %(name)s: %(message)s", stream=sys.stderr)
+    route_mavsdk_logs()
 
     async def read() -> dict[str, float]:
         link = MavsdkLink(

@@ -594,7 +594,7 @@ class Autopilot:
         if self.armed:
             self.battery = max(0.0, self.battery - dt / pr.battery_endurance_s)
         new = self._warning_for(self.battery)
-        # battery.cpp: while armed the warning only gets worse (a recovering voltage does not clear it)
+        # batteryCheck.cpp: while armed the warning only gets worse (a recovering voltage does not clear it)
         if not self.armed or new > self.battery_warning:
             if new > self.battery_warning and new is not BatteryWarning.NONE:
                 pct = round(100 * self.battery)

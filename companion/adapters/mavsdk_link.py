@@ -8,7 +8,8 @@ What it does, and why it is built this way (../shared/reference/mavsdk-v4.md):
 - Telemetry callbacks (C threads) stamp each sample with CLOCK_MONOTONIC on arrival and feed the pose buffer and the
   status snapshot under a lock, independent of the event loop.
 - The hot setpoint call goes through a dedicated one-thread executor, never the default one.
-- Offboard: setpoints are streamed for the proof of life before `start`; the vehicle's flight mode (not
+- Offboard: setpoints are streamed briefly before `start` (PX4's offboardCheck.cpp needs only one younger than
+  COM_OF_LOSS_T; a short stream survives a lost datagram and older firmware); the vehicle's flight mode (not
   `is_active()`, which only means "MAVSDK is streaming") decides whether we are in control. When the vehicle leaves
   OFFBOARD (the pilot took over, a failsafe) the link stops commanding, reports an event and never re-enters
   OFFBOARD by itself.
@@ -108,7 +109,7 @@ class LandedState(enum.Enum):
 
 class OffboardState(enum.Enum):
     IDLE = "idle"  # not commanding
-    PRESTREAM = "prestream"  # streaming setpoints for the proof of life, not yet in OFFBOARD
+    PRESTREAM = "prestream"  # streaming setpoints before the switch, not yet in OFFBOARD
     COMMANDING = "commanding"
     ENDED = "ended"  # the vehicle left OFFBOARD (pilot, failsafe): we stopped and wait for an explicit restart
     WATCHDOG = "watchdog"  # our caller stalled: we stopped refreshing setpoints
@@ -135,7 +136,7 @@ class LinkParams:
     component: str = "companion"  # MAVLink identity: "companion" (onboard computer) or "gcs"
     connect_timeout_s: float = 10.0
     command_timeout_s: float = 5.0  # a command's ACK (MAVSDK itself gives up after ~2 s and retries)
-    prestream_s: float = 1.2  # PX4 wants setpoints above 2 Hz for ~1 s before it accepts OFFBOARD
+    prestream_s: float = 1.2  # setpoints before the switch (PX4 needs one; the user guide asks for > 2 Hz for ~1 s)
     prestream_rate_hz: float = 20.0
     offboard_confirm_s: float = 3.0  # after start, the heartbeat must show OFFBOARD within this
     setpoint_stale_s: float = 0.3  # watchdog: no fresh setpoint from the caller for this long -> stop refreshing
@@ -643,7 +644,7 @@ class MavsdkLink:
         return bool(result == OffboardResult.SUCCESS)
 
     async def start_offboard(self, v0_ned_m_s: tuple[float, float, float] = (0.0, 0.0, 0.0)) -> None:
-        """Stream v0 for the proof of life, switch to OFFBOARD and wait until the vehicle shows it.
+        """Stream v0 for prestream_s, switch to OFFBOARD and wait until the vehicle shows it.
 
         Always an explicit call: after the pilot or a failsafe ended OFFBOARD, or the watchdog tripped, only
         calling this again resumes control."""

@@ -229,3 +229,44 @@ def test_parameters_are_read_by_name_and_a_second_client_can_set_them() -> None:
 
     with start_mock("--no-camera", px4_params=()) as mock:
         asyncio.run(asyncio.wait_for(body(mock), 60.0))
+
+
+def test_goto_location_flies_inside_the_fence_and_is_ignored_outside_it() -> None:
+    """MAVSDK's action.goto_location (DO_REPOSITION in global coordinates): inside the fence the vehicle goes there
+    and holds; outside it PX4's navigator says so and the vehicle keeps its point."""
+    import math
+
+    from mavsdk import ComponentType, Configuration, Mavsdk
+    from mavsdk.plugins.action import Action
+    from mavsdk.plugins.telemetry import Telemetry
+
+    with start_mock("--no-camera", "--takeoff-alt", "1.5") as mock:
+        md = Mavsdk(Configuration.create_with_component_type(ComponentType.GROUND_STATION))
+        md.add_any_connection(mock.mavsdk_url)
+        system = md.first_autopilot(10.0)
+        assert system is not None
+        try:
+            action, telemetry = Action(system), Telemetry(system)
+            action.arm()
+            action.takeoff()
+            mock.wait_for(lambda s: s["mode"] == "HOLD" and s["landed"] == "IN_AIR", 15.0)
+            home = telemetry.home()
+            p0 = mock.state()["p_ned_m"]
+
+            def goto(north_m: float, east_m: float) -> None:
+                lat = home.latitude_deg + math.degrees(north_m / 6378137.0)
+                lon = home.longitude_deg + math.degrees(
+                    east_m / (6378137.0 * math.cos(math.radians(home.latitude_deg)))
+                )
+                action.goto_location(lat, lon, home.absolute_altitude_m + 1.5, 0.0)
+
+            goto(0.8, 0.5)  # relative to home: inside the room's fence
+            st = mock.wait_for(lambda s: abs(s["p_ned_m"][0] - p0[0] - 0.8) < 0.05, 10.0)
+            assert abs(st["p_ned_m"][1] - p0[1] - 0.5) < 0.05 and st["mode"] == "HOLD"
+            p1 = st["p_ned_m"]
+            goto(20.0, 0.0)  # far outside it
+            time.sleep(1.5)
+            st = mock.state()
+            assert st["mode"] == "HOLD" and abs(st["p_ned_m"][0] - p1[0]) < 0.05  # stayed
+        finally:
+            md.destroy()

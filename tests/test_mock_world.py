@@ -46,3 +46,33 @@ def test_floor_stops_the_vehicle_and_landing_disarms() -> None:
     assert s.pursuer.p_ned_m[2] == 0.0 and s.landed.name == "ON_GROUND"
     t = _fly(w, t, 2.5)
     assert not w.snapshot(t).armed
+
+
+def test_the_dynamics_obey_the_mpc_velocity_and_tilt_limits_set_by_parameter() -> None:
+    """MPC_XY_VEL_MAX caps the speed an offboard velocity setpoint reaches; MPC_TILTMAX_AIR caps the horizontal
+    acceleration at g tan(tilt) (PX4 limits the thrust vector's tilt; in level flight that is the same bound)."""
+    import math
+
+    from px4_sitl_mock.autopilot import Setpoint, SetpointFrame
+    from svt_world.dynamics import GRAVITY_M_S2
+
+    w = World(WorldParams(), make_scenario("ellip"), t0_mono_s=0.0)
+    w.set_autopilot_param("MPC_XY_VEL_MAX", 0.8)
+    w.set_autopilot_param("MPC_TILTMAX_AIR", 8.0)
+    w.arm(0.0, True)
+    w.takeoff(0.0, None)
+    t = _fly(w, 0.0, 4.0)
+    sp = Setpoint(SetpointFrame.LOCAL_NED, None, (3.0, 0.0, 0.0), 0.0, None)
+    w.setpoint(t, sp)
+    assert w.set_mode(t, FlightMode.OFFBOARD) is CommandResult.ACCEPTED
+    a_max = GRAVITY_M_S2 * math.tan(math.radians(8.0))
+    speeds, accels = [], []
+    for _ in range(400):  # 2 s
+        w.setpoint(t, sp)
+        t = _fly(w, t, 0.005)
+        s = w.snapshot(t).pursuer
+        speeds.append(float(np.hypot(*s.v_ned_m_s[:2])))
+        accels.append(float(np.hypot(*w.sim.a[:2])))
+    assert max(speeds) <= 0.8 + 1e-6 and speeds[-1] > 0.75
+    assert max(accels) <= a_max + 1e-9 and max(accels) > 0.9 * a_max  # at the limit while accelerating
+    assert w.sim.params.a_max_h_m_s2 == a_max

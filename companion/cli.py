@@ -66,7 +66,7 @@ def build_parser() -> argparse.ArgumentParser:
 def _log_report(path: str, plot: str | None, as_json: bool) -> int:
     import json
 
-    from companion.core.metrics import compute_metrics
+    from companion.evaluation.metrics import compute_metrics
     from companion.flightlog import FlightLogError, read_flight_log
 
     try:
@@ -79,8 +79,11 @@ def _log_report(path: str, plot: str | None, as_json: bool) -> int:
         return EXIT_BAD_INPUT
     m = compute_metrics(log.ticks).to_dict()
     if plot:
-        from companion.plot import plot_run
-
+        try:
+            from companion.evaluation.plot import plot_run
+        except ImportError as e:
+            print(f"svt-companion: error: {e}", file=sys.stderr)
+            return EXIT_BAD_INPUT
         plot_run(log.ticks, plot, Path(path).stem)
     if as_json:
         print(json.dumps(m, sort_keys=True))

@@ -30,6 +30,7 @@ import signal
 import sys
 import threading
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
@@ -37,19 +38,17 @@ from typing import Any
 import numpy as np
 
 from companion.adapters.camera_info import read_camera_info
-from companion.adapters.frames import CameraSourceParams, FrameSource, open_source
-from companion.adapters.mavsdk_link import LandedState, LinkError, LinkEventKind, LinkParams, MavsdkLink
-from companion.adapters.mqtt_bridge import Event, EventKind, MqttBridge, StatusSnapshot
+from companion.adapters.frames import CameraSourceParams, FrameSource, FrameSourceError, SourceStats, open_source
+from companion.adapters.mavsdk_link import LandedState, LinkError, LinkEventKind, LinkParams, LinkStatus, MavsdkLink
+from companion.adapters.mqtt_bridge import MqttBridge, StatusSnapshot
 from companion.adapters.sdnotify import NotifyEnv, SdNotifier, TickRateGate
 from companion.commands import Command, CommandError, CommandKind, apply_set
 from companion.config import CompanionConfig
-from companion.core.estimator import TargetEstimator, UpdateResult
+from companion.core.events import Event, EventKind
 from companion.core.geometry import CameraModel, Pose, rot_y
-from companion.core.observer import FullFrameSearch, MarkerObserver
-from companion.core.safety import SafetyFilter
-from companion.core.shaper import VelocityShaper
-from companion.core.tracker import Tracker
-from companion.core.types import Mode, PursuerState, TargetEstimate, TargetObservation, TickRecord
+from companion.core.observer import FullFrameSearch, MarkerObserver, Roi
+from companion.core.pipeline import FrameInput, Pipeline, PipelineParams
+from companion.core.types import Mode, PursuerState, TickRecord
 from companion.flightlog import FlightLogWriter
 from companion.supervisor import Action, State, Supervisor, Trigger
 
@@ -67,10 +66,8 @@ EXIT_FAILED = 1
 
 @dataclass(frozen=True)
 class FrameResult:
-    t_capture_s: float
-    obs: TargetObservation | None
-    t_done_s: float
-    no_pose: bool = False
+    frame: FrameInput
+    t_done_s: float  # monotonic time the perception thread finished with it
 
 
 @dataclass
@@ -78,12 +75,20 @@ class ServiceStats:
     ticks: int = 0
     late_ticks: int = 0
     setpoints: int = 0
-    frames: int = 0
-    frames_detected: int = 0
-    frames_no_pose: int = 0
-    gate_rejections: int = 0
     tick_intervals_s: collections.deque[float] = field(default_factory=lambda: collections.deque(maxlen=3000))
     frame_to_setpoint_s: collections.deque[float] = field(default_factory=lambda: collections.deque(maxlen=3000))
+
+
+def pipeline_params(cfg: CompanionConfig) -> PipelineParams:
+    return PipelineParams(
+        tracker=cfg.tracker,
+        target_model=cfg.target_model,
+        estimator=cfg.estimator,
+        safety=cfg.safety,
+        shaper=replace(cfg.shaper, dt_s=1.0 / cfg.control.rate_hz),
+        marker=cfg.marker,
+        stale_frame_s=cfg.camera.stale_frame_s,
+    )
 
 
 def camera_model(cfg: CompanionConfig) -> CameraModel:
@@ -93,53 +98,88 @@ def camera_model(cfg: CompanionConfig) -> CameraModel:
 
 
 class Perception:
-    """The worker thread: newest frame -> pose at capture -> detection -> observation, queued for the tick."""
+    """The worker thread: newest frame -> pose at capture -> detection (in the pipeline's ROI), queued for the tick.
 
-    def __init__(self, source: FrameSource, observer: MarkerObserver, link: MavsdkLink) -> None:
-        self.source = source
+    A source that ends (end of file, camera unplugged) or fails to open is reported (`notices`, drained by the
+    tick) and opened again after a back-off that doubles up to BACKOFF_MAX_S, so the thread never spins.
+    """
+
+    BACKOFF_MIN_S = 0.5
+    BACKOFF_MAX_S = 8.0
+
+    def __init__(
+        self,
+        open_source: Callable[[], FrameSource],
+        observer: MarkerObserver,
+        link: MavsdkLink,
+        roi: Callable[[float, Pose], Roi | None],
+    ) -> None:
+        self._open_source = open_source
+        self.source: FrameSource | None = None
         self.observer = observer
         self.link = link
+        self._roi = roi
         self.results: collections.deque[FrameResult] = collections.deque(maxlen=256)
-        self.hint: TargetEstimate | None = None  # published by the control tick (immutable record)
+        self.notices: collections.deque[str] = collections.deque(maxlen=64)  # thread-safe appends, for events
+        self.reopens = 0
         self._stop = threading.Event()
         self._thread = threading.Thread(target=self._run, name="svt-perception", daemon=True)
-        self.t_last_frame_s = -math.inf
 
     def start(self) -> None:
-        self.source.start()
         self._thread.start()
 
     def stop(self) -> None:
         self._stop.set()
         self._thread.join(timeout=2.0)
-        self.source.close()
+        self._close_source()
+
+    def stats(self) -> SourceStats:
+        src = self.source
+        return src.stats() if src is not None else SourceStats(math.nan, 0, 0, True, "not open")
+
+    def _close_source(self) -> None:
+        src, self.source = self.source, None
+        if src is not None:
+            with contextlib.suppress(Exception):
+                src.close()
 
     def _run(self) -> None:
+        backoff = self.BACKOFF_MIN_S
         while not self._stop.is_set():
+            if self.source is None:
+                try:
+                    src = self._open_source()
+                    src.start()
+                    self.source = src
+                except (FrameSourceError, OSError, ValueError) as e:
+                    self.notices.append(f"camera cannot be opened: {e}; retrying in {backoff:.1f} s")
+                    self._stop.wait(backoff)
+                    backoff = min(self.BACKOFF_MAX_S, 2.0 * backoff)
+                    continue
             try:
                 frame = self.source.read(timeout_s=0.2)
             except Exception as e:  # a camera adapter error must not kill the thread silently
                 log.warning("camera read failed: %s", e)
-                time.sleep(0.2)
+                self._stop.wait(0.2)
                 continue
             if frame is None:
+                st = self.source.stats()
+                if st.ended:
+                    why = st.error or "the source ended"
+                    self.notices.append(f"camera stopped delivering frames ({why}); reopening in {backoff:.1f} s")
+                    self._close_source()
+                    self.reopens += 1
+                    self._stop.wait(backoff)
+                    backoff = min(self.BACKOFF_MAX_S, 2.0 * backoff)
                 continue
-            self.t_last_frame_s = time.monotonic()
-            st = self.link.pose_at(frame.t_capture_s)
-            if st is None:
-                self.results.append(FrameResult(frame.t_capture_s, None, time.monotonic(), no_pose=True))
+            backoff = self.BACKOFF_MIN_S
+            st_c = self.link.pose_at(frame.t_capture_s)
+            if st_c is None:
+                self.results.append(FrameResult(FrameInput(frame.t_capture_s, None, None), time.monotonic()))
                 continue
-            pose = Pose.from_euler(st.p_ned_m, st.roll_rad, st.pitch_rad, st.yaw_rad)
-            roi = None
-            hint = self.hint
-            if hint is not None and hint.is_finite():
-                dt = frame.t_capture_s - hint.t_s
-                p = hint.p_ned_m + hint.v_ned_m_s * dt
-                sigma = math.sqrt(max(0.0, float(np.trace(hint.P[:3, :3])))) + 0.5 * abs(dt)
-                roi = self.observer.roi_from_prediction(p, sigma, pose)
-            det = self.observer.detect(frame.image, roi)
-            obs = self.observer.to_observation(frame.t_capture_s, det, pose) if det is not None else None
-            self.results.append(FrameResult(frame.t_capture_s, obs, time.monotonic()))
+            pose = Pose.from_euler(st_c.p_ned_m, st_c.roll_rad, st_c.pitch_rad, st_c.yaw_rad)
+            det = self.observer.detect(frame.image, self._roi(frame.t_capture_s, pose))
+            self.results.append(FrameResult(FrameInput(frame.t_capture_s, pose, det), time.monotonic()))
 
 
 class LogThread:
@@ -186,36 +226,27 @@ class Service:
             )
         )
         src_params = CameraSourceParams(cfg.camera.width, cfg.camera.height, cfg.camera.fps, cfg.camera.fourcc)
-        self.source = open_source(cfg.camera.source, src_params)
+        open_source(cfg.camera.source, src_params)  # a spec it cannot parse fails here, at start-up
         # the budgeted search keeps perception at camera rate: no lost frame pays for a whole-frame search
         # (docs/perception.md)
         self.observer = MarkerObserver(self.camera, cfg.marker, use_roi=True, full_frame=FullFrameSearch.BUDGETED)
-        self.perception = Perception(self.source, self.observer, self.link)
-        self.estimator = TargetEstimator(cfg.estimator)
-        self.tracker = Tracker(
-            cfg.tracker, cfg.target_model, self.camera, cfg.safety.geofence, marker_size_m=cfg.marker.size_m
+        self.pipeline = Pipeline(pipeline_params(cfg), self.camera)
+        self.perception = Perception(
+            lambda: open_source(cfg.camera.source, src_params), self.observer, self.link, self.pipeline.roi
         )
-        self.safety = SafetyFilter(cfg.safety)
-        dt = 1.0 / cfg.control.rate_hz
-        self.shaper = VelocityShaper(replace(cfg.shaper, dt_s=dt))
         self.supervisor = Supervisor(
             auto_takeoff=cfg.supervisor.auto_takeoff,
             auto_start=cfg.supervisor.auto_start,
             on_stop=cfg.supervisor.on_stop.value,
             lost_action=cfg.supervisor.lost_action.value,
+            lost_timeout_s=cfg.supervisor.lost_timeout_s,
         )
         self.gate = TickRateGate(cfg.control.rate_hz, cfg.control.watchdog_min_rate_fraction)
         self.stats = ServiceStats()
         self._actions: asyncio.Queue[Action] = asyncio.Queue()
         self._exit = asyncio.Event()
         self._status: StatusSnapshot | None = None
-        self._v_cmd = np.zeros(3)
-        self._ftv_frames = 0
-        self._ftv_detected = 0
-        self._last_mode = Mode.IDLE
-        self._t_lost_s = math.inf
         self._yaw_rad = 0.0
-        self._seen_t_capture_s = -math.inf
         self.bridge: MqttBridge | None = None
         if cfg.mqtt.host:
             self.bridge = MqttBridge.from_config(cfg.mqtt, cfg.vehicle.id, lambda: self._status, self._on_command)
@@ -223,9 +254,12 @@ class Service:
 
     # --- events and commands -------------------------------------------------------------------------------------
     def _event(self, kind: EventKind, message: str, **data: Any) -> None:
-        log.info("%s: %s %s", kind.value, message, data or "")
+        self._publish(Event.make(time.monotonic(), kind, message, **data))
+
+    def _publish(self, ev: Event) -> None:
+        log.info("%s: %s %s", ev.kind.value, ev.message, dict(ev.data) or "")
         if self.bridge is not None:
-            self.bridge.post_event(Event.make(time.monotonic(), kind, message, **data))
+            self.bridge.post_event(ev)
 
     def _trigger(self, trig: Trigger, detail: str = "") -> None:
         before = self.supervisor.state
@@ -239,11 +273,12 @@ class Service:
 
     def _on_command(self, cmd: Command) -> str | None:
         if cmd.kind is CommandKind.SET:
+            tr = self.pipeline.tracker
             try:
-                tracker, target_model = apply_set(cmd, self.tracker.p, self.tracker.tm)
+                tracker, target_model = apply_set(cmd, tr.p, tr.tm)
             except CommandError as e:
                 return e.message
-            self.tracker.set_params(tracker, target_model)
+            self.pipeline.set_tracker_params(tracker, target_model)
             return None
         trig = {
             CommandKind.START: Trigger.CMD_START,
@@ -280,16 +315,7 @@ class Service:
             elif action is Action.START_OFFBOARD:
                 st = link.latest_pose()
                 self._yaw_rad = st.yaw_rad if st is not None else 0.0
-                self.tracker = Tracker(
-                    self.tracker.p,
-                    self.tracker.tm,
-                    self.camera,
-                    self.cfg.safety.geofence,
-                    yaw_rad=self._yaw_rad,
-                    marker_size_m=self.cfg.marker.size_m,
-                )
-                self._last_mode = Mode.IDLE
-                self.shaper.reset(np.zeros(3), np.zeros(3))
+                self.pipeline.engage(self._yaw_rad)
                 await link.start_offboard((0.0, 0.0, 0.0))
                 self._trigger(Trigger.OFFBOARD_STARTED)
             elif action is Action.HOLD:
@@ -314,128 +340,61 @@ class Service:
             await self._do(action)
 
     # --- the control tick ----------------------------------------------------------------------------------------
-    def _fuse(self) -> bool:
-        detected = False
+    def _fuse(self) -> None:
         res = self.perception.results
         while res:
-            r = res.popleft()
-            self.stats.frames += 1
-            self._ftv_frames += 1
-            if r.no_pose:
-                self.stats.frames_no_pose += 1
-                self.tracker.notify_frame(r.t_capture_s, False)
-                continue
-            fused = False
-            if r.obs is not None:
-                out = self.estimator.update(r.obs)
-                fused = out in (UpdateResult.FUSED, UpdateResult.INITIALISED)
-                self.stats.gate_rejections += out is UpdateResult.REJECTED_GATE
-            if fused:
-                self.stats.frames_detected += 1
-                self._ftv_detected += 1
-                detected = True
-                self._seen_t_capture_s = max(self._seen_t_capture_s, r.t_capture_s)
-            self.tracker.notify_frame(r.t_capture_s, fused)
-        return detected
+            self.pipeline.frame(res.popleft().frame)
+        while self.perception.notices:
+            self._event(EventKind.WARNING, self.perception.notices.popleft())
 
     async def _tick(self, t: float) -> None:
-        detected = self._fuse()
+        """One control tick: the pipeline's step, then its I/O (setpoint, events, log row, status)."""
+        self._fuse()
         pursuer: PursuerState | None = self.link.latest_pose()
-        est = self.estimator.estimate(t)
-        self.perception.hint = est
         tracking = self.supervisor.state is State.TRACKING and self.link.commanding
-        v_sp = np.zeros(3)
-        mode = self.tracker.mode
-        recovery = None
-        if pursuer is not None:
-            out = self.tracker.update(t, pursuer, est)
-            mode = out.mode
-            recovery = out.recovery
-            if out.switch is not None:
-                extra: dict[str, Any] = {}
-                if out.recovery is not None and out.mode is Mode.RECOVERY:
-                    # the paper's Definition 1, reported with every recovery
-                    rp = out.recovery
-                    extra = {
-                        "recoverable": rp.recoverable,
-                        "time_to_reach_s": round(rp.time_to_reach_s, 3),
-                        "clamped": rp.clamped,
-                        "shortfall_m": round(rp.shortfall_m, 3),
-                        "corners_in_view": rp.corners_in_view,
-                    }
-                self._event(
-                    EventKind.MODE_SWITCH,
-                    f"{self._last_mode.value} -> {out.mode.value}",
-                    reason=out.switch.value,
-                    **extra,
-                )
-            if out.mode is Mode.LOST and self._last_mode is not Mode.LOST:
-                self._t_lost_s = t
-            if tracking and out.mode is Mode.LOST and t - self._t_lost_s >= self.cfg.supervisor.lost_timeout_s:
-                self._trigger(Trigger.TARGET_LOST_TOO_LONG, f"target lost for {t - self._t_lost_s:.0f} s")
-            self._last_mode = out.mode
-            if tracking:
-                safe = self.safety.apply(t, out.v_cmd_ned_m_s, pursuer)
-                shaped = self.shaper.step(safe.v_ned_m_s)
-                v_sp = shaped.v_ned_m_s
-                if not self.cfg.safety.geofence.contains(pursuer.p_ned_m):
-                    self._trigger(Trigger.GEOFENCE, "pursuer outside the geofence")
+        out = self.pipeline.tick(t, pursuer, engaged=tracking)
+        for ev in out.events:
+            self._publish(ev)
         if tracking:
+            policy = self.supervisor.tick_trigger(lost_for_s=out.lost_for_s, outside_geofence=out.outside_geofence)
+            if policy is not None:
+                self._trigger(*policy)
             try:
-                sent = await asyncio.wait_for(self.link.set_velocity_ned(v_sp, self._yaw_rad), 0.1)
+                sent = await asyncio.wait_for(self.link.set_velocity_ned(out.setpoint_ned_m_s, self._yaw_rad), 0.1)
             except (LinkError, TimeoutError) as e:
                 sent = False
                 self._event(EventKind.ERROR, f"setpoint not sent: {e}")
             if sent:
                 self.stats.setpoints += 1
-                if detected and self._seen_t_capture_s > -math.inf:
-                    self.stats.frame_to_setpoint_s.append(time.monotonic() - self._seen_t_capture_s)
-        self._v_cmd = v_sp
-        for ev in self.link.drain_events():
-            if ev.kind is LinkEventKind.OFFBOARD_ENDED:
-                self._trigger(Trigger.PILOT_TOOK_OVER, ev.detail)
-            elif ev.kind is LinkEventKind.DISCONNECTED:
-                self._trigger(Trigger.AUTOPILOT_LOST, ev.detail)
-            elif ev.kind is LinkEventKind.WATCHDOG_TRIPPED:
-                self._trigger(Trigger.ERROR, ev.detail)
-        nan3 = np.full(3, np.nan)
-        p_p = pursuer.p_ned_m if pursuer is not None else nan3
-        rec = TickRecord(
-            t_s=t,
-            mode=mode,
-            detected=detected,
-            p_pursuer_ned_m=p_p,
-            v_pursuer_ned_m_s=pursuer.v_ned_m_s if pursuer is not None else nan3,
-            p_target_est_ned_m=est.p_ned_m if est is not None else nan3,
-            v_target_est_ned_m_s=est.v_ned_m_s if est is not None else nan3,
-            v_cmd_ned_m_s=v_sp,
-            p_target_true_ned_m=nan3,
-            offset_ned_m=self.tracker.offset_ned_m,
-            frames=self._ftv_frames,
-            frames_detected=self._ftv_detected,
-            switch_reason=None,
-            recovery_pose_ned_m=recovery.pose_ned_m if recovery is not None else None,
-            recoverable=recovery.recoverable if recovery is not None else None,
-        )
+                if out.record.detected:
+                    self.stats.frame_to_setpoint_s.append(time.monotonic() - self.pipeline.t_newest_fused_s)
+        for lev in self.link.drain_events():
+            if lev.kind is LinkEventKind.OFFBOARD_ENDED:
+                self._trigger(Trigger.PILOT_TOOK_OVER, lev.detail)
+            elif lev.kind is LinkEventKind.DISCONNECTED:
+                self._trigger(Trigger.AUTOPILOT_LOST, lev.detail)
+            elif lev.kind is LinkEventKind.WATCHDOG_TRIPPED:
+                self._trigger(Trigger.ERROR, lev.detail)
+        rec = out.record
         if self.flight_log is not None and self.supervisor.flying:
             self.flight_log.put(rec)
-        total_f = max(1, self.stats.frames)
+        c = self.pipeline.counters
+        est_p = rec.p_target_est_ned_m
         st = self.link.status()
         self._status = StatusSnapshot(
             t_s=t,
             state=self.supervisor.state,
-            mode=mode,
-            visible=detected or (self.tracker.mode is Mode.VISUAL),
-            target_ned_m=tuple(est.p_ned_m) if est is not None else None,
-            pursuer_ned_m=tuple(p_p) if pursuer is not None else None,
-            setpoint_ned_m_s=tuple(v_sp),
-            ftv=self.stats.frames_detected / total_f if self.stats.frames else None,
+            mode=rec.mode,
+            visible=rec.detected or (rec.mode is Mode.VISUAL),
+            target_ned_m=tuple(est_p) if math.isfinite(est_p[0]) else None,
+            pursuer_ned_m=tuple(rec.p_pursuer_ned_m) if pursuer is not None else None,
+            setpoint_ned_m_s=tuple(rec.v_cmd_ned_m_s),
+            ftv=c.fused / c.frames if c.frames else None,
             armed=st.armed,
             flight_mode=st.mode.value,
-            frame_rate_hz=self.source.stats().fps,
+            frame_rate_hz=self.perception.stats().fps,
             tick_rate_hz=self._tick_rate(),
         )
-        self._ftv_frames = self._ftv_detected = 0
 
     def _tick_rate(self) -> float | None:
         iv = self.stats.tick_intervals_s
@@ -485,23 +444,6 @@ class Service:
             print(f"svt-companion: error: {e}", flush=True)
             await self.link.close()
             return EXIT_FAILED
-        # Whether the vehicle is flying decides everything after (a restart in the air must not arm and take off),
-        # and the landed state arrives in its own message, after the first position: wait for both.
-        try:
-            st = await self.link.wait_until(
-                lambda s: s.t_last_telemetry_s > -math.inf and s.landed is not LandedState.UNKNOWN,
-                10.0,
-                "first telemetry with the landed state",
-            )
-        except LinkError as e:
-            st = self.link.status()
-            if st.t_last_telemetry_s == -math.inf:
-                log.error("autopilot: %s", e)
-                print(f"svt-companion: error: {e}", flush=True)
-                await self.link.close()
-                return EXIT_FAILED
-            log.warning("autopilot: no landed state; treating the vehicle as possibly in the air")
-        in_air = st.in_air or st.landed is not LandedState.ON_GROUND
         if self.cfg.log.flight_log:
             self.cfg.log.dir.mkdir(parents=True, exist_ok=True)
             name = time.strftime("flight-%Y%m%d-%H%M%S.csv")
@@ -509,13 +451,12 @@ class Service:
                 self.cfg.log.dir / name, {"vehicle": self.cfg.vehicle.id, "tracker": self.cfg.tracker.kind}
             )
         self.perception.start()
-        self._trigger(Trigger.AUTOPILOT_CONNECTED_IN_AIR if in_air else Trigger.AUTOPILOT_CONNECTED)
-        self.notifier.ready(f"{self.supervisor.state.value}")
         code = EXIT_OK
         try:
             async with TaskGroup() as tg:
                 tg.create_task(self._control_loop(), name="control")
                 tg.create_task(self._action_loop(), name="actions")
+                tg.create_task(self._become_ready(), name="ready")
                 if self.bridge is not None:
                     tg.create_task(self.bridge.run(), name="mqtt")
                 tg.create_task(self._wait_exit(), name="exit")
@@ -540,9 +481,44 @@ class Service:
             self.notifier.close()
         return code
 
+    async def _become_ready(self) -> None:
+        """Whether the vehicle is flying decides everything after (a restart in the air must not arm and take off),
+        and the landed state arrives in its own message, after the first position: wait for both, at most
+        `supervisor.ready_timeout_s`. Past that with no telemetry at all, the supervisor goes to FAILSAFE (nothing
+        is armed; the status says so) and the wait goes on."""
+        timeout_s = self.cfg.supervisor.ready_timeout_s
+        link = self.link
+
+        def has_telemetry(s: LinkStatus) -> bool:
+            return s.t_last_telemetry_s > -math.inf
+
+        try:
+            st = await link.wait_until(
+                lambda s: has_telemetry(s) and s.landed is not LandedState.UNKNOWN,
+                timeout_s,
+                "first telemetry with the landed state",
+            )
+        except LinkError as e:
+            st = link.status()
+            if not has_telemetry(st):
+                self._event(EventKind.FAILSAFE, f"autopilot not ready: {e}", ready_timeout_s=timeout_s)
+                self._trigger(Trigger.READY_TIMEOUT, f"no telemetry within {timeout_s:.0f} s")
+                self.notifier.ready(self.supervisor.state.value)
+                while not has_telemetry(st):
+                    with contextlib.suppress(LinkError):
+                        st = await link.wait_until(has_telemetry, 5.0, "first telemetry")
+                self._event(EventKind.INFO, "autopilot telemetry arrived")
+            if st.landed is LandedState.UNKNOWN:
+                log.warning("autopilot: no landed state; treating the vehicle as possibly in the air")
+        in_air = st.in_air or st.landed is not LandedState.ON_GROUND
+        self._trigger(Trigger.AUTOPILOT_CONNECTED_IN_AIR if in_air else Trigger.AUTOPILOT_CONNECTED)
+        self.notifier.ready(f"{self.supervisor.state.value}")
+
     def summary(self) -> dict[str, Any]:
         """Counters and timing of this run (also written beside the flight log as *.summary.json)."""
         ob = self.observer.stats
+        c = self.pipeline.counters
+        cam = self.perception.stats()
         iv = np.array(self.stats.tick_intervals_s)
         lat = np.array(self.stats.frame_to_setpoint_s)
 
@@ -555,13 +531,15 @@ class Service:
             "ticks": self.stats.ticks,
             "late_ticks": self.stats.late_ticks,
             "setpoints": self.stats.setpoints,
-            "frames": self.stats.frames,
-            "frames_detected": self.stats.frames_detected,
-            "frames_no_pose": self.stats.frames_no_pose,
+            "frames": c.frames,
+            "frames_detected": c.fused,
+            "frames_no_pose": c.frames_no_pose,
+            "gate_rejections": c.gate_rejections,
             "observer": dataclasses.asdict(ob),
-            "estimator": dataclasses.asdict(self.estimator.counters),
-            "camera_fps": _finite_or_none(self.source.stats().fps),
-            "camera_dropped": self.source.stats().dropped,
+            "estimator": dataclasses.asdict(self.pipeline.estimator.counters),
+            "camera_fps": _finite_or_none(cam.fps),
+            "camera_dropped": cam.dropped,
+            "camera_reopens": self.perception.reopens,
             "flight_log_dropped": self.flight_log.dropped if self.flight_log is not None else 0,
         }
 

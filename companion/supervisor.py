@@ -43,6 +43,7 @@ class Trigger(enum.Enum):
     TARGET_LOST_TOO_LONG = "target_lost_too_long"
     GEOFENCE = "geofence"
     LOW_HEALTH = "low_health"
+    READY_TIMEOUT = "ready_timeout"  # connected, but the autopilot sent no usable telemetry in time
     LANDED = "landed"
     ERROR = "error"
     SHUTDOWN = "shutdown"
@@ -73,10 +74,12 @@ class Supervisor:
     auto_start: bool = False  # start tracking by itself once airborne after its own takeoff
     on_stop: str = "hold"  # "hold" or "land": what SIGTERM / SIGINT or a `stop` command does to a flying vehicle
     lost_action: str = "hold"  # "hold" or "land": when the tracker has lost the target for good
+    lost_timeout_s: float = 20.0  # the tracker in LOST this long while tracking -> lost_action
     state: State = State.WAITING_FOR_AUTOPILOT
     history: list[Transition] = field(default_factory=list)
     _start_requested: bool = False  # a `start` from the ground means: take off, then track
     _pilot_took_over: bool = False
+    _not_ready: bool = False  # FAILSAFE because the autopilot never became ready: nothing was armed
 
     def __post_init__(self) -> None:
         for name in ("on_stop", "lost_action"):
@@ -85,12 +88,26 @@ class Supervisor:
 
     @property
     def flying(self) -> bool:
+        if self._not_ready:
+            return False
         return self.state in (State.TAKING_OFF, State.TRACKING, State.HOLDING, State.LANDING, State.FAILSAFE)
 
     def _go(self, t_s: float, dst: State, trig: Trigger, detail: str) -> None:
         if dst is not self.state:
             self.history.append(Transition(t_s, self.state, dst, trig, detail))
             self.state = dst
+
+    def tick_trigger(self, *, lost_for_s: float | None, outside_geofence: bool) -> tuple[Trigger, str] | None:
+        """What the control tick's findings call for while tracking (carry it out with `handle`): the pursuer
+        outside the geofence -> GEOFENCE; the target lost (the tracker in LOST) for lost_timeout_s ->
+        TARGET_LOST_TOO_LONG."""
+        if self.state is not State.TRACKING:
+            return None
+        if outside_geofence:
+            return Trigger.GEOFENCE, "pursuer outside the geofence"
+        if lost_for_s is not None and lost_for_s >= self.lost_timeout_s:
+            return Trigger.TARGET_LOST_TOO_LONG, f"target lost for {lost_for_s:.0f} s"
+        return None
 
     def handle(self, t_s: float, trig: Trigger, detail: str = "") -> list[Action]:
         """Apply one trigger; return the actions to carry out, in order."""
@@ -110,6 +127,20 @@ class Supervisor:
             if s is State.TRACKING:
                 self._go(t_s, State.FAILSAFE, trig, detail or "autopilot link lost")
             return [Action.STOP_COMMANDING]
+        if s is State.WAITING_FOR_AUTOPILOT and trig is T.READY_TIMEOUT:
+            self._not_ready = True
+            self._go(t_s, State.FAILSAFE, trig, detail or "autopilot not ready")
+            return []
+        if self._not_ready and s is State.FAILSAFE:
+            # nothing was armed or flown: this is still the wait for the autopilot, in the open
+            if trig is T.SHUTDOWN:
+                return [Action.STOP_COMMANDING, Action.EXIT]
+            if trig in (T.AUTOPILOT_CONNECTED, T.AUTOPILOT_CONNECTED_IN_AIR):
+                self._not_ready = False
+                self._go(t_s, State.WAITING_FOR_AUTOPILOT, trig, "autopilot ready after all")
+                s = self.state
+            else:
+                return []
         if s is State.WAITING_FOR_AUTOPILOT:
             if trig is T.AUTOPILOT_CONNECTED:
                 self._go(t_s, State.READY, trig, detail)

@@ -133,7 +133,7 @@ def _cmd_run(a: argparse.Namespace) -> int:
 
         write_flight_log(a.log, res.ticks, metadata=res.summary())
     if a.plot:
-        from companion.plot import plot_run
+        from companion.evaluation.plot import plot_run
 
         plot_run(res.ticks, a.plot, title=f"{cfg.name} {cfg.tracker.kind} x{cfg.speed_scale:g} seed {cfg.seed}")
     s = res.summary()

@@ -14,7 +14,7 @@ from pathlib import Path
 from typing import Any
 
 from companion.core.params import TrackerParams
-from companion.plot import plot_run
+from companion.evaluation.plot import plot_run
 from svt_world.scenarios import SCENARIOS
 
 from .fullstack import FullStackConfig, run_fullstack

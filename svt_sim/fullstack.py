@@ -23,8 +23,8 @@ from typing import Any
 
 import numpy as np
 
-from companion.core.metrics import compute_metrics
 from companion.core.types import TickRecord
+from companion.evaluation.metrics import compute_metrics
 from companion.flightlog import read_flight_log
 from svt_world.scenarios import make_scenario
 

@@ -30,13 +30,9 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from companion.core.estimator import TargetEstimator, UpdateResult
 from companion.core.geometry import Pose
 from companion.core.observer import FullFrameSearch, MarkerObserver
-from companion.core.params import ShaperParams
-from companion.core.safety import SafetyFilter
-from companion.core.shaper import VelocityShaper
-from companion.core.tracker import Tracker
+from companion.core.pipeline import FrameInput, Pipeline
 from companion.core.types import PursuerState
 from svt_world.camera import ExposureMotion, RenderedCamera
 
@@ -146,35 +142,20 @@ def _euler(R: F64) -> tuple[float, float, float]:
     )
 
 
-class _Pipeline:
-    """The companion's per-frame work, as the service does it for one frame (no I/O)."""
+class _FrameStep:
+    """The companion's per-frame work as the service does it (no I/O): the pipeline's ROI, detection, then the
+    pipeline's frame and one control tick."""
 
     def __init__(self, cfg: SimConfig, full_frame: FullFrameSearch) -> None:
-        dt = cfg.camera_sim.frame_period_s
-        fence = cfg.safety.geofence
         self.observer = MarkerObserver(cfg.camera, cfg.marker, use_roi=cfg.use_roi, full_frame=full_frame)
-        self.estimator = TargetEstimator(cfg.estimator)
-        self.tracker = Tracker(replace(cfg.tracker, offset_m=cfg.offset_m), cfg.target_model, cfg.camera, fence)
-        self.safety = SafetyFilter(cfg.safety)
-        self.shaper = VelocityShaper(ShaperParams(dt, cfg.shaper_a_max_m_s2, cfg.shaper_j_max_m_s3))
+        self.pipeline = Pipeline(lockstep.pipeline_params(cfg), cfg.camera)
 
     def step(self, t_c: float, img: U8, pose: Pose, v_pursuer: F64) -> F64 | None:
         """One frame; returns the corners found (full-image px) or None."""
-        est = self.estimator.estimate(t_c)
-        roi = None
-        if est is not None and est.is_finite():
-            sigma = math.sqrt(max(0.0, float(np.trace(est.P[:3, :3]))))
-            roi = self.observer.roi_from_prediction(est.p_ned_m, sigma, pose)
-        det = self.observer.detect(img, roi)
-        fused = False
-        if det is not None:
-            res = self.estimator.update(self.observer.to_observation(t_c, det, pose))
-            fused = res in (UpdateResult.FUSED, UpdateResult.INITIALISED)
-        self.tracker.notify_frame(t_c, fused)
+        det = self.observer.detect(img, self.pipeline.roi(t_c, pose))
+        self.pipeline.frame(FrameInput(t_c, pose, det))
         st = PursuerState(t_c, pose.p_ned_m, v_pursuer, *_euler(pose.R_ned_body))
-        out = self.tracker.update(t_c, st, self.estimator.estimate(t_c))
-        safe = self.safety.apply(t_c, out.v_cmd_ned_m_s, st)
-        self.shaper.step(safe.v_ned_m_s)
+        self.pipeline.tick(t_c, st, engaged=True)
         return det.corners_px if det is not None else None
 
 
@@ -231,7 +212,7 @@ def run_latency_bench(frames: int, seed: int = 0) -> dict[str, Any]:
     cfg = bench_config(frames, seed)
     rec = record_flight(cfg, max_frames=frames)
     ref = MarkerObserver(cfg.camera, cfg.marker, use_roi=False)
-    pipe = _Pipeline(cfg, FullFrameSearch.BUDGETED)
+    pipe = _FrameStep(cfg, FullFrameSearch.BUDGETED)
     # The recording is the bench's own heap, not the service's: keep the collector from walking it mid-frame (a
     # service would freeze what it built at start-up the same way).
     gc.collect()

@@ -18,9 +18,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from companion.core.estimator import TargetEstimator, UpdateResult
 from companion.core.geometry import CameraModel, Pose, default_camera
-from companion.core.metrics import compute_metrics
 from companion.core.observer import FullFrameSearch, MarkerObserver
 from companion.core.params import (
     EstimatorParams,
@@ -31,15 +29,14 @@ from companion.core.params import (
     TargetModelParams,
     TrackerParams,
 )
-from companion.core.safety import SafetyFilter
-from companion.core.shaper import VelocityShaper
-from companion.core.tracker import Tracker
-from companion.core.types import Mode, TickRecord
+from companion.core.pipeline import FrameInput, Pipeline, PipelineParams, TickOutput
+from companion.core.types import Mode, PursuerState, TickRecord
+from companion.evaluation.metrics import compute_metrics
 from svt_world.camera import CameraSimParams, ExposureMotion, GeometricCamera, RenderedCamera
 from svt_world.dynamics import PursuerParams, PursuerSim
 from svt_world.scenarios import CsvTrajectory, TargetTrajectory, make_scenario, scenario_name
 
-__all__ = ["FlightResult", "SimConfig", "run_flight"]
+__all__ = ["FlightResult", "LockstepStepper", "SimConfig", "pipeline_params", "run_flight"]
 
 F64 = NDArray[np.float64]
 _NAN3 = np.full(3, np.nan)
@@ -150,6 +147,50 @@ def _body_rates(prev: Pose | None, now: Pose, dt_s: float) -> F64:
     return np.array([(d21 - d12) * k, (d02 - d20) * k, (d10 - d01) * k])
 
 
+class LockstepStepper:
+    """The simulator's side of the pipeline: frames and ticks in, the flight's records out.
+
+    It adds only what needs the ground truth (whether the target stayed inside the reach box each recovery was
+    planned for); everything else is the pipeline the drone flies."""
+
+    def __init__(self, pipeline: Pipeline, t_recovery_s: float) -> None:
+        self.pipeline = pipeline
+        self.t_recovery_s = t_recovery_s
+        self.ticks: list[TickRecord] = []
+        self.reach_misses = 0
+        self.recoveries_checked = 0
+        self._recovery_checks: deque[tuple[float, Any]] = deque()
+        self._prev_mode = Mode.IDLE
+
+    def frame(self, f: FrameInput) -> None:
+        self.pipeline.frame(f)
+
+    def tick(self, t_s: float, pursuer: PursuerState, p_target_true_ned_m: F64 | None) -> TickOutput:
+        out = self.pipeline.tick(t_s, pursuer, engaged=True, p_target_true_ned_m=p_target_true_ned_m)
+        rec = out.record
+        self.ticks.append(rec)
+        if rec.mode is Mode.RECOVERY and self._prev_mode is not Mode.RECOVERY and out.recovery is not None:
+            self._recovery_checks.append((t_s + self.t_recovery_s, out.recovery.box))
+        self._prev_mode = rec.mode
+        checks = self._recovery_checks
+        while checks and checks[0][0] <= t_s and p_target_true_ned_m is not None:
+            _, box = checks.popleft()
+            self.recoveries_checked += 1
+            self.reach_misses += not box.contains(p_target_true_ned_m, tol_m=1e-6)
+        return out
+
+
+def pipeline_params(cfg: SimConfig) -> PipelineParams:
+    return PipelineParams(
+        tracker=replace(cfg.tracker, offset_m=cfg.offset_m),
+        target_model=cfg.target_model,
+        estimator=cfg.estimator,
+        safety=cfg.safety,
+        shaper=ShaperParams(1.0 / cfg.control_rate_hz, cfg.shaper_a_max_m_s2, cfg.shaper_j_max_m_s3),
+        marker=cfg.marker,
+    )
+
+
 def run_flight(cfg: SimConfig) -> FlightResult:
     """One closed-loop flight. Raises ValueError (one line) for bad input."""
     wall0 = time.perf_counter()
@@ -164,15 +205,12 @@ def run_flight(cfg: SimConfig) -> FlightResult:
             f"the geofence excludes the start position N={p0[0]:.2f} E={p0[1]:.2f} alt={-p0[2]:.2f} m "
             "(target(0) - offset)"
         )
-    tracker_params = replace(cfg.tracker, offset_m=cfg.offset_m)
     dt_ctrl = 1.0 / cfg.control_rate_hz
     rng = np.random.default_rng(cfg.seed)
 
     pursuer = PursuerSim(cfg.pursuer, p0, yaw_rad=yaw)
-    estimator = TargetEstimator(cfg.estimator)
-    tracker = Tracker(tracker_params, cfg.target_model, cfg.camera, fence, yaw_rad=yaw, marker_size_m=cfg.marker.size_m)
-    safety = SafetyFilter(cfg.safety)
-    shaper = VelocityShaper(ShaperParams(dt_ctrl, cfg.shaper_a_max_m_s2, cfg.shaper_j_max_m_s3))
+    pipeline = Pipeline(pipeline_params(cfg), cfg.camera, yaw_rad=yaw)
+    stepper = LockstepStepper(pipeline, cfg.target_model.t_recovery_s)
     observer = MarkerObserver(
         cfg.camera,
         cfg.marker,
@@ -185,15 +223,7 @@ def run_flight(cfg: SimConfig) -> FlightResult:
     frame_dt = cfg.camera_sim.frame_period_s
     latency = cfg.camera_sim.latency_s
     pending: deque[tuple[float, float, Pose, F64, ExposureMotion]] = deque()
-    ticks: list[TickRecord] = []
-    # counters as plain locals: the loop below runs ~250 times per simulated second
-    n_frames = n_detections = n_fused = n_gate_rejections = n_reach_misses = n_recoveries_checked = 0
-    n_safety_interventions = 0
-    frames_since = det_since = 0
-    fused_since = False
-    recovery_checks: deque[tuple[float, Any]] = deque()
     prev_pose: Pose | None = None
-    prev_mode = Mode.IDLE
 
     k_frame, k_tick = 0, 0
     st, st_t = pursuer.state(), math.nan
@@ -209,34 +239,13 @@ def run_flight(cfg: SimConfig) -> FlightResult:
 
         if t == t_ready:  # uses the pose stored at exposure: the vehicle need not be advanced
             _, t_c, pose_c, p_t_c, motion = pending.popleft()
-            n_frames += 1
-            frames_since += 1
-            det = None
             if rendered is not None:
                 img = rendered.render(pose_c, p_t_c, motion=motion)
-                est_c = estimator.estimate(t_c)
-                roi = None
-                if est_c is not None and est_c.is_finite():
-                    sigma = float(math.sqrt(max(0.0, float(np.trace(est_c.P[:3, :3])))))
-                    roi = observer.roi_from_prediction(est_c.p_ned_m, sigma, pose_c)
-                det = observer.detect(img, roi)
+                det = observer.detect(img, pipeline.roi(t_c, pose_c) if cfg.use_roi else None)
             else:
                 assert geometric is not None
                 det = geometric.measure(pose_c, p_t_c, motion=motion)
-            if det is not None:
-                n_detections += 1
-                obs = observer.to_observation(t_c, det, pose_c)
-                res = estimator.update(obs)
-                if res in (UpdateResult.FUSED, UpdateResult.INITIALISED):
-                    n_fused += 1
-                    det_since += 1
-                    fused_since = True
-                    tracker.notify_frame(t_c, True)
-                else:
-                    n_gate_rejections += res is UpdateResult.REJECTED_GATE
-                    tracker.notify_frame(t_c, False)
-            else:
-                tracker.notify_frame(t_c, False)
+            stepper.frame(FrameInput(t_c, pose_c, det))
             continue
 
         pursuer.advance(t)
@@ -252,53 +261,21 @@ def run_flight(cfg: SimConfig) -> FlightResult:
             continue
 
         # control tick
-        est = estimator.estimate(t)
-        out = tracker.update(t, st, est)
-        safe = safety.apply(t, out.v_cmd_ned_m_s, st)
-        shaped = shaper.step(safe.v_ned_m_s)
-        pursuer.command_velocity(t, shaped.v_ned_m_s, yaw)
         p_true = p_t_frame if t_p_frame == t else traj.position(t)  # ticks fall on every other frame
-        n_safety_interventions += bool(safe.reasons)
-        if out.mode is Mode.RECOVERY and prev_mode is not Mode.RECOVERY and out.recovery is not None:
-            recovery_checks.append((t + cfg.target_model.t_recovery_s, out.recovery.box))
-        while recovery_checks and recovery_checks[0][0] <= t:
-            _, box = recovery_checks.popleft()
-            n_recoveries_checked += 1
-            n_reach_misses += not box.contains(p_true, tol_m=1e-6)
-        prev_mode = out.mode
-        p_est, v_est = (est.p_ned_m, est.v_ned_m_s) if est is not None else (_NAN3.copy(), _NAN3.copy())
-        ticks.append(
-            TickRecord(
-                t_s=t,
-                mode=out.mode,
-                detected=fused_since,
-                p_pursuer_ned_m=st.p_ned_m,
-                v_pursuer_ned_m_s=st.v_ned_m_s,
-                p_target_est_ned_m=p_est,
-                v_target_est_ned_m_s=v_est,
-                v_cmd_ned_m_s=shaped.v_ned_m_s,
-                p_target_true_ned_m=p_true,
-                offset_ned_m=tracker.offset_ned_m,
-                frames=frames_since,
-                frames_detected=det_since,
-                switch_reason=out.switch,
-                recovery_pose_ned_m=out.recovery.pose_ned_m if out.recovery is not None else None,
-                recoverable=out.recovery.recoverable if out.recovery is not None else None,
-            )
-        )
-        frames_since = det_since = 0
-        fused_since = False
+        out = stepper.tick(t, st, p_true)
+        pursuer.command_velocity(t, out.setpoint_ned_m_s, yaw)
         k_tick += 1
 
+    c = pipeline.counters
     counters = dict(
-        frames=n_frames,
-        detections=n_detections,
-        fused=n_fused,
-        gate_rejections=n_gate_rejections,
-        reach_misses=n_reach_misses,
-        recoveries_checked=n_recoveries_checked,
-        shaper_fallbacks=shaper.fallbacks,
-        safety_interventions=n_safety_interventions,
+        frames=c.frames,
+        detections=c.detections,
+        fused=c.fused,
+        gate_rejections=c.gate_rejections,
+        reach_misses=stepper.reach_misses,
+        recoveries_checked=stepper.recoveries_checked,
+        shaper_fallbacks=pipeline.shaper.fallbacks,
+        safety_interventions=c.safety_interventions,
     )
-    metrics = compute_metrics(ticks, geofence=fence).to_dict()
-    return FlightResult(cfg, ticks, metrics, time.perf_counter() - wall0, counters)
+    metrics = compute_metrics(stepper.ticks, geofence=fence).to_dict()
+    return FlightResult(cfg, stepper.ticks, metrics, time.perf_counter() - wall0, counters)

@@ -150,7 +150,7 @@ def test_plot_of_a_logged_run(tmp_path: Path) -> None:
     from matplotlib.image import imread
 
     from companion.core.params import Geofence
-    from companion.plot import plot_log, plot_run
+    from companion.evaluation.plot import plot_log, plot_run
 
     ticks = []
     for i in range(300):

@@ -9,9 +9,9 @@ from collections.abc import Callable, Sequence
 import numpy as np
 import pytest
 
-from companion.core.metrics import compute_metrics, fit_jump_envelope, tracking_error_m
 from companion.core.params import Geofence
 from companion.core.types import Mode, TickRecord
+from companion.evaluation.metrics import compute_metrics, fit_jump_envelope, tracking_error_m
 
 DT = 0.1
 OFFSET = np.array([1.0, 0.0, 0.0])
@@ -235,7 +235,7 @@ def test_geofence_violations_count_ticks_outside() -> None:
 def test_vectorised_tracking_errors_equal_the_per_tick_definition() -> None:
     """compute_metrics computes V for all ticks at once; it must agree with tracking_error_m tick by tick, including
     ticks with only the estimate, with neither (NaN, left out of AE) and with a partly NaN truth."""
-    from companion.core.metrics import _tracking_errors_m
+    from companion.evaluation.metrics import _tracking_errors_m
 
     ticks = [tick(i * DT, Mode.VISUAL, err_m=0.1 * i, true_target=i % 2 == 0) for i in range(6)]
     ticks.append(tick(0.6, Mode.RECOVERY, true_target=False))

@@ -22,15 +22,15 @@ import pytest
 from mosquitto import Mosquitto, free_port, mosquitto_available
 
 from companion.adapters.mqtt_bridge import (
-    Event,
-    EventKind,
     MqttBridge,
     StatusSnapshot,
     Topics,
+    event_payload,
     read_password,
 )
 from companion.commands import Command, CommandKind
 from companion.config import ConfigError, MqttConfig, MqttTlsConfig, parse_config
+from companion.core.events import Event, EventKind
 from companion.core.types import Mode
 from companion.schemas import load_schema, validate
 
@@ -592,7 +592,7 @@ def test_payload_builders_report_unknown_as_null_and_validate() -> None:
     assert validate(doc, load_schema("status")) == []
     json.dumps(doc, allow_nan=False)
     e = Event.make(3.0, EventKind.MODE_SWITCH, "m" * 2000, reason=Mode.SEARCH, n=3, x=math.nan)
-    doc = e.to_payload(dropped_before=4)
+    doc = event_payload(e, dropped_before=4)
     assert doc["data"] == {"n": 3, "reason": "search", "x": None} and doc["dropped_before"] == 4
     assert len(str(doc["message"])) == 1024
     assert validate(doc, load_schema("event")) == []

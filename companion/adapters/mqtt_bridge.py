@@ -35,16 +35,16 @@ import aiomqtt
 
 from companion.commands import Command, CommandError, CommandKind, ack_json, parse_command
 from companion.config import ConfigError, MqttConfig
+from companion.core.events import Event, Scalar
 
 __all__ = [
     "BridgeStats",
     "CommandHandler",
-    "Event",
-    "EventKind",
     "MqttBridge",
     "StatusSnapshot",
     "StatusSource",
     "Topics",
+    "event_payload",
     "read_password",
     "tls_context",
 ]
@@ -52,41 +52,18 @@ __all__ = [
 log = logging.getLogger(__name__)
 
 Vec3 = tuple[float, float, float]
-Scalar = str | int | float | bool | None
 
 
-class EventKind(enum.Enum):
-    MODE_SWITCH = "mode_switch"  # data: from, to, reason (companion.core.types Mode / SwitchReason values)
-    STATE_CHANGE = "state_change"  # data: from, to, reason (supervisor states)
-    FAILSAFE = "failsafe"
-    ERROR = "error"
-    WARNING = "warning"
-    COMMAND = "command"  # data: id, command, ok
-    INFO = "info"
-
-
-@dataclass(frozen=True)
-class Event:
-    t_s: float  # monotonic seconds
-    kind: EventKind
-    message: str
-    data: tuple[tuple[str, Scalar], ...] = ()
-
-    @staticmethod
-    def make(t_s: float, kind: EventKind, message: str, **data: Scalar | enum.Enum) -> Event:
-        items = tuple((k, v.value if isinstance(v, enum.Enum) else v) for k, v in sorted(data.items()))
-        return Event(t_s, kind, message, items)
-
-    def to_payload(self, dropped_before: int = 0) -> dict[str, object]:
-        doc: dict[str, object] = {
-            "t_s": _num(self.t_s),
-            "kind": self.kind.value,
-            "message": self.message[:1024],
-            "data": {k: _scalar(v) for k, v in self.data},
-        }
-        if dropped_before:
-            doc["dropped_before"] = dropped_before
-        return doc
+def event_payload(ev: Event, dropped_before: int = 0) -> dict[str, object]:
+    doc: dict[str, object] = {
+        "t_s": _num(ev.t_s),
+        "kind": ev.kind.value,
+        "message": ev.message[:1024],
+        "data": {k: _scalar(v) for k, v in ev.data},
+    }
+    if dropped_before:
+        doc["dropped_before"] = dropped_before
+    return doc
 
 
 @dataclass(frozen=True)
@@ -442,7 +419,7 @@ class MqttBridge:
             while self._events:
                 event = self._events[0]  # removed only once published, so a lost connection loses nothing
                 dropped = self._n.dropped_unreported
-                payload = json.dumps(event.to_payload(dropped), separators=(",", ":"), allow_nan=False)
+                payload = json.dumps(event_payload(event, dropped), separators=(",", ":"), allow_nan=False)
                 await client.publish(self.topics.event, payload.encode(), qos=1, timeout=self._cfg.timeout_s)
                 if self._events and self._events[0] is event:
                     self._events.popleft()

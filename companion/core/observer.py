@@ -36,6 +36,7 @@ __all__ = [
     "ObserverStats",
     "Roi",
     "marker_object_points",
+    "observation",
     "roi_from_prediction",
 ]
 
@@ -159,6 +160,13 @@ def roi_from_prediction(
     if u + half_w < 0 or u - half_w > camera.width_px - 1 or v + half_h < 0 or v - half_h > camera.height_px - 1:
         return None
     return Roi(u, v, half_w, half_h, camera.fx_px * marker.size_m / z)
+
+
+def observation(camera: CameraModel, t_capture_s: float, det: Detection, pose_at_capture: Pose) -> TargetObservation:
+    """Camera-frame detection -> NED with the pursuer's pose at the frame's capture time."""
+    p_cam = np.asarray(det.p_cam_m, dtype=np.float64)
+    p_ned = camera.cam_to_ned(p_cam, pose_at_capture)
+    return TargetObservation(t_capture_s, p_ned, math.sqrt(float(p_cam @ p_cam)), det)
 
 
 def _dictionary_id(name: str) -> int:
@@ -457,10 +465,7 @@ class MarkerObserver:
         return det
 
     def to_observation(self, t_capture_s: float, det: Detection, pose_at_capture: Pose) -> TargetObservation:
-        """Camera-frame detection -> NED with the pursuer's pose at the frame's capture time."""
-        p_cam = np.asarray(det.p_cam_m, dtype=np.float64)
-        p_ned = self.camera.cam_to_ned(p_cam, pose_at_capture)
-        return TargetObservation(t_capture_s, p_ned, math.sqrt(float(p_cam @ p_cam)), det)
+        return observation(self.camera, t_capture_s, det, pose_at_capture)
 
     def observe(
         self, t_capture_s: float, image_gray: U8, pose_at_capture: Pose, roi: Roi | None = None

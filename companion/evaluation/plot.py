@@ -13,7 +13,11 @@ from collections.abc import Sequence
 from pathlib import Path
 
 import numpy as np
-from matplotlib.axes import Axes
+
+try:
+    from matplotlib.axes import Axes
+except ImportError:  # pragma: no cover - the drone installs without the [plot] extra
+    raise ImportError("plots need matplotlib: pip install 'svt-companion[plot]'") from None
 from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.collections import LineCollection
 from matplotlib.figure import Figure
@@ -21,9 +25,9 @@ from matplotlib.lines import Line2D
 from matplotlib.patches import Patch, Rectangle
 from numpy.typing import NDArray
 
-from companion.core.metrics import tracking_error_m
 from companion.core.params import Geofence
 from companion.core.types import Mode, TickRecord
+from companion.evaluation.metrics import tracking_error_m
 
 __all__ = ["HIDDEN_COLOUR", "MODE_COLOURS", "VISIBLE_COLOUR", "plot_log", "plot_run"]
 

@@ -1,0 +1,263 @@
+"""The one pipeline from frame to setpoint: where a frame becomes a setpoint.
+
+    processed frame (capture time, pursuer pose at capture, detection or none)
+        -> `Pipeline.frame`: marker -> NED with the pose at capture -> estimator update; tracker told of the frame
+    control tick (time, pursuer state, engaged?)
+        -> `Pipeline.tick`: estimate at t -> tracker (mode machine, command) -> safety -> shaper -> setpoint,
+           plus the tick's record (the flight-log row) and its events; it also publishes the prediction from which
+           `Pipeline.roi` places the next frame's region of interest.
+
+This is the only place that orders estimator, tracker, safety and shaper, the only place that computes the ROI for
+the next frame and the only place that checks the geofence each tick. The service on the drone, the lockstep
+simulator and the latency bench all step this object; they do I/O, threads and scheduling around it and nothing
+else. Policy (what to do when the target stays lost, or the vehicle is outside the fence) is the supervisor's: the
+tick reports what it saw (`TickOutput.lost_for_s`, `TickOutput.outside_geofence`).
+
+Pure: time comes in as an argument; one thread steps it. `roi` may be called from another thread: it only reads the
+immutable prediction the last tick published.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+from numpy.typing import NDArray
+
+from .estimator import TargetEstimator, UpdateResult
+from .events import Event, EventKind
+from .geometry import CameraModel, Pose
+from .observer import ROI_SIGMAS, Roi, observation, roi_from_prediction
+from .params import EstimatorParams, MarkerParams, SafetyParams, ShaperParams, TargetModelParams, TrackerParams
+from .reach import RecoveryPlan
+from .safety import SafetyFilter, SafetyReason
+from .shaper import VelocityShaper
+from .tracker import Tracker
+from .types import Detection, Mode, PursuerState, SwitchReason, TargetEstimate, TickRecord
+
+__all__ = ["FrameInput", "Pipeline", "PipelineCounters", "PipelineParams", "TickOutput"]
+
+F64 = NDArray[np.float64]
+_NAN3 = np.full(3, np.nan)
+_NAN3.setflags(write=False)
+# How fast the ROI grows with the age of the prediction it is placed from (m per s of age): the prediction is up to a
+# control period old when a frame is processed, and a target that turned since is still inside the window.
+ROI_SIGMA_GROWTH_M_S = 0.5
+ROI_MARGIN_PX = 12.0
+
+
+@dataclass(frozen=True)
+class PipelineParams:
+    tracker: TrackerParams = field(default_factory=TrackerParams)
+    target_model: TargetModelParams = field(default_factory=TargetModelParams)
+    estimator: EstimatorParams = field(default_factory=EstimatorParams)
+    safety: SafetyParams = field(default_factory=SafetyParams)
+    shaper: ShaperParams = field(default_factory=ShaperParams)
+    marker: MarkerParams = field(default_factory=MarkerParams)
+    stale_frame_s: float = 0.5  # no new frame for this long -> the camera is reported stalled
+
+    def __post_init__(self) -> None:
+        if not (math.isfinite(self.stale_frame_s) and self.stale_frame_s > 0):
+            raise ValueError(f"stale_frame_s must be > 0 s, got {self.stale_frame_s}")
+
+
+@dataclass(frozen=True, slots=True)
+class FrameInput:
+    """One processed camera frame. `pose` is None when telemetry had no pursuer pose for the capture time (the frame
+    then counts as seen but cannot be placed); `detection` is None when the marker was not found."""
+
+    t_capture_s: float
+    pose: Pose | None
+    detection: Detection | None
+
+
+@dataclass(frozen=True, slots=True)
+class TickOutput:
+    setpoint_ned_m_s: F64  # what to send to the autopilot (zero while not engaged)
+    record: TickRecord  # the tick's flight-log row
+    events: tuple[Event, ...]
+    lost_for_s: float | None  # how long the tracker has been in LOST (None: not LOST)
+    outside_geofence: bool  # the pursuer's reported position is outside the geofence
+    safety_reasons: frozenset[SafetyReason]  # what the safety filter changed or why it held (engaged ticks)
+    recovery: RecoveryPlan | None  # the recovery plan being flown (RECOVERY / SEARCH)
+
+
+@dataclass
+class PipelineCounters:
+    frames: int = 0
+    frames_no_pose: int = 0
+    detections: int = 0
+    fused: int = 0
+    gate_rejections: int = 0
+    safety_interventions: int = 0
+
+
+class Pipeline:
+    def __init__(self, params: PipelineParams, camera: CameraModel, *, yaw_rad: float = 0.0) -> None:
+        self.params = params
+        self.camera = camera
+        self.estimator = TargetEstimator(params.estimator)
+        self.safety = SafetyFilter(params.safety)
+        self.shaper = VelocityShaper(params.shaper)
+        self.tracker = self._make_tracker(params.tracker, params.target_model, yaw_rad)
+        self.counters = PipelineCounters()
+        self._hint: TargetEstimate | None = None  # the prediction the last tick published, for the next ROI
+        self._frames_since = 0
+        self._fused_since = 0
+        self._last_mode = Mode.IDLE
+        self._t_lost_s = math.inf
+        self._t_last_frame_s: float | None = None  # capture time of the newest frame (None: none since start)
+        self._t_first_tick_s: float | None = None
+        self._camera_stalled = False
+        self.t_newest_fused_s = -math.inf  # capture time of the newest fused detection
+
+    def _make_tracker(self, tracker: TrackerParams, target_model: TargetModelParams, yaw_rad: float) -> Tracker:
+        return Tracker(
+            tracker,
+            target_model,
+            self.camera,
+            self.params.safety.geofence,
+            yaw_rad=yaw_rad,
+            marker_size_m=self.params.marker.size_m,
+        )
+
+    @property
+    def yaw_rad(self) -> float:
+        return self.tracker.yaw_rad
+
+    def engage(self, yaw_rad: float) -> None:
+        """Start (or restart) tracking, camera along `yaw_rad`: the mode machine starts over from IDLE and the shaper
+        from rest, as when OFFBOARD starts with a zero setpoint."""
+        self.tracker = self._make_tracker(self.tracker.p, self.tracker.tm, yaw_rad)
+        self._last_mode = Mode.IDLE
+        self._t_lost_s = math.inf
+        self.shaper.reset(np.zeros(3), np.zeros(3))
+
+    def set_tracker_params(self, tracker: TrackerParams, target_model: TargetModelParams | None = None) -> None:
+        self.tracker.set_params(tracker, target_model)
+
+    # --- frames ----------------------------------------------------------------------------------------------------
+    def roi(self, t_capture_s: float, pose: Pose) -> Roi | None:
+        """Where to look for the marker in a frame captured at `t_capture_s` from `pose`: the last tick's prediction
+        carried to the capture time, its window widened with the prediction's age. None: search the whole frame."""
+        hint = self._hint
+        if hint is None or not hint.is_finite():
+            return None
+        dt = t_capture_s - hint.t_s
+        p = hint.p_ned_m + hint.v_ned_m_s * dt
+        sigma = math.sqrt(max(0.0, float(np.trace(hint.P[:3, :3])))) + ROI_SIGMA_GROWTH_M_S * abs(dt)
+        return roi_from_prediction(
+            self.camera, self.params.marker, p, ROI_SIGMAS * sigma, pose, margin_px=ROI_MARGIN_PX
+        )
+
+    def frame(self, f: FrameInput) -> UpdateResult | None:
+        """Fuse one processed frame. Returns the estimator's verdict, None when there was nothing to fuse."""
+        c = self.counters
+        c.frames += 1
+        self._frames_since += 1
+        if self._t_last_frame_s is None or f.t_capture_s > self._t_last_frame_s:
+            self._t_last_frame_s = f.t_capture_s
+        if f.pose is None:
+            c.frames_no_pose += 1
+            self.tracker.notify_frame(f.t_capture_s, False)
+            return None
+        res = None
+        if f.detection is not None:
+            c.detections += 1
+            res = self.estimator.update(observation(self.camera, f.t_capture_s, f.detection, f.pose))
+            c.gate_rejections += res is UpdateResult.REJECTED_GATE
+        fused = res is UpdateResult.FUSED or res is UpdateResult.INITIALISED
+        if fused:
+            c.fused += 1
+            self._fused_since += 1
+            self.t_newest_fused_s = max(self.t_newest_fused_s, f.t_capture_s)
+        self.tracker.notify_frame(f.t_capture_s, fused)
+        return res
+
+    # --- the control tick ------------------------------------------------------------------------------------------
+    def tick(
+        self, t_s: float, pursuer: PursuerState | None, *, engaged: bool, p_target_true_ned_m: F64 | None = None
+    ) -> TickOutput:
+        """One control tick at `t_s`. `engaged`: the setpoint will be flown (OFFBOARD, commanded by us); otherwise
+        the mode machine still runs, but safety and shaper rest and the setpoint is zero. `p_target_true_ned_m` is
+        the ground truth, known only in simulation, recorded as it is."""
+        events: list[Event] = []
+        est = self.estimator.estimate(t_s)
+        self._hint = est
+        if self._t_first_tick_s is None:
+            self._t_first_tick_s = t_s
+        self._check_camera(t_s, events)
+
+        mode = self.tracker.mode
+        switch = None
+        recovery = None
+        setpoint = np.zeros(3)
+        reasons: frozenset[SafetyReason] = frozenset()
+        outside = False
+        if pursuer is not None:
+            out = self.tracker.update(t_s, pursuer, est)
+            mode, switch, recovery = out.mode, out.switch, out.recovery
+            if switch is not None:
+                events.append(self._switch_event(t_s, out.mode, switch, recovery))
+            if mode is Mode.LOST and self._last_mode is not Mode.LOST:
+                self._t_lost_s = t_s
+            self._last_mode = mode
+            outside = not self.params.safety.geofence.contains(pursuer.p_ned_m)
+            if engaged:
+                safe = self.safety.apply(t_s, out.v_cmd_ned_m_s, pursuer)
+                reasons = safe.reasons
+                self.counters.safety_interventions += bool(reasons)
+                setpoint = self.shaper.step(safe.v_ned_m_s).v_ned_m_s
+        lost_for = t_s - self._t_lost_s if mode is Mode.LOST else None
+
+        rec = TickRecord(
+            t_s=t_s,
+            mode=mode,
+            detected=self._fused_since > 0,
+            p_pursuer_ned_m=pursuer.p_ned_m if pursuer is not None else _NAN3,
+            v_pursuer_ned_m_s=pursuer.v_ned_m_s if pursuer is not None else _NAN3,
+            p_target_est_ned_m=est.p_ned_m if est is not None else _NAN3,
+            v_target_est_ned_m_s=est.v_ned_m_s if est is not None else _NAN3,
+            v_cmd_ned_m_s=setpoint,
+            p_target_true_ned_m=p_target_true_ned_m if p_target_true_ned_m is not None else _NAN3,
+            offset_ned_m=self.tracker.offset_ned_m,
+            frames=self._frames_since,
+            frames_detected=self._fused_since,
+            switch_reason=switch,
+            recovery_pose_ned_m=recovery.pose_ned_m if recovery is not None else None,
+            recoverable=recovery.recoverable if recovery is not None else None,
+        )
+        self._frames_since = self._fused_since = 0
+        return TickOutput(setpoint, rec, tuple(events), lost_for, outside, reasons, recovery)
+
+    def _switch_event(self, t_s: float, mode: Mode, switch: SwitchReason, recovery: RecoveryPlan | None) -> Event:
+        extra: dict[str, float | bool | int] = {}
+        if recovery is not None and mode is Mode.RECOVERY:
+            # the paper's Definition 1, reported with every recovery
+            extra = {
+                "recoverable": recovery.recoverable,
+                "time_to_reach_s": round(recovery.time_to_reach_s, 3),
+                "clamped": recovery.clamped,
+                "shortfall_m": round(recovery.shortfall_m, 3),
+                "corners_in_view": recovery.corners_in_view,
+            }
+        msg = f"{self._last_mode.value} -> {mode.value}"
+        return Event.make(t_s, EventKind.MODE_SWITCH, msg, reason=switch, **extra)
+
+    def _check_camera(self, t_s: float, events: list[Event]) -> None:
+        since = self._t_last_frame_s if self._t_last_frame_s is not None else self._t_first_tick_s
+        assert since is not None
+        stalled = t_s - since > self.params.stale_frame_s
+        if stalled and not self._camera_stalled:
+            what = "no camera frame yet" if self._t_last_frame_s is None else "no new camera frame"
+            events.append(
+                Event.make(t_s, EventKind.WARNING, f"camera stalled: {what} for {t_s - since:.1f} s", camera="stalled")
+            )
+        elif not stalled and self._camera_stalled:
+            events.append(Event.make(t_s, EventKind.INFO, "camera frames again", camera="ok"))
+        self._camera_stalled = stalled
+
+    @property
+    def camera_stalled(self) -> bool:
+        return self._camera_stalled

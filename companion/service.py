@@ -101,7 +101,8 @@ class Perception:
     """The worker thread: newest frame -> pose at capture -> detection (in the pipeline's ROI), queued for the tick.
 
     A source that ends (end of file, camera unplugged) or fails to open is reported (`notices`, drained by the
-    tick) and opened again after a back-off that doubles up to BACKOFF_MAX_S, so the thread never spins.
+    tick) and opened again after a back-off that doubles up to BACKOFF_MAX_S, so the thread never spins; the
+    back-off starts over once a source has delivered for longer than BACKOFF_MAX_S (a flapping one keeps it).
     """
 
     BACKOFF_MIN_S = 0.5
@@ -145,12 +146,14 @@ class Perception:
 
     def _run(self) -> None:
         backoff = self.BACKOFF_MIN_S
+        t_opened = -math.inf
         while not self._stop.is_set():
             if self.source is None:
                 try:
                     src = self._open_source()
                     src.start()
                     self.source = src
+                    t_opened = time.monotonic()
                 except (FrameSourceError, OSError, ValueError) as e:
                     self.notices.append(f"camera cannot be opened: {e}; retrying in {backoff:.1f} s")
                     self._stop.wait(backoff)
@@ -165,6 +168,8 @@ class Perception:
             if frame is None:
                 st = self.source.stats()
                 if st.ended:
+                    if time.monotonic() - t_opened > self.BACKOFF_MAX_S:
+                        backoff = self.BACKOFF_MIN_S
                     why = st.error or "the source ended"
                     self.notices.append(f"camera stopped delivering frames ({why}); reopening in {backoff:.1f} s")
                     self._close_source()
@@ -172,7 +177,6 @@ class Perception:
                     self._stop.wait(backoff)
                     backoff = min(self.BACKOFF_MAX_S, 2.0 * backoff)
                 continue
-            backoff = self.BACKOFF_MIN_S
             st_c = self.link.pose_at(frame.t_capture_s)
             if st_c is None:
                 self.results.append(FrameResult(FrameInput(frame.t_capture_s, None, None), time.monotonic()))

@@ -113,20 +113,6 @@ class Supervisor:
         """Apply one trigger; return the actions to carry out, in order."""
         s = self.state
         T = Trigger
-        if trig is T.SHUTDOWN:
-            if s in (State.TRACKING, State.HOLDING, State.TAKING_OFF, State.FAILSAFE):
-                if self.on_stop == "land":
-                    self._go(t_s, State.LANDING, trig, detail)
-                    return [Action.LAND, Action.EXIT]
-                self._go(t_s, State.HOLDING, trig, detail)
-                return [Action.HOLD, Action.EXIT]
-            if s is State.LANDING:
-                return [Action.EXIT]
-            return [Action.STOP_COMMANDING, Action.EXIT]
-        if trig is T.AUTOPILOT_LOST:
-            if s is State.TRACKING:
-                self._go(t_s, State.FAILSAFE, trig, detail or "autopilot link lost")
-            return [Action.STOP_COMMANDING]
         if s is State.WAITING_FOR_AUTOPILOT and trig is T.READY_TIMEOUT:
             self._not_ready = True
             self._go(t_s, State.FAILSAFE, trig, detail or "autopilot not ready")
@@ -141,6 +127,20 @@ class Supervisor:
                 s = self.state
             else:
                 return []
+        if trig is T.SHUTDOWN:
+            if s in (State.TRACKING, State.HOLDING, State.TAKING_OFF, State.FAILSAFE):
+                if self.on_stop == "land":
+                    self._go(t_s, State.LANDING, trig, detail)
+                    return [Action.LAND, Action.EXIT]
+                self._go(t_s, State.HOLDING, trig, detail)
+                return [Action.HOLD, Action.EXIT]
+            if s is State.LANDING:
+                return [Action.EXIT]
+            return [Action.STOP_COMMANDING, Action.EXIT]
+        if trig is T.AUTOPILOT_LOST:
+            if s is State.TRACKING:
+                self._go(t_s, State.FAILSAFE, trig, detail or "autopilot link lost")
+            return [Action.STOP_COMMANDING]
         if s is State.WAITING_FOR_AUTOPILOT:
             if trig is T.AUTOPILOT_CONNECTED:
                 self._go(t_s, State.READY, trig, detail)

@@ -3,11 +3,17 @@ world and rendered camera, the companion service against it over MAVLink, and a 
 -- then the same flight in the lockstep simulator, the metrics of both side by side, and the plot.
 
     python -m svt_sim.demo [--duration 60] [--scenario ellip] [--offset 1.0] [--tracker svt] [--speed-scale 1]
+                           [--json]
+
+With --json it prints one JSON object instead of the table: `fullstack` and `lockstep`, each with the metrics
+(ae_m, ftv, loss_episodes, switches, tau_as_s, d_max_m), plus `setpoints` (rate and jitter at the autopilot),
+`frame_to_setpoint_ms` and `log_path` (the full stack's CSV flight log).
 """
 
 from __future__ import annotations
 
 import argparse
+import json
 import math
 import sys
 from pathlib import Path
@@ -19,6 +25,12 @@ from svt_world.scenarios import SCENARIOS
 
 from .fullstack import FullStackConfig, run_fullstack
 from .lockstep import SimConfig, run_flight
+
+METRIC_KEYS = ("ae_m", "ftv", "loss_episodes", "switches", "tau_as_s", "d_max_m")
+
+
+def _json_safe(v: Any) -> Any:
+    return None if isinstance(v, float) and not math.isfinite(v) else str(v)
 
 
 def _f(v: Any, fmt: str) -> str:
@@ -33,15 +45,18 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--tracker", default="svt", choices=("svt", "baseline"))
     p.add_argument("--speed-scale", type=float, default=1.0)
     p.add_argument("--out", type=Path, default=Path("out"))
+    p.add_argument("--json", action="store_true", help="print one JSON object (the metrics of both runs)")
     a = p.parse_args(argv)
     if not (a.duration > 0 and a.offset > 0 and a.speed_scale > 0):
         print("svt-demo: error: --duration, --offset and --speed-scale must be > 0", file=sys.stderr)
         return 2
     out: Path = a.out
     name = f"{'Ellip' if a.scenario == 'ellip' else 'SLem'}-{a.offset:.1f} {a.tracker} x{a.speed_scale:g}"
-    print(
-        f"full stack: mock autopilot + svt-companion, {name}, {a.duration:g} s of tracking in real time ...", flush=True
-    )
+
+    def say(msg: str) -> None:  # progress lines, kept off stdout's one JSON object
+        print(msg, file=sys.stderr if a.json else sys.stdout, flush=True)
+
+    say(f"full stack: mock autopilot + svt-companion, {name}, {a.duration:g} s of tracking in real time ...")
     try:
         fs = run_fullstack(
             FullStackConfig(
@@ -56,7 +71,7 @@ def main(argv: list[str] | None = None) -> int:
     except (RuntimeError, TimeoutError) as e:
         print(f"svt-demo: error: {e}", file=sys.stderr)
         return 1
-    print("lockstep simulator, same flight ...", flush=True)
+    say("lockstep simulator, same flight ...")
     ls = run_flight(
         SimConfig(
             scenario=a.scenario,
@@ -69,6 +84,20 @@ def main(argv: list[str] | None = None) -> int:
     plot_path = out / "demo.png"
     plot_run(fs.ticks, plot_path, title=f"{name}: full stack (mock autopilot + svt-companion)")
     m, s = fs.metrics, ls.metrics
+    sp = fs.setpoints
+    lat = fs.service_summary.get("frame_to_setpoint_ms", {})
+    if a.json:
+        doc = {
+            "fullstack": {k: m.get(k) for k in METRIC_KEYS},
+            "lockstep": {k: s.get(k) for k in METRIC_KEYS},
+            "setpoints": sp,
+            "frame_to_setpoint_ms": lat,
+            "log_path": str(fs.log_path),
+            "plot_path": str(plot_path),
+            "service_exit": fs.service_exit,
+        }
+        print(json.dumps(doc, sort_keys=True, default=_json_safe))
+        return 0 if fs.service_exit == 0 else 1
     rows = [
         ("AE (m)", _f(m.get("ae_m"), ".3f"), _f(s.get("ae_m"), ".3f")),
         (
@@ -85,8 +114,6 @@ def main(argv: list[str] | None = None) -> int:
     print(f"{'':16s}{'full stack':>14s}{'svt-sim':>14s}")
     for r in rows:
         print(f"{r[0]:16s}{r[1]:>14s}{r[2]:>14s}")
-    sp = fs.setpoints
-    lat = fs.service_summary.get("frame_to_setpoint_ms", {})
     print(
         f"\nsetpoints at the autopilot: {_f(sp.get('rate_hz'), '.1f')} Hz, interval median "
         f"{_f(sp.get('interval_median_ms'), '.1f')} ms, jitter (std) {_f(sp.get('jitter_std_ms'), '.1f')} ms, "

@@ -119,3 +119,41 @@ def test_landing_then_landed_then_a_new_start():
 def test_bad_settings_are_refused():
     with pytest.raises(ValueError, match="on_stop"):
         Supervisor(on_stop="explode")
+
+
+def test_the_tick_policy_while_tracking_fence_first_then_lost_too_long():
+    """GIVEN tracking WHEN the tick reports the pursuer outside the fence THEN GEOFENCE; WHEN the target has been
+    LOST for lost_timeout_s THEN TARGET_LOST_TOO_LONG, and not a tick before; outside TRACKING nothing."""
+    sv = flying(lost_timeout_s=5.0)
+    assert sv.tick_trigger(lost_for_s=None, outside_geofence=False) is None
+    assert sv.tick_trigger(lost_for_s=4.99, outside_geofence=False) is None
+    trig, detail = sv.tick_trigger(lost_for_s=5.0, outside_geofence=False)  # type: ignore[misc]
+    assert trig is T.TARGET_LOST_TOO_LONG and "5 s" in detail
+    assert sv.tick_trigger(lost_for_s=None, outside_geofence=True) == (T.GEOFENCE, "pursuer outside the geofence")
+    assert sv.tick_trigger(lost_for_s=9.0, outside_geofence=True)[0] is T.GEOFENCE  # type: ignore[index]
+    sv.handle(5, T.CMD_HOLD)
+    assert sv.state is State.HOLDING
+    assert sv.tick_trigger(lost_for_s=99.0, outside_geofence=True) is None
+    # a zero timeout acts at the first LOST tick, never while the target is not lost
+    sv0 = flying(lost_timeout_s=0.0)
+    assert sv0.tick_trigger(lost_for_s=None, outside_geofence=False) is None
+    assert sv0.tick_trigger(lost_for_s=0.0, outside_geofence=False) is not None
+
+
+def test_an_autopilot_never_ready_is_a_failsafe_on_the_ground_until_it_is():
+    """GIVEN connected but no telemetry WHEN ready_timeout_s passes THEN FAILSAFE (nothing is flying, a start does
+    nothing, a shutdown just exits); WHEN the autopilot becomes ready later THEN READY, as after a normal start."""
+    sv = Supervisor(auto_takeoff=True)
+    assert sv.handle(0, T.READY_TIMEOUT, "no telemetry") == []
+    assert sv.state is State.FAILSAFE and not sv.flying
+    assert sv.handle(1, T.CMD_START) == [] and sv.state is State.FAILSAFE
+    assert sv.handle(2, T.CMD_LAND) == [] and sv.state is State.FAILSAFE
+    assert sv.handle(3, T.AUTOPILOT_CONNECTED) == [Action.ARM]  # auto_takeoff, as from WAITING
+    assert sv.state is State.ARMING and sv.flying is False
+    sv2 = Supervisor()
+    sv2.handle(0, T.READY_TIMEOUT)
+    assert sv2.handle(1, T.SHUTDOWN) == [Action.STOP_COMMANDING, Action.EXIT]
+    sv3 = Supervisor()
+    sv3.handle(0, T.READY_TIMEOUT)
+    sv3.handle(1, T.AUTOPILOT_CONNECTED_IN_AIR)
+    assert sv3.state is State.HOLDING and sv3.flying

@@ -1,0 +1,91 @@
+"""The service's perception thread: a camera that ends or cannot be opened is reported and retried with back-off,
+never in a busy loop; frames from a source that comes back flow again."""
+
+from __future__ import annotations
+
+import threading
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from companion.adapters.frames import Frame, FrameSourceError, SourceStats
+from companion.core.geometry import default_camera
+from companion.core.observer import FullFrameSearch, MarkerObserver
+from companion.core.params import MarkerParams
+from companion.service import Perception
+
+
+@dataclass
+class EndingSource:
+    """Delivers `frames` blank frames, then ends (as a file does at its end, or an unplugged camera)."""
+
+    frames: int = 0
+    fail_open: bool = False
+    _left: int = 0
+
+    def start(self) -> None:
+        if self.fail_open:
+            raise FrameSourceError("cannot open v4l2 source /dev/video9")
+        self._left = self.frames
+
+    def read(self, timeout_s: float) -> Frame | None:
+        if self._left <= 0:
+            return None
+        self._left -= 1
+        return Frame(time.monotonic(), np.zeros((48, 64), np.uint8), self.frames - self._left)
+
+    def stats(self) -> SourceStats:
+        return SourceStats(0.0, 0, 0, self._left <= 0, "")
+
+    def close(self) -> None:
+        self._left = 0
+
+
+@dataclass
+class Opener:
+    make: EndingSource
+    opens: list[float] = field(default_factory=list)
+    lock: threading.Lock = field(default_factory=threading.Lock)
+
+    def __call__(self) -> EndingSource:
+        with self.lock:
+            self.opens.append(time.monotonic())
+        return EndingSource(self.make.frames, self.make.fail_open)
+
+
+class NoPoseLink:
+    def pose_at(self, t_s: float) -> None:
+        return None
+
+
+def run_perception(opener: Opener, seconds: float) -> Perception:
+    obs = MarkerObserver(default_camera(), MarkerParams(), use_roi=True, full_frame=FullFrameSearch.BUDGETED)
+    p = Perception(opener, obs, NoPoseLink(), lambda t, pose: None)  # type: ignore[arg-type]
+    p.start()
+    time.sleep(seconds)
+    p.stop()
+    return p
+
+
+def test_a_source_that_ends_is_reported_and_reopened_with_back_off() -> None:
+    """GIVEN a source that delivers 3 frames and ends WHEN the thread runs for 2.4 s THEN it is reopened after
+    0.5 s, then 1 s, ... (3 or 4 opens, not thousands), each end is reported, and every delivered frame reached the
+    tick's queue (placed without a pose: the fake telemetry has none)."""
+    opener = Opener(EndingSource(frames=3))
+    p = run_perception(opener, 2.4)
+    assert 3 <= len(opener.opens) <= 4, opener.opens
+    gaps = np.diff(opener.opens)
+    assert gaps[0] >= 0.45 and gaps[1] >= 0.95, gaps
+    assert any("stopped delivering frames" in n for n in p.notices)
+    assert len(p.results) == 3 * len(opener.opens) and all(r.frame.pose is None for r in p.results)
+
+
+def test_a_camera_that_cannot_be_opened_is_retried_with_back_off() -> None:
+    """GIVEN a camera that fails to open WHEN the thread runs for 2.4 s THEN it tries 3 or 4 times, says why each
+    time, and the service keeps running (nothing raised)."""
+    opener = Opener(EndingSource(fail_open=True))
+    p = run_perception(opener, 2.4)
+    assert 3 <= len(opener.opens) <= 4, opener.opens
+    assert p.notices and all("/dev/video9" in n for n in p.notices)
+    assert p.stats().ended and not p.results

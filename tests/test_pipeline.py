@@ -1,0 +1,120 @@
+"""The pipeline's own rules: the ROI it places, a stalled camera, what a tick reports to the supervisor, and that a
+disengaged tick flies nothing."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from scene import CAM, MARKER, looking_north
+
+from companion.core.events import EventKind
+from companion.core.params import Geofence, SafetyParams, TrackerParams
+from companion.core.pipeline import FrameInput, Pipeline, PipelineParams
+from companion.core.types import Detection, Mode, PursuerState
+
+P_PURSUER = (0.0, 0.0, -1.5)
+P_TARGET = np.array([1.5, 0.0, -1.5])
+
+
+def pursuer(t: float, p: tuple[float, float, float] = P_PURSUER) -> PursuerState:
+    return PursuerState(t, np.array(p), np.zeros(3), 0.0, 0.0, 0.0)
+
+
+def detection_of(p_target: np.ndarray, p_pursuer: tuple[float, float, float] = P_PURSUER) -> Detection:
+    p_cam = CAM.ned_to_cam(p_target, looking_north(p_pursuer))
+    return Detection(MARKER.marker_id, np.zeros((4, 2)), p_cam, 0.1)
+
+
+def tracking_pipeline(t_end: float = 1.0, **kw: object) -> Pipeline:
+    """A pipeline that has seen the target at rest in front for `t_end` seconds (frames at 100 Hz, ticks at 50)."""
+    pl = Pipeline(PipelineParams(**kw), CAM)  # type: ignore[arg-type]
+    for k in range(int(t_end / 0.01)):
+        t = k * 0.01
+        pl.frame(FrameInput(t, looking_north(P_PURSUER), detection_of(P_TARGET)))
+        if k % 2 == 0:
+            pl.tick(t, pursuer(t), engaged=True)
+    return pl
+
+
+def test_roi_follows_the_prediction_and_widens_with_its_age() -> None:
+    """GIVEN a pipeline tracking a target at rest WHEN asked for the ROI of frames captured just after the last tick
+    and a second later THEN both are centred on the target's image, and the older prediction's window is wider;
+    before any tick there is no ROI (search the whole frame)."""
+    assert Pipeline(PipelineParams(), CAM).roi(0.0, looking_north(P_PURSUER)) is None
+    pl = tracking_pipeline()
+    t_last = 0.98
+    fresh = pl.roi(t_last + 0.01, looking_north(P_PURSUER))
+    old = pl.roi(t_last + 1.0, looking_north(P_PURSUER))
+    assert fresh is not None and old is not None
+    assert abs(fresh.u_px - CAM.cx_px) < 2 and abs(fresh.v_px - CAM.cy_px) < 2
+    assert old.half_w_px > fresh.half_w_px + 5
+
+
+def test_a_stalled_camera_is_reported_once_and_the_tracker_loses_the_target() -> None:
+    """GIVEN a tracked target WHEN frames stop arriving for longer than stale_frame_s THEN one WARNING event says the
+    camera stalled, the tracker's loss handling takes over (it leaves VISUAL), and when frames come back an INFO
+    event says so."""
+    pl = tracking_pipeline(stale_frame_s=0.3)
+    assert pl.tracker.mode is Mode.VISUAL
+    events = []
+    modes = []
+    for k in range(100):  # 2 s of ticks without a frame
+        out = pl.tick(1.0 + 0.02 * k, pursuer(1.0 + 0.02 * k), engaged=True)
+        events.extend(out.events)
+        modes.append(out.record.mode)
+    stalls = [e for e in events if e.kind is EventKind.WARNING and "camera stalled" in e.message]
+    assert len(stalls) == 1 and 1.25 <= stalls[0].t_s <= 1.35
+    assert modes[-1] is not Mode.VISUAL and pl.camera_stalled
+    pl.frame(FrameInput(3.0, looking_north(P_PURSUER), detection_of(P_TARGET)))
+    out = pl.tick(3.01, pursuer(3.01), engaged=True)
+    assert [e.kind for e in out.events if e.kind is not EventKind.MODE_SWITCH] == [EventKind.INFO]
+    assert not pl.camera_stalled
+
+
+def test_the_tick_reports_the_fence_and_how_long_the_target_is_lost() -> None:
+    """GIVEN a pursuer outside the geofence THEN the tick says so (the supervisor decides what to do); a pipeline
+    whose tracker is LOST reports for how long, None otherwise."""
+    pl = Pipeline(PipelineParams(safety=SafetyParams(geofence=Geofence())), CAM)
+    assert pl.tick(0.0, pursuer(0.0), engaged=False).outside_geofence is False
+    assert pl.tick(0.02, pursuer(0.02, (9.0, 0.0, -1.5)), engaged=False).outside_geofence is True
+    assert pl.tick(0.04, pursuer(0.04), engaged=False).lost_for_s is None
+
+    pl = tracking_pipeline(tracker=TrackerParams(search_timeout_s=0.5))
+    lost = []
+    for k in range(400):  # the target vanishes: recovery, search, then LOST
+        t = 1.0 + 0.02 * k
+        pl.frame(FrameInput(t, looking_north(P_PURSUER), None))
+        out = pl.tick(t, pursuer(t), engaged=True)
+        if out.record.mode is Mode.LOST:
+            lost.append((t, out.lost_for_s))
+    assert lost, "the tracker never reached LOST"
+    t0 = lost[0][0]
+    assert lost[0][1] == 0.0
+    assert all(math.isclose(d, t - t0, abs_tol=1e-9) for t, d in lost if d is not None)
+
+
+def test_a_disengaged_tick_flies_nothing_and_the_shaper_starts_from_rest_on_engage() -> None:
+    """GIVEN a tracked target offset from the standoff WHEN the pipeline is not engaged THEN the setpoint is zero
+    though the tracker runs; engaged, it is not zero; after engage() the shaper starts again from rest."""
+    pl = tracking_pipeline()
+    t = 1.0
+    off = pl.tick(t, pursuer(t, (0.0, 0.0, -1.5)), engaged=False)
+    assert np.array_equal(off.setpoint_ned_m_s, np.zeros(3)) and off.record.mode is Mode.VISUAL
+    far = (-0.8, 0.0, -1.5)  # 2.3 m behind a target wanted at 1.0 m
+    on = [pl.tick(t + 0.02 * k, pursuer(t + 0.02 * k, far), engaged=True) for k in range(1, 20)]
+    assert on[-1].setpoint_ned_m_s[0] > 0.2
+    pl.engage(0.0)
+    assert np.array_equal(pl.shaper.v_ned_m_s, np.zeros(3)) and pl.tracker.mode is Mode.IDLE
+
+
+def test_frames_without_a_pose_count_but_are_not_fused() -> None:
+    """GIVEN a frame whose capture time telemetry could not place THEN it counts as a frame, is not fused, and the
+    next tick's record counts it among its frames but not among its detections."""
+    pl = tracking_pipeline()
+    pl.tick(0.995, pursuer(0.995), engaged=True)  # the frames before
+    c0 = pl.counters.fused
+    assert pl.frame(FrameInput(1.0, None, detection_of(P_TARGET))) is None
+    rec = pl.tick(1.0, pursuer(1.0), engaged=True).record
+    assert pl.counters.frames_no_pose == 1 and pl.counters.fused == c0
+    assert rec.frames == 1 and rec.frames_detected == 0 and not rec.detected

@@ -133,7 +133,7 @@ class World:
         p0 = np.asarray(target.position(0.0), dtype=float) - np.array([params.offset_m, 0.0, 0.0])
         p0[2] = 0.0  # on the floor below
         self.home_ned_m = p0.copy()
-        self.sim = PursuerSim(params.pursuer, p0, 0.0, 0.0)
+        self.sim = PursuerSim(params.pursuer, p0, 0.0, 0.0, floor_down_m=0.0)
         self.ap = Autopilot(params.autopilot, 0.0)
         self._lock = threading.Lock()
         self._t = 0.0
@@ -168,7 +168,7 @@ class World:
             dt = t - self._t
             self._t = t
             if self.frozen:
-                self.sim.t_s = t  # the vehicle does not move; telemetry repeats the same state
+                self.sim.skip_to(t)  # the vehicle does not move; telemetry repeats the same state
                 self.ap.step(t, self._vehicle_state())
                 return
             demand = self.ap.step(t, self._vehicle_state())
@@ -176,8 +176,7 @@ class World:
                 self.t_target_start_s = t
             sim = self.sim
             if demand.kind is DemandKind.IDLE:
-                sim.freeze()
-                sim.t_s = t
+                sim.freeze(t)
                 return
             if demand.yaw_rate_rad_s is not None:
                 if not self._yaw_rate_mode:
@@ -192,16 +191,7 @@ class World:
                 sim.command_position(sim.t_s, demand.vec, self._yaw_ref)
             else:
                 sim.command_velocity(sim.t_s, demand.vec, self._yaw_ref)
-            p_before = sim.p.copy()
-            sim.advance(t)
-            if sim.p[2] > 0.0:  # the floor
-                sim.p[2] = 0.0
-                sim.v[2] = min(sim.v[2], 0.0)
-                sim.a[2] = min(sim.a[2], 0.0)
-                if self.ap.landed_state is LandedState.ON_GROUND or p_before[2] >= 0.0:
-                    sim.p[:2] = p_before[:2]  # friction: a vehicle on the floor does not slide
-                    sim.v[:2] = 0.0
-                    sim.a[:2] = 0.0
+            sim.advance(t, on_ground=self.ap.landed_state is LandedState.ON_GROUND)
 
     # --- inputs (from the MAVLink loop) ------------------------------------------------------------------------
     def arm(self, t_mono_s: float, arm: bool, force: bool = False) -> CommandResult:

@@ -55,8 +55,18 @@ class PursuerParams:
 class PursuerSim:
     """`command_velocity` / `command_position` set what the velocity loop chases; `advance(t)` integrates to t."""
 
-    def __init__(self, params: PursuerParams, p0_ned_m: F64, yaw_rad: float = 0.0, t0_s: float = 0.0) -> None:
+    def __init__(
+        self,
+        params: PursuerParams,
+        p0_ned_m: F64,
+        yaw_rad: float = 0.0,
+        t0_s: float = 0.0,
+        *,
+        floor_down_m: float | None = None,
+    ) -> None:
         self.params = params
+        # the floor's NED down coordinate (None: no floor, as in the lockstep simulator's open room)
+        self.floor_down_m = floor_down_m
         self.t_s = t0_s
         self.p = np.asarray(p0_ned_m, dtype=float).copy()
         self.v = np.zeros(3)
@@ -85,21 +95,31 @@ class PursuerSim:
         if yaw_rad is not None and math.isfinite(yaw_rad):
             self._yaw_target = float(yaw_rad)
 
-    def freeze(self) -> None:
-        """Zero velocity and acceleration now (landed / disarmed)."""
+    def freeze(self, t_s: float | None = None) -> None:
+        """Zero velocity and acceleration now (landed / disarmed); with `t_s`, the clock moves on to it while the
+        vehicle stays where it is."""
         self.v[:] = 0.0
         self.a[:] = 0.0
         self._queue.clear()
         self._active = ("v", (0.0, 0.0, 0.0))
+        if t_s is not None:
+            self.skip_to(t_s)
+
+    def skip_to(self, t_s: float) -> None:
+        """Move the clock on to t_s with the state as it is (a world paused by a fault)."""
+        self.t_s = max(self.t_s, t_s)
 
     # --- integration -------------------------------------------------------------------------------------------
-    def advance(self, t_s: float) -> None:
+    def advance(self, t_s: float, *, on_ground: bool = False) -> None:
+        """Integrate to t_s. With a floor, the vehicle cannot go below it, and one that is `on_ground` (or was on the
+        floor already) does not slide along it."""
         # Scalar arithmetic on purpose: this runs ~200 times per simulated second and numpy's per-call overhead
         # on 3-vectors would dominate the lockstep simulator's budget.
         pr = self.params
         if self.t_s >= t_s - 1e-12:
             return
         px, py, pz = self.p.tolist()
+        px0, py0, pz0 = px, py, pz
         vx, vy, vz = self.v.tolist()
         ax, ay, az = self.a.tolist()
         yaw = self.yaw
@@ -146,6 +166,11 @@ class PursuerSim:
                 step = pr.yaw_rate_max_rad_s * dt
                 yaw += max(-step, min(step, dyaw))
             t += dt
+        floor = self.floor_down_m
+        if floor is not None and pz > floor:
+            pz, vz, az = floor, min(vz, 0.0), min(az, 0.0)
+            if on_ground or pz0 >= floor:  # friction: a vehicle on the floor does not slide
+                px, py, vx, vy, ax, ay = px0, py0, 0.0, 0.0, 0.0, 0.0
         self.p = np.array([px, py, pz])
         self.v = np.array([vx, vy, vz])
         self.a = np.array([ax, ay, az])

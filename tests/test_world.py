@@ -104,3 +104,21 @@ def test_csv_trajectory_interpolates_and_differentiates():
     assert tr.velocity(0.5) == pytest.approx([1.0, 2.0, 0.0])
     assert tr.velocity(2.0) == pytest.approx([0.0, 2.0, -0.5])
     assert tr.position(99.0) == pytest.approx([1, 6, -2]) and np.all(tr.velocity(99.0) == 0)
+
+
+def test_the_dynamics_own_the_floor_and_a_vehicle_on_it_does_not_slide() -> None:
+    """GIVEN a pursuer 0.2 m above a floor WHEN it is commanded down and sideways THEN it stops on the floor (never
+    below it, no downward speed left) and, once on it, a sideways command does not move it; without a floor the same
+    command takes it below."""
+    sim = PursuerSim(PursuerParams(), np.array([0.0, 0.0, -0.2]), floor_down_m=0.0)
+    sim.command_velocity(0.0, np.array([0.0, 0.0, 1.0]))
+    sim.advance(2.0)
+    assert sim.p[2] == 0.0 and sim.v[2] <= 0.0
+    p_on_floor = sim.p.copy()
+    sim.command_velocity(2.0, np.array([0.5, 0.5, 0.5]))
+    sim.advance(3.0, on_ground=True)
+    np.testing.assert_array_equal(sim.p, p_on_floor)
+    free = PursuerSim(PursuerParams(), np.array([0.0, 0.0, -0.2]))
+    free.command_velocity(0.0, np.array([0.0, 0.0, 1.0]))
+    free.advance(2.0)
+    assert free.p[2] > 0.5

@@ -442,15 +442,16 @@ class Autopilot:
             self._enter(FlightMode.HOLD)
 
     def takeoff(self, t_s: float, alt_m: float | None = None) -> CommandResult:
-        """Navigator's takeoff (takeoff.cpp set_takeoff_position): NaN altitude = MIS_TAKEOFF_ALT above where it is;
+        """Commander.cpp accepts NAV_TAKEOFF as a switch to Takeoff, also in the air, and again while in Takeoff;
+        navigator's takeoff (takeoff.cpp set_takeoff_position): NaN altitude = MIS_TAKEOFF_ALT above where it is,
         a requested altitude below the vehicle is raised to it. The geofence is not checked here: a takeoff above
-        the fence climbs until the geofence failsafe stops it."""
+        the fence climbs until the geofence failsafe stops it. (Disarmed, PX4 accepts the mode and waits for the
+        arming; the mock refuses.)"""
         if not self.armed:
             self._text(4, "Takeoff denied: disarmed")
             return CommandResult.DENIED
-        if self._in_air():
-            self._text(4, "Takeoff denied: already in air")
-            return CommandResult.DENIED
+        if self.mode is FlightMode.TAKEOFF:
+            return CommandResult.ACCEPTED  # Commander.cpp: already in Takeoff -> ACCEPTED (a client's retry)
         here = -float(self._state.p_ned_m[2])
         if alt_m is None or not math.isfinite(alt_m):
             alt = here + self.params.takeoff_alt_m
@@ -461,9 +462,10 @@ class Autopilot:
         p[2] = -alt
         self._takeoff_p = p
         self._enter(FlightMode.TAKEOFF)
-        self.landed_state = LandedState.TAKEOFF
-        self._t_landed = None
-        self._text(6, "Takeoff detected")
+        if not self._in_air():
+            self.landed_state = LandedState.TAKEOFF
+            self._t_landed = None
+            self._text(6, "Takeoff detected")
         return CommandResult.ACCEPTED
 
     def land(self, t_s: float) -> CommandResult:
@@ -581,7 +583,8 @@ class Autopilot:
             self._delayed = None
             self._failsafe(t_s, action, why)
 
-        if self.mode is FlightMode.TAKEOFF and self.landed_state is LandedState.IN_AIR:
+        reached = self._takeoff_p is not None and alt >= -float(self._takeoff_p[2]) - pr.takeoff_reached_m
+        if self.mode is FlightMode.TAKEOFF and self.landed_state is LandedState.IN_AIR and reached:
             self._text(6, "Takeoff complete, holding")
             self._enter(FlightMode.HOLD)
             if self._takeoff_p is not None:

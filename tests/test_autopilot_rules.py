@@ -346,3 +346,24 @@ def test_parameters_by_px4_name_with_type_checks() -> None:
         with_param(p, "SYS_AUTOSTART", 1)
     with pytest.raises(ValueError, match="unknown"):
         with_param(p, "NOT_A_PARAM", 1)
+
+
+def test_takeoff_repeated_while_climbing_is_accepted_and_changes_nothing() -> None:
+    """Commander.cpp: NAV_TAKEOFF while already in Takeoff -> ACCEPTED (a client's retry on a lossy link)."""
+    ap = Autopilot(HOLD_ON_LOSS)
+    ap.step(0.0, GROUND)
+    ap.arm(0.1, True)
+    assert ap.takeoff(0.2) is CommandResult.ACCEPTED
+    ap.step(0.5, air(0.6))
+    assert ap.takeoff(0.6) is CommandResult.ACCEPTED
+    d = ap.step(0.7, air(0.7))
+    assert ap.mode is FlightMode.TAKEOFF and d.vec[2] == pytest.approx(-1.5)  # the first target, not 0.7 + 1.5
+
+
+def test_takeoff_in_the_air_climbs_mis_takeoff_alt_above_where_it_is() -> None:
+    ap, t = flying()
+    assert ap.takeoff(t) is CommandResult.ACCEPTED
+    d = ap.step(t + 0.1, air(1.5))
+    assert ap.mode is FlightMode.TAKEOFF and d.vec[2] == pytest.approx(-3.0)
+    ap.step(t + 2.0, air(2.9))
+    assert ap.mode is FlightMode.HOLD

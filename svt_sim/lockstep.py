@@ -134,17 +134,8 @@ def _body_rates(prev: Pose | None, now: Pose, dt_s: float) -> F64:
     """Body rates from two attitudes dt apart (small-angle log map of dR = R_prev^T R_now)."""
     if prev is None or dt_s <= 0:
         return np.zeros(3)
-    # Floats: the off-diagonal entries of dR are all that is needed; dR[i][j] = sum_k P[k][i] N[k][j].
-    (p00, p01, p02), (p10, p11, p12), (p20, p21, p22) = prev.R_ned_body.tolist()
-    (n00, n01, n02), (n10, n11, n12), (n20, n21, n22) = now.R_ned_body.tolist()
-    d21 = p02 * n01 + p12 * n11 + p22 * n21
-    d12 = p01 * n02 + p11 * n12 + p21 * n22
-    d02 = p00 * n02 + p10 * n12 + p20 * n22
-    d20 = p02 * n00 + p12 * n10 + p22 * n20
-    d10 = p01 * n00 + p11 * n10 + p21 * n20
-    d01 = p00 * n01 + p10 * n11 + p20 * n21
-    k = 1.0 / (2.0 * dt_s)
-    return np.array([(d21 - d12) * k, (d02 - d20) * k, (d10 - d01) * k])
+    dR = prev.R_ned_body.T @ now.R_ned_body
+    return np.array([dR[2, 1] - dR[1, 2], dR[0, 2] - dR[2, 0], dR[1, 0] - dR[0, 1]]) / (2.0 * dt_s)
 
 
 class LockstepStepper:

@@ -45,16 +45,6 @@ def test_forward_camera_axes() -> None:
     np.testing.assert_allclose(cam.ned_to_cam(np.array([1.0, 4.0, -1.5]), pose_e), [0.0, 0.0, 2.0], atol=1e-12)
 
 
-def test_float_point_conversion_equals_ned_to_cam() -> None:
-    """The per-tick float form of one point's conversion is the same transform as the array form."""
-    rng = np.random.default_rng(1)
-    for _ in range(50):
-        pose = random_pose(rng)
-        p = rng.uniform(-10, 10, 3)
-        got = TILTED.ned_point_to_cam(p.tolist(), pose.p_ned_m.tolist(), pose.R_ned_body.tolist())
-        np.testing.assert_allclose(got, TILTED.ned_to_cam(p, pose), atol=1e-12)
-
-
 def test_floats3_takes_3_vectors_and_refuses_anything_else() -> None:
     assert floats3(np.array([1.0, 2.0, 3.0])) == [1.0, 2.0, 3.0]
     assert floats3((1, 2, 3)) == [1.0, 2.0, 3.0]

@@ -154,26 +154,8 @@ class CameraModel:
 
     @cached_property
     def R_body_cam_rows(self) -> list[list[float]]:
-        """`R_body_cam` as float rows, for the float forms of the conversions (the model is immutable)."""
+        """`R_body_cam` as float rows, for the geometric camera's per-frame blur in floats (the model is immutable)."""
         return self.R_body_cam.tolist()  # type: ignore[no-any-return]
-
-    @cached_property
-    def t_body_cam_rows(self) -> list[float]:
-        return self.t_body_cam_m.tolist()  # type: ignore[no-any-return]
-
-    def ned_point_to_cam(
-        self, p_ned_m: Sequence[float], p_body_ned_m: Sequence[float], R_ned_body_rows: Sequence[Sequence[float]]
-    ) -> tuple[float, float, float]:
-        """`ned_to_cam` of one point in plain floats, for checks that run every control tick: the same transform,
-        R_bc^T (R_nb^T (p - p_body) - t_bc)."""
-        (a0, a1, a2), (b0, b1, b2), (c0, c1, c2) = R_ned_body_rows
-        dx, dy, dz = p_ned_m[0] - p_body_ned_m[0], p_ned_m[1] - p_body_ned_m[1], p_ned_m[2] - p_body_ned_m[2]
-        t0, t1, t2 = self.t_body_cam_rows
-        bx = a0 * dx + b0 * dy + c0 * dz - t0
-        by = a1 * dx + b1 * dy + c1 * dz - t1
-        bz = a2 * dx + b2 * dy + c2 * dz - t2
-        (m0, m1, m2), (n0, n1, n2), (o0, o1, o2) = self.R_body_cam_rows
-        return m0 * bx + n0 * by + o0 * bz, m1 * bx + n1 * by + o1 * bz, m2 * bx + n2 * by + o2 * bz
 
     def ned_to_cam(self, p_ned_m: F64, pose: Pose) -> F64:
         """NED point(s) (shape (3,) or (N, 3)) -> camera frame."""

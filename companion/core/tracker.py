@@ -25,7 +25,7 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import NDArray
 
-from .geometry import CameraModel, Pose, floats3, rot_ned_from_body
+from .geometry import CameraModel, Pose, rot_ned_from_body
 from .params import Geofence, TargetModelParams, TrackerParams
 from .reach import RecoveryPlan, plan_recovery, reach_box
 from .types import Mode, PursuerState, SwitchReason, TargetEstimate
@@ -65,7 +65,6 @@ class Tracker:
         self.yaw_rad = yaw_rad
         self.marker_size_m = marker_size_m
         self.axis_ned = np.array([math.cos(yaw_rad), math.sin(yaw_rad), 0.0])  # horizontal camera axis
-        self._axis: list[float] = self.axis_ned.tolist()  # the same axis, as floats for the per-tick command
         self.mode = Mode.IDLE
         self._t_mode_s = -math.inf
         self._t_last_frame_s = -math.inf  # capture time of the newest processed frame
@@ -199,8 +198,8 @@ class Tracker:
         )
 
     def _predicted_in_view(self, est: TargetEstimate, pursuer: PursuerState) -> bool:
-        R_nb = rot_ned_from_body(pursuer.roll_rad, pursuer.pitch_rad, pursuer.yaw_rad).tolist()
-        qx, qy, qz = self.camera.ned_point_to_cam(floats3(est.p_ned_m), floats3(pursuer.p_ned_m), R_nb)
+        pose = Pose(pursuer.p_ned_m, rot_ned_from_body(pursuer.roll_rad, pursuer.pitch_rad, pursuer.yaw_rad))
+        qx, qy, qz = self.camera.ned_to_cam(est.p_ned_m, pose).tolist()
         if qz <= 1e-6:
             return False
         x0, x1, y0, y1 = self._bounds
@@ -231,20 +230,15 @@ class Tracker:
         return bool(np.all((x - hx >= x0) & (x + hx <= x1) & (y - hx >= y0) & (y + hx <= y1)))
 
     def _visual_command(self, t_s: float, pursuer: PursuerState, est: TargetEstimate) -> F64:
-        # v = ff v_target + k (p_target - offset - p_pursuer), in floats: this runs every tick in the simulators
-        ff, k, off = self.p.feedforward, self.p.gain_1_s, self.p.offset_m
-        axis = self._axis
-        pt, vt, pp = floats3(est.p_ned_m), floats3(est.v_ned_m_s), floats3(pursuer.p_ned_m)
-        a0, a1, a2 = axis
-        v0 = ff * vt[0] + k * (pt[0] - off * a0 - pp[0])
-        v1 = ff * vt[1] + k * (pt[1] - off * a1 - pp[1])
-        v2 = ff * vt[2] + k * (pt[2] - off * a2 - pp[2])
-        along = v0 * a0 + v1 * a1 + v2 * a2
+        """v = ff v_target + k (p_target - offset - p_pursuer), its speed along the camera axis limited to vmax
+        (either way: towards the target and backing off)."""
+        axis = self.axis_ned
+        v = self.p.feedforward * est.v_ned_m_s + self.p.gain_1_s * (est.p_ned_m - self.offset_ned_m - pursuer.p_ned_m)
+        along = float(v @ axis)
         lim = self.p.vmax_axis_m_s
         if abs(along) > lim:
-            excess = along - math.copysign(lim, along)
-            v0, v1, v2 = v0 - excess * a0, v1 - excess * a1, v2 - excess * a2
-        return np.array([v0, v1, v2])
+            v = v - (along - math.copysign(lim, along)) * axis
+        return np.asarray(v, dtype=np.float64)
 
     def _goto_command(self, pursuer: PursuerState, p_goal: F64) -> F64:
         """Straight at the goal, as fast as the pursuer may, slowing so as to stop there (sqrt(2 a d) profile)."""

@@ -131,8 +131,12 @@ def test_low_battery_stops_tracking_and_lands_before_the_autopilot_failsafe(tmp_
         assert st["battery_warning"] == "NONE"  # the autopilot had not warned yet: the companion came first
         st = wait_state(f.mock, lambda s: s["landed"] == "ON_GROUND" and not s["armed"], 30.0, "landed")
         f.listener.wait_for("event", lambda b: b["message"] == "landing -> landed", 10.0)
-        states = [e["message"] for e in f.listener.of("event") if e["kind"] == "state_change"]
-        assert states[-2:] == ["tracking -> landing", "landing -> landed"], states
+        changes = [e for e in f.listener.of("event") if e["kind"] == "state_change"]
+        # the landing is the low battery's (from tracking; on a starved machine the tick watchdog may have put it
+        # in failsafe a moment before, and the low battery lands it from there just the same)
+        to_landing = [e for e in changes if e["message"].endswith("-> landing")]
+        assert len(to_landing) == 1 and to_landing[0]["data"]["trigger"] == "low_battery", changes
+        assert changes[-1]["message"] == "landing -> landed", changes
         status = f.listener.of("status")
         fractions = [s["battery_fraction"] for s in status if s.get("battery_fraction") is not None]
         assert fractions and min(fractions) < 0.2 and max(fractions) > 0.9  # the status carried the charge

@@ -9,15 +9,18 @@ only within the `SETTABLE` bounds, and `apply_set` applies all of its changes or
 from __future__ import annotations
 
 import dataclasses
-import enum
 import json
-import math
-import re
+import typing
 from collections.abc import Collection, Mapping
 from dataclasses import dataclass
 from types import MappingProxyType
+from typing import Any
+
+from pydantic import ValidationError
 
 from companion.core.params import TargetModelParams, TrackerParams
+from companion.core.validation import problems, type_name, validate_document
+from companion.schemas import ID_PATTERN, CommandKind, CommandMessage, SetParams
 
 __all__ = [
     "ID_PATTERN",
@@ -34,42 +37,29 @@ __all__ = [
 ]
 
 MAX_PAYLOAD_BYTES = 4096
-ID_PATTERN = r"[A-Za-z0-9_.:-]{1,64}"
-_ID_RE = re.compile(ID_PATTERN)
-_FIELDS = frozenset({"id", "command", "params"})
-
-
-class CommandKind(enum.Enum):
-    START = "start"  # arm / take off if needed, then track
-    STOP = "stop"  # stop tracking with the configured supervisor.on_stop action
-    HOLD = "hold"  # stop tracking and hold position
-    LAND = "land"
-    SET = "set"  # change tracker parameters (see SETTABLE)
 
 
 @dataclass(frozen=True)
 class Settable:
-    """A parameter a `set` command may change, and the bounds it must stay within (inclusive)."""
+    """A parameter a `set` command may change (a key of companion.schemas.SetParams), and its bounds (inclusive)."""
 
     section: str  # "tracker" (TrackerParams) or "target_model" (TargetModelParams)
     lo: float
     hi: float
-    unit: str
     doc: str
 
 
-# Bounds are narrower than the config's: a value sent over the air mid-flight must keep the vehicle in a sane regime.
-SETTABLE: Mapping[str, Settable] = MappingProxyType(
-    {
-        "offset_m": Settable("tracker", 0.5, 3.0, "m", "wanted distance to the target along the camera axis"),
-        "vmax_axis_m_s": Settable("tracker", 0.1, 2.0, "m/s", "speed limit along the camera axis in visual mode"),
-        "gain_1_s": Settable("tracker", 0.2, 3.0, "1/s", "proportional gain on the position error"),
-        "feedforward": Settable("tracker", 0.0, 1.0, "", "fraction of the target's velocity fed forward"),
-        "detection_timeout_s": Settable("tracker", 0.05, 2.0, "s", "undetected this long -> recovery"),
-        "search_timeout_s": Settable("tracker", 0.0, 60.0, "s", "search this long before holding"),
-        "t_recovery_s": Settable("target_model", 0.5, 3.0, "s", "t_R, the recovery horizon"),
-    }
-)
+def _settable() -> dict[str, Settable]:
+    out = {}
+    for key, hint in typing.get_type_hints(SetParams, include_extras=True).items():
+        (info,) = (m for m in typing.get_args(hint)[1:])
+        bounds = {type(m).__name__: m for m in info.metadata}
+        section = "tracker" if key in TrackerParams.__pydantic_fields__ else "target_model"
+        out[key] = Settable(section, float(bounds["Ge"].ge), float(bounds["Le"].le), info.description or "")
+    return out
+
+
+SETTABLE: Mapping[str, Settable] = MappingProxyType(_settable())
 
 
 @dataclass(frozen=True)
@@ -91,22 +81,20 @@ class CommandError(ValueError):
         self.command_id = command_id
 
 
-def _json_type(v: object) -> str:
-    if v is None:
-        return "null"
-    if isinstance(v, bool):
-        return "boolean"
-    if isinstance(v, (int, float)):
-        return "number"
-    if isinstance(v, str):
-        return "string"
-    if isinstance(v, list):
-        return "array"
-    return "object"
-
-
 def _reject_constant(c: str) -> float:
     raise ValueError(f"{c} is not allowed")
+
+
+# Which problem a command's ack reports first: the id (so that the ack can carry it), unknown fields, the command,
+# and the params only after the command itself is known to be allowed.
+def _rank(error: Any) -> int:
+    loc = error["loc"]
+    head = loc[0] if loc else ""
+    if head == "id":
+        return 0
+    if head == "params":
+        return 3
+    return 2 if head == "command" else 1
 
 
 def parse_command(
@@ -125,53 +113,35 @@ def parse_command(
     except (UnicodeDecodeError, ValueError) as e:
         raise CommandError(f"not valid JSON: {str(e).splitlines()[0]}") from None
     if not isinstance(doc, dict):
-        raise CommandError(f"expected a JSON object, got {_json_type(doc)}")
-    cid = doc.get("id")
-    if not isinstance(cid, str) or not _ID_RE.fullmatch(cid):
-        if "id" not in doc:
-            raise CommandError("missing field 'id'")
-        raise CommandError(f"'id' must be a string of 1-64 letters, digits or '_.:-', got {_json_type(cid)}")
-    unknown = sorted(set(doc) - _FIELDS)
-    if unknown:
-        raise CommandError(f"unknown field(s): {', '.join(unknown)}", cid)
-    name = doc.get("command")
-    if not isinstance(name, str):
-        if "command" not in doc:
-            raise CommandError("missing field 'command'", cid)
-        raise CommandError(f"'command' must be a string, got {_json_type(name)}", cid)
+        raise CommandError(f"expected a JSON object, got {type_name(doc, 'object')}")
     try:
-        kind = CommandKind(name)
-    except ValueError:
-        raise CommandError(
-            f"unknown command {name[:32]!r} (one of {', '.join(k.value for k in CommandKind)})", cid
-        ) from None
+        msg: CommandMessage | None = validate_document(CommandMessage, doc)
+        errors: list[Any] = []
+    except ValidationError as e:
+        msg, errors = None, sorted(e.errors(include_url=False), key=_rank)
+    cid = doc["id"] if not errors or _rank(errors[0]) > 0 else None
+
+    def fail(rank_below: int) -> None:
+        first = [x for x in errors if _rank(x) < rank_below][:1]
+        if first:
+            raise CommandError(problems(first, CommandMessage, table="object", key="field")[0], cid)
+
+    fail(3)
+    kind = CommandKind(doc["command"])
     if not enabled:
         raise CommandError("commands are disabled on this vehicle (mqtt.commands_enabled = false)", cid)
     if kind not in allowed:
         raise CommandError(f"command {kind.value!r} is not allowed on this vehicle (mqtt.allowed_commands)", cid)
-    params = doc.get("params", {})
-    if not isinstance(params, dict):
-        raise CommandError(f"'params' must be an object, got {_json_type(params)}", cid)
+    fail(4)
+    assert msg is not None
+    params = dict(msg.params)
     if kind is not CommandKind.SET:
         if params:
             raise CommandError(f"command {kind.value!r} takes no params, got {', '.join(sorted(params))}", cid)
-        return Command(cid, kind)
+        return Command(msg.id, kind)
     if not params:
         raise CommandError(f"'set' needs params, one or more of {', '.join(SETTABLE)}", cid)
-    changes: list[tuple[str, float]] = []
-    for key in sorted(params):
-        value = params[key]
-        spec = SETTABLE.get(key)
-        if spec is None:
-            raise CommandError(f"params.{key[:32]}: not settable (settable: {', '.join(SETTABLE)})", cid)
-        if isinstance(value, bool) or not isinstance(value, (int, float)):
-            raise CommandError(f"params.{key}: expected a number, got {_json_type(value)}", cid)
-        x = float(value)
-        if not (math.isfinite(x) and spec.lo <= x <= spec.hi):
-            unit = f" {spec.unit}" if spec.unit else ""
-            raise CommandError(f"params.{key}: must be within [{spec.lo:g}, {spec.hi:g}]{unit}, got {x:g}", cid)
-        changes.append((key, x))
-    return Command(cid, kind, tuple(changes))
+    return Command(msg.id, kind, tuple(sorted((k, float(v)) for k, v in params.items())))
 
 
 def apply_set(

@@ -201,8 +201,8 @@ class Service:
         self.supervisor = Supervisor(
             auto_takeoff=cfg.supervisor.auto_takeoff,
             auto_start=cfg.supervisor.auto_start,
-            on_stop=cfg.supervisor.on_stop.value,
-            lost_action=cfg.supervisor.lost_action.value,
+            on_stop=cfg.supervisor.on_stop,
+            lost_action=cfg.supervisor.lost_action,
         )
         self.gate = TickRateGate(cfg.control.rate_hz, cfg.control.watchdog_min_rate_fraction)
         self.stats = ServiceStats()

@@ -13,7 +13,7 @@ from __future__ import annotations
 import enum
 from dataclasses import dataclass, field
 
-__all__ = ["Action", "State", "Supervisor", "Transition", "Trigger"]
+__all__ = ["Action", "State", "StopAction", "Supervisor", "Transition", "Trigger"]
 
 
 class State(enum.Enum):
@@ -26,6 +26,17 @@ class State(enum.Enum):
     LANDING = "landing"
     LANDED = "landed"
     FAILSAFE = "failsafe"
+
+
+class StopAction(str, enum.Enum):
+    """What a flying vehicle does on stop (SIGTERM, a `stop` command) or when the target is lost for good. The values
+    are the config's spellings (supervisor.on_stop, supervisor.lost_action)."""
+
+    HOLD = "hold"
+    LAND = "land"
+
+    def __str__(self) -> str:
+        return self.value
 
 
 class Trigger(enum.Enum):
@@ -71,8 +82,8 @@ class Transition:
 class Supervisor:
     auto_takeoff: bool = False  # arm and take off by itself once the autopilot is ready
     auto_start: bool = False  # start tracking by itself once airborne after its own takeoff
-    on_stop: str = "hold"  # "hold" or "land": what SIGTERM / SIGINT or a `stop` command does to a flying vehicle
-    lost_action: str = "hold"  # "hold" or "land": when the tracker has lost the target for good
+    on_stop: StopAction = StopAction.HOLD  # what SIGTERM / SIGINT or a `stop` command does to a flying vehicle
+    lost_action: StopAction = StopAction.HOLD  # when the tracker has lost the target for good
     state: State = State.WAITING_FOR_AUTOPILOT
     history: list[Transition] = field(default_factory=list)
     _start_requested: bool = False  # a `start` from the ground means: take off, then track
@@ -80,8 +91,10 @@ class Supervisor:
 
     def __post_init__(self) -> None:
         for name in ("on_stop", "lost_action"):
-            if getattr(self, name) not in ("hold", "land"):
-                raise ValueError(f"supervisor {name} must be 'hold' or 'land', got {getattr(self, name)!r}")
+            try:
+                setattr(self, name, StopAction(getattr(self, name)))
+            except ValueError:
+                raise ValueError(f"supervisor {name} must be 'hold' or 'land', got {getattr(self, name)!r}") from None
 
     @property
     def flying(self) -> bool:
@@ -98,7 +111,7 @@ class Supervisor:
         T = Trigger
         if trig is T.SHUTDOWN:
             if s in (State.TRACKING, State.HOLDING, State.TAKING_OFF, State.FAILSAFE):
-                if self.on_stop == "land":
+                if self.on_stop is StopAction.LAND:
                     self._go(t_s, State.LANDING, trig, detail)
                     return [Action.LAND, Action.EXIT]
                 self._go(t_s, State.HOLDING, trig, detail)
@@ -161,8 +174,8 @@ class Supervisor:
             self._go(t_s, State.FAILSAFE, trig, detail or "pilot took over")
             return [Action.STOP_COMMANDING]
         if s is State.TRACKING and trig in (T.CMD_HOLD, T.CMD_STOP, T.TARGET_LOST_TOO_LONG, T.GEOFENCE):
-            how = {T.CMD_STOP: self.on_stop, T.TARGET_LOST_TOO_LONG: self.lost_action}.get(trig, "hold")
-            if how == "land":
+            how = {T.CMD_STOP: self.on_stop, T.TARGET_LOST_TOO_LONG: self.lost_action}.get(trig, StopAction.HOLD)
+            if how is StopAction.LAND:
                 self._go(t_s, State.LANDING, trig, detail)
                 return [Action.LAND]
             self._go(t_s, State.HOLDING, trig, detail)

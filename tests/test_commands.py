@@ -18,7 +18,7 @@ from companion.commands import (
     parse_command,
 )
 from companion.core.params import TargetModelParams, TrackerParams
-from companion.schemas import load_schema, validate
+from companion.schemas import json_schema, load_schema, validate
 
 
 def cmd(**doc: object) -> bytes:
@@ -30,7 +30,7 @@ def test_simple_commands(name: str) -> None:
     c = parse_command(cmd(id="a1", command=name))
     assert c == Command("a1", CommandKind(name))
     assert parse_command(cmd(id="a1", command=name, params={})) == c
-    assert validate(json.loads(cmd(id="a1", command=name)), load_schema("cmd")) == []
+    assert validate(json.loads(cmd(id="a1", command=name)), "cmd") == []
 
 
 def test_set_command() -> None:
@@ -57,7 +57,7 @@ def test_settable_keys_exist_in_their_sections() -> None:
 
 
 def test_settable_table_matches_the_cmd_schema() -> None:
-    props = load_schema("cmd")["properties"]["params"]["properties"]
+    props = load_schema("cmd")["$defs"]["SetParams"]["properties"]
     assert set(props) == set(SETTABLE)
     for key, spec in SETTABLE.items():
         assert (props[key]["minimum"], props[key]["maximum"]) == (spec.lo, spec.hi)
@@ -71,22 +71,22 @@ REJECTED: list[tuple[bytes | str, str | None, str]] = [
     (b'"start"', None, "expected a JSON object, got string"),
     (b"[1, 2]", None, "expected a JSON object, got array"),
     (b"null", None, "expected a JSON object, got null"),
-    (cmd(command="start"), None, "missing field 'id'"),
-    (cmd(id=7, command="start"), None, "'id' must be a string"),
-    (cmd(id="", command="start"), None, "'id' must be a string"),
-    (cmd(id="a b", command="start"), None, "'id' must be a string"),
-    (cmd(id="x" * 65, command="start"), None, "'id' must be a string"),
-    (cmd(id="a", command="start", extra=1), "a", "unknown field(s): extra"),
-    (cmd(id="a"), "a", "missing field 'command'"),
-    (cmd(id="a", command=3), "a", "'command' must be a string, got number"),
-    (cmd(id="a", command="START"), "a", "unknown command 'START'"),
-    (cmd(id="a", command="arm"), "a", "unknown command 'arm'"),
-    (cmd(id="a", command="start", params=[]), "a", "'params' must be an object, got array"),
+    (cmd(command="start"), None, "id: missing"),
+    (cmd(id=7, command="start"), None, "id: expected a string, got number 7"),
+    (cmd(id="", command="start"), None, "id: must be 1-64 letters, digits or '_.:-', got ''"),
+    (cmd(id="a b", command="start"), None, "id: must be 1-64 letters"),
+    (cmd(id="x" * 65, command="start"), None, "id: must be 1-64 letters"),
+    (cmd(id="a", command="start", extra=1), "a", "extra: unknown field (known: id, command, params)"),
+    (cmd(id="a"), "a", "command: missing"),
+    (cmd(id="a", command=3), "a", "command: expected a string, got number 3"),
+    (cmd(id="a", command="START"), "a", "command: must be one of start, stop, hold, land, set, got 'START'"),
+    (cmd(id="a", command="arm"), "a", "command: must be one of"),
+    (cmd(id="a", command="start", params=[]), "a", "params: expected an object, got array"),
     (cmd(id="a", command="land", params={"offset_m": 1}), "a", "takes no params"),
     (cmd(id="a", command="set"), "a", "'set' needs params"),
     (cmd(id="a", command="set", params={}), "a", "'set' needs params"),
-    (cmd(id="a", command="set", params={"kind": "baseline"}), "a", "params.kind: not settable"),
-    (cmd(id="a", command="set", params={"pursuer_v_max_m_s": 9}), "a", "params.pursuer_v_max_m_s: not settable"),
+    (cmd(id="a", command="set", params={"kind": "baseline"}), "a", "params.kind: unknown field (known fields of [params]: offset_m,"),
+    (cmd(id="a", command="set", params={"pursuer_v_max_m_s": 9}), "a", "params.pursuer_v_max_m_s: unknown field"),
     (cmd(id="a", command="set", params={"offset_m": "1"}), "a", "params.offset_m: expected a number, got string"),
     (cmd(id="a", command="set", params={"offset_m": True}), "a", "params.offset_m: expected a number, got boolean"),
     (cmd(id="a", command="set", params={"offset_m": None}), "a", "expected a number, got null"),
@@ -94,16 +94,16 @@ REJECTED: list[tuple[bytes | str, str | None, str]] = [
     (
         cmd(id="a", command="set", params={"offset_m": 0.49}),
         "a",
-        "params.offset_m: must be within [0.5, 3] m, got 0.49",
+        "params.offset_m: must be >= 0.5 and <= 3, got 0.49",
     ),
-    (cmd(id="a", command="set", params={"offset_m": 3.01}), "a", "must be within [0.5, 3] m"),
-    (cmd(id="a", command="set", params={"offset_m": -1}), "a", "must be within"),
-    (cmd(id="a", command="set", params={"vmax_axis_m_s": 1e9}), "a", "must be within [0.1, 2] m/s"),
+    (cmd(id="a", command="set", params={"offset_m": 3.01}), "a", "params.offset_m: must be >= 0.5 and <= 3, got 3.01"),
+    (cmd(id="a", command="set", params={"offset_m": -1}), "a", "must be >= 0.5"),
+    (cmd(id="a", command="set", params={"vmax_axis_m_s": 1e9}), "a", "params.vmax_axis_m_s: must be >= 0.1 and <= 2, got 1000000000"),
     (b'{"id": "a", "command": "set", "params": {"offset_m": NaN}}', None, "not valid JSON"),
     (b'{"id": "a", "command": "set", "params": {"offset_m": Infinity}}', None, "not valid JSON"),
-    (b'{"id": "a", "command": "set", "params": {"offset_m": 1e999}}', "a", "must be within"),
+    (b'{"id": "a", "command": "set", "params": {"offset_m": 1e999}}', "a", "must be a finite number, got inf"),
     # one bad key among good ones: the whole command is rejected (never half-applied)
-    (cmd(id="a", command="set", params={"offset_m": 1.5, "gain_1_s": 99}), "a", "params.gain_1_s: must be within"),
+    (cmd(id="a", command="set", params={"offset_m": 1.5, "gain_1_s": 99}), "a", "params.gain_1_s: must be >= 0.2 and <= 3, got 99"),
     (b"{" + b" " * MAX_PAYLOAD_BYTES + b"}", None, "payload too large"),
 ]
 
@@ -119,22 +119,16 @@ def test_malformed_or_out_of_range_commands_are_rejected(payload: bytes | str, c
     assert "\n" not in ei.value.message
     ack = json.loads(ack_json(ei.value.command_id, ei.value.message))
     assert ack == {"id": cid, "ok": False, "error": ei.value.message}
-    assert validate(ack, load_schema("ack")) == []
+    assert validate(ack, "ack") == []
 
 
-def test_rejected_payloads_also_fail_the_cmd_schema() -> None:
-    """The schema and the validator agree on what a command is (for payloads that are JSON objects)."""
-    schema = load_schema("cmd")
-    for payload, _, fragment in REJECTED:
-        try:
-            doc = json.loads(payload)
-        except ValueError:
-            continue
-        if not isinstance(doc, dict) or "takes no params" in fragment or "needs params" in fragment:
-            continue  # the schema does not tie params to the command kind
-        if "too large" in fragment or "1e999" in str(payload):
-            continue
-        assert validate(doc, schema) != [], payload
+def test_the_committed_schema_files_are_generated_from_the_models() -> None:
+    """companion/schemas/*.json (what ground tools read) cannot drift from the models the service validates with."""
+    from companion.schemas.__main__ import main as regenerate
+
+    for name in ("status", "event", "cmd", "ack"):
+        assert load_schema(name) == json_schema(name), f"run python -m companion.schemas ({name}.json is stale)"
+    assert regenerate(["--check"]) == 0
 
 
 def test_unauthorised_commands() -> None:
@@ -167,12 +161,12 @@ def test_ack_payload() -> None:
     assert ack_payload("a") == {"id": "a", "ok": True, "error": None}
     assert ack_payload(None, "bad") == {"id": None, "ok": False, "error": "bad"}
     assert json.loads(ack_json("a")) == {"id": "a", "ok": True, "error": None}
-    assert validate(ack_payload("a"), load_schema("ack")) == []
+    assert validate(ack_payload("a"), "ack") == []
 
 
-def test_the_schema_validator_finds_each_kind_of_violation() -> None:
-    """The hand-written validator used by the MQTT tests can fail."""
-    status = load_schema("status")
+def test_the_payload_validator_finds_each_kind_of_violation() -> None:
+    """The validator the MQTT tests check payloads with can fail, with one line naming the field and the value."""
+    status = "status"
     good = {
         "t_s": 1.0,
         "state": "tracking",
@@ -185,25 +179,25 @@ def test_the_schema_validator_finds_each_kind_of_violation() -> None:
     }
     assert validate(good, status) == []
     bad = [
-        ({**good, "t_s": "1"}, "expected number"),
-        ({**good, "state": "flying"}, "not one of"),
-        ({**good, "visible": 1}, "expected boolean"),
-        ({**good, "pursuer_ned_m": [0.0, 0.0]}, "fewer than 3"),
-        ({**good, "pursuer_ned_m": [0.0, 0.0, 1.0, 2.0]}, "more than 3"),
-        ({**good, "pursuer_ned_m": [0.0, "x", 1.0]}, "$.pursuer_ned_m[1]"),
-        ({**good, "ftv": 1.5}, "maximum"),
-        ({**good, "ftv": float("nan")}, "expected number"),
-        ({**good, "extra": 1}, "unexpected property 'extra'"),
-        ({k: v for k, v in good.items() if k != "mode"}, "missing required 'mode'"),
+        ({**good, "t_s": "1"}, "t_s: expected a number, got string '1'"),
+        ({**good, "state": "flying"}, "state: must be one of waiting_for_autopilot, ready,"),
+        ({**good, "visible": 1}, "visible: expected true or false, got number 1"),
+        ({**good, "pursuer_ned_m": [0.0, 0.0]}, "pursuer_ned_m: expected an array of 3 numbers, got 2 values"),
+        ({**good, "pursuer_ned_m": [0.0, 0.0, 1.0, 2.0]}, "pursuer_ned_m: expected an array of 3 numbers, got 4"),
+        ({**good, "pursuer_ned_m": [0.0, "x", 1.0]}, "pursuer_ned_m: [1]: expected a number, got string 'x'"),
+        ({**good, "ftv": 1.5}, "ftv: must be >= 0 and <= 1, got 1.5"),
+        ({**good, "ftv": float("nan")}, "ftv: must be a finite number, got nan"),
+        ({**good, "extra": 1}, "extra: unknown field"),
+        ({k: v for k, v in good.items() if k != "mode"}, "mode: missing"),
     ]
     for doc, fragment in bad:
         errors = validate(doc, status)
         assert any(fragment in e for e in errors), (doc, errors)
-    assert any("does not match" in e for e in validate({"id": "a b", "command": "hold"}, load_schema("cmd")))
+    assert validate({"id": "a b", "command": "hold"}, "cmd") == ["id: must be 1-64 letters, digits or '_.:-', got 'a b'"]
 
 
 def test_status_mode_enum_is_the_cores_mode() -> None:
     from companion.core.types import Mode, SwitchReason
 
-    assert load_schema("status")["properties"]["mode"]["enum"] == [m.value for m in Mode]
+    assert load_schema("status")["$defs"]["Mode"]["enum"] == [m.value for m in Mode]
     assert {r.value for r in SwitchReason}  # names used in mode_switch events (data.reason)

@@ -9,7 +9,7 @@ import pytest
 from mosquitto import mosquitto_available
 
 from companion.core.params import TrackerParams
-from companion.schemas import load_schema, validate
+from companion.schemas import validate
 from svt_sim.fullstack import FullStackConfig, interval_stats, run_fullstack
 from svt_sim.lockstep import SimConfig, run_flight
 
@@ -64,7 +64,7 @@ def test_full_stack_flight_tracks_like_the_lockstep_simulator(tmp_path: Path) ->
     assert fs.service_summary["setpoints"] > 0.9 * 50.0 * DURATION_S
 
     # status at the configured rate, every message valid; events valid
-    status_schema, event_schema = load_schema("status"), load_schema("event")
+    status_schema, event_schema = "status", "event"
     assert len(fs.status) > 0.8 * STATUS_RATE_HZ * (DURATION_S + 5.0)
     bad = [(s, err) for s in fs.status if (err := validate(s, status_schema))]
     assert bad == []

@@ -32,7 +32,7 @@ from companion.adapters.mqtt_bridge import (
 from companion.commands import Command, CommandKind
 from companion.config import ConfigError, MqttConfig, MqttTlsConfig, parse_config
 from companion.core.types import Mode
-from companion.schemas import load_schema, validate
+from companion.schemas import validate
 
 pytestmark = pytest.mark.timeout(120)
 
@@ -147,7 +147,7 @@ def broker(tmp_path: Path) -> Any:
 
 @needs_broker
 def test_status_arrives_at_rate_and_validates(broker: Mosquitto) -> None:
-    schema = load_schema("status")
+    schema = "status"
     calls = 0
 
     def source() -> StatusSnapshot:
@@ -197,7 +197,7 @@ def test_no_status_while_the_source_has_none_and_a_failing_source_does_not_stop_
 
 @needs_broker
 def test_events_are_published_in_order_and_validate(broker: Mosquitto) -> None:
-    schema = load_schema("event")
+    schema = "event"
 
     async def main() -> None:
         async with ground(broker) as (_, inbox):
@@ -293,7 +293,7 @@ async def send(client: aiomqtt.Client, payload: bytes | dict[str, Any], *, retai
 
 @needs_broker
 def test_commands_are_validated_handed_over_and_acked(broker: Mosquitto) -> None:
-    schema = load_schema("ack")
+    schema = "ack"
     handled: list[Command] = []
 
     async def handler(cmd: Command) -> str | None:
@@ -589,13 +589,13 @@ def test_payload_builders_report_unknown_as_null_and_validate() -> None:
     doc = s.to_payload()
     assert doc["target_ned_m"] is None and doc["pursuer_ned_m"] is None and doc["setpoint_ned_m_s"] is None
     assert doc["ftv"] is None and doc["mode"] == "lost"
-    assert validate(doc, load_schema("status")) == []
+    assert validate(doc, "status") == []
     json.dumps(doc, allow_nan=False)
     e = Event.make(3.0, EventKind.MODE_SWITCH, "m" * 2000, reason=Mode.SEARCH, n=3, x=math.nan)
     doc = e.to_payload(dropped_before=4)
     assert doc["data"] == {"n": 3, "reason": "search", "x": None} and doc["dropped_before"] == 4
     assert len(str(doc["message"])) == 1024
-    assert validate(doc, load_schema("event")) == []
+    assert validate(doc, "event") == []
 
 
 def test_post_event_drops_the_oldest_when_full() -> None:

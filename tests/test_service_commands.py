@@ -16,7 +16,7 @@ import pytest
 from mosquitto import mosquitto_available
 
 from companion.flightlog import read_flight_log
-from companion.schemas import load_schema, validate
+from companion.schemas import validate
 from svt_sim.fullstack import Flight, fly, stop_service, wait_state
 
 pytestmark = [
@@ -61,7 +61,7 @@ BAD: list[tuple[bytes | dict[str, Any], str | None, str]] = [
 
 @pytest.mark.slow
 def test_bad_commands_change_nothing_a_valid_set_moves_the_standoff_and_hold_holds(tmp_path: Path) -> None:
-    ack_schema = load_schema("ack")
+    ack_schema = "ack"
     with fly(tmp_path, ['mqtt.allowed_commands=["start", "stop", "hold", "set"]']) as f:
         assert f.listener is not None
         time.sleep(4.0)  # settle on the 1.0 m standoff

@@ -1,17 +1,23 @@
-"""Parameters of the pure core: frozen, validated at construction, with units in the names.
+"""Parameters of the pure core: frozen, validated at construction, with units in the names and limits on the fields.
 
 Defaults follow the paper's set-up (section 4) and PX4's defaults where the paper is silent; each says where it
-comes from. The service builds these from its TOML config; the lockstep simulator from its flags.
+comes from. The service builds these from its TOML config (whose keys they are, with the same limits); the lockstep
+simulator from its flags. A bad value raises pydantic's ValidationError (a ValueError);
+companion.core.validation.problems() words it as one line per key.
 """
 
 from __future__ import annotations
 
-import math
+import enum
 from collections.abc import Sequence
-from dataclasses import dataclass, field
+from typing import Annotated
 
 import numpy as np
 from numpy.typing import NDArray
+from pydantic import Field, model_validator
+from pydantic.dataclasses import dataclass
+
+from companion.core.validation import MODEL_CONFIG, FieldProblem, Matches
 
 __all__ = [
     "EstimatorParams",
@@ -20,52 +26,57 @@ __all__ = [
     "SafetyParams",
     "ShaperParams",
     "TargetModelParams",
+    "TrackerKind",
     "TrackerParams",
 ]
 
 
-def _require(cond: bool, msg: str) -> None:
-    if not cond:
-        raise ValueError(msg)
+class TrackerKind(str, enum.Enum):
+    """Which tracker flies. The values are the config's and the CLIs' spellings."""
+
+    SVT = "svt"  # the paper's Switched Visual Tracker
+    BASELINE = "baseline"  # the paper's baseline: visual tracking only, hold on loss
+
+    def __str__(self) -> str:
+        return self.value
 
 
-def _finite(*xs: float) -> bool:
-    return all(math.isfinite(x) for x in xs)
+_Coord = Annotated[float, Field(ge=-10_000.0, le=10_000.0)]  # a geofence limit, m
+_Accel = Annotated[float, Field(ge=0.0, le=50.0)]  # m/s^2, 0 allowed (an axis the target cannot move on)
+_PosAccel = Annotated[float, Field(gt=0.0, le=50.0)]  # m/s^2
+_Jerk = Annotated[float, Field(gt=0.0, le=500.0)]  # m/s^3
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, config=MODEL_CONFIG)
 class Geofence:
     """An axis-aligned box in local NED, given as north/east limits and altitude (= -down) limits, metres.
 
     Default: the paper's 5.6 x 5.4 x 3 m room shrunk by 0.3 m on every side.
     """
 
-    north_min_m: float = -2.5
-    north_max_m: float = 2.5
-    east_min_m: float = -2.4
-    east_max_m: float = 2.4
-    alt_min_m: float = 0.3
-    alt_max_m: float = 2.7
+    north_min_m: _Coord = -2.5
+    north_max_m: _Coord = 2.5
+    east_min_m: _Coord = -2.4
+    east_max_m: _Coord = 2.4
+    alt_min_m: _Coord = 0.3
+    alt_max_m: _Coord = 2.7
 
-    def __post_init__(self) -> None:
-        _require(
-            _finite(
-                self.north_min_m, self.north_max_m, self.east_min_m, self.east_max_m, self.alt_min_m, self.alt_max_m
-            ),
-            "geofence limits must be finite numbers",
-        )
-        _require(self.north_min_m < self.north_max_m, "geofence north_min must be below north_max")
-        _require(self.east_min_m < self.east_max_m, "geofence east_min must be below east_max")
-        _require(self.alt_min_m < self.alt_max_m, "geofence alt_min must be below alt_max")
+    @model_validator(mode="after")
+    def _min_below_max(self) -> Geofence:
+        for axis in ("north", "east", "alt"):
+            lo, hi = getattr(self, f"{axis}_min_m"), getattr(self, f"{axis}_max_m")
+            if not lo < hi:
+                raise FieldProblem([(f"{axis}_max_m", f"must be > {{here}}.{axis}_min_m ({lo:g}), got {hi:g}")])
+        return self
 
     @staticmethod
     def parse(text: str) -> Geofence:
         """'N_MIN,N_MAX,E_MIN,E_MAX,ALT_MIN,ALT_MAX' (metres)."""
         parts = [p.strip() for p in text.split(",")]
-        _require(
-            len(parts) == 6,
-            f"geofence needs 6 comma-separated numbers N_MIN,N_MAX,E_MIN,E_MAX,ALT_MIN,ALT_MAX, got {text!r}",
-        )
+        if len(parts) != 6:
+            raise ValueError(
+                f"geofence needs 6 comma-separated numbers N_MIN,N_MAX,E_MIN,E_MAX,ALT_MIN,ALT_MAX, got {text!r}"
+            )
         try:
             vals = [float(p) for p in parts]
         except ValueError:
@@ -90,127 +101,92 @@ class Geofence:
         return (self.north_max_m, self.east_max_m, -self.alt_min_m)
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, config=MODEL_CONFIG)
 class MarkerParams:
     """The ArUco marker on the target's back. Reference: DICT_4X4_50, id 0, 0.16 m."""
 
-    dictionary: str = "DICT_4X4_50"
-    marker_id: int = 0
-    size_m: float = 0.16
-
-    def __post_init__(self) -> None:
-        _require(self.dictionary.startswith("DICT_"), f"unknown ArUco dictionary {self.dictionary!r}")
-        _require(self.marker_id >= 0, f"marker id must be >= 0, got {self.marker_id}")
-        _require(_finite(self.size_m) and self.size_m > 0, f"marker size must be > 0 m, got {self.size_m}")
+    dictionary: Annotated[
+        str, Field(pattern=r"^DICT_[A-Z0-9_]+$"), Matches("an OpenCV ArUco dictionary, e.g. DICT_4X4_50")
+    ] = "DICT_4X4_50"
+    marker_id: int = Field(0, ge=0, le=999)
+    size_m: float = Field(0.16, ge=0.01, le=5.0)  # edge length of the black square
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, config=MODEL_CONFIG)
 class EstimatorParams:
     """Kalman filter on target [p, v] in NED (constant-velocity model driven by white acceleration noise)."""
 
-    accel_noise_m_s2: float = 2.0  # process noise: the target model's acceleration bound
-    meas_sigma_m: float = 0.01  # position noise at 1 m range; grows with range squared (PnP depth error)
-    meas_sigma_min_m: float = 0.005
-    gate_chi2: float = 16.27  # chi-square 3 dof at p = 0.999: a detection outside is rejected and counted
-    init_vel_sigma_m_s: float = 1.0
-    max_gate_rejections: int = 5  # after this many rejections in a row, re-initialise on the detection
-    reset_after_s: float = 5.0  # an estimate older than this is re-initialised by the next detection
-
-    def __post_init__(self) -> None:
-        _require(_finite(self.accel_noise_m_s2) and self.accel_noise_m_s2 > 0, "estimator accel noise must be > 0")
-        _require(_finite(self.meas_sigma_m) and self.meas_sigma_m > 0, "estimator meas sigma must be > 0")
-        _require(self.gate_chi2 > 0, "estimator gate must be > 0")
+    accel_noise_m_s2: float = Field(2.0, gt=0.0, le=100.0)  # process noise: the target model's acceleration bound
+    # position noise at 1 m range, m; grows with range squared (PnP depth error)
+    meas_sigma_m: float = Field(0.01, gt=0.0, le=10.0)
+    meas_sigma_min_m: float = Field(0.005, ge=0.0, le=10.0)
+    # chi-square 3 dof at p = 0.999: a detection outside is rejected and counted
+    gate_chi2: float = Field(16.27, gt=0.0, le=1000.0)
+    init_vel_sigma_m_s: float = Field(1.0, gt=0.0, le=100.0)
+    # after this many rejections in a row, re-initialise on the detection
+    max_gate_rejections: int = Field(5, ge=1, le=1000)
+    reset_after_s: float = Field(5.0, gt=0.0, le=600.0)  # an estimate older than this is re-initialised
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, config=MODEL_CONFIG)
 class TargetModelParams:
     """What the pursuer assumes the target can do (paper section 4): a double integrator, |a| <= a_max per axis."""
 
-    a_max_m_s2: tuple[float, float, float] = (2.0, 2.0, 2.0)
-    t_recovery_s: float = 1.5  # t_R
-    sigma_widen: float = 2.0  # the reach box is widened by this many standard deviations of the estimate
+    a_max_m_s2: tuple[_Accel, _Accel, _Accel] = (2.0, 2.0, 2.0)
+    t_recovery_s: float = Field(1.5, gt=0.0, le=30.0)  # t_R
+    sigma_widen: float = Field(2.0, ge=0.0, le=10.0)  # the reach box is widened by this many standard deviations
     # Where the target can be at all (the reach box is clipped to it): the paper's 5.6 x 5.4 x 3 m room. None: nowhere
     # known (outdoors), only the ground (altitude >= 0) clips.
-    arena: Geofence | None = field(default_factory=lambda: Geofence(-2.8, 2.8, -2.7, 2.7, 0.0, 3.0))
-
-    def __post_init__(self) -> None:
-        _require(
-            len(self.a_max_m_s2) == 3 and all(_finite(a) and a >= 0 for a in self.a_max_m_s2),
-            "target a_max must be three numbers >= 0 (m/s^2)",
-        )
-        _require(
-            _finite(self.t_recovery_s) and self.t_recovery_s > 0, f"t_recovery must be > 0 s, got {self.t_recovery_s}"
-        )
+    arena: Geofence | None = Field(default_factory=lambda: Geofence(-2.8, 2.8, -2.7, 2.7, 0.0, 3.0))
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, config=MODEL_CONFIG)
 class TrackerParams:
     """The SVT mode machine and the visual-mode tracking controller."""
 
-    kind: str = "svt"  # "svt" or "baseline"
-    offset_m: float = 1.0  # wanted distance to the target along the camera axis
-    vmax_axis_m_s: float = 1.0  # paper's vmax: speed limit along the camera axis in visual mode
-    gain_1_s: float = 1.5  # proportional gain on the position error, 1/s
-    feedforward: float = 1.0  # fraction of the target's estimated velocity fed forward
-    loss_confirm_s: float = 0.05  # predicted out of view and undetected for this long -> recovery
-    detection_timeout_s: float = 1.0  # undetected this long -> recovery, even if its reach still fits the image
-    frame_timeout_s: float = 0.25  # no frame at all this long (camera stalled): the time counts as undetected
-    image_margin_px: float = 4.0  # a prediction this close to the image border counts as leaving view
-    recovery_margin_px: float = 20.0  # the recovery pose keeps the reach box this far inside the image
-    recovery_timeout_factor: float = 1.5  # recovery ends after this many t_R without reacquiring
-    search_timeout_s: float = 6.0  # then search from the growing reach set, then hold and report lost
-    search_horizon_max_s: float = 4.0  # the search's reach box stops growing here
-    pursuer_v_max_m_s: float = 3.0  # used by the recoverability check (Definition 1)
-    pursuer_a_max_m_s2: float = 3.0
-
-    def __post_init__(self) -> None:
-        _require(self.kind in ("svt", "baseline"), f"tracker kind must be 'svt' or 'baseline', got {self.kind!r}")
-        _require(_finite(self.offset_m) and self.offset_m > 0, f"offset must be > 0 m, got {self.offset_m}")
-        _require(
-            _finite(self.vmax_axis_m_s) and self.vmax_axis_m_s > 0, f"vmax must be > 0 m/s, got {self.vmax_axis_m_s}"
-        )
-        _require(_finite(self.gain_1_s) and self.gain_1_s > 0, "tracker gain must be > 0")
-        _require(0 <= self.feedforward <= 1.5, "tracker feedforward must be within [0, 1.5]")
-        _require(self.loss_confirm_s >= 0 and self.detection_timeout_s > 0, "tracker loss timers must be >= 0")
+    kind: TrackerKind = TrackerKind.SVT
+    offset_m: float = Field(1.0, gt=0.0, le=20.0)  # wanted distance to the target along the camera axis
+    vmax_axis_m_s: float = Field(1.0, gt=0.0, le=20.0)  # paper's vmax: speed limit along the camera axis (visual)
+    gain_1_s: float = Field(1.5, gt=0.0, le=20.0)  # proportional gain on the position error, 1/s
+    feedforward: float = Field(1.0, ge=0.0, le=1.5)  # fraction of the target's estimated velocity fed forward
+    loss_confirm_s: float = Field(0.05, ge=0.0, le=5.0)  # predicted out of view and undetected this long -> recovery
+    # undetected this long -> recovery, even if its reach still fits the image
+    detection_timeout_s: float = Field(1.0, gt=0.0, le=10.0)
+    # no frame at all this long (camera stalled): the time counts as undetected
+    frame_timeout_s: float = Field(0.25, gt=0.0, le=10.0)
+    image_margin_px: float = Field(4.0, ge=0.0, le=500.0)  # a prediction this close to the border is leaving view
+    recovery_margin_px: float = Field(20.0, ge=0.0, le=500.0)  # the recovery pose keeps the reach box this far inside
+    recovery_timeout_factor: float = Field(1.5, gt=0.0, le=20.0)  # recovery ends after this many t_R
+    search_timeout_s: float = Field(6.0, ge=0.0, le=600.0)  # then search from the growing reach set, then hold, lost
+    search_horizon_max_s: float = Field(4.0, gt=0.0, le=60.0)  # the search's reach box stops growing here
+    pursuer_v_max_m_s: float = Field(3.0, gt=0.0, le=30.0)  # used by the recoverability check (Definition 1)
+    pursuer_a_max_m_s2: float = Field(3.0, gt=0.0, le=30.0)
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, config=MODEL_CONFIG)
 class ShaperParams:
     """Ruckig velocity shaping. Defaults: PX4's multicopter defaults MPC_ACC_HOR = 3 m/s^2 and MPC_ACC_DOWN_MAX =
     3 m/s^2 (up: 4) on every axis, so the companion is not the vehicle's bottleneck; jerk 15 m/s^3 reaches full
     acceleration in 0.2 s."""
 
-    dt_s: float = 0.02  # the control period
-    a_max_m_s2: tuple[float, float, float] = (3.0, 3.0, 3.0)
-    j_max_m_s3: tuple[float, float, float] = (15.0, 15.0, 15.0)
-
-    def __post_init__(self) -> None:
-        _require(_finite(self.dt_s) and self.dt_s > 0, f"shaper dt must be > 0 s, got {self.dt_s}")
-        _require(all(_finite(a) and a > 0 for a in self.a_max_m_s2), "shaper a_max must be > 0")
-        _require(all(_finite(j) and j > 0 for j in self.j_max_m_s3), "shaper j_max must be > 0")
+    dt_s: float = Field(0.02, gt=0.0, le=1.0)  # the control period (the service derives it from control.rate_hz)
+    a_max_m_s2: tuple[_PosAccel, _PosAccel, _PosAccel] = (3.0, 3.0, 3.0)
+    j_max_m_s3: tuple[_Jerk, _Jerk, _Jerk] = (15.0, 15.0, 15.0)
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, config=MODEL_CONFIG)
 class SafetyParams:
     """Last word before a setpoint: geofence, speed limits, stale / NaN input."""
 
-    geofence: Geofence = field(default_factory=Geofence)
-    v_max_h_m_s: float = 3.0  # horizontal speed limit
-    v_max_up_m_s: float = 1.5
-    v_max_down_m_s: float = 1.0
+    geofence: Geofence = Field(default_factory=Geofence)
+    v_max_h_m_s: float = Field(3.0, gt=0.0, le=20.0)  # horizontal speed limit
+    v_max_up_m_s: float = Field(1.5, gt=0.0, le=10.0)
+    v_max_down_m_s: float = Field(1.0, gt=0.0, le=10.0)
     # The geofence brake: the speed toward a wall is limited so that a vehicle with this velocity response lag
     # stops before it (see companion/core/safety.py). PX4 multirotors: 0.2-0.4 s.
-    response_lag_s: float = 0.3
-    brake_accel_m_s2: float = 2.0  # deceleration counted on near a wall (below MPC_ACC_HOR, leaving room for wind)
-    wall_margin_m: float = 0.05  # distance kept from a wall
-    return_speed_m_s: float = 0.3  # speed back inside when outside the fence
-    stale_pursuer_s: float = 0.2  # pursuer telemetry older than this -> hold
-
-    def __post_init__(self) -> None:
-        _require(
-            all(_finite(v) and v > 0 for v in (self.v_max_h_m_s, self.v_max_up_m_s, self.v_max_down_m_s)),
-            "speed limits must be > 0 m/s",
-        )
-        for name in ("response_lag_s", "brake_accel_m_s2", "return_speed_m_s"):
-            _require(_finite(getattr(self, name)) and getattr(self, name) > 0, f"safety {name} must be > 0")
-        _require(_finite(self.wall_margin_m) and self.wall_margin_m >= 0, "safety wall_margin_m must be >= 0")
+    response_lag_s: float = Field(0.3, gt=0.0, le=5.0)
+    # deceleration counted on near a wall (below MPC_ACC_HOR, leaving room for wind)
+    brake_accel_m_s2: float = Field(2.0, gt=0.0, le=20.0)
+    wall_margin_m: float = Field(0.05, ge=0.0, le=10.0)  # distance kept from a wall
+    return_speed_m_s: float = Field(0.3, gt=0.0, le=5.0)  # speed back inside when outside the fence
+    stale_pursuer_s: float = Field(0.2, gt=0.0, le=10.0)  # pursuer telemetry older than this -> hold

@@ -8,13 +8,14 @@ companion.core.validation.problems() words it as one line per key.
 
 from __future__ import annotations
 
+import dataclasses
 import enum
 from collections.abc import Sequence
 from typing import Annotated
 
 import numpy as np
 from numpy.typing import NDArray
-from pydantic import Field, model_validator
+from pydantic import Field, field_validator, model_validator
 from pydantic.dataclasses import dataclass
 
 from companion.core.validation import MODEL_CONFIG, FieldProblem, Matches
@@ -128,6 +129,9 @@ class EstimatorParams:
     reset_after_s: float = Field(5.0, gt=0.0, le=600.0)  # an estimate older than this is re-initialised
 
 
+_ROOM = Geofence(-2.8, 2.8, -2.7, 2.7, 0.0, 3.0)  # the paper's 5.6 x 5.4 x 3 m room
+
+
 @dataclass(frozen=True, config=MODEL_CONFIG)
 class TargetModelParams:
     """What the pursuer assumes the target can do (paper section 4): a double integrator, |a| <= a_max per axis."""
@@ -137,7 +141,17 @@ class TargetModelParams:
     sigma_widen: float = Field(2.0, ge=0.0, le=10.0)  # the reach box is widened by this many standard deviations
     # Where the target can be at all (the reach box is clipped to it): the paper's 5.6 x 5.4 x 3 m room. None: nowhere
     # known (outdoors), only the ground (altitude >= 0) clips.
-    arena: Geofence | None = Field(default_factory=lambda: Geofence(-2.8, 2.8, -2.7, 2.7, 0.0, 3.0))
+    arena: Geofence | None = Field(default_factory=lambda: _ROOM)
+
+    @field_validator("arena", mode="before")
+    @classmethod
+    def _arena_from_document(cls, v: object) -> object:
+        # A TOML/JSON document says "none" for no arena; a partial table starts from the room, not Geofence().
+        if v in ("none", ""):
+            return None
+        if isinstance(v, dict):
+            return {f.name: getattr(_ROOM, f.name) for f in dataclasses.fields(Geofence)} | v
+        return v
 
 
 @dataclass(frozen=True, config=MODEL_CONFIG)

@@ -21,6 +21,7 @@ from typing import TYPE_CHECKING, NoReturn
 
 from calibration.board import PAGE_SIZES_MM, BoardSpec, write_board, write_marker
 from calibration.solve import CalibrationError, SolveParams, calibrate, detect_views, load_images
+from companion.core.geometry import DistortionModel
 
 if TYPE_CHECKING:
     from companion.adapters.frames import FrameSource
@@ -316,7 +317,12 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("images", nargs="+", help="image files, folders or globs")
     _board_args(s)
     s.add_argument("--out", required=True, help="camera_info YAML to write, e.g. camera.yaml")
-    s.add_argument("--model", choices=("plumb_bob", "fisheye"), default="plumb_bob", help="distortion model")
+    s.add_argument(
+        "--model",
+        choices=[m.value for m in DistortionModel],
+        default=DistortionModel.PLUMB_BOB.value,
+        help="distortion model",
+    )
     s.add_argument("--k-coefficients", type=int, choices=(2, 3), default=2, help="plumb_bob radial terms (2)")
     s.add_argument("--min-views", type=_positive(int, "--min-views"), default=10, help="usable views needed (10)")
     s.add_argument("--camera-name", default="pursuer_camera", help="camera_name in the file")
@@ -341,12 +347,12 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
     from companion.adapters.frames import FrameSourceError
+    from companion.core.validation import one_line
 
     try:
         return int(args.func(args))
     except (UserError, CalibrationError, FrameSourceError, ValueError, TimeoutError, OSError) as exc:
-        msg = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
-        print(f"{PROG} {args.command}: error: {msg}", file=sys.stderr)
+        print(f"{PROG} {args.command}: error: {one_line(exc)}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:
         print(f"{PROG} {args.command}: interrupted", file=sys.stderr)

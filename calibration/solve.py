@@ -20,7 +20,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from calibration.board import BoardSpec
-from companion.core.geometry import CameraModel
+from companion.core.geometry import CameraModel, DistortionModel
 
 __all__ = [
     "Calibration",
@@ -46,7 +46,7 @@ class CalibrationError(ValueError):
 class SolveParams:
     """How to solve. Defaults follow ROS's camera_calibration (two radial coefficients) and OpenCV's advice."""
 
-    model: str = "plumb_bob"  # or "fisheye"
+    model: DistortionModel = DistortionModel.PLUMB_BOB
     k_coefficients: int = 2  # plumb_bob radial terms: 2 (k3 fixed at 0, robust with few views) or 3 (wide lenses)
     min_views: int = 10
     min_corners: int = 8  # a view with fewer ChArUco corners is not used
@@ -55,8 +55,11 @@ class SolveParams:
     max_rejected_fraction: float = 0.3
 
     def __post_init__(self) -> None:
-        if self.model not in ("plumb_bob", "fisheye"):
-            raise ValueError(f"camera model must be plumb_bob or fisheye, got {self.model!r}")
+        try:
+            object.__setattr__(self, "model", DistortionModel(self.model))
+        except ValueError:
+            choices = " or ".join(m.value for m in DistortionModel)
+            raise ValueError(f"camera model must be {choices}, got {self.model!r}") from None
         if self.k_coefficients not in (2, 3):
             raise ValueError(f"k coefficients must be 2 or 3, got {self.k_coefficients}")
         if self.min_views < 3:
@@ -183,11 +186,11 @@ def detect_views(spec: BoardSpec, images: Sequence[tuple[str, U8]]) -> list[View
 
 
 def _per_view_rms(
-    model: str, obj: list[F64], img: list[F64], K: F64, D: F64, rvecs: Sequence[F64], tvecs: Sequence[F64]
+    model: DistortionModel, obj: list[F64], img: list[F64], K: F64, D: F64, rvecs: Sequence[F64], tvecs: Sequence[F64]
 ) -> list[float]:
     out = []
     for o, i, r, t in zip(obj, img, rvecs, tvecs, strict=True):
-        if model == "fisheye":
+        if model is DistortionModel.FISHEYE:
             proj, _ = cv2.fisheye.projectPoints(o.reshape(-1, 1, 3), r, t, K, D)
         else:
             proj, _ = cv2.projectPoints(o, r, t, K, D)
@@ -201,7 +204,7 @@ def _solve(
 ) -> tuple[float, F64, F64, list[float], F64 | None]:
     std: F64 | None = None
     try:
-        if params.model == "fisheye":
+        if params.model is DistortionModel.FISHEYE:
             flags = cv2.fisheye.CALIB_RECOMPUTE_EXTRINSIC | cv2.fisheye.CALIB_FIX_SKEW
             crit = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 100, 1e-9)
             o32 = [o.reshape(-1, 1, 3).astype(np.float64) for o in obj]
@@ -283,8 +286,8 @@ def _collinear(obj_m: F64) -> bool:
     return bool(len(s) < 2 or s[1] < 1e-6 * max(s[0], 1e-12))
 
 
-def _camera_model(model: str, K: F64, D: F64, size: tuple[int, int]) -> CameraModel:
-    if model == "fisheye":
+def _camera_model(model: DistortionModel, K: F64, D: F64, size: tuple[int, int]) -> CameraModel:
+    if model is DistortionModel.FISHEYE:
         dist = tuple(float(v) for v in D[:4])
     else:
         d = [float(v) for v in D[:5]] + [0.0] * max(0, 5 - len(D))

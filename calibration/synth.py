@@ -24,7 +24,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from calibration.board import BoardSpec, board_texture, marker_cells
-from companion.core.geometry import CameraModel, rot_x, rot_y, rot_z
+from companion.core.geometry import CameraModel, DistortionModel, rot_x, rot_y, rot_z
 
 __all__ = [
     "LensRenderer",
@@ -79,7 +79,7 @@ class LensRenderer:
         uu, vv = np.meshgrid(us, vs)
         pts = np.stack([uu.ravel(), vv.ravel()], axis=1).reshape(-1, 1, 2)
         crit = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 30, 1e-12)
-        if camera.distortion_model == "fisheye":
+        if camera.distortion_model is DistortionModel.FISHEYE:
             xy = cv2.fisheye.undistortPoints(pts, camera.K, camera.dist_coeffs.reshape(4, 1), criteria=crit)
         else:
             xy = cv2.undistortPoints(pts, camera.K, camera.dist_coeffs, criteria=crit)

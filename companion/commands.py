@@ -54,7 +54,7 @@ def _settable() -> dict[str, Settable]:
     for key, hint in typing.get_type_hints(SetParams, include_extras=True).items():
         (info,) = (m for m in typing.get_args(hint)[1:])
         bounds = {type(m).__name__: m for m in info.metadata}
-        section = "tracker" if key in TrackerParams.__pydantic_fields__ else "target_model"
+        section = "tracker" if key in {f.name for f in dataclasses.fields(TrackerParams)} else "target_model"
         out[key] = Settable(section, float(bounds["Ge"].ge), float(bounds["Le"].le), info.description or "")
     return out
 
@@ -134,14 +134,14 @@ def parse_command(
         raise CommandError(f"command {kind.value!r} is not allowed on this vehicle (mqtt.allowed_commands)", cid)
     fail(4)
     assert msg is not None
-    params = dict(msg.params)
+    params = {k: float(typing.cast(float, v)) for k, v in msg.params.items()}
     if kind is not CommandKind.SET:
         if params:
             raise CommandError(f"command {kind.value!r} takes no params, got {', '.join(sorted(params))}", cid)
         return Command(msg.id, kind)
     if not params:
         raise CommandError(f"'set' needs params, one or more of {', '.join(SETTABLE)}", cid)
-    return Command(msg.id, kind, tuple(sorted((k, float(v)) for k, v in params.items())))
+    return Command(msg.id, kind, tuple(sorted(params.items())))
 
 
 def apply_set(

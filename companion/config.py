@@ -130,14 +130,10 @@ def _check_source(src: str) -> str:
     raise ValueError(f"expected v4l2:DEVICE, gst:PIPELINE, tcp://HOST:PORT or file:PATH, got {src!r}")
 
 
-
-
 FilePath = Annotated[Path, BeforeValidator(_path)]
 OptionalPath = Annotated[Path | None, BeforeValidator(_optional_path)]
 # An MQTT topic level: no wildcards, no separators, so the id cannot widen a subscription.
-TopicLevel = Annotated[
-    str, Field(pattern=r"^[A-Za-z0-9_.-]{1,64}$"), Matches("1-64 letters, digits, '_', '.', '-'")
-]
+TopicLevel = Annotated[str, Field(pattern=r"^[A-Za-z0-9_.-]{1,64}$"), Matches("1-64 letters, digits, '_', '.', '-'")]
 TopicPrefix = Annotated[
     str,
     Field(pattern=r"^[A-Za-z0-9_.-]{1,64}(/[A-Za-z0-9_.-]{1,64}){0,4}$"),
@@ -159,8 +155,8 @@ class AutopilotConfig:
     # A MAVSDK connection URL: udpin://0.0.0.0:14540, udpout://127.0.0.1:PORT, tcpout://HOST:PORT,
     # serial:///dev/ttyTHS1:921600.
     url: Annotated[str, AfterValidator(_check_url)] = "udpin://0.0.0.0:14540"
-    connect_timeout_s: float = Field(30.0, ge=0.5, le=600.0)  # waiting for the first autopilot heartbeat
-    command_timeout_s: float = Field(10.0, ge=0.5, le=120.0)  # arm, takeoff, land, offboard start/stop
+    connect_timeout_s: float = Field(default=30.0, ge=0.5, le=600.0)  # waiting for the first autopilot heartbeat
+    command_timeout_s: float = Field(default=10.0, ge=0.5, le=120.0)  # arm, takeoff, land, offboard start/stop
 
 
 @dataclass(frozen=True, config=MODEL_CONFIG)
@@ -169,21 +165,22 @@ class CameraConfig:
     # "file:video.mp4".
     source: Annotated[str, AfterValidator(_check_source)] = "v4l2:/dev/video0"
     calibration: FilePath = Path("camera_info.yaml")  # ROS camera_info YAML written by svt-calibrate
-    width: int = Field(640, ge=16, le=8192)  # px
-    height: int = Field(480, ge=16, le=8192)  # px
-    fps: float = Field(100.0, ge=1.0, le=1000.0)  # frame rate asked of the camera; the delivered one is measured
+    width: int = Field(default=640, ge=16, le=8192)  # px
+    height: int = Field(default=480, ge=16, le=8192)  # px
+    # frame rate asked of the camera; the delivered one is measured
+    fps: float = Field(default=100.0, ge=1.0, le=1000.0)
     fourcc: Annotated[str, Field(pattern=r"^[A-Za-z0-9 ]{4}$"), Matches("4 characters, e.g. MJPG, YUYV")] = "MJPG"
     # Mounting: the optical centre in the body FRD frame, and the pitch of the optical axis (positive = up).
     mount_offset_body_m: tuple[_Mount, _Mount, _Mount] = (0.0, 0.0, 0.0)
-    mount_pitch_deg: float = Field(0.0, ge=-90.0, le=90.0)
-    stale_frame_s: float = Field(0.5, gt=0.0)  # no new frame this long -> camera reported stalled
+    mount_pitch_deg: float = Field(default=0.0, ge=-90.0, le=90.0)
+    stale_frame_s: float = Field(default=0.5, gt=0.0)  # no new frame this long -> camera reported stalled
 
 
 @dataclass(frozen=True, config=MODEL_CONFIG)
 class ControlConfig:
-    rate_hz: float = Field(50.0, ge=5.0, le=250.0)  # the fixed control-tick rate
+    rate_hz: float = Field(default=50.0, ge=5.0, le=250.0)  # the fixed control-tick rate
     # systemd's WATCHDOG=1 is sent only while the measured tick rate stays above this fraction of rate_hz.
-    watchdog_min_rate_fraction: float = Field(0.8, ge=0.1, le=1.0)
+    watchdog_min_rate_fraction: float = Field(default=0.8, ge=0.1, le=1.0)
 
 
 @dataclass(frozen=True, config=MODEL_CONFIG)
@@ -206,22 +203,20 @@ class MqttTlsConfig:
 @dataclass(frozen=True, config=MODEL_CONFIG)
 class MqttConfig:
     host: str = ""  # broker host name; empty = no MQTT
-    port: int = Field(1883, ge=1, le=65535)
+    port: int = Field(default=1883, ge=1, le=65535)
     prefix: TopicPrefix = "svt"  # topics are {prefix}/{vehicle.id}/...
-    client_id: Annotated[
-        str, Field(pattern=r"^[A-Za-z0-9_.-]{0,64}$"), Matches("0-64 letters, digits, '_.-'")
-    ] = ""
+    client_id: Annotated[str, Field(pattern=r"^[A-Za-z0-9_.-]{0,64}$"), Matches("0-64 letters, digits, '_.-'")] = ""
     username: str = ""  # empty: anonymous
     password_file: OptionalPath = None  # a file holding the password (first line), never the password itself
     tls: MqttTlsConfig = Field(default_factory=MqttTlsConfig)
     commands_enabled: bool = False  # off: every command gets an error ack
     allowed_commands: Annotated[tuple[CommandKind, ...], AfterValidator(_no_duplicates)] = tuple(CommandKind)
-    status_rate_hz: float = Field(5.0, ge=0.1, le=50.0)
-    keepalive_s: int = Field(10, ge=2, le=600)
-    timeout_s: float = Field(2.0, ge=0.1, le=60.0)  # bound on every broker operation (connect, publish)
-    reconnect_min_s: float = Field(0.2, ge=0.01, le=60.0)  # back-off starts here, doubles to reconnect_max_s
-    reconnect_max_s: float = Field(10.0, ge=0.1, le=600.0)
-    event_queue_size: int = Field(256, ge=1, le=100_000)  # when full, the oldest event is dropped and counted
+    status_rate_hz: float = Field(default=5.0, ge=0.1, le=50.0)
+    keepalive_s: int = Field(default=10, ge=2, le=600)
+    timeout_s: float = Field(default=2.0, ge=0.1, le=60.0)  # bound on every broker operation (connect, publish)
+    reconnect_min_s: float = Field(default=0.2, ge=0.01, le=60.0)  # back-off starts here, doubles to reconnect_max_s
+    reconnect_max_s: float = Field(default=10.0, ge=0.1, le=600.0)
+    event_queue_size: int = Field(default=256, ge=1, le=100_000)  # when full, the oldest event is dropped and counted
 
     @model_validator(mode="after")
     def _consistent(self) -> MqttConfig:
@@ -250,15 +245,15 @@ class LogConfig:
 @dataclass(frozen=True, config=MODEL_CONFIG)
 class SupervisorConfig:
     on_stop: StopAction = StopAction.HOLD  # action on SIGTERM/SIGINT or a `stop` command while flying
-    takeoff_alt_m: float = Field(1.5, ge=0.3, le=50.0)  # must lie inside the geofence's altitude range
+    takeoff_alt_m: float = Field(default=1.5, ge=0.3, le=50.0)  # must lie inside the geofence's altitude range
     auto_takeoff: bool = False  # arm and take off by itself once ready (simulation)
     auto_start: bool = False  # start tracking by itself once airborne
     lost_action: StopAction = StopAction.HOLD  # when the tracker reports the target lost
     # The tracker holds in place once its search has timed out and reacquires by itself if the target comes back;
     # only after this long without the target does the supervisor carry out lost_action.
-    lost_timeout_s: float = Field(20.0, ge=0.0, le=3600.0)
-    low_battery_fraction: float = Field(0.2, ge=0.0, le=1.0)  # remaining charge below this -> land
-    ready_timeout_s: float = Field(60.0, ge=1.0, le=3600.0)  # autopilot not ready this long -> failsafe
+    lost_timeout_s: float = Field(default=20.0, ge=0.0, le=3600.0)
+    low_battery_fraction: float = Field(default=0.2, ge=0.0, le=1.0)  # remaining charge below this -> land
+    ready_timeout_s: float = Field(default=60.0, ge=1.0, le=3600.0)  # autopilot not ready this long -> failsafe
 
 
 @dataclass(frozen=True, config=MODEL_CONFIG)

@@ -54,9 +54,11 @@ def bench_speed(duration_s: float, repeats: int, scenarios: list[tuple[str, floa
     The repeats are interleaved (each round runs every configuration once, seed = round) so that a slow spell of a
     shared machine falls on all configurations alike rather than on one.
     """
+    from svt_world.camera import CameraMode
+
     from .lockstep import SimConfig, run_flight
 
-    configs = [(scen, offset, speed, mode) for scen, offset, speed in scenarios for mode in ("rendered", "geometric")]
+    configs = [(scen, offset, speed, mode) for scen, offset, speed in scenarios for mode in CameraMode]
     factors: dict[tuple[str, float, float, str], list[float]] = {c: [] for c in configs}
     out: dict[str, Any] = {"duration_s": duration_s, "repeats": repeats, "fps": 100, "machine_before": _machine()}
     for seed in range(repeats):
@@ -127,6 +129,8 @@ def bench_instructions(scale: float, camera: str, seed: int) -> dict[str, Any]:
 
 
 def main(argv: list[str] | None = None) -> int:
+    from svt_world.camera import CameraMode
+
     p = argparse.ArgumentParser(prog="svt-bench", description=__doc__)
     sub = p.add_subparsers(dest="cmd")
     sp = sub.add_parser("speed", help="lockstep simulator speed, rendered and geometric camera, one core")
@@ -135,7 +139,7 @@ def main(argv: list[str] | None = None) -> int:
     sp.add_argument("--json", action="store_true")
     ins = sub.add_parser("instructions", help="instructions per simulated second under valgrind (noise-free)")
     ins.add_argument("--speed-scale", type=float, default=1.0)
-    ins.add_argument("--camera", default="geometric", choices=["geometric", "rendered"])
+    ins.add_argument("--camera", default=CameraMode.GEOMETRIC.value, choices=[m.value for m in CameraMode])
     ins.add_argument("--seed", type=int, default=0)
     ins.add_argument("--json", action="store_true")
     fl = sub.add_parser("_flight")  # one flight and nothing else: what `instructions` runs under valgrind

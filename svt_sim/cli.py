@@ -11,8 +11,9 @@ from pathlib import Path
 from typing import Any
 
 from companion.core.observer import FullFrameSearch
-from companion.core.params import Geofence, SafetyParams, TargetModelParams, TrackerParams
-from svt_world.camera import CameraSimParams
+from companion.core.params import Geofence, SafetyParams, TargetModelParams, TrackerKind, TrackerParams
+from companion.core.validation import one_line
+from svt_world.camera import CameraMode, CameraSimParams
 from svt_world.dynamics import PursuerParams
 from svt_world.scenarios import SCENARIOS
 
@@ -40,7 +41,7 @@ def add_flight_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--scenario", default="ellip", help=f"reference trajectory: {', '.join(SCENARIOS)}")
     p.add_argument("--offset", type=float, default=1.0, help="tracking offset along the camera axis, m")
     p.add_argument("--target-csv", type=Path, help="replay a trajectory: header t_s,north_m,east_m,down_m")
-    p.add_argument("--tracker", default="svt", help="svt or baseline")
+    p.add_argument("--tracker", default=TrackerKind.SVT.value, help=" or ".join(k.value for k in TrackerKind))
     p.add_argument(
         "--vmax",
         type=float,
@@ -48,7 +49,7 @@ def add_flight_args(p: argparse.ArgumentParser) -> None:
         help="speed limit along the camera axis in visual mode, m/s",
     )
     p.add_argument("--t-recovery", type=float, default=TargetModelParams().t_recovery_s, help="t_R, s")
-    p.add_argument("--camera", default="rendered", help="rendered or geometric")
+    p.add_argument("--camera", default=CameraMode.RENDERED.value, help=" or ".join(m.value for m in CameraMode))
     p.add_argument("--fps", type=float, default=CameraSimParams().fps)
     p.add_argument("--duration", type=float, default=60.0, help="simulated seconds")
     p.add_argument("--seed", type=int, default=0)
@@ -72,10 +73,10 @@ def add_flight_args(p: argparse.ArgumentParser) -> None:
 def build_config(a: argparse.Namespace) -> SimConfig:
     if a.scenario not in SCENARIOS:
         raise UsageError(f"unknown scenario {a.scenario!r} (choose from {', '.join(SCENARIOS)})")
-    if a.tracker not in ("svt", "baseline"):
-        raise UsageError(f"unknown tracker {a.tracker!r} (svt or baseline)")
-    if a.camera not in ("rendered", "geometric"):
-        raise UsageError(f"unknown camera {a.camera!r} (rendered or geometric)")
+    if a.tracker not in {k.value for k in TrackerKind}:
+        raise UsageError(f"unknown tracker {a.tracker!r} ({' or '.join(k.value for k in TrackerKind)})")
+    if a.camera not in {m.value for m in CameraMode}:
+        raise UsageError(f"unknown camera {a.camera!r} ({' or '.join(m.value for m in CameraMode)})")
     _positive("--offset", a.offset)
     _positive("--vmax", a.vmax)
     _positive("--t-recovery", a.t_recovery)
@@ -100,10 +101,10 @@ def build_config(a: argparse.Namespace) -> SimConfig:
             offset_m=a.offset,
             target_csv=a.target_csv,
             speed_scale=a.speed_scale,
-            tracker=TrackerParams(kind=a.tracker, offset_m=a.offset, vmax_axis_m_s=a.vmax),
+            tracker=TrackerParams(kind=TrackerKind(a.tracker), offset_m=a.offset, vmax_axis_m_s=a.vmax),
             target_model=TargetModelParams(t_recovery_s=a.t_recovery),
             safety=SafetyParams(geofence=fence),
-            camera_mode=a.camera,
+            camera_mode=CameraMode(a.camera),
             camera_sim=cam_sim,
             use_roi=not a.no_roi,
             full_frame_search=FullFrameSearch[a.full_frame_search.upper()],
@@ -112,7 +113,7 @@ def build_config(a: argparse.Namespace) -> SimConfig:
             seed=a.seed,
         )
     except ValueError as e:
-        raise UsageError(str(e)) from None
+        raise UsageError(one_line(e)) from None
 
 
 def _cmd_run(a: argparse.Namespace) -> int:
@@ -179,7 +180,7 @@ def main(argv: list[str] | None = None) -> int:
     table = sub.add_parser("table", help="reproduce the paper's Tables I-IV and a stress table")
     table.add_argument("--runs", type=int, default=4, help="seeds per cell")
     table.add_argument("--out", type=Path, default=Path("results"))
-    table.add_argument("--camera", default="rendered", help="rendered or geometric")
+    table.add_argument("--camera", default=CameraMode.RENDERED.value, help=" or ".join(m.value for m in CameraMode))
     table.add_argument("--duration", type=float, default=60.0)
     table.add_argument("--jobs", type=int, default=0, help="worker processes (default: all cores)")
     table.add_argument("--only", help="comma-separated subset: I,II,III,IV,stress")

@@ -13,7 +13,7 @@ import sys
 from pathlib import Path
 from typing import Any
 
-from companion.core.params import TrackerParams
+from companion.core.params import TrackerKind, TrackerParams
 from companion.plot import plot_run
 from svt_world.scenarios import SCENARIOS
 
@@ -30,7 +30,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--duration", type=float, default=60.0)
     p.add_argument("--scenario", default="ellip", choices=SCENARIOS)
     p.add_argument("--offset", type=float, default=1.0)
-    p.add_argument("--tracker", default="svt", choices=("svt", "baseline"))
+    p.add_argument("--tracker", default=TrackerKind.SVT.value, choices=[k.value for k in TrackerKind])
     p.add_argument("--speed-scale", type=float, default=1.0)
     p.add_argument("--out", type=Path, default=Path("out"))
     a = p.parse_args(argv)
@@ -62,7 +62,7 @@ def main(argv: list[str] | None = None) -> int:
             scenario=a.scenario,
             offset_m=a.offset,
             speed_scale=a.speed_scale,
-            tracker=TrackerParams(kind=a.tracker, offset_m=a.offset),
+            tracker=TrackerParams(kind=TrackerKind(a.tracker), offset_m=a.offset),
             duration_s=a.duration,
         )
     )

@@ -38,7 +38,7 @@ from companion.core.safety import SafetyFilter
 from companion.core.shaper import VelocityShaper
 from companion.core.tracker import Tracker
 from companion.core.types import PursuerState
-from svt_world.camera import ExposureMotion, RenderedCamera
+from svt_world.camera import CameraMode, ExposureMotion, RenderedCamera
 
 from . import lockstep
 from .lockstep import SimConfig, run_flight
@@ -85,7 +85,7 @@ def bench_config(frames: int, seed: int) -> SimConfig:
     At x2.5 the target outruns the pursuer: it leaves the view for ~1.5 s several times and is regained, so the
     sequence has tracking, losses, single missed frames and reacquisitions in it.
     """
-    cfg = SimConfig(scenario="ellip", offset_m=1.0, speed_scale=2.5, camera_mode="rendered", seed=seed)
+    cfg = SimConfig(scenario="ellip", offset_m=1.0, speed_scale=2.5, camera_mode=CameraMode.RENDERED, seed=seed)
     # A frame is rendered when its detection is due (capture + latency): fly that much longer.
     return replace(cfg, duration_s=(frames + 1) * cfg.camera_sim.frame_period_s + cfg.camera_sim.latency_s)
 
@@ -115,7 +115,7 @@ def _recording_camera(sink: list[tuple[Pose, F64, ExposureMotion | None, int]]) 
 
 def record_flight(cfg: SimConfig, max_frames: int | None = None) -> Recording:
     """Fly `cfg` closed loop (ROI detection as configured) and keep what each frame was rendered from."""
-    if cfg.camera_mode != "rendered":
+    if cfg.camera_mode is not CameraMode.RENDERED:
         raise ValueError("the latency bench needs the rendered camera")
     sink: list[tuple[Pose, F64, ExposureMotion | None, int]] = []
     with _recording_camera(sink):

@@ -35,7 +35,7 @@ from companion.core.safety import SafetyFilter
 from companion.core.shaper import VelocityShaper
 from companion.core.tracker import Tracker
 from companion.core.types import Mode, TickRecord
-from svt_world.camera import CameraSimParams, ExposureMotion, GeometricCamera, RenderedCamera
+from svt_world.camera import CameraMode, CameraSimParams, ExposureMotion, GeometricCamera, RenderedCamera
 from svt_world.dynamics import PursuerParams, PursuerSim
 from svt_world.scenarios import CsvTrajectory, TargetTrajectory, make_scenario, scenario_name
 
@@ -73,7 +73,7 @@ class SimConfig:
     shaper_j_max_m_s3: tuple[float, float, float] = ShaperParams().j_max_m_s3
     marker: MarkerParams = field(default_factory=MarkerParams)
     camera: CameraModel = field(default_factory=default_camera)
-    camera_mode: str = "rendered"  # or "geometric"
+    camera_mode: CameraMode = CameraMode.RENDERED
     camera_sim: CameraSimParams = field(default_factory=CameraSimParams)
     use_roi: bool = True
     # What the observer does when the ROI misses or there is none (companion/core/observer.py, docs/perception.md).
@@ -85,8 +85,11 @@ class SimConfig:
     seed: int = 0
 
     def __post_init__(self) -> None:
-        if self.camera_mode not in ("rendered", "geometric"):
-            raise ValueError(f"camera must be 'rendered' or 'geometric', got {self.camera_mode!r}")
+        try:
+            object.__setattr__(self, "camera_mode", CameraMode(self.camera_mode))  # the CLIs pass the spelling
+        except ValueError:
+            choices = " or ".join(repr(m.value) for m in CameraMode)
+            raise ValueError(f"camera must be {choices}, got {self.camera_mode!r}") from None
         if not (math.isfinite(self.duration_s) and self.duration_s > 0):
             raise ValueError(f"duration must be > 0 s, got {self.duration_s}")
         if not (math.isfinite(self.control_rate_hz) and self.control_rate_hz > 0):
@@ -179,7 +182,9 @@ def run_flight(cfg: SimConfig) -> FlightResult:
         use_roi=cfg.use_roi,
         full_frame=cfg.full_frame_search if cfg.use_roi else FullFrameSearch.FULL,
     )
-    rendered = RenderedCamera(cfg.camera, cfg.marker, cfg.camera_sim, rng) if cfg.camera_mode == "rendered" else None
+    rendered = (
+        RenderedCamera(cfg.camera, cfg.marker, cfg.camera_sim, rng) if cfg.camera_mode is CameraMode.RENDERED else None
+    )
     geometric = GeometricCamera(cfg.camera, cfg.marker, cfg.camera_sim, rng) if rendered is None else None
 
     frame_dt = cfg.camera_sim.frame_period_s

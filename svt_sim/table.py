@@ -23,7 +23,8 @@ from typing import Any
 import numpy as np
 
 from companion.core.observer import FullFrameSearch
-from companion.core.params import TargetModelParams, TrackerParams
+from companion.core.params import TargetModelParams, TrackerKind, TrackerParams
+from svt_world.camera import CameraMode
 
 from .lockstep import SimConfig, run_flight
 from .machine import cpu_name
@@ -84,9 +85,9 @@ def _run_one(job: tuple[Cell, int, str, float, bool, str]) -> dict[str, Any]:
         scenario=cell.scenario,
         offset_m=cell.offset_m,
         speed_scale=cell.speed_scale,
-        tracker=TrackerParams(kind=cell.tracker, offset_m=cell.offset_m, vmax_axis_m_s=cell.vmax_m_s),
+        tracker=TrackerParams(kind=TrackerKind(cell.tracker), offset_m=cell.offset_m, vmax_axis_m_s=cell.vmax_m_s),
         target_model=TargetModelParams(t_recovery_s=cell.t_recovery_s),
-        camera_mode=camera,
+        camera_mode=CameraMode(camera),
         use_roi=use_roi,
         full_frame_search=FullFrameSearch[full_frame.upper()],
         duration_s=duration,
@@ -150,8 +151,9 @@ def run_tables(a: argparse.Namespace) -> int:
     if a.runs < 1:
         print(f"svt-sim: error: --runs must be >= 1, got {a.runs}", file=sys.stderr)
         return 2
-    if a.camera not in ("rendered", "geometric"):
-        print(f"svt-sim: error: unknown camera {a.camera!r} (rendered or geometric)", file=sys.stderr)
+    if a.camera not in {m.value for m in CameraMode}:
+        choices = " or ".join(m.value for m in CameraMode)
+        print(f"svt-sim: error: unknown camera {a.camera!r} ({choices})", file=sys.stderr)
         return 2
     cells = _cells(only)
     use_roi = not getattr(a, "no_roi", False)

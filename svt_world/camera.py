@@ -17,6 +17,7 @@ Both are seeded by the numpy Generator passed in: a run is reproducible.
 
 from __future__ import annotations
 
+import enum
 import math
 from dataclasses import dataclass, field
 
@@ -31,6 +32,7 @@ from companion.core.types import Detection
 from svt_world.textures import TargetTexture, WallTexture, make_target_texture, make_wall_texture
 
 __all__ = [
+    "CameraMode",
     "CameraSimParams",
     "DetectionModel",
     "ExposureMotion",
@@ -50,6 +52,16 @@ EAST = np.array([0.0, 1.0, 0.0])
 DOWN = np.array([0.0, 0.0, 1.0])
 MARKER_NORMAL_DEFAULT = (-1.0, 0.0, 0.0)  # the marker on the target's back faces the pursuer, who looks north
 MARKER_UP_DEFAULT = (0.0, 0.0, -1.0)
+
+
+class CameraMode(str, enum.Enum):
+    """Which simulated camera a flight uses; the values are the CLIs' spellings (--camera)."""
+
+    RENDERED = "rendered"  # RenderedCamera: rendered frames through the real observer
+    GEOMETRIC = "geometric"  # GeometricCamera: the fitted model, no image
+
+    def __str__(self) -> str:
+        return self.value
 
 
 @dataclass(frozen=True)

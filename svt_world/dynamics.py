@@ -14,6 +14,7 @@ Pure and deterministic given its inputs; time is passed in.
 
 from __future__ import annotations
 
+import enum
 import math
 from collections import deque
 from dataclasses import dataclass
@@ -24,10 +25,17 @@ from numpy.typing import NDArray
 from companion.core.geometry import Pose, rot_ned_from_body
 from companion.core.types import PursuerState
 
-__all__ = ["GRAVITY_M_S2", "PursuerParams", "PursuerSim"]
+__all__ = ["GRAVITY_M_S2", "PursuerParams", "PursuerSim", "SetpointKind"]
 
 F64 = NDArray[np.float64]
 GRAVITY_M_S2 = 9.80665
+
+
+class SetpointKind(enum.Enum):
+    """What a queued setpoint asks of the simulated vehicle."""
+
+    VELOCITY = "v"  # a velocity for the velocity loop to chase
+    POSITION = "p"  # a position for the position loop to hold or go to
 
 
 @dataclass(frozen=True)
@@ -63,9 +71,9 @@ class PursuerSim:
         self.a = np.zeros(3)
         self.yaw = float(yaw_rad)
         self._yaw_target = float(yaw_rad)
-        # (t_effective, kind, vector as floats): kind "v" velocity setpoint, "p" position setpoint
-        self._queue: deque[tuple[float, str, tuple[float, float, float]]] = deque()
-        self._active: tuple[str, tuple[float, float, float]] = ("v", (0.0, 0.0, 0.0))
+        # (t_effective, kind, vector as floats), in the order the setpoints take effect
+        self._queue: deque[tuple[float, SetpointKind, tuple[float, float, float]]] = deque()
+        self._active: tuple[SetpointKind, tuple[float, float, float]] = (SetpointKind.VELOCITY, (0.0, 0.0, 0.0))
         self._k_full = 1.0 - math.exp(-params.max_step_s / params.tau_att_s)  # attitude lag over a full sub-step
 
     # --- inputs ------------------------------------------------------------------------------------------------
@@ -73,7 +81,7 @@ class PursuerSim:
         x, y, z = np.asarray(v_ned_m_s, dtype=float).reshape(3).tolist()
         if not (math.isfinite(x) and math.isfinite(y) and math.isfinite(z)):
             return  # PX4 ignores non-finite setpoints
-        self._queue.append((t_s + self.params.cmd_delay_s, "v", (x, y, z)))
+        self._queue.append((t_s + self.params.cmd_delay_s, SetpointKind.VELOCITY, (x, y, z)))
         if yaw_rad is not None and math.isfinite(yaw_rad):
             self._yaw_target = float(yaw_rad)
 
@@ -81,7 +89,7 @@ class PursuerSim:
         x, y, z = np.asarray(p_ned_m, dtype=float).reshape(3).tolist()
         if not (math.isfinite(x) and math.isfinite(y) and math.isfinite(z)):
             return
-        self._queue.append((t_s + self.params.cmd_delay_s, "p", (x, y, z)))
+        self._queue.append((t_s + self.params.cmd_delay_s, SetpointKind.POSITION, (x, y, z)))
         if yaw_rad is not None and math.isfinite(yaw_rad):
             self._yaw_target = float(yaw_rad)
 
@@ -90,7 +98,7 @@ class PursuerSim:
         self.v[:] = 0.0
         self.a[:] = 0.0
         self._queue.clear()
-        self._active = ("v", (0.0, 0.0, 0.0))
+        self._active = (SetpointKind.VELOCITY, (0.0, 0.0, 0.0))
 
     # --- integration -------------------------------------------------------------------------------------------
     def advance(self, t_s: float) -> None:
@@ -120,7 +128,7 @@ class PursuerSim:
                     self._active = (kind, vec)
                 cx, cy, cz = vec
             sx, sy, sz = cx, cy, cz
-            if kind == "p":
+            if kind is SetpointKind.POSITION:
                 g = pr.pos_gain_1_s
                 sx, sy, sz = g * (sx - px), g * (sy - py), g * (sz - pz)
                 n = math.sqrt(sx * sx + sy * sy + sz * sz)

@@ -85,7 +85,11 @@ REJECTED: list[tuple[bytes | str, str | None, str]] = [
     (cmd(id="a", command="land", params={"offset_m": 1}), "a", "takes no params"),
     (cmd(id="a", command="set"), "a", "'set' needs params"),
     (cmd(id="a", command="set", params={}), "a", "'set' needs params"),
-    (cmd(id="a", command="set", params={"kind": "baseline"}), "a", "params.kind: unknown field (known fields of [params]: offset_m,"),
+    (
+        cmd(id="a", command="set", params={"kind": "baseline"}),
+        "a",
+        "params.kind: unknown field (known fields of [params]: offset_m,",
+    ),
     (cmd(id="a", command="set", params={"pursuer_v_max_m_s": 9}), "a", "params.pursuer_v_max_m_s: unknown field"),
     (cmd(id="a", command="set", params={"offset_m": "1"}), "a", "params.offset_m: expected a number, got string"),
     (cmd(id="a", command="set", params={"offset_m": True}), "a", "params.offset_m: expected a number, got boolean"),
@@ -98,12 +102,20 @@ REJECTED: list[tuple[bytes | str, str | None, str]] = [
     ),
     (cmd(id="a", command="set", params={"offset_m": 3.01}), "a", "params.offset_m: must be >= 0.5 and <= 3, got 3.01"),
     (cmd(id="a", command="set", params={"offset_m": -1}), "a", "must be >= 0.5"),
-    (cmd(id="a", command="set", params={"vmax_axis_m_s": 1e9}), "a", "params.vmax_axis_m_s: must be >= 0.1 and <= 2, got 1000000000"),
+    (
+        cmd(id="a", command="set", params={"vmax_axis_m_s": 1e9}),
+        "a",
+        "params.vmax_axis_m_s: must be >= 0.1 and <= 2, got 1000000000",
+    ),
     (b'{"id": "a", "command": "set", "params": {"offset_m": NaN}}', None, "not valid JSON"),
     (b'{"id": "a", "command": "set", "params": {"offset_m": Infinity}}', None, "not valid JSON"),
     (b'{"id": "a", "command": "set", "params": {"offset_m": 1e999}}', "a", "must be a finite number, got inf"),
     # one bad key among good ones: the whole command is rejected (never half-applied)
-    (cmd(id="a", command="set", params={"offset_m": 1.5, "gain_1_s": 99}), "a", "params.gain_1_s: must be >= 0.2 and <= 3, got 99"),
+    (
+        cmd(id="a", command="set", params={"offset_m": 1.5, "gain_1_s": 99}),
+        "a",
+        "params.gain_1_s: must be >= 0.2 and <= 3, got 99",
+    ),
     (b"{" + b" " * MAX_PAYLOAD_BYTES + b"}", None, "payload too large"),
 ]
 
@@ -193,7 +205,9 @@ def test_the_payload_validator_finds_each_kind_of_violation() -> None:
     for doc, fragment in bad:
         errors = validate(doc, status)
         assert any(fragment in e for e in errors), (doc, errors)
-    assert validate({"id": "a b", "command": "hold"}, "cmd") == ["id: must be 1-64 letters, digits or '_.:-', got 'a b'"]
+    assert validate({"id": "a b", "command": "hold"}, "cmd") == [
+        "id: must be 1-64 letters, digits or '_.:-', got 'a b'"
+    ]
 
 
 def test_status_mode_enum_is_the_cores_mode() -> None:

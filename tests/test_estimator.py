@@ -60,7 +60,7 @@ def test_is_consistent_when_the_target_follows_the_filter_model() -> None:
     """GIVEN a target driven by white acceleration of the assumed strength THEN the normalised estimation error
     squared averages dim(x) = 6 (chi-square), i.e. the reported covariance is honest."""
     rng = np.random.default_rng(2)
-    params = EstimatorParams(accel_noise_m_s2=2.0, gate_chi2=1e9)
+    params = EstimatorParams(accel_noise_m_s2=2.0, gate_chi2=1000.0)  # the widest gate: practically none
     dt = 0.01
     nees: list[float] = []
     for _run in range(40):

@@ -22,15 +22,19 @@ import numpy as np
 import yaml
 from numpy.typing import NDArray
 
-from companion.core.geometry import R_BODY_FROM_CAM_FORWARD, CameraModel
+from companion.core.geometry import R_BODY_FROM_CAM_FORWARD, CameraModel, DistortionModel
 
 __all__ = ["CameraInfo", "load_camera_info", "projection_matrix", "read_camera_info", "write_camera_info"]
 
 F64 = NDArray[np.float64]
 
-_ROS_MODEL = {"plumb_bob": "plumb_bob", "fisheye": "equidistant"}
-_OUR_MODEL = {"plumb_bob": "plumb_bob", "equidistant": "fisheye", "fisheye": "fisheye"}
-_N_COEFFS = {"plumb_bob": (4, 5), "fisheye": (4,)}
+_ROS_MODEL = {DistortionModel.PLUMB_BOB: "plumb_bob", DistortionModel.FISHEYE: "equidistant"}
+_OUR_MODEL = {
+    "plumb_bob": DistortionModel.PLUMB_BOB,
+    "equidistant": DistortionModel.FISHEYE,
+    "fisheye": DistortionModel.FISHEYE,
+}
+_N_COEFFS = {DistortionModel.PLUMB_BOB: (4, 5), DistortionModel.FISHEYE: (4,)}
 
 
 @dataclass(frozen=True)
@@ -50,7 +54,7 @@ def projection_matrix(camera: CameraModel) -> F64:
     fisheye: estimateNewCameraMatrixForUndistortRectify with balance = 0.
     """
     size = (camera.width_px, camera.height_px)
-    if camera.distortion_model == "fisheye":
+    if camera.distortion_model is DistortionModel.FISHEYE:
         k_new = cv2.fisheye.estimateNewCameraMatrixForUndistortRectify(
             camera.K, camera.dist_coeffs.reshape(4, 1), size, np.eye(3), balance=0.0
         )
@@ -176,7 +180,7 @@ def load_camera_info(
     if abs(k[0, 1]) > 1e-6 * fx or np.any(np.abs(k[1:, 0]) > 1e-9) or abs(k[2, 1]) > 1e-9 or abs(k[2, 2] - 1) > 1e-9:
         raise ValueError(f"{where}: camera_matrix must be [fx 0 cx; 0 fy cy; 0 0 1] (no skew)")
     coeffs = [float(v) for v in dist.ravel()]
-    if model == "plumb_bob" and len(coeffs) == 4:
+    if model is DistortionModel.PLUMB_BOB and len(coeffs) == 4:
         coeffs.append(0.0)
     camera = CameraModel(
         width_px=width,

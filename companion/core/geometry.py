@@ -11,6 +11,7 @@ Pure: numpy only, no I/O.
 
 from __future__ import annotations
 
+import enum
 import math
 from collections.abc import Sequence
 from dataclasses import dataclass, field
@@ -22,6 +23,7 @@ from numpy.typing import NDArray
 __all__ = [
     "R_BODY_FROM_CAM_FORWARD",
     "CameraModel",
+    "DistortionModel",
     "Pose",
     "default_camera",
     "floats3",
@@ -88,6 +90,17 @@ class Pose:
         return Pose(np.asarray(p_ned_m, dtype=float), rot_ned_from_body(roll_rad, pitch_rad, yaw_rad))
 
 
+class DistortionModel(str, enum.Enum):
+    """OpenCV's lens models; the values are the CLIs' and CameraModel's spellings (camera_info files use ROS's names,
+    companion/adapters/camera_info.py)."""
+
+    PLUMB_BOB = "plumb_bob"  # k1, k2, p1, p2, k3
+    FISHEYE = "fisheye"  # k1..k4, ROS's "equidistant"
+
+    def __str__(self) -> str:
+        return self.value
+
+
 @dataclass(frozen=True)
 class CameraModel:
     """Intrinsics, distortion and mounting of the pursuer's camera.
@@ -103,7 +116,7 @@ class CameraModel:
     cx_px: float
     cy_px: float
     dist: tuple[float, ...] = (0.0, 0.0, 0.0, 0.0, 0.0)
-    distortion_model: str = "plumb_bob"
+    distortion_model: DistortionModel = DistortionModel.PLUMB_BOB
     R_body_cam: F64 = field(default_factory=lambda: R_BODY_FROM_CAM_FORWARD.copy())
     t_body_cam_m: F64 = field(default_factory=lambda: np.zeros(3))
 
@@ -112,8 +125,11 @@ class CameraModel:
             raise ValueError(f"camera resolution must be positive, got {self.width_px}x{self.height_px}")
         if not (self.fx_px > 0 and self.fy_px > 0):
             raise ValueError(f"camera focal lengths must be positive, got fx={self.fx_px} fy={self.fy_px}")
-        if self.distortion_model not in ("plumb_bob", "fisheye"):
-            raise ValueError(f"unknown distortion model {self.distortion_model!r} (plumb_bob or fisheye)")
+        try:
+            object.__setattr__(self, "distortion_model", DistortionModel(self.distortion_model))
+        except ValueError:
+            choices = " or ".join(m.value for m in DistortionModel)
+            raise ValueError(f"unknown distortion model {self.distortion_model!r} ({choices})") from None
 
     @property
     def K(self) -> F64:
@@ -207,7 +223,7 @@ class CameraModel:
 
     def _distort(self, x: F64, y: F64) -> tuple[F64, F64]:
         d = list(self.dist) + [0.0] * 8
-        if self.distortion_model == "fisheye":
+        if self.distortion_model is DistortionModel.FISHEYE:
             r = np.sqrt(x * x + y * y)
             th = np.arctan(r)
             k1, k2, k3, k4 = d[:4]

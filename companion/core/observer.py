@@ -25,7 +25,7 @@ import cv2
 import numpy as np
 from numpy.typing import NDArray
 
-from companion.core.geometry import CameraModel, Pose
+from companion.core.geometry import CameraModel, DistortionModel, Pose
 from companion.core.params import MarkerParams
 from companion.core.types import Detection, TargetObservation
 
@@ -233,8 +233,8 @@ class MarkerObserver:
         self._obj_pts = marker_object_points(marker.size_m)
         self._marker_modules = dictionary.markerSize + 2
         self._K = camera.K
-        self._dist = camera.dist_coeffs if camera.distortion_model == "plumb_bob" else np.zeros(5)
-        self._fisheye = camera.distortion_model == "fisheye"
+        self._dist = camera.dist_coeffs if camera.distortion_model is DistortionModel.PLUMB_BOB else np.zeros(5)
+        self._fisheye = camera.distortion_model is DistortionModel.FISHEYE
         self._pinhole = not (self._fisheye or any(camera.dist))
         self._f_px = np.array([camera.fx_px, camera.fy_px])
         self._c_px = np.array([camera.cx_px, camera.cy_px])

@@ -109,24 +109,25 @@ class MarkerParams:
     dictionary: Annotated[
         str, Field(pattern=r"^DICT_[A-Z0-9_]+$"), Matches("an OpenCV ArUco dictionary, e.g. DICT_4X4_50")
     ] = "DICT_4X4_50"
-    marker_id: int = Field(0, ge=0, le=999)
-    size_m: float = Field(0.16, ge=0.01, le=5.0)  # edge length of the black square
+    marker_id: int = Field(default=0, ge=0, le=999)
+    size_m: float = Field(default=0.16, ge=0.01, le=5.0)  # edge length of the black square
 
 
 @dataclass(frozen=True, config=MODEL_CONFIG)
 class EstimatorParams:
     """Kalman filter on target [p, v] in NED (constant-velocity model driven by white acceleration noise)."""
 
-    accel_noise_m_s2: float = Field(2.0, gt=0.0, le=100.0)  # process noise: the target model's acceleration bound
+    # process noise: the target model's acceleration bound
+    accel_noise_m_s2: float = Field(default=2.0, gt=0.0, le=100.0)
     # position noise at 1 m range, m; grows with range squared (PnP depth error)
-    meas_sigma_m: float = Field(0.01, gt=0.0, le=10.0)
-    meas_sigma_min_m: float = Field(0.005, ge=0.0, le=10.0)
+    meas_sigma_m: float = Field(default=0.01, gt=0.0, le=10.0)
+    meas_sigma_min_m: float = Field(default=0.005, ge=0.0, le=10.0)
     # chi-square 3 dof at p = 0.999: a detection outside is rejected and counted
-    gate_chi2: float = Field(16.27, gt=0.0, le=1000.0)
-    init_vel_sigma_m_s: float = Field(1.0, gt=0.0, le=100.0)
+    gate_chi2: float = Field(default=16.27, gt=0.0, le=1000.0)
+    init_vel_sigma_m_s: float = Field(default=1.0, gt=0.0, le=100.0)
     # after this many rejections in a row, re-initialise on the detection
-    max_gate_rejections: int = Field(5, ge=1, le=1000)
-    reset_after_s: float = Field(5.0, gt=0.0, le=600.0)  # an estimate older than this is re-initialised
+    max_gate_rejections: int = Field(default=5, ge=1, le=1000)
+    reset_after_s: float = Field(default=5.0, gt=0.0, le=600.0)  # an estimate older than this is re-initialised
 
 
 _ROOM = Geofence(-2.8, 2.8, -2.7, 2.7, 0.0, 3.0)  # the paper's 5.6 x 5.4 x 3 m room
@@ -137,8 +138,9 @@ class TargetModelParams:
     """What the pursuer assumes the target can do (paper section 4): a double integrator, |a| <= a_max per axis."""
 
     a_max_m_s2: tuple[_Accel, _Accel, _Accel] = (2.0, 2.0, 2.0)
-    t_recovery_s: float = Field(1.5, gt=0.0, le=30.0)  # t_R
-    sigma_widen: float = Field(2.0, ge=0.0, le=10.0)  # the reach box is widened by this many standard deviations
+    t_recovery_s: float = Field(default=1.5, gt=0.0, le=30.0)  # t_R
+    # the reach box is widened by this many standard deviations
+    sigma_widen: float = Field(default=2.0, ge=0.0, le=10.0)
     # Where the target can be at all (the reach box is clipped to it): the paper's 5.6 x 5.4 x 3 m room. None: nowhere
     # known (outdoors), only the ground (altitude >= 0) clips.
     arena: Geofence | None = Field(default_factory=lambda: _ROOM)
@@ -159,22 +161,27 @@ class TrackerParams:
     """The SVT mode machine and the visual-mode tracking controller."""
 
     kind: TrackerKind = TrackerKind.SVT
-    offset_m: float = Field(1.0, gt=0.0, le=20.0)  # wanted distance to the target along the camera axis
-    vmax_axis_m_s: float = Field(1.0, gt=0.0, le=20.0)  # paper's vmax: speed limit along the camera axis (visual)
-    gain_1_s: float = Field(1.5, gt=0.0, le=20.0)  # proportional gain on the position error, 1/s
-    feedforward: float = Field(1.0, ge=0.0, le=1.5)  # fraction of the target's estimated velocity fed forward
-    loss_confirm_s: float = Field(0.05, ge=0.0, le=5.0)  # predicted out of view and undetected this long -> recovery
+    offset_m: float = Field(default=1.0, gt=0.0, le=20.0)  # wanted distance to the target along the camera axis
+    # paper's vmax: speed limit along the camera axis (visual)
+    vmax_axis_m_s: float = Field(default=1.0, gt=0.0, le=20.0)
+    gain_1_s: float = Field(default=1.5, gt=0.0, le=20.0)  # proportional gain on the position error, 1/s
+    feedforward: float = Field(default=1.0, ge=0.0, le=1.5)  # fraction of the target's estimated velocity fed forward
+    # predicted out of view and undetected this long -> recovery
+    loss_confirm_s: float = Field(default=0.05, ge=0.0, le=5.0)
     # undetected this long -> recovery, even if its reach still fits the image
-    detection_timeout_s: float = Field(1.0, gt=0.0, le=10.0)
+    detection_timeout_s: float = Field(default=1.0, gt=0.0, le=10.0)
     # no frame at all this long (camera stalled): the time counts as undetected
-    frame_timeout_s: float = Field(0.25, gt=0.0, le=10.0)
-    image_margin_px: float = Field(4.0, ge=0.0, le=500.0)  # a prediction this close to the border is leaving view
-    recovery_margin_px: float = Field(20.0, ge=0.0, le=500.0)  # the recovery pose keeps the reach box this far inside
-    recovery_timeout_factor: float = Field(1.5, gt=0.0, le=20.0)  # recovery ends after this many t_R
-    search_timeout_s: float = Field(6.0, ge=0.0, le=600.0)  # then search from the growing reach set, then hold, lost
-    search_horizon_max_s: float = Field(4.0, gt=0.0, le=60.0)  # the search's reach box stops growing here
-    pursuer_v_max_m_s: float = Field(3.0, gt=0.0, le=30.0)  # used by the recoverability check (Definition 1)
-    pursuer_a_max_m_s2: float = Field(3.0, gt=0.0, le=30.0)
+    frame_timeout_s: float = Field(default=0.25, gt=0.0, le=10.0)
+    # a prediction this close to the border is leaving view
+    image_margin_px: float = Field(default=4.0, ge=0.0, le=500.0)
+    # the recovery pose keeps the reach box this far inside
+    recovery_margin_px: float = Field(default=20.0, ge=0.0, le=500.0)
+    recovery_timeout_factor: float = Field(default=1.5, gt=0.0, le=20.0)  # recovery ends after this many t_R
+    # then search from the growing reach set, then hold, lost
+    search_timeout_s: float = Field(default=6.0, ge=0.0, le=600.0)
+    search_horizon_max_s: float = Field(default=4.0, gt=0.0, le=60.0)  # the search's reach box stops growing here
+    pursuer_v_max_m_s: float = Field(default=3.0, gt=0.0, le=30.0)  # used by the recoverability check (Definition 1)
+    pursuer_a_max_m_s2: float = Field(default=3.0, gt=0.0, le=30.0)
 
 
 @dataclass(frozen=True, config=MODEL_CONFIG)
@@ -183,7 +190,8 @@ class ShaperParams:
     3 m/s^2 (up: 4) on every axis, so the companion is not the vehicle's bottleneck; jerk 15 m/s^3 reaches full
     acceleration in 0.2 s."""
 
-    dt_s: float = Field(0.02, gt=0.0, le=1.0)  # the control period (the service derives it from control.rate_hz)
+    # the control period (the service derives it from control.rate_hz)
+    dt_s: float = Field(default=0.02, gt=0.0, le=1.0)
     a_max_m_s2: tuple[_PosAccel, _PosAccel, _PosAccel] = (3.0, 3.0, 3.0)
     j_max_m_s3: tuple[_Jerk, _Jerk, _Jerk] = (15.0, 15.0, 15.0)
 
@@ -193,14 +201,14 @@ class SafetyParams:
     """Last word before a setpoint: geofence, speed limits, stale / NaN input."""
 
     geofence: Geofence = Field(default_factory=Geofence)
-    v_max_h_m_s: float = Field(3.0, gt=0.0, le=20.0)  # horizontal speed limit
-    v_max_up_m_s: float = Field(1.5, gt=0.0, le=10.0)
-    v_max_down_m_s: float = Field(1.0, gt=0.0, le=10.0)
+    v_max_h_m_s: float = Field(default=3.0, gt=0.0, le=20.0)  # horizontal speed limit
+    v_max_up_m_s: float = Field(default=1.5, gt=0.0, le=10.0)
+    v_max_down_m_s: float = Field(default=1.0, gt=0.0, le=10.0)
     # The geofence brake: the speed toward a wall is limited so that a vehicle with this velocity response lag
     # stops before it (see companion/core/safety.py). PX4 multirotors: 0.2-0.4 s.
-    response_lag_s: float = Field(0.3, gt=0.0, le=5.0)
+    response_lag_s: float = Field(default=0.3, gt=0.0, le=5.0)
     # deceleration counted on near a wall (below MPC_ACC_HOR, leaving room for wind)
-    brake_accel_m_s2: float = Field(2.0, gt=0.0, le=20.0)
-    wall_margin_m: float = Field(0.05, ge=0.0, le=10.0)  # distance kept from a wall
-    return_speed_m_s: float = Field(0.3, gt=0.0, le=5.0)  # speed back inside when outside the fence
-    stale_pursuer_s: float = Field(0.2, gt=0.0, le=10.0)  # pursuer telemetry older than this -> hold
+    brake_accel_m_s2: float = Field(default=2.0, gt=0.0, le=20.0)
+    wall_margin_m: float = Field(default=0.05, ge=0.0, le=10.0)  # distance kept from a wall
+    return_speed_m_s: float = Field(default=0.3, gt=0.0, le=5.0)  # speed back inside when outside the fence
+    stale_pursuer_s: float = Field(default=0.2, gt=0.0, le=10.0)  # pursuer telemetry older than this -> hold

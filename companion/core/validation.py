@@ -20,10 +20,20 @@ from typing import Annotated, Any, TypeVar
 import annotated_types as at
 import typing_extensions
 from pydantic import ConfigDict, TypeAdapter, ValidationError
-from pydantic_core import ErrorDetails
 from pydantic.fields import FieldInfo
+from pydantic_core import ErrorDetails
 
-__all__ = ["MODEL_CONFIG", "FieldProblem", "Matches", "got", "problems", "show", "type_name", "validate_document"]
+__all__ = [
+    "MODEL_CONFIG",
+    "FieldProblem",
+    "Matches",
+    "got",
+    "one_line",
+    "problems",
+    "show",
+    "type_name",
+    "validate_document",
+]
 
 # Unknown keys are errors, NaN and infinities are not numbers.
 MODEL_CONFIG = ConfigDict(extra="forbid", allow_inf_nan=False)
@@ -152,10 +162,9 @@ def _at(root: Any, loc: Sequence[str | int]) -> tuple[Any, list[Any], bool]:
 
 def _range(meta: Iterable[Any], ctx: dict[str, Any]) -> str:
     """'> 0 and <= 20' from a field's bounds (else from the one bound the error reports)."""
-    meta = list(meta) or [at.Gt(ctx["gt"]) if "gt" in ctx else at.Ge(ctx["ge"]) if "ge" in ctx else None]
-    meta = meta + [at.Lt(ctx["lt"]) if "lt" in ctx else at.Le(ctx["le"]) if "le" in ctx else None]
+    reported = [cls(ctx[k]) for k, cls in (("gt", at.Gt), ("ge", at.Ge), ("lt", at.Lt), ("le", at.Le)) if k in ctx]
     lo = hi = ""
-    for m in meta:
+    for m in [*meta, *reported]:
         if isinstance(m, at.Gt):
             lo = f"> {show(m.gt)}"
         elif isinstance(m, at.Ge):
@@ -172,13 +181,18 @@ def _dotted(parts: Iterable[str | int]) -> str:
 
 
 def problems(
-    error: ValidationError | Sequence[ErrorDetails], root: Any = None, *, base: Sequence[str] = (), table: str = "table", key: str = "key"
+    error: ValidationError | Sequence[ErrorDetails],
+    root: Any = None,
+    *,
+    base: Sequence[str] = (),
+    table: str = "table",
+    key: str = "key",
 ) -> list[str]:
     """One ``'dotted.key: what is wrong, got value'`` line per error of validating a `root`.
 
     `root` is the validated type (for the bounds and choices of a field; without it a message names only the bound
-    that failed). `base` is prepended to every key; `table` and `key` are how the document's kind calls a nested mapping and its
-    entries (TOML: table, key; JSON: object, field)."""
+    that failed). `base` is prepended to every key; `table` and `key` are how the document's kind calls a nested
+    mapping and its entries (TOML: table, key; JSON: object, field)."""
     out: list[str] = []
     errors = error.errors(include_url=False) if isinstance(error, ValidationError) else error
     for e in errors:
@@ -240,3 +254,11 @@ def problems(
             out.append(f"{where}: {idx}{e['msg'].splitlines()[0]}, got {show(v)}")
     # A `too_long` and a `missing` of the same array say the same thing.
     return list(dict.fromkeys(out))
+
+
+def one_line(exc: BaseException) -> str:
+    """An exception as one line for a CLI: a ValidationError as its problems (`; `-joined), else its first line."""
+    if isinstance(exc, ValidationError):
+        return "; ".join(problems(exc))
+    text = str(exc).strip()
+    return text.splitlines()[0] if text else type(exc).__name__

@@ -63,7 +63,7 @@ class EventKind(str, enum.Enum):
 
 def _message(title: str, name: str) -> ConfigDict:
     return ConfigDict(
-        MODEL_CONFIG,
+        **MODEL_CONFIG,
         frozen=True,
         title=title,
         json_schema_extra={"$schema": "https://json-schema.org/draft/2020-12/schema", "$id": f"svt-companion/{name}"},
@@ -76,12 +76,16 @@ Vec3 = tuple[float, float, float]
 
 # Bounds are narrower than the config's: a value sent over the air mid-flight must keep the vehicle in a sane regime.
 # Each key is a field of TrackerParams or TargetModelParams (companion.commands.SETTABLE says which).
-@with_config(ConfigDict(MODEL_CONFIG))
+@with_config(MODEL_CONFIG)
 class SetParams(TypedDict, total=False):
     """One or more settable tracker parameters, for `set` only."""
 
-    offset_m: Annotated[float, Field(ge=0.5, le=3.0, description="wanted distance to the target along the camera axis, m")]
-    vmax_axis_m_s: Annotated[float, Field(ge=0.1, le=2.0, description="speed limit along the camera axis in visual mode, m/s")]
+    offset_m: Annotated[
+        float, Field(ge=0.5, le=3.0, description="wanted distance to the target along the camera axis, m")
+    ]
+    vmax_axis_m_s: Annotated[
+        float, Field(ge=0.1, le=2.0, description="speed limit along the camera axis in visual mode, m/s")
+    ]
     gain_1_s: Annotated[float, Field(ge=0.2, le=3.0, description="proportional gain on the position error, 1/s")]
     feedforward: Annotated[float, Field(ge=0.0, le=1.0, description="fraction of the target's velocity fed forward")]
     detection_timeout_s: Annotated[float, Field(ge=0.05, le=2.0, description="undetected this long -> recovery, s")]
@@ -144,10 +148,10 @@ class StatusMessage(BaseModel):
         ge=0.0, le=1.0, description="fraction of frames with the target detected since tracking started; null before"
     )
     armed: bool | None = None
-    flight_mode: str | None = Field(None, max_length=64, description="the autopilot's flight mode")
-    frame_rate_hz: float | None = Field(None, ge=0.0, description="measured camera frame rate")
-    tick_rate_hz: float | None = Field(None, ge=0.0, description="measured control-tick rate")
-    battery_fraction: float | None = Field(None, ge=0.0, le=1.0)
+    flight_mode: str | None = Field(default=None, max_length=64, description="the autopilot's flight mode")
+    frame_rate_hz: float | None = Field(default=None, ge=0.0, description="measured camera frame rate")
+    tick_rate_hz: float | None = Field(default=None, ge=0.0, description="measured control-tick rate")
+    battery_fraction: float | None = Field(default=None, ge=0.0, le=1.0)
 
 
 MODELS: dict[str, type[BaseModel]] = {

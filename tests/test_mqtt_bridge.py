@@ -202,7 +202,7 @@ def test_events_are_published_in_order_and_validate(broker: Mosquitto) -> None:
     async def main() -> None:
         async with ground(broker) as (_, inbox):
             bridge = MqttBridge(mqtt_cfg(broker.port), "v1", lambda: None)
-            bridge.post_event(Event.make(1.0, EventKind.INFO, "queued before the connection"))
+            bridge.post_event(Event.make(1.0, EventKind.WARNING, "queued before the connection"))
             async with running(bridge):
                 assert await bridge.wait_connected(10)
                 bridge.post_event(
@@ -318,7 +318,7 @@ def test_commands_are_validated_handed_over_and_acked(broker: Mosquitto) -> None
             by_id = {a["id"]: a for a in acks}
             assert by_id["c1"] == {"id": "c1", "ok": True, "error": None}
             assert by_id["c2"] == {"id": "c2", "ok": False, "error": "not airborne"}  # the handler's verdict
-            assert by_id["c3"]["ok"] is False and "params.offset_m: must be within" in by_id["c3"]["error"]
+            assert by_id["c3"]["ok"] is False and "params.offset_m: must be >= 0.5 and <= 3" in by_id["c3"]["error"]
             assert by_id["c4"]["ok"] is True
             assert by_id[None]["ok"] is False and "not valid JSON" in by_id[None]["error"]
             assert by_id["c6"]["ok"] is False and "unknown field(s): sudo" in by_id["c6"]["error"]
@@ -517,7 +517,7 @@ def test_the_callers_put_never_blocks_while_the_broker_is_absent() -> None:
         async with running(bridge):
             tick = asyncio.ensure_future(ticker(0.01, gaps, stop))
             for i in range(1000):
-                bridge.post_event(Event.make(float(i), EventKind.INFO, "x"))  # a plain call: it cannot wait
+                bridge.post_event(Event.make(float(i), EventKind.WARNING, "x"))  # a plain call: it cannot wait
                 if i % 50 == 0:
                     await asyncio.sleep(0.01)
             await asyncio.sleep(1.0)
@@ -547,7 +547,7 @@ def test_a_stalled_broker_never_stalls_the_caller_and_the_bridge_recovers(broker
             try:
                 t0 = time.monotonic()
                 while bridge.stats().connected and time.monotonic() - t0 < 15:
-                    bridge.post_event(Event.make(time.monotonic(), EventKind.INFO, "while stalled"))
+                    bridge.post_event(Event.make(time.monotonic(), EventKind.WARNING, "while stalled"))
                     await asyncio.sleep(0.02)
                 assert not bridge.stats().connected  # timeouts / keepalive noticed the stall
             finally:
@@ -600,7 +600,7 @@ def test_payload_builders_report_unknown_as_null_and_validate() -> None:
 
 def test_post_event_drops_the_oldest_when_full() -> None:
     bridge = MqttBridge(mqtt_cfg(1, event_queue_size=3), "v1", snapshot)
-    results = [bridge.post_event(Event.make(float(i), EventKind.INFO, str(i))) for i in range(5)]
+    results = [bridge.post_event(Event.make(float(i), EventKind.WARNING, str(i))) for i in range(5)]
     assert results == [True, True, True, False, False]
     s = bridge.stats()
     assert (s.events_pending, s.events_dropped) == (3, 2)
@@ -618,7 +618,7 @@ def test_a_cancel_at_any_moment_stops_the_bridge(broker: Mosquitto) -> None:
                     if i % 2:
                         assert await bridge.wait_connected(10)
                         await send(client, {"id": f"c{i}", "command": "hold"})
-                    bridge.post_event(Event.make(float(i), EventKind.INFO, "x"))
+                    bridge.post_event(Event.make(float(i), EventKind.WARNING, "x"))
                     await asyncio.sleep(0.013 * i)
 
     run(main())

@@ -40,20 +40,20 @@ BAD: list[tuple[bytes | dict[str, Any], str | None, str]] = [
     # (payload, the id the ack must carry, a fragment of its error)
     (b"{not json", None, "not valid JSON"),
     (b'["set"]', None, "expected a JSON object"),
-    ({"command": "hold"}, None, "missing field 'id'"),
-    ({"id": 7, "command": "hold"}, None, "'id' must be a string"),
-    ({"id": "b1", "command": "set", "params": {"offset_m": 1.5}, "force": True}, "b1", "unknown field(s): force"),
-    ({"id": "b2", "command": "fly"}, "b2", "unknown command"),
+    ({"command": "hold"}, None, "id: missing"),
+    ({"id": 7, "command": "hold"}, None, "id: expected a string, got number 7"),
+    ({"id": "b1", "command": "set", "params": {"offset_m": 1.5}, "force": True}, "b1", "force: unknown field"),
+    ({"id": "b2", "command": "fly"}, "b2", "command: must be one of"),
     ({"id": "b3", "command": "set", "params": {"offset_m": "1.5"}}, "b3", "expected a number, got string"),
     ({"id": "b4", "command": "set", "params": {"offset_m": True}}, "b4", "expected a number, got boolean"),
-    ({"id": "b5", "command": "set", "params": {"offset_m": 5.0}}, "b5", "must be within [0.5, 3] m"),
-    ({"id": "b6", "command": "set", "params": {"offset_m": 0.1}}, "b6", "must be within [0.5, 3] m"),
+    ({"id": "b5", "command": "set", "params": {"offset_m": 5.0}}, "b5", "params.offset_m: must be >= 0.5 and <= 3, got 5"),
+    ({"id": "b6", "command": "set", "params": {"offset_m": 0.1}}, "b6", "params.offset_m: must be >= 0.5 and <= 3, got 0.1"),
     # one good value and one out of range: nothing is applied, not even the good one
     ({"id": "b7", "command": "set", "params": {"offset_m": 1.5, "gain_1_s": 99}}, "b7", "params.gain_1_s"),
-    ({"id": "b8", "command": "set", "params": {"geofence": 10}}, "b8", "not settable"),
+    ({"id": "b8", "command": "set", "params": {"geofence": 10}}, "b8", "params.geofence: unknown field"),
     ({"id": "b9", "command": "set", "params": {}}, "b9", "'set' needs params"),
     ({"id": "b10", "command": "hold", "params": {"now": 1}}, "b10", "takes no params"),
-    ({"id": "b11", "command": "set", "params": [1.5]}, "b11", "'params' must be an object"),
+    ({"id": "b11", "command": "set", "params": [1.5]}, "b11", "params: expected an object, got array"),
     # not in mqtt.allowed_commands on this vehicle: unauthorised
     ({"id": "b12", "command": "land"}, "b12", "not allowed on this vehicle"),
 ]

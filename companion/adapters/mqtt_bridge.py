@@ -35,6 +35,7 @@ import aiomqtt
 
 from companion.commands import Command, CommandError, CommandKind, ack_json, parse_command
 from companion.config import ConfigError, MqttConfig
+from companion.schemas import EventKind  # the payload vocabulary lives with the payload models
 
 __all__ = [
     "BridgeStats",
@@ -53,16 +54,6 @@ log = logging.getLogger(__name__)
 
 Vec3 = tuple[float, float, float]
 Scalar = str | int | float | bool | None
-
-
-class EventKind(enum.Enum):
-    MODE_SWITCH = "mode_switch"  # data: from, to, reason (companion.core.types Mode / SwitchReason values)
-    STATE_CHANGE = "state_change"  # data: from, to, reason (supervisor states)
-    FAILSAFE = "failsafe"
-    ERROR = "error"
-    WARNING = "warning"
-    COMMAND = "command"  # data: id, command, ok
-    INFO = "info"
 
 
 @dataclass(frozen=True)

@@ -132,13 +132,14 @@ def parse_command(
         raise CommandError("commands are disabled on this vehicle (mqtt.commands_enabled = false)", cid)
     if kind not in allowed:
         raise CommandError(f"command {kind.value!r} is not allowed on this vehicle (mqtt.allowed_commands)", cid)
+    raw_params = doc.get("params")
+    if kind is not CommandKind.SET and isinstance(raw_params, dict) and raw_params:
+        raise CommandError(f"command {kind.value!r} takes no params, got {', '.join(sorted(raw_params))}", cid)
     fail(4)
     assert msg is not None
-    params = {k: float(typing.cast(float, v)) for k, v in msg.params.items()}
     if kind is not CommandKind.SET:
-        if params:
-            raise CommandError(f"command {kind.value!r} takes no params, got {', '.join(sorted(params))}", cid)
         return Command(msg.id, kind)
+    params = {k: float(typing.cast(float, v)) for k, v in msg.params.items()}
     if not params:
         raise CommandError(f"'set' needs params, one or more of {', '.join(SETTABLE)}", cid)
     return Command(msg.id, kind, tuple(sorted(params.items())))

@@ -321,7 +321,7 @@ def test_commands_are_validated_handed_over_and_acked(broker: Mosquitto) -> None
             assert by_id["c3"]["ok"] is False and "params.offset_m: must be >= 0.5 and <= 3" in by_id["c3"]["error"]
             assert by_id["c4"]["ok"] is True
             assert by_id[None]["ok"] is False and "not valid JSON" in by_id[None]["error"]
-            assert by_id["c6"]["ok"] is False and "unknown field(s): sudo" in by_id["c6"]["error"]
+            assert by_id["c6"]["ok"] is False and "sudo: unknown field" in by_id["c6"]["error"]
             # only the valid ones reached the handler, the rejected ones changed nothing
             assert [c.id for c in handled] == ["c1", "c2", "c4"]
             assert handled[2].changes == (("offset_m", 1.5),)

@@ -356,3 +356,21 @@ def test_calibration_is_validated_as_the_service_will_load_it(tmp_path: Path) ->
     with pytest.raises(ConfigError, match=r"^config: camera.calibration: .*focal lengths must be > 0") as e:
         load_config(p)
     assert "\n" not in str(e.value)
+
+
+def test_the_documented_ranges_are_the_fields_limits() -> None:
+    """docs/configuration.md's range column says what the models check, key by key (the docs cannot drift)."""
+    from companion.core.validation import limits
+
+    rows = re.findall(r"^\| `([a-z0-9_.]+)` \| [^|]*(?:\\\|[^|]*)* \| ((?:[^|\\]|\\\|)*) \|", DOC, re.M)
+    assert len(rows) == len(re.findall(r"^\| `[a-z]", DOC, re.M))  # every key row was read
+    wrong = []
+    for key, documented in rows:
+        want = limits(CompanionConfig, key.split(".")).replace(" and ", ", ")
+        got = documented.strip().replace("\\|", "|")
+        if got != want:
+            wrong.append(f"{key}: documented {got!r}, checked {want!r}")
+    assert wrong == []
+
+
+DOC = (ROOT / "docs" / "configuration.md").read_text()

@@ -26,7 +26,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from .geometry import CameraModel, Pose, floats3, rot_ned_from_body
-from .params import Geofence, TargetModelParams, TrackerParams
+from .params import Geofence, TargetModelParams, TrackerKind, TrackerParams
 from .reach import RecoveryPlan, plan_recovery, reach_box
 from .types import Mode, PursuerState, SwitchReason, TargetEstimate
 
@@ -159,8 +159,9 @@ class Tracker:
         self._t_mode_s = t_s
 
     def _lose(self, t_s: float, pursuer: PursuerState, estimate: TargetEstimate | None) -> None:
-        if self.p.kind == "baseline" or estimate is None:
-            self._enter(Mode.HOLD if self.p.kind == "baseline" else Mode.LOST, t_s)
+        baseline = self.p.kind is TrackerKind.BASELINE
+        if baseline or estimate is None:
+            self._enter(Mode.HOLD if baseline else Mode.LOST, t_s)
             self._plan = None
             return
         self._t_loss_s = t_s

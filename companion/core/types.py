@@ -93,7 +93,6 @@ class SwitchReason(enum.Enum):
     RECOVERY_TIMEOUT = "recovery_timeout"
     SEARCH_TIMEOUT = "search_timeout"
     ESTIMATE_INVALID = "estimate_invalid"
-    RESET = "reset"
 
 
 @dataclass(frozen=True, slots=True)

@@ -176,6 +176,19 @@ def _range(meta: Iterable[Any], ctx: dict[str, Any]) -> str:
     return " and ".join(x for x in (lo, hi) if x)
 
 
+def limits(root: Any, loc: Sequence[str]) -> str:
+    """What a field accepts, in the words of its error messages (and of docs/configuration.md's range column):
+    '> 0 and <= 20', 'svt | baseline', or its pattern's description; '' when anything of its type goes. For an
+    array, what each item accepts."""
+    bare, meta, _ = _at(root, loc)
+    if typing.get_origin(bare) is tuple:
+        bare, meta, _ = _at(root, [*loc, 0])
+    if isinstance(bare, type) and issubclass(bare, enum.Enum):
+        return " | ".join(str(m.value) for m in bare)
+    doc = next((m.doc for m in meta if isinstance(m, Matches)), None)
+    return doc if doc is not None else _range(meta, {})
+
+
 def _dotted(parts: Iterable[str | int]) -> str:
     return ".".join(str(p) for p in parts)
 

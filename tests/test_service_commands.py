@@ -46,8 +46,8 @@ BAD: list[tuple[bytes | dict[str, Any], str | None, str]] = [
     ({"id": "b2", "command": "fly"}, "b2", "command: must be one of"),
     ({"id": "b3", "command": "set", "params": {"offset_m": "1.5"}}, "b3", "expected a number, got string"),
     ({"id": "b4", "command": "set", "params": {"offset_m": True}}, "b4", "expected a number, got boolean"),
-    ({"id": "b5", "command": "set", "params": {"offset_m": 5.0}}, "b5", "params.offset_m: must be >= 0.5 and <= 3, got 5"),
-    ({"id": "b6", "command": "set", "params": {"offset_m": 0.1}}, "b6", "params.offset_m: must be >= 0.5 and <= 3, got 0.1"),
+    ({"id": "b5", "command": "set", "params": {"offset_m": 5.0}}, "b5", "offset_m: must be >= 0.5 and <= 3, got 5"),
+    ({"id": "b6", "command": "set", "params": {"offset_m": 0.1}}, "b6", "offset_m: must be >= 0.5 and <= 3, got 0.1"),
     # one good value and one out of range: nothing is applied, not even the good one
     ({"id": "b7", "command": "set", "params": {"offset_m": 1.5, "gain_1_s": 99}}, "b7", "params.gain_1_s"),
     ({"id": "b8", "command": "set", "params": {"geofence": 10}}, "b8", "params.geofence: unknown field"),

@@ -16,10 +16,11 @@ from dataclasses import dataclass
 from types import MappingProxyType
 from typing import Any
 
+import annotated_types as at
 from pydantic import ValidationError
 
 from companion.core.params import TargetModelParams, TrackerParams
-from companion.core.validation import problems, type_name, validate_document
+from companion.core.validation import one_line, problems, type_name, validate_document
 from companion.schemas import ID_PATTERN, CommandKind, CommandMessage, SetParams
 
 __all__ = [
@@ -52,10 +53,11 @@ class Settable:
 def _settable() -> dict[str, Settable]:
     out = {}
     for key, hint in typing.get_type_hints(SetParams, include_extras=True).items():
-        (info,) = (m for m in typing.get_args(hint)[1:])
-        bounds = {type(m).__name__: m for m in info.metadata}
+        (info,) = typing.get_args(hint)[1:]
+        lo = next(m.ge for m in info.metadata if isinstance(m, at.Ge))
+        hi = next(m.le for m in info.metadata if isinstance(m, at.Le))
         section = "tracker" if key in {f.name for f in dataclasses.fields(TrackerParams)} else "target_model"
-        out[key] = Settable(section, float(bounds["Ge"].ge), float(bounds["Le"].le), info.description or "")
+        out[key] = Settable(section, float(lo), float(hi), info.description or "")
     return out
 
 
@@ -161,7 +163,7 @@ def apply_set(
         new_tracker = dataclasses.replace(tracker, **per_section["tracker"])  # type: ignore[arg-type]
         new_model = dataclasses.replace(target_model, **per_section["target_model"])  # type: ignore[arg-type]
     except (ValueError, TypeError) as e:
-        raise CommandError(f"rejected by the tracker: {e}", cmd.id) from None
+        raise CommandError(f"rejected by the tracker: {one_line(e)}", cmd.id) from None
     return new_tracker, new_model
 
 

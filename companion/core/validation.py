@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import dataclasses
 import enum
+import functools
 import json
 import types
 import typing
@@ -66,14 +67,9 @@ def validate_document(typ: type[T], doc: object) -> T:
     return _adapter(typ).validate_json(text, strict=True)
 
 
-_ADAPTERS: dict[object, TypeAdapter[Any]] = {}
-
-
+@functools.cache  # building an adapter compiles the type's validator
 def _adapter(typ: Any) -> TypeAdapter[Any]:
-    a = _ADAPTERS.get(typ)
-    if a is None:
-        a = _ADAPTERS[typ] = TypeAdapter(typ)
-    return a
+    return TypeAdapter(typ)
 
 
 # --- messages ------------------------------------------------------------------------------------------------------
@@ -225,9 +221,8 @@ def problems(
             what = f"known {key}s of [{parent}]" if parent else "known"
             out.append(f"{where}: unknown {key} ({what}: {known})")
         elif typ == "value_error" and isinstance(ctx.get("error"), FieldProblem):
-            here = _dotted([p for p in loc if isinstance(p, str)])
             for k, msg in ctx["error"].items:
-                msg = msg.replace("{here}", here) if here else msg.replace("{here}.", "")
+                msg = msg.replace("{here}", where) if where else msg.replace("{here}.", "")
                 out.append(f"{_dotted([*names, k])}: {msg}")
         elif typ == "value_error":
             out.append(f"{where}: {idx}{ctx.get('error', e['msg'])}")

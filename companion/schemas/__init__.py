@@ -1,8 +1,9 @@
 """The MQTT payloads (status, event, cmd, ack; docs/mqtt.md) as pydantic models, and their JSON schemas.
 
-The models are the one definition: the service builds and checks its payloads with them, companion/commands.py
-validates incoming commands with `CommandMessage`, and the JSON schema files beside this module (for ground tools)
-are generated from them by ``python -m companion.schemas`` (a test checks the committed files are current).
+The models are the one definition: companion/commands.py validates incoming commands with `CommandMessage`, the
+tests check every payload the service publishes with `validate`, and the JSON schema files beside this module (for
+ground tools) are generated from them by ``python -m companion.schemas`` (a test checks the committed files are
+current).
 """
 
 from __future__ import annotations

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import dataclasses
+import enum
 import re
 import subprocess
 import sys
@@ -22,6 +23,7 @@ from companion.config import (
     parse_override,
 )
 from companion.core.params import Geofence, TrackerParams
+from companion.core.validation import limits
 
 ROOT = Path(__file__).resolve().parents[1]
 EXAMPLES = ROOT / "examples"
@@ -358,18 +360,31 @@ def test_calibration_is_validated_as_the_service_will_load_it(tmp_path: Path) ->
     assert "\n" not in str(e.value)
 
 
-def test_the_documented_ranges_are_the_fields_limits() -> None:
-    """docs/configuration.md's range column says what the models check, key by key (the docs cannot drift)."""
-    from companion.core.validation import limits
+def test_the_documented_defaults_and_ranges_are_the_models() -> None:
+    """docs/configuration.md's default and range columns say what the models hold and check, key by key (the docs
+    cannot drift from the code)."""
 
-    rows = re.findall(r"^\| `([a-z0-9_.]+)` \| [^|]*(?:\\\|[^|]*)* \| ((?:[^|\\]|\\\|)*) \|", DOC, re.M)
+    def as_toml(v: object) -> object:  # a default as the file spells it
+        if isinstance(v, enum.Enum):
+            return v.value
+        if isinstance(v, tuple):
+            return [as_toml(x) for x in v]
+        return "" if v is None else str(v) if isinstance(v, Path) else v
+
+    rows = re.findall(r"^\| `([a-z0-9_.]+)` \| `?([^|`]*)`? \| ((?:[^|\\]|\\\|)*) \|", DOC, re.M)
     assert len(rows) == len(re.findall(r"^\| `[a-z]", DOC, re.M))  # every key row was read
+    cfg = CompanionConfig()
     wrong = []
-    for key, documented in rows:
+    for key, default, documented in rows:
+        value: object = cfg
+        for k in key.split("."):
+            value = getattr(value, k)
+        if parse_override(f"doc.default={default}")[1] != as_toml(value):
+            wrong.append(f"{key}: documented default {default}, the model's {value!r}")
         want = limits(CompanionConfig, key.split(".")).replace(" and ", ", ")
         got = documented.strip().replace("\\|", "|")
         if got != want:
-            wrong.append(f"{key}: documented {got!r}, checked {want!r}")
+            wrong.append(f"{key}: documented range {got!r}, checked {want!r}")
     assert wrong == []
 
 

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import re
 
 import pytest
 
@@ -215,3 +216,11 @@ def test_status_mode_enum_is_the_cores_mode() -> None:
 
     assert load_schema("status")["$defs"]["Mode"]["enum"] == [m.value for m in Mode]
     assert {r.value for r in SwitchReason}  # names used in mode_switch events (data.reason)
+
+
+def test_docs_list_the_settable_keys_with_their_bounds() -> None:
+    from pathlib import Path
+
+    doc = (Path(__file__).resolve().parents[1] / "docs" / "mqtt.md").read_text()
+    rows = re.findall(r"^\| `(\w+)` \| ([0-9.]+) - ([0-9.]+) \|", doc, re.M)
+    assert {k: (float(lo), float(hi)) for k, lo, hi in rows} == {k: (s.lo, s.hi) for k, s in SETTABLE.items()}

@@ -57,7 +57,7 @@ def _settable() -> dict[str, Settable]:
         lo = next(m.ge for m in info.metadata if isinstance(m, at.Ge))
         hi = next(m.le for m in info.metadata if isinstance(m, at.Le))
         section = "tracker" if key in {f.name for f in dataclasses.fields(TrackerParams)} else "target_model"
-        out[key] = Settable(section, float(lo), float(hi), info.description or "")
+        out[key] = Settable(section, typing.cast(float, lo), typing.cast(float, hi), info.description or "")
     return out
 
 

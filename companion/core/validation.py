@@ -15,7 +15,7 @@ import functools
 import json
 import types
 import typing
-from collections.abc import Iterable, Sequence
+from collections.abc import Hashable, Iterable, Sequence
 from typing import Annotated, Any, TypeVar
 
 import annotated_types as at
@@ -64,12 +64,13 @@ def validate_document(typ: type[T], doc: object) -> T:
     boolean is not a number, an array may stand for a tuple. Raises pydantic's ValidationError."""
     # NaN and infinities pass through json as NaN / Infinity, so they are reported as non-finite, not as bad JSON.
     text = json.dumps(doc, allow_nan=True, default=str)
-    return _adapter(typ).validate_json(text, strict=True)
+    result: T = _adapter(typing.cast(Hashable, typ)).validate_json(text, strict=True)
+    return result
 
 
 @functools.cache  # building an adapter compiles the type's validator
-def _adapter(typ: Any) -> TypeAdapter[Any]:
-    return TypeAdapter(typ)
+def _adapter(typ: Hashable) -> TypeAdapter[Any]:
+    return TypeAdapter(typing.cast(Any, typ))
 
 
 # --- messages ------------------------------------------------------------------------------------------------------

@@ -17,6 +17,7 @@ from typing import Annotated, Any
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, with_config
 from typing_extensions import TypedDict
 
+from companion.core.events import EventKind
 from companion.core.types import Mode
 from companion.core.validation import MODEL_CONFIG, Matches, problems, validate_document
 from companion.supervisor import State
@@ -46,17 +47,6 @@ class CommandKind(str, enum.Enum):
     HOLD = "hold"  # stop tracking and hold position
     LAND = "land"
     SET = "set"  # change tracker parameters (see SetParams)
-
-    def __str__(self) -> str:
-        return self.value
-
-
-class EventKind(str, enum.Enum):
-    MODE_SWITCH = "mode_switch"  # data: from, to, reason (companion.core.types Mode / SwitchReason values)
-    STATE_CHANGE = "state_change"  # data: from, to, trigger, detail (supervisor states)
-    FAILSAFE = "failsafe"
-    ERROR = "error"
-    WARNING = "warning"
 
     def __str__(self) -> str:
         return self.value

@@ -242,8 +242,8 @@ class Service:
         self.supervisor = Supervisor(
             auto_takeoff=cfg.supervisor.auto_takeoff,
             auto_start=cfg.supervisor.auto_start,
-            on_stop=cfg.supervisor.on_stop.value,
-            lost_action=cfg.supervisor.lost_action.value,
+            on_stop=cfg.supervisor.on_stop,
+            lost_action=cfg.supervisor.lost_action,
             lost_timeout_s=cfg.supervisor.lost_timeout_s,
             low_battery_fraction=cfg.supervisor.low_battery_fraction,
         )
@@ -544,7 +544,9 @@ class Service:
         except LinkError as e:
             st = link.status()
             if not has_telemetry(st):
-                self._event(EventKind.FAILSAFE, f"autopilot not ready: {e}", ready_timeout_s=timeout_s)
+                self._event(
+                    EventKind.FAILSAFE, f"autopilot not ready: {e}", cause="ready_timeout", ready_timeout_s=timeout_s
+                )
                 self._trigger(Trigger.READY_TIMEOUT, f"no telemetry within {timeout_s:.0f} s")
                 self.notifier.ready(self.supervisor.state.value)
                 while not has_telemetry(st):

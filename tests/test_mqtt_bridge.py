@@ -32,7 +32,7 @@ from companion.commands import Command, CommandKind
 from companion.config import ConfigError, MqttConfig, MqttTlsConfig, parse_config
 from companion.core.events import Event, EventKind
 from companion.core.types import Mode
-from companion.schemas import load_schema, validate
+from companion.schemas import validate
 
 pytestmark = pytest.mark.timeout(120)
 
@@ -147,7 +147,7 @@ def broker(tmp_path: Path) -> Any:
 
 @needs_broker
 def test_status_arrives_at_rate_and_validates(broker: Mosquitto) -> None:
-    schema = load_schema("status")
+    schema = "status"
     calls = 0
 
     def source() -> StatusSnapshot:
@@ -197,12 +197,12 @@ def test_no_status_while_the_source_has_none_and_a_failing_source_does_not_stop_
 
 @needs_broker
 def test_events_are_published_in_order_and_validate(broker: Mosquitto) -> None:
-    schema = load_schema("event")
+    schema = "event"
 
     async def main() -> None:
         async with ground(broker) as (_, inbox):
             bridge = MqttBridge(mqtt_cfg(broker.port), "v1", lambda: None)
-            bridge.post_event(Event.make(1.0, EventKind.INFO, "queued before the connection"))
+            bridge.post_event(Event.make(1.0, EventKind.WARNING, "queued before the connection"))
             async with running(bridge):
                 assert await bridge.wait_connected(10)
                 bridge.post_event(
@@ -293,7 +293,7 @@ async def send(client: aiomqtt.Client, payload: bytes | dict[str, Any], *, retai
 
 @needs_broker
 def test_commands_are_validated_handed_over_and_acked(broker: Mosquitto) -> None:
-    schema = load_schema("ack")
+    schema = "ack"
     handled: list[Command] = []
 
     async def handler(cmd: Command) -> str | None:
@@ -318,10 +318,10 @@ def test_commands_are_validated_handed_over_and_acked(broker: Mosquitto) -> None
             by_id = {a["id"]: a for a in acks}
             assert by_id["c1"] == {"id": "c1", "ok": True, "error": None}
             assert by_id["c2"] == {"id": "c2", "ok": False, "error": "not airborne"}  # the handler's verdict
-            assert by_id["c3"]["ok"] is False and "params.offset_m: must be within" in by_id["c3"]["error"]
+            assert by_id["c3"]["ok"] is False and "params.offset_m: must be >= 0.5 and <= 3" in by_id["c3"]["error"]
             assert by_id["c4"]["ok"] is True
             assert by_id[None]["ok"] is False and "not valid JSON" in by_id[None]["error"]
-            assert by_id["c6"]["ok"] is False and "unknown field(s): sudo" in by_id["c6"]["error"]
+            assert by_id["c6"]["ok"] is False and "sudo: unknown field" in by_id["c6"]["error"]
             # only the valid ones reached the handler, the rejected ones changed nothing
             assert [c.id for c in handled] == ["c1", "c2", "c4"]
             assert handled[2].changes == (("offset_m", 1.5),)
@@ -517,7 +517,7 @@ def test_the_callers_put_never_blocks_while_the_broker_is_absent() -> None:
         async with running(bridge):
             tick = asyncio.ensure_future(ticker(0.01, gaps, stop))
             for i in range(1000):
-                bridge.post_event(Event.make(float(i), EventKind.INFO, "x"))  # a plain call: it cannot wait
+                bridge.post_event(Event.make(float(i), EventKind.WARNING, "x"))  # a plain call: it cannot wait
                 if i % 50 == 0:
                     await asyncio.sleep(0.01)
             await asyncio.sleep(1.0)
@@ -547,7 +547,7 @@ def test_a_stalled_broker_never_stalls_the_caller_and_the_bridge_recovers(broker
             try:
                 t0 = time.monotonic()
                 while bridge.stats().connected and time.monotonic() - t0 < 15:
-                    bridge.post_event(Event.make(time.monotonic(), EventKind.INFO, "while stalled"))
+                    bridge.post_event(Event.make(time.monotonic(), EventKind.WARNING, "while stalled"))
                     await asyncio.sleep(0.02)
                 assert not bridge.stats().connected  # timeouts / keepalive noticed the stall
             finally:
@@ -589,18 +589,18 @@ def test_payload_builders_report_unknown_as_null_and_validate() -> None:
     doc = s.to_payload()
     assert doc["target_ned_m"] is None and doc["pursuer_ned_m"] is None and doc["setpoint_ned_m_s"] is None
     assert doc["ftv"] is None and doc["mode"] == "lost"
-    assert validate(doc, load_schema("status")) == []
+    assert validate(doc, "status") == []
     json.dumps(doc, allow_nan=False)
     e = Event.make(3.0, EventKind.MODE_SWITCH, "m" * 2000, reason=Mode.SEARCH, n=3, x=math.nan)
     doc = event_payload(e, dropped_before=4)
     assert doc["data"] == {"n": 3, "reason": "search", "x": None} and doc["dropped_before"] == 4
     assert len(str(doc["message"])) == 1024
-    assert validate(doc, load_schema("event")) == []
+    assert validate(doc, "event") == []
 
 
 def test_post_event_drops_the_oldest_when_full() -> None:
     bridge = MqttBridge(mqtt_cfg(1, event_queue_size=3), "v1", snapshot)
-    results = [bridge.post_event(Event.make(float(i), EventKind.INFO, str(i))) for i in range(5)]
+    results = [bridge.post_event(Event.make(float(i), EventKind.WARNING, str(i))) for i in range(5)]
     assert results == [True, True, True, False, False]
     s = bridge.stats()
     assert (s.events_pending, s.events_dropped) == (3, 2)
@@ -618,7 +618,7 @@ def test_a_cancel_at_any_moment_stops_the_bridge(broker: Mosquitto) -> None:
                     if i % 2:
                         assert await bridge.wait_connected(10)
                         await send(client, {"id": f"c{i}", "command": "hold"})
-                    bridge.post_event(Event.make(float(i), EventKind.INFO, "x"))
+                    bridge.post_event(Event.make(float(i), EventKind.WARNING, "x"))
                     await asyncio.sleep(0.013 * i)
 
     run(main())

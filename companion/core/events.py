@@ -10,14 +10,18 @@ __all__ = ["Event", "EventKind", "Scalar"]
 Scalar = str | int | float | bool | None
 
 
-class EventKind(enum.Enum):
+class EventKind(str, enum.Enum):
+    """The `kind` of an MQTT event (companion/schemas: EventMessage)."""
+
     MODE_SWITCH = "mode_switch"  # data: from, to, reason (companion.core.types Mode / SwitchReason values)
-    STATE_CHANGE = "state_change"  # data: from, to, reason (supervisor states)
+    STATE_CHANGE = "state_change"  # data: trigger, detail (supervisor states)
     FAILSAFE = "failsafe"
     ERROR = "error"
     WARNING = "warning"
-    COMMAND = "command"  # data: id, command, ok
     INFO = "info"
+
+    def __str__(self) -> str:
+        return self.value
 
 
 @dataclass(frozen=True)

@@ -193,7 +193,7 @@ def test_the_payload_validator_finds_each_kind_of_violation() -> None:
     assert validate(good, status) == []
     bad = [
         ({**good, "t_s": "1"}, "t_s: expected a number, got string '1'"),
-        ({**good, "state": "flying"}, "state: must be one of waiting_for_autopilot, ready,"),
+        ({**good, "state": "flying"}, "state: must be one of waiting_for_autopilot, preflight_failed, ready,"),
         ({**good, "visible": 1}, "visible: expected true or false, got number 1"),
         ({**good, "pursuer_ned_m": [0.0, 0.0]}, "pursuer_ned_m: expected an array of 3 numbers, got 2 values"),
         ({**good, "pursuer_ned_m": [0.0, 0.0, 1.0, 2.0]}, "pursuer_ned_m: expected an array of 3 numbers, got 4"),

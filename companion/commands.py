@@ -8,10 +8,13 @@ only within the `SETTABLE` bounds, and `apply_set` applies all of its changes or
 
 from __future__ import annotations
 
+import asyncio
 import dataclasses
+import inspect
 import json
+import logging
 import typing
-from collections.abc import Collection, Mapping
+from collections.abc import Awaitable, Callable, Collection, Mapping
 from dataclasses import dataclass
 from types import MappingProxyType
 from typing import Any
@@ -28,7 +31,9 @@ __all__ = [
     "MAX_PAYLOAD_BYTES",
     "SETTABLE",
     "Command",
+    "CommandDesk",
     "CommandError",
+    "CommandHandler",
     "CommandKind",
     "Settable",
     "ack_json",
@@ -36,6 +41,8 @@ __all__ = [
     "apply_set",
     "parse_command",
 ]
+
+log = logging.getLogger("svt.commands")
 
 MAX_PAYLOAD_BYTES = 4096
 
@@ -174,3 +181,44 @@ def ack_payload(command_id: str | None, error: str | None = None) -> dict[str, o
 
 def ack_json(command_id: str | None, error: str | None = None) -> bytes:
     return json.dumps(ack_payload(command_id, error), separators=(",", ":")).encode()
+
+
+# Returns None when the command was accepted, else the error for the ack; may be a coroutine function.
+CommandHandler = Callable[[Command], "str | Awaitable[str | None] | None"]
+
+
+@dataclass(frozen=True)
+class CommandDesk:
+    """Answers the MQTT bridge's raw command payloads: validation, the retain rule, then the service's handler
+    within `timeout_s`. Every outcome is an (id, error) pair for the ack; nothing raises."""
+
+    handler: CommandHandler | None
+    enabled: bool = True
+    allowed: Collection[CommandKind] = tuple(CommandKind)
+    timeout_s: float = 2.0
+
+    async def answer(self, payload: bytes, retained: bool) -> tuple[str | None, str | None]:
+        try:
+            cmd = parse_command(payload, enabled=self.enabled, allowed=self.allowed)
+        except CommandError as e:
+            return e.command_id, e.message
+        if retained:
+            # A retained command would be replayed on every reconnect.
+            return cmd.id, "retained commands are rejected; publish commands with retain = false"
+        if self.handler is None:
+            return cmd.id, "this vehicle has no command handler"
+        try:
+            result = self.handler(cmd)
+            if inspect.isawaitable(result):
+                result = await asyncio.wait_for(result, self.timeout_s)
+        except CommandError as e:
+            return cmd.id, e.message
+        except asyncio.TimeoutError:
+            return cmd.id, f"the vehicle did not answer within {self.timeout_s:g} s"
+        except Exception as e:
+            log.exception("command handler failed on %s", cmd)
+            return cmd.id, f"internal error: {type(e).__name__}"
+        return cmd.id, result
+
+    def ack(self, command_id: str | None, error: str | None) -> bytes:
+        return ack_json(command_id, error)

@@ -18,6 +18,7 @@ from __future__ import annotations
 import dataclasses
 import enum
 import re
+import ssl
 import sys
 from collections.abc import Mapping, Sequence
 from pathlib import Path
@@ -61,6 +62,8 @@ __all__ = [
     "parse_config",
     "parse_override",
     "read_camera_info_size",
+    "read_password",
+    "tls_context",
 ]
 
 
@@ -472,3 +475,34 @@ def load_config(path: str | Path, overrides: Sequence[str] = (), *, check_files_
     if check_files_exist:
         check_files(cfg)
     return cfg
+
+
+def read_password(path: Path) -> str:
+    """The first line of the password file (read once at start-up); ConfigError naming mqtt.password_file."""
+    try:
+        text = path.read_text(encoding="utf-8")
+    except OSError as e:
+        raise ConfigError([f"config: mqtt.password_file: cannot read {path}: {e.strerror or e}"]) from None
+    lines = text.splitlines()
+    if not lines or not lines[0]:
+        raise ConfigError([f"config: mqtt.password_file: {path} is empty"])
+    return lines[0]
+
+
+def tls_context(cfg: MqttConfig) -> ssl.SSLContext | None:
+    """An SSL context from mqtt.tls (None when TLS is off); ConfigError naming the key on unreadable files."""
+    t = cfg.tls
+    if not t.enabled:
+        return None
+    try:
+        ctx = ssl.create_default_context(cafile=str(t.ca_file) if t.ca_file else None)
+    except (OSError, ssl.SSLError) as e:
+        raise ConfigError([f"config: mqtt.tls.ca_file: cannot load {t.ca_file}: {e}"]) from None
+    if t.cert_file is not None and t.key_file is not None:
+        try:
+            ctx.load_cert_chain(str(t.cert_file), str(t.key_file))
+        except (OSError, ssl.SSLError) as e:
+            raise ConfigError([f"config: mqtt.tls.cert_file: cannot load {t.cert_file} / {t.key_file}: {e}"]) from None
+    if t.insecure:
+        ctx.check_hostname = False
+    return ctx

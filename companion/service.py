@@ -42,8 +42,8 @@ from companion.adapters.frames import CameraSourceParams, FrameSource, FrameSour
 from companion.adapters.mavsdk_link import LandedState, LinkError, LinkEventKind, LinkParams, LinkStatus, MavsdkLink
 from companion.adapters.mqtt_bridge import MqttBridge, StatusSnapshot
 from companion.adapters.sdnotify import NotifyEnv, SdNotifier, TickRateGate
-from companion.commands import Command, CommandError, CommandKind, apply_set
-from companion.config import CompanionConfig
+from companion.commands import Command, CommandDesk, CommandError, CommandHandler, CommandKind, apply_set
+from companion.config import CompanionConfig, MqttConfig, read_password, tls_context
 from companion.core.events import Event, EventKind
 from companion.core.geometry import CameraModel, Pose, rot_y
 from companion.core.observer import FullFrameSearch, MarkerObserver, Roi
@@ -78,6 +78,21 @@ class ServiceStats:
     setpoints: int = 0
     tick_intervals_s: collections.deque[float] = field(default_factory=lambda: collections.deque(maxlen=3000))
     frame_to_setpoint_s: collections.deque[float] = field(default_factory=lambda: collections.deque(maxlen=3000))
+
+
+def make_bridge(
+    m: MqttConfig,
+    vehicle_id: str,
+    status_source: Callable[[], StatusSnapshot | None],
+    on_command: CommandHandler | None = None,
+    *,
+    clock: Callable[[], float] = time.monotonic,
+) -> MqttBridge:
+    """The MQTT bridge for the `mqtt` section; reads the password file and the TLS files now, so that their errors
+    show at start-up."""
+    password = read_password(m.password_file) if m.password_file is not None else None
+    desk = CommandDesk(on_command, m.commands_enabled, m.allowed_commands, m.timeout_s)
+    return MqttBridge(m, vehicle_id, status_source, desk, password=password, ssl_context=tls_context(m), clock=clock)
 
 
 def pipeline_params(cfg: CompanionConfig) -> PipelineParams:
@@ -255,7 +270,7 @@ class Service:
         self._yaw_rad = 0.0
         self.bridge: MqttBridge | None = None
         if cfg.mqtt.host:
-            self.bridge = MqttBridge.from_config(cfg.mqtt, cfg.vehicle.id, lambda: self._status, self._on_command)
+            self.bridge = make_bridge(cfg.mqtt, cfg.vehicle.id, lambda: self._status, self._on_command)
         self.flight_log: LogThread | None = None
 
     # --- events and commands -------------------------------------------------------------------------------------

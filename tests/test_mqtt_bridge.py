@@ -26,13 +26,13 @@ from companion.adapters.mqtt_bridge import (
     StatusSnapshot,
     Topics,
     event_payload,
-    read_password,
 )
-from companion.commands import Command, CommandKind
-from companion.config import ConfigError, MqttConfig, MqttTlsConfig, parse_config
+from companion.commands import Command, CommandDesk, CommandKind
+from companion.config import ConfigError, MqttConfig, MqttTlsConfig, parse_config, read_password
 from companion.core.events import Event, EventKind
 from companion.core.types import Mode
 from companion.schemas import validate
+from companion.service import make_bridge
 
 pytestmark = pytest.mark.timeout(120)
 
@@ -118,6 +118,11 @@ async def ground(broker: Mosquitto, topic: str = "test/#", **kw: Any) -> AsyncIt
             task.cancel()
             with contextlib.suppress(asyncio.CancelledError, aiomqtt.MqttError):
                 await task
+
+
+def desk(cfg: MqttConfig, handler: Any) -> CommandDesk:
+    """What the service gives the bridge to answer commands with (companion.service.make_bridge)."""
+    return CommandDesk(handler, cfg.commands_enabled, cfg.allowed_commands, cfg.timeout_s)
 
 
 @contextlib.asynccontextmanager
@@ -302,7 +307,7 @@ def test_commands_are_validated_handed_over_and_acked(broker: Mosquitto) -> None
 
     async def main() -> None:
         async with ground(broker) as (client, inbox):
-            bridge = MqttBridge(mqtt_cfg(broker.port), "v1", lambda: None, handler)
+            bridge = MqttBridge(mqtt_cfg(broker.port), "v1", lambda: None, desk(mqtt_cfg(broker.port), handler))
             async with running(bridge):
                 assert await bridge.wait_connected(10)
                 await send(client, {"id": "c1", "command": "hold"})
@@ -338,7 +343,7 @@ def test_commands_disabled_get_an_error_ack_and_never_reach_the_handler(broker: 
     async def main() -> None:
         async with ground(broker) as (client, inbox):
             cfg = mqtt_cfg(broker.port, commands_enabled=False)
-            bridge = MqttBridge(cfg, "v1", lambda: None, handled.append)  # type: ignore[arg-type]
+            bridge = MqttBridge(cfg, "v1", lambda: None, desk(cfg, handled.append))  # type: ignore[arg-type]
             async with running(bridge):
                 assert await bridge.wait_connected(10)
                 await send(client, {"id": "d1", "command": "land"})
@@ -367,7 +372,7 @@ def test_not_allowed_retained_slow_and_failing_commands(broker: Mosquitto) -> No
             # A retained command would be replayed on every reconnect: the bridge rejects what comes retained.
             await send(client, {"id": "ret", "command": "hold"}, retain=True)
             cfg = mqtt_cfg(broker.port, allowed_commands=("hold", "stop"))
-            bridge = MqttBridge(cfg, "v1", lambda: None, handler)
+            bridge = MqttBridge(cfg, "v1", lambda: None, desk(cfg, handler))
             async with running(bridge):
                 assert await bridge.wait_connected(10)
                 await inbox.wait_for(lambda: len(inbox.on("test/v1/cmd/ack")) >= 1)
@@ -401,11 +406,11 @@ def test_password_from_a_file_and_a_wrong_password(tmp_path: Path) -> None:
         async def main() -> None:
             async with ground(broker, username="ground", password="gs") as (_, inbox):
                 cfg = parse_config(toml, [f"mqtt.password_file={good}"]).mqtt
-                bridge = MqttBridge.from_config(cfg, "v1", snapshot)
+                bridge = make_bridge(cfg, "v1", snapshot)
                 async with running(bridge):
                     await inbox.wait_for(lambda: bool(inbox.on("test/v1/status")))
                 cfg = parse_config(toml, [f"mqtt.password_file={bad}", "mqtt.reconnect_max_s=0.2"]).mqtt
-                bridge = MqttBridge.from_config(cfg, "v2", snapshot)
+                bridge = make_bridge(cfg, "v2", snapshot)
                 async with running(bridge):
                     assert not await bridge.wait_connected(1.5)
                 s = bridge.stats()
@@ -434,7 +439,7 @@ def test_tls_with_the_brokers_ca(tmp_path: Path) -> None:
         async def main() -> None:
             tls = MqttTlsConfig(enabled=True, ca_file=broker.ca_file)
             cfg = mqtt_cfg(broker.port, tls=tls)
-            bridge = MqttBridge.from_config(cfg, "v1", snapshot)
+            bridge = make_bridge(cfg, "v1", snapshot)
             async with running(bridge):
                 assert await bridge.wait_connected(10)
                 await asyncio.sleep(0.3)
@@ -454,7 +459,7 @@ def test_tls_refused_without_the_brokers_ca(tmp_path: Path) -> None:
         async def main() -> None:
             # The system trust store does not know the test CA: no connection.
             cfg = mqtt_cfg(broker.port, tls=MqttTlsConfig(enabled=True))
-            bridge = MqttBridge.from_config(cfg, "v2", snapshot)
+            bridge = make_bridge(cfg, "v2", snapshot)
             async with running(bridge):
                 assert not await bridge.wait_connected(1.5)
             assert bridge.stats().connects == 0 and bridge.stats().connect_failures >= 1
@@ -613,7 +618,8 @@ def test_a_cancel_at_any_moment_stops_the_bridge(broker: Mosquitto) -> None:
     async def main() -> None:
         async with ground(broker) as (client, _):
             for i in range(16):
-                bridge = MqttBridge(mqtt_cfg(broker.port, status_rate_hz=50.0), "v1", snapshot, lambda c: None)
+                cfg = mqtt_cfg(broker.port, status_rate_hz=50.0)
+                bridge = MqttBridge(cfg, "v1", snapshot, desk(cfg, lambda c: None))
                 async with running(bridge):  # asserts the stop within 10 s
                     if i % 2:
                         assert await bridge.wait_connected(10)

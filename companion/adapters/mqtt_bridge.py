@@ -20,33 +20,29 @@ import asyncio
 import collections
 import contextlib
 import enum
-import inspect
 import json
 import logging
 import math
 import socket
 import ssl
 import time
-from collections.abc import Awaitable, Callable, Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
-from pathlib import Path
+from typing import Protocol
 
 import aiomqtt
 
-from companion.commands import Command, CommandError, CommandKind, ack_json, parse_command
-from companion.config import ConfigError, MqttConfig
 from companion.core.events import Event, Scalar
 
 __all__ = [
+    "BridgeSettings",
     "BridgeStats",
-    "CommandHandler",
+    "CommandDesk",
     "MqttBridge",
     "StatusSnapshot",
     "StatusSource",
     "Topics",
     "event_payload",
-    "read_password",
-    "tls_context",
 ]
 
 log = logging.getLogger(__name__)
@@ -125,8 +121,43 @@ def _vec(v: Sequence[float] | None) -> list[float] | None:
 
 
 StatusSource = Callable[[], StatusSnapshot | None]
-# Returns None when the command was accepted, else the error for the ack; may be a coroutine function.
-CommandHandler = Callable[[Command], "str | Awaitable[str | None] | None"]
+
+
+class BridgeSettings(Protocol):
+    """What the bridge reads of its settings (the service passes its validated `mqtt` section)."""
+
+    @property
+    def host(self) -> str: ...
+    @property
+    def port(self) -> int: ...
+    @property
+    def prefix(self) -> str: ...
+    @property
+    def client_id(self) -> str: ...
+    @property
+    def username(self) -> str: ...
+    @property
+    def status_rate_hz(self) -> float: ...
+    @property
+    def keepalive_s(self) -> int: ...
+    @property
+    def timeout_s(self) -> float: ...
+    @property
+    def reconnect_min_s(self) -> float: ...
+    @property
+    def reconnect_max_s(self) -> float: ...
+    @property
+    def event_queue_size(self) -> int: ...
+
+
+class CommandDesk(Protocol):
+    """Who answers commands: the bridge hands over the raw payload and publishes the ack it is given."""
+
+    async def answer(self, payload: bytes, retained: bool) -> tuple[str | None, str | None]:
+        """(command id or None, None if accepted else the error for the ack)."""
+        ...
+
+    def ack(self, command_id: str | None, error: str | None) -> bytes: ...
 
 
 @dataclass(frozen=True)
@@ -207,46 +238,15 @@ async def _stop_tasks(tasks: Sequence[asyncio.Future[None]], timeout_s: float = 
         log.error("mqtt: %d task(s) did not stop within %.1f s", len(pending), timeout_s)
 
 
-def read_password(path: Path) -> str:
-    """The first line of the password file (read once at start-up); ConfigError naming mqtt.password_file."""
-    try:
-        text = path.read_text(encoding="utf-8")
-    except OSError as e:
-        raise ConfigError([f"config: mqtt.password_file: cannot read {path}: {e.strerror or e}"]) from None
-    lines = text.splitlines()
-    if not lines or not lines[0]:
-        raise ConfigError([f"config: mqtt.password_file: {path} is empty"])
-    return lines[0]
-
-
-def tls_context(cfg: MqttConfig) -> ssl.SSLContext | None:
-    """An SSL context from mqtt.tls (None when TLS is off); ConfigError naming the key on unreadable files."""
-    t = cfg.tls
-    if not t.enabled:
-        return None
-    try:
-        ctx = ssl.create_default_context(cafile=str(t.ca_file) if t.ca_file else None)
-    except (OSError, ssl.SSLError) as e:
-        raise ConfigError([f"config: mqtt.tls.ca_file: cannot load {t.ca_file}: {e}"]) from None
-    if t.cert_file is not None and t.key_file is not None:
-        try:
-            ctx.load_cert_chain(str(t.cert_file), str(t.key_file))
-        except (OSError, ssl.SSLError) as e:
-            raise ConfigError([f"config: mqtt.tls.cert_file: cannot load {t.cert_file} / {t.key_file}: {e}"]) from None
-    if t.insecure:
-        ctx.check_hostname = False
-    return ctx
-
-
 class MqttBridge:
     """Owns the broker connection. Create it at start-up, run `run()` as a task, feed it with `post_event`."""
 
     def __init__(
         self,
-        cfg: MqttConfig,
+        cfg: BridgeSettings,
         vehicle_id: str,
         status_source: StatusSource,
-        on_command: CommandHandler | None = None,
+        commands: CommandDesk | None = None,
         *,
         password: str | None = None,
         ssl_context: ssl.SSLContext | None = None,
@@ -258,30 +258,14 @@ class MqttBridge:
         self._vehicle_id = vehicle_id
         self.topics = Topics.for_vehicle(cfg.prefix, vehicle_id)
         self._status_source = status_source
-        self._on_command = on_command
+        self._commands = commands
         self._password = password
         self._ssl = ssl_context
         self._clock = clock
-        self._allowed = frozenset(CommandKind(c) for c in cfg.allowed_commands)
         self._events: collections.deque[Event] = collections.deque(maxlen=cfg.event_queue_size)
         self._wake = asyncio.Event()
         self._n = _Counters()
         self._connected_once = asyncio.Event()
-
-    @staticmethod
-    def from_config(
-        cfg: MqttConfig,
-        vehicle_id: str,
-        status_source: StatusSource,
-        on_command: CommandHandler | None = None,
-        *,
-        clock: Callable[[], float] = time.monotonic,
-    ) -> MqttBridge:
-        """Reads the password file and the TLS files now, so that their errors show at start-up."""
-        password = read_password(cfg.password_file) if cfg.password_file is not None else None
-        return MqttBridge(
-            cfg, vehicle_id, status_source, on_command, password=password, ssl_context=tls_context(cfg), clock=clock
-        )
 
     # --- the caller's side: never blocks -----------------------------------------------------------------------
     def post_event(self, event: Event) -> bool:
@@ -446,37 +430,14 @@ class MqttBridge:
                 next_msg.cancel()
 
     async def _answer(self, client: aiomqtt.Client, msg: aiomqtt.Message) -> None:
-        if not msg.topic.matches(self.topics.cmd):
+        if not msg.topic.matches(self.topics.cmd) or self._commands is None:
             return
-        cid, error = await self._handle(msg)
+        payload = msg.payload
+        raw = bytes(payload) if isinstance(payload, (bytes, bytearray)) else str(payload or "").encode()
+        cid, error = await self._commands.answer(raw, bool(msg.retain))
         if error is None:
             self._n.commands_accepted += 1
         else:
             self._n.commands_rejected += 1
             log.warning("mqtt: command %s rejected: %s", cid, error)
-        await client.publish(self.topics.ack, ack_json(cid, error), qos=1, timeout=self._cfg.timeout_s)
-
-    async def _handle(self, msg: aiomqtt.Message) -> tuple[str | None, str | None]:
-        payload = msg.payload
-        raw = payload if isinstance(payload, (bytes, bytearray)) else str(payload if payload is not None else "")
-        try:
-            cmd = parse_command(raw, enabled=self._cfg.commands_enabled, allowed=self._allowed)
-        except CommandError as e:
-            return e.command_id, e.message
-        if msg.retain:
-            # A retained command would be replayed on every reconnect.
-            return cmd.id, "retained commands are rejected; publish commands with retain = false"
-        if self._on_command is None:
-            return cmd.id, "this vehicle has no command handler"
-        try:
-            result = self._on_command(cmd)
-            if inspect.isawaitable(result):
-                result = await asyncio.wait_for(result, self._cfg.timeout_s)
-        except CommandError as e:
-            return cmd.id, e.message
-        except asyncio.TimeoutError:
-            return cmd.id, f"the vehicle did not answer within {self._cfg.timeout_s:g} s"
-        except Exception as e:
-            log.exception("mqtt: command handler failed on %s", cmd)
-            return cmd.id, f"internal error: {type(e).__name__}"
-        return cmd.id, result
+        await client.publish(self.topics.ack, self._commands.ack(cid, error), qos=1, timeout=self._cfg.timeout_s)

@@ -1,0 +1,54 @@
+"""The layering docs/architecture.md draws, checked on the imports themselves: the core imports no I/O and nothing
+above it, adapters import only the core (and each other), and the drone's package never imports the simulation."""
+
+from __future__ import annotations
+
+import ast
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def imports(path: Path) -> set[str]:
+    out: set[str] = set()
+    for node in ast.walk(ast.parse(path.read_text(), str(path))):
+        if isinstance(node, ast.Import):
+            out.update(a.name for a in node.names)
+        elif isinstance(node, ast.ImportFrom) and node.module and node.level == 0:
+            out.add(node.module)
+    return out
+
+
+def files(folder: str) -> list[Path]:
+    return sorted((ROOT / folder).rglob("*.py"))
+
+
+IO_MODULES = ("asyncio", "socket", "mavsdk", "aiomqtt", "pymavlink", "threading", "subprocess", "paho")
+
+
+@pytest.mark.parametrize("path", files("companion/core"), ids=lambda p: p.name)
+def test_the_core_imports_no_io_and_nothing_above_it(path: Path) -> None:
+    bad = {
+        m
+        for m in imports(path)
+        if m.split(".")[0] in IO_MODULES or (m.startswith("companion.") and not m.startswith("companion.core"))
+    }
+    assert not bad, f"{path.relative_to(ROOT)} imports {sorted(bad)}"
+
+
+@pytest.mark.parametrize("path", files("companion/adapters"), ids=lambda p: p.name)
+def test_adapters_import_only_the_core_and_each_other(path: Path) -> None:
+    bad = {
+        m
+        for m in imports(path)
+        if m.startswith("companion") and not m.startswith(("companion.core", "companion.adapters"))
+    }
+    assert not bad, f"{path.relative_to(ROOT)} imports the service layer: {sorted(bad)}"
+
+
+@pytest.mark.parametrize("path", files("companion"), ids=lambda p: str(p.relative_to(ROOT)))
+def test_the_drone_package_never_imports_the_simulation(path: Path) -> None:
+    bad = {m for m in imports(path) if m.split(".")[0] in ("svt_world", "px4_sitl_mock", "svt_sim")}
+    assert not bad, f"{path.relative_to(ROOT)} imports {sorted(bad)}"

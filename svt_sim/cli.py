@@ -124,10 +124,14 @@ def _cmd_run(a: argparse.Namespace) -> int:
             CsvTrajectory.load(a.target_csv)
         except ValueError as e:
             raise UsageError(str(e)) from None
+    recorder = _recorder(a, cfg) if a.mcap else None
     try:
-        res = run_flight(cfg)
+        res = run_flight(cfg, recorder)
     except ValueError as e:
         raise UsageError(str(e)) from None
+    finally:
+        if recorder is not None:
+            recorder.close()
     if a.log:
         from companion.flightlog import write_flight_log
 
@@ -142,6 +146,20 @@ def _cmd_run(a: argparse.Namespace) -> int:
     else:
         print(_human(s))
     return 0
+
+
+def _recorder(a: argparse.Namespace, cfg: SimConfig) -> Any:
+    import time
+
+    from companion.recording import Recorder, RecorderError, RecorderParams
+
+    try:
+        params = RecorderParams(mcap_path=a.mcap, image_hz=a.mcap_image_hz)
+        meta = {"scenario": cfg.name, "tracker": cfg.tracker.kind, "seed": cfg.seed, "speed_scale": cfg.speed_scale}
+        # simulated t = 0 is shown as the wall-clock time the run started
+        return Recorder(params, cfg.camera, cfg.safety.geofence, time_offset_s=time.time(), metadata=meta)
+    except (ValueError, RecorderError) as e:
+        raise UsageError(str(e)) from None
 
 
 def _jsonable(x: Any) -> Any:
@@ -176,6 +194,10 @@ def main(argv: list[str] | None = None) -> int:
     run.add_argument("--log", type=Path, help="per-tick flight log (CSV)")
     run.add_argument("--plot", type=Path, help="figure of the run (PNG)")
     run.add_argument("--json", action="store_true", help="print one JSON object")
+    run.add_argument("--mcap", type=Path, help="record the flight as MCAP (docs/visualize.md)")
+    run.add_argument(
+        "--mcap-image-hz", type=float, default=10.0, help="camera frames recorded per second (default 10)"
+    )
     table = sub.add_parser("table", help="reproduce the paper's Tables I-IV and a stress table")
     table.add_argument("--runs", type=int, default=4, help="seeds per cell")
     table.add_argument("--out", type=Path, default=Path("results"))

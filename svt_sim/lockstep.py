@@ -13,7 +13,7 @@ import time
 from collections import deque
 from dataclasses import dataclass, field, replace
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 from numpy.typing import NDArray
@@ -38,6 +38,9 @@ from companion.core.types import Mode, TickRecord
 from svt_world.camera import CameraSimParams, ExposureMotion, GeometricCamera, RenderedCamera
 from svt_world.dynamics import PursuerParams, PursuerSim
 from svt_world.scenarios import CsvTrajectory, TargetTrajectory, make_scenario, scenario_name
+
+if TYPE_CHECKING:  # the recorder (and the Foxglove SDK) is imported only by a caller that records
+    from companion.recording import Recorder
 
 __all__ = ["FlightResult", "SimConfig", "run_flight"]
 
@@ -150,9 +153,12 @@ def _body_rates(prev: Pose | None, now: Pose, dt_s: float) -> F64:
     return np.array([(d21 - d12) * k, (d02 - d20) * k, (d10 - d01) * k])
 
 
-def run_flight(cfg: SimConfig) -> FlightResult:
-    """One closed-loop flight. Raises ValueError (one line) for bad input."""
+def run_flight(cfg: SimConfig, recorder: Recorder | None = None) -> FlightResult:
+    """One closed-loop flight. Raises ValueError (one line) for bad input. `recorder` gets every processed frame,
+    tick and mode switch (companion/recording)."""
     wall0 = time.perf_counter()
+    if recorder is not None:
+        from companion.recording import RecordedEvent
     traj = make_trajectory(cfg)
     yaw = 0.0
     axis = np.array([math.cos(yaw), math.sin(yaw), 0.0])
@@ -220,6 +226,8 @@ def run_flight(cfg: SimConfig) -> FlightResult:
                     sigma = float(math.sqrt(max(0.0, float(np.trace(est_c.P[:3, :3])))))
                     roi = observer.roi_from_prediction(est_c.p_ned_m, sigma, pose_c)
                 det = observer.detect(img, roi)
+                if recorder is not None:
+                    recorder.on_frame(t_c, img, det, roi, pose_c, t_done_s=t)
             else:
                 assert geometric is not None
                 det = geometric.measure(pose_c, p_t_c, motion=motion)
@@ -265,8 +273,8 @@ def run_flight(cfg: SimConfig) -> FlightResult:
             _, box = recovery_checks.popleft()
             n_recoveries_checked += 1
             n_reach_misses += not box.contains(p_true, tol_m=1e-6)
-        prev_mode = out.mode
         p_est, v_est = (est.p_ned_m, est.v_ned_m_s) if est is not None else (_NAN3.copy(), _NAN3.copy())
+        box = out.recovery.box if out.recovery is not None else None
         ticks.append(
             TickRecord(
                 t_s=t,
@@ -284,8 +292,19 @@ def run_flight(cfg: SimConfig) -> FlightResult:
                 switch_reason=out.switch,
                 recovery_pose_ned_m=out.recovery.pose_ned_m if out.recovery is not None else None,
                 recoverable=out.recovery.recoverable if out.recovery is not None else None,
+                rpy_pursuer_rad=np.array((st.roll_rad, st.pitch_rad, st.yaw_rad)),
+                p_target_cov_ned_m2=est.P[:3, :3] if est is not None else None,
+                reach_lo_ned_m=box.lo_ned_m if box is not None else None,
+                reach_hi_ned_m=box.hi_ned_m if box is not None else None,
             )
         )
+        if recorder is not None:
+            if out.switch is not None:
+                recorder.on_event(
+                    RecordedEvent(t, "mode_switch", f"{prev_mode.value} -> {out.mode.value}", (("reason", out.switch.value),))
+                )
+            recorder.on_tick(ticks[-1])
+        prev_mode = out.mode
         frames_since = det_since = 0
         fused_since = False
         k_tick += 1

@@ -118,3 +118,8 @@ class TickRecord:
     switch_reason: SwitchReason | None = None
     recovery_pose_ned_m: F64 | None = None
     recoverable: bool | None = None
+    # For recordings (companion/recording): what a viewer draws besides the columns of the flight log.
+    rpy_pursuer_rad: F64 | None = None  # roll, pitch, yaw of the pursuer at t_s
+    p_target_cov_ned_m2: F64 | None = None  # (3, 3) covariance of the estimated target position
+    reach_lo_ned_m: F64 | None = None  # the reach box of the recovery being flown (RECOVERY / SEARCH)
+    reach_hi_ned_m: F64 | None = None

@@ -1,0 +1,157 @@
+"""Read a recording back with the `mcap` library: the tick records, the events, the images and their annotations.
+
+Reads the file front to back (mcap's NonSeekingReader), so a recording whose writer was killed reads up to its last
+complete chunk: what a SIGKILL loses is the chunk being filled (at most `RecorderParams.chunk_size_bytes` of
+messages, under a second at the defaults) and the summary section (index and statistics), which only speeds up
+seeking. `Recording.truncated` says whether the file ended early.
+"""
+
+from __future__ import annotations
+
+import json
+from collections.abc import Callable, Iterator, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from mcap.exceptions import EndOfFile, McapError
+from mcap.reader import NonSeekingReader
+from mcap_protobuf.decoder import DecoderFactory
+
+from companion.core.types import TickRecord
+
+from .recorder import TOPIC_EVENTS, TOPIC_FENCE, TOPIC_TICK
+from .ticks import tick_from_json
+
+__all__ = ["Message", "Recording", "RecordingError", "is_mcap", "iter_messages", "read_recording"]
+
+MAGIC = b"\x89MCAP0\r\n"
+
+
+class RecordingError(ValueError):
+    """A recording that cannot be read; the message is one line naming the file and the problem."""
+
+
+def is_mcap(path: str | Path) -> bool:
+    try:
+        with open(path, "rb") as f:
+            return f.read(len(MAGIC)) == MAGIC
+    except OSError:
+        return False
+
+
+@dataclass(frozen=True)
+class Message:
+    topic: str
+    schema_name: str
+    log_time_ns: int
+    data: bytes
+    decoded: Any  # the protobuf message, the JSON document, or None for other encodings
+
+
+@dataclass
+class Recording:
+    path: Path
+    ticks: list[TickRecord]
+    tick_docs: list[dict[str, Any]]  # the JSON records as written (with the metrics so far)
+    events: list[dict[str, Any]]  # {t_ns, level, name, message}
+    metadata: dict[str, dict[str, str]]
+    counts: dict[str, int]  # messages per topic
+    fence_ned_m: tuple[tuple[float, float, float], tuple[float, float, float]] | None  # (lo, hi)
+    truncated: bool = False
+    schemas: dict[str, str] = field(default_factory=dict)  # topic -> schema name
+
+
+def iter_messages(
+    path: str | Path, topics: Sequence[str] | None = None, *, on_truncated: Callable[[], None] | None = None
+) -> Iterator[Message]:
+    """Every message (of `topics`, if given) in file order, decoded. Raises RecordingError if the file is no MCAP;
+    a file that ends early ends the iteration (and calls `on_truncated`)."""
+    p = Path(path)
+    try:
+        f = p.open("rb")
+    except OSError as e:
+        raise RecordingError(f"cannot open recording {p}: {e.strerror}") from None
+    factory = DecoderFactory()
+    decoders: dict[int, Callable[[bytes], Any] | None] = {}
+    with f:
+        reader = NonSeekingReader(f, validate_crcs=True)
+        try:
+            for schema, channel, msg in reader.iter_messages(topics=topics, log_time_order=False):
+                if channel.id not in decoders:
+                    if channel.message_encoding == "json":
+                        decoders[channel.id] = json.loads
+                    else:
+                        decoders[channel.id] = factory.decoder_for(channel.message_encoding, schema)
+                dec = decoders[channel.id]
+                yield Message(
+                    channel.topic,
+                    schema.name if schema is not None else "",
+                    msg.log_time,
+                    msg.data,
+                    dec(msg.data) if dec is not None else None,
+                )
+        except EndOfFile:
+            if on_truncated is not None:
+                on_truncated()
+        except McapError as e:
+            raise RecordingError(f"recording {p} is not a readable MCAP file: {e}") from None
+
+
+def read_recording(path: str | Path) -> Recording:
+    """Everything but the images (stream those with `iter_messages`)."""
+    p = Path(path)
+    if not is_mcap(p):
+        if not p.exists():
+            raise RecordingError(f"cannot open recording {p}: no such file")
+        raise RecordingError(f"{p} is not an MCAP file (no MCAP magic at its start)")
+    ticks: list[TickRecord] = []
+    docs: list[dict[str, Any]] = []
+    events: list[dict[str, Any]] = []
+    counts: dict[str, int] = {}
+    schemas: dict[str, str] = {}
+    fence = None
+    truncated = [False]
+
+    def cut() -> None:
+        truncated[0] = True
+
+    for m in iter_messages(p, on_truncated=cut):
+        counts[m.topic] = counts.get(m.topic, 0) + 1
+        schemas.setdefault(m.topic, m.schema_name)
+        if m.topic == TOPIC_TICK:
+            try:
+                ticks.append(tick_from_json(m.decoded))
+            except ValueError as e:
+                raise RecordingError(f"recording {p}: {e}") from None
+            docs.append(m.decoded)
+        elif m.topic == TOPIC_EVENTS and m.decoded is not None:
+            d = m.decoded
+            events.append(
+                {
+                    "t_ns": d.timestamp.seconds * 1_000_000_000 + d.timestamp.nanos,
+                    "level": int(d.level),
+                    "name": d.name,
+                    "message": d.message,
+                }
+            )
+        elif m.topic == TOPIC_FENCE and fence is None and m.decoded is not None:
+            pts = [(q.x, q.y, q.z) for e in m.decoded.entities for ln in e.lines for q in ln.points]
+            if pts:
+                fence = (
+                    (min(q[0] for q in pts), min(q[1] for q in pts), min(q[2] for q in pts)),
+                    (max(q[0] for q in pts), max(q[1] for q in pts), max(q[2] for q in pts)),
+                )
+    meta = _metadata(p)
+    return Recording(p, ticks, docs, events, meta, counts, fence, truncated[0], schemas)
+
+
+def _metadata(p: Path) -> dict[str, dict[str, str]]:
+    out: dict[str, dict[str, str]] = {}
+    with p.open("rb") as f:
+        try:
+            for rec in NonSeekingReader(f).iter_metadata():
+                out[rec.name] = dict(rec.metadata)
+        except McapError:
+            pass  # metadata after the cut of a truncated file
+    return out

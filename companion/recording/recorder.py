@@ -1,0 +1,427 @@
+"""Record a flight as MCAP and stream it live to Foxglove, off the control tick.
+
+`Recorder` consumes what the pipeline produces: processed frames (`on_frame`), tick records (`on_tick`) and events
+(`on_event`). Each call only decides what to keep and puts it on a bounded queue (it never blocks: when the queue is
+full the item is dropped and counted). A writer thread turns the items into Foxglove's well-known messages (JPEG
+encoding included) and logs them through the Foxglove SDK to its sinks: an MCAP file and/or the Foxglove WebSocket
+server. The server keeps a bounded backlog per client and drops a slow client's oldest messages, so a client that
+never reads costs nothing but that backlog.
+
+Channels (docs/visualize.md):
+
+| topic | schema | rate |
+|---|---|---|
+| /camera/image | foxglove.CompressedImage (JPEG) | frames, decimated to `image_hz` |
+| /camera/annotations | foxglove.ImageAnnotations | with each recorded image |
+| /camera/calibration | foxglove.CameraCalibration | with each recorded image |
+| /tf | foxglove.FrameTransforms (map -> world -> body -> camera) | every tick |
+| /scene/tracker | foxglove.SceneUpdate (estimate, covariance, setpoint, reach box, recovery pose) | every tick |
+| /scene/geofence | foxglove.SceneUpdate | every `fence_period_s` |
+| /svt/tick | svt.TickRecord (JSON Schema) | every tick |
+| /svt/events | foxglove.Log | every event |
+
+Times: the pipeline's clock (monotonic on the drone, simulated in svt-sim) plus `time_offset_s`, so that a recording
+shows wall-clock time. A message's log time is when the pipeline produced it (a frame: when its processing ended),
+never earlier than the message logged before it; its own `timestamp` field is the exact time (a frame's capture).
+"""
+
+from __future__ import annotations
+
+import enum
+import json
+import logging
+import math
+import queue
+import threading
+from collections.abc import Iterable, Mapping
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Protocol
+
+import cv2
+import foxglove
+import numpy as np
+from foxglove.channels import (
+    CameraCalibrationChannel,
+    CompressedImageChannel,
+    FrameTransformsChannel,
+    ImageAnnotationsChannel,
+    LogChannel,
+    SceneUpdateChannel,
+)
+from foxglove.mcap import MCAPCompression, MCAPWriteOptions
+from foxglove.messages import CompressedImage, Log, LogLevel
+from numpy.typing import NDArray
+
+from companion.core.geometry import CameraModel, Pose
+from companion.core.observer import Roi
+from companion.core.params import Geofence
+from companion.core.types import Detection, TickRecord
+
+from . import scene
+from .ticks import TICK_SCHEMA, TICK_SCHEMA_NAME, RunningMetrics, tick_to_json
+
+__all__ = ["TOPICS", "EventLike", "RecordedEvent", "Recorder", "RecorderError", "RecorderParams"]
+
+log = logging.getLogger("svt.recording")
+
+TOPIC_IMAGE = "/camera/image"
+TOPIC_ANNOTATIONS = "/camera/annotations"
+TOPIC_CALIBRATION = "/camera/calibration"
+TOPIC_TF = "/tf"
+TOPIC_SCENE = "/scene/tracker"
+TOPIC_FENCE = "/scene/geofence"
+TOPIC_TICK = "/svt/tick"
+TOPIC_EVENTS = "/svt/events"
+# topic -> schema name
+TOPICS: dict[str, str] = {
+    TOPIC_IMAGE: "foxglove.CompressedImage",
+    TOPIC_ANNOTATIONS: "foxglove.ImageAnnotations",
+    TOPIC_CALIBRATION: "foxglove.CameraCalibration",
+    TOPIC_TF: "foxglove.FrameTransforms",
+    TOPIC_SCENE: "foxglove.SceneUpdate",
+    TOPIC_FENCE: "foxglove.SceneUpdate",
+    TOPIC_TICK: TICK_SCHEMA_NAME,
+    TOPIC_EVENTS: "foxglove.Log",
+}
+PROFILE = "svt"
+
+
+class RecorderError(RuntimeError):
+    """The recording could not be started (file or port); the message is one line."""
+
+
+class EventLike(Protocol):
+    """What the recorder needs of an event (companion.adapters.mqtt_bridge.Event has it)."""
+
+    @property
+    def t_s(self) -> float: ...
+    @property
+    def kind(self) -> enum.Enum | str: ...
+    @property
+    def message(self) -> str: ...
+    @property
+    def data(self) -> tuple[tuple[str, Any], ...]: ...
+
+
+@dataclass(frozen=True)
+class RecordedEvent:
+    """An event of a pipeline that has no event type of its own (the lockstep simulator)."""
+
+    t_s: float
+    kind: str
+    message: str
+    data: tuple[tuple[str, Any], ...] = ()
+
+
+@dataclass(frozen=True)
+class RecorderParams:
+    mcap_path: Path | None = None  # None: no file
+    server_port: int | None = None  # None: no live server; 0: any free port
+    server_host: str = "127.0.0.1"
+    image_hz: float = 10.0  # camera frames kept per second (0: none); the rest are not recorded
+    jpeg_quality: int = 75  # 0-100
+    queue_size: int = 1024  # items waiting for the writer thread (a tick, an event or a frame each)
+    frames_in_flight: int = 4  # of which at most this many frames (the big items)
+    chunk_size_bytes: int = 256 * 1024  # MCAP chunk: what a SIGKILL can lose at most (uncompressed)
+    client_backlog: int = 256  # messages queued per live client before its oldest are dropped
+    fence_period_s: float = 1.0  # the geofence is repeated so that a live client joining late sees it
+
+    def __post_init__(self) -> None:
+        if not (math.isfinite(self.image_hz) and self.image_hz >= 0):
+            raise ValueError(f"image rate must be >= 0 Hz, got {self.image_hz}")
+        if not 0 <= self.jpeg_quality <= 100:
+            raise ValueError(f"JPEG quality must be 0-100, got {self.jpeg_quality}")
+        if self.server_port is not None and not 0 <= self.server_port <= 65535:
+            raise ValueError(f"port must be 0-65535, got {self.server_port}")
+
+
+@dataclass(frozen=True, slots=True)
+class _Frame:
+    t_ns: int
+    t_log_ns: int
+    image: NDArray[np.uint8]
+    detection: Detection | None
+    roi: Roi | None
+    pose: Pose | None
+    t_s: float
+
+
+@dataclass(frozen=True, slots=True)
+class _Tick:
+    t_ns: int
+    rec: TickRecord
+
+
+@dataclass(frozen=True, slots=True)
+class _Event:
+    t_ns: int
+    event: EventLike
+
+
+_STOP = object()
+_LEVELS = {"error": LogLevel.Error, "failsafe": LogLevel.Error, "warning": LogLevel.Warning}
+
+
+class Recorder:
+    """See the module docstring. Call `close()` at the end (it drains the queue and finishes the file)."""
+
+    def __init__(
+        self,
+        params: RecorderParams,
+        camera: CameraModel,
+        geofence: Geofence,
+        *,
+        time_offset_s: float,
+        metadata: Mapping[str, Any] | None = None,
+    ) -> None:
+        self.p = params
+        self.camera = camera
+        self.geofence = geofence
+        self._offset_ns = round(time_offset_s * 1e9)
+        self._ctx = foxglove.Context()
+        self._writer: foxglove.MCAPWriter | None = None
+        self._server: foxglove.WebSocketServer | None = None
+        if params.mcap_path is not None:
+            opts = MCAPWriteOptions(
+                compression=MCAPCompression.Zstd,
+                profile=PROFILE,
+                chunk_size=params.chunk_size_bytes,
+                compression_threads=0,  # compress in the writer thread: no extra threads on a small computer
+            )
+            try:
+                self._writer = foxglove.open_mcap(params.mcap_path, context=self._ctx, writer_options=opts)
+            except Exception as e:  # the SDK raises its own error types for file problems
+                raise RecorderError(f"cannot create recording {params.mcap_path}: {e}") from None
+            if metadata:
+                self._writer.write_metadata("svt", {str(k): _meta_str(v) for k, v in metadata.items()})
+        if params.server_port is not None:
+            try:
+                self._server = foxglove.start_server(
+                    name="svt-companion",
+                    host=params.server_host,
+                    port=params.server_port,
+                    context=self._ctx,
+                    message_backlog_size=params.client_backlog,
+                )
+            except Exception as e:
+                if self._writer is not None:
+                    self._writer.close()
+                raise RecorderError(
+                    f"cannot start the Foxglove server on {params.server_host}:{params.server_port}: {e}"
+                ) from None
+        c = self._ctx
+        self._ch_image = CompressedImageChannel(TOPIC_IMAGE, context=c)
+        self._ch_ann = ImageAnnotationsChannel(TOPIC_ANNOTATIONS, context=c)
+        self._ch_cal = CameraCalibrationChannel(TOPIC_CALIBRATION, context=c)
+        self._ch_tf = FrameTransformsChannel(TOPIC_TF, context=c)
+        self._ch_scene = SceneUpdateChannel(TOPIC_SCENE, context=c)
+        self._ch_fence = SceneUpdateChannel(TOPIC_FENCE, context=c)
+        self._ch_tick = foxglove.Channel(
+            TOPIC_TICK,
+            schema=foxglove.Schema(
+                name=TICK_SCHEMA_NAME, encoding="jsonschema", data=json.dumps(TICK_SCHEMA).encode()
+            ),
+            message_encoding="json",
+            context=c,
+        )
+        self._ch_log = LogChannel(TOPIC_EVENTS, context=c)
+
+        self._q: queue.Queue[object] = queue.Queue(maxsize=params.queue_size)
+        self._frame_slots = threading.BoundedSemaphore(max(1, params.frames_in_flight))
+        self._t_next_frame_s = -math.inf
+        self._closed = False
+        # counters (each written by one thread)
+        self.ticks_dropped = 0
+        self.frames_dropped = 0
+        self.events_dropped = 0
+        self.frames_written = 0
+        self.ticks_written = 0
+        self.events_written = 0
+        # writer-thread state
+        self._last_log_ns = 0
+        self._t_next_fence_ns = -(1 << 62)
+        self._last_tick: TickRecord | None = None
+        self._metrics = RunningMetrics()
+        self._thread = threading.Thread(target=self._run, name="svt-recorder", daemon=True)
+        self._thread.start()
+
+    # --- what the pipeline calls (any thread; never blocks) ------------------------------------------------------
+    @property
+    def port(self) -> int | None:
+        """The live server's port (the one bound when `server_port` was 0), or None without a server."""
+        return None if self._server is None else int(self._server.port)
+
+    def _ns(self, t_s: float) -> int:
+        return round(t_s * 1e9) + self._offset_ns
+
+    def on_frame(
+        self,
+        t_capture_s: float,
+        image: NDArray[np.uint8] | None,
+        detection: Detection | None,
+        roi: Roi | None,
+        pose: Pose | None = None,
+        *,
+        t_done_s: float | None = None,
+    ) -> bool:
+        """A processed frame: its image, the detection, the ROI searched and the pursuer's pose at capture.
+        Kept at `image_hz` (by capture time); returns whether it was kept. `t_done_s`: when processing ended."""
+        if image is None or self.p.image_hz <= 0:
+            return False
+        period = 1.0 / self.p.image_hz
+        # Slots on a fixed grid, so that the kept rate is image_hz whatever the camera's rate; a frame a little
+        # early for its slot (capture-time jitter) takes it.
+        if t_capture_s < self._t_next_frame_s - 0.25 * period:
+            return False
+        nxt = self._t_next_frame_s + period
+        self._t_next_frame_s = nxt if t_capture_s < nxt else t_capture_s + period  # after a gap: a new grid
+        if not self._frame_slots.acquire(blocking=False):
+            self.frames_dropped += 1
+            return False
+        item = _Frame(
+            self._ns(t_capture_s),
+            self._ns(t_capture_s if t_done_s is None else t_done_s),
+            image.copy(),  # the source may reuse its buffer
+            detection,
+            roi,
+            pose,
+            t_capture_s,
+        )
+        if not self._put(item):
+            self._frame_slots.release()
+            self.frames_dropped += 1
+            return False
+        return True
+
+    def on_tick(self, record: TickRecord) -> None:
+        if not self._put(_Tick(self._ns(record.t_s), record)):
+            self.ticks_dropped += 1
+
+    def on_event(self, event: EventLike) -> None:
+        if not self._put(_Event(self._ns(event.t_s), event)):
+            self.events_dropped += 1
+
+    def _put(self, item: object) -> bool:
+        if self._closed:
+            return False
+        try:
+            self._q.put_nowait(item)
+        except queue.Full:
+            return False
+        return True
+
+    def stats(self) -> dict[str, Any]:
+        return {
+            "path": None if self.p.mcap_path is None else str(self.p.mcap_path),
+            "port": self.port,
+            "frames_written": self.frames_written,
+            "ticks_written": self.ticks_written,
+            "events_written": self.events_written,
+            "frames_dropped": self.frames_dropped,
+            "ticks_dropped": self.ticks_dropped,
+            "events_dropped": self.events_dropped,
+        }
+
+    def close(self, timeout_s: float = 10.0) -> None:
+        """Drain what is queued, finish the MCAP file (summary and index) and stop the server."""
+        if self._closed:
+            return
+        self._closed = True
+        try:
+            self._q.put(_STOP, timeout=timeout_s)
+        except queue.Full:
+            log.warning("recorder: queue still full after %.0f s; closing without the rest", timeout_s)
+        self._thread.join(timeout=timeout_s)
+        if self._writer is not None:
+            self._writer.close()
+        if self._server is not None:
+            self._server.stop()
+
+    # --- the writer thread ----------------------------------------------------------------------------------------
+    def _log_ns(self, t_ns: int) -> int:
+        self._last_log_ns = max(self._last_log_ns, t_ns)
+        return self._last_log_ns
+
+    def _run(self) -> None:
+        while True:
+            item = self._q.get()
+            if item is _STOP:
+                return
+            try:
+                if isinstance(item, _Tick):
+                    self._write_tick(item)
+                elif isinstance(item, _Frame):
+                    try:
+                        self._write_frame(item)
+                    finally:
+                        self._frame_slots.release()
+                elif isinstance(item, _Event):
+                    self._write_event(item)
+            except Exception:  # a bad record must not end the recording
+                log.exception("recorder: could not write %s", type(item).__name__)
+
+    def _write_tick(self, it: _Tick) -> None:
+        rec = it.rec
+        t_log = self._log_ns(it.t_ns)
+        if it.t_ns >= self._t_next_fence_ns:
+            self._ch_fence.log(scene.fence_scene(it.t_ns, self.geofence), log_time=t_log)
+            self._t_next_fence_ns = it.t_ns + round(self.p.fence_period_s * 1e9)
+        tf = scene.transforms(it.t_ns, rec, self.camera)
+        if tf is not None:
+            self._ch_tf.log(tf, log_time=t_log)
+        self._ch_scene.log(scene.tracker_scene(it.t_ns, rec), log_time=t_log)
+        self._ch_tick.log(tick_to_json(rec, self._metrics.update(rec)), log_time=t_log)
+        self._last_tick = rec
+        self.ticks_written += 1
+
+    def _predicted_px(self, fr: _Frame) -> tuple[float, float] | None:
+        tk = self._last_tick
+        if tk is None or fr.pose is None or not np.all(np.isfinite(tk.p_target_est_ned_m)):
+            return None
+        v = tk.v_target_est_ned_m_s if np.all(np.isfinite(tk.v_target_est_ned_m_s)) else np.zeros(3)
+        p = tk.p_target_est_ned_m + v * (fr.t_s - tk.t_s)
+        uv, front = self.camera.project_ned(p, fr.pose)
+        return (float(uv[0, 0]), float(uv[0, 1])) if bool(front[0]) else None
+
+    def _write_frame(self, fr: _Frame) -> None:
+        ok, jpg = cv2.imencode(".jpg", fr.image, [cv2.IMWRITE_JPEG_QUALITY, self.p.jpeg_quality])
+        if not ok:
+            raise RuntimeError("JPEG encoding failed")
+        t_log = self._log_ns(fr.t_log_ns)
+        ts = scene.timestamp(fr.t_ns)
+        self._ch_image.log(
+            CompressedImage(timestamp=ts, frame_id=scene.FRAME_CAMERA, data=jpg.tobytes(), format="jpeg"),
+            log_time=t_log,
+        )
+        self._ch_cal.log(scene.calibration(fr.t_ns, self.camera), log_time=t_log)
+        tk = self._last_tick
+        label = "no tick yet"
+        if tk is not None:
+            v = tk.v_cmd_ned_m_s
+            label = f"{tk.mode.value}  v_sp N {v[0]:+.2f} E {v[1]:+.2f} D {v[2]:+.2f} m/s"
+        self._ch_ann.log(
+            scene.frame_annotations(fr.t_ns, fr.detection, fr.roi, self._predicted_px(fr), label), log_time=t_log
+        )
+        self.frames_written += 1
+
+    def _write_event(self, it: _Event) -> None:
+        ev = it.event
+        kind = ev.kind.value if isinstance(ev.kind, enum.Enum) else str(ev.kind)
+        data = dict(ev.data)
+        text = ev.message + (f" {json.dumps(data, sort_keys=True, default=str)}" if data else "")
+        self._ch_log.log(
+            Log(timestamp=scene.timestamp(it.t_ns), level=_LEVELS.get(kind, LogLevel.Info), message=text, name=kind),
+            log_time=self._log_ns(it.t_ns),
+        )
+        self.events_written += 1
+
+
+def _meta_str(v: Any) -> str:
+    if isinstance(v, str):
+        return v
+    if isinstance(v, enum.Enum):
+        return str(v.value)
+    if isinstance(v, Iterable) and not isinstance(v, Mapping):
+        return json.dumps(list(v), default=str)
+    return json.dumps(v, default=str)

@@ -16,7 +16,7 @@ import logging
 import sys
 from collections.abc import Sequence
 from pathlib import Path
-from typing import NoReturn
+from typing import Any, NoReturn
 
 from companion.config import CompanionConfig, ConfigError, load_config
 
@@ -56,32 +56,74 @@ def build_parser() -> argparse.ArgumentParser:
     run = sub.add_parser("run", help="run the service")
     run.add_argument("--config", required=True, metavar="FILE")
     _add_overrides(run)
-    rep = sub.add_parser("log-report", help="a flight log's metrics (as svt-sim prints them) and its plot")
-    rep.add_argument("log", metavar="LOG", help="a flight log CSV written by the service or svt-sim --log")
+    rep = sub.add_parser("log-report", help="a flight log's metrics (as svt-sim prints them), its plot and video")
+    rep.add_argument(
+        "log", metavar="LOG", help="a flight log CSV or an MCAP recording written by the service or svt-sim"
+    )
     rep.add_argument("--plot", metavar="PNG", help="write the figure here")
     rep.add_argument("--json", action="store_true", help="print one JSON object")
+    rep.add_argument("--video", metavar="MP4", help="MCAP only: render the camera frames with overlays and a map")
+    rep.add_argument("--still", metavar="PNG", help="MCAP only: write one frame of that video here")
+    rep.add_argument("--still-at", metavar="S", type=float, help="the still's time after the first tick (s)")
     return parser
 
 
-def _log_report(path: str, plot: str | None, as_json: bool) -> int:
+def _read_ticks(path: str) -> list[Any]:
+    """The ticks of a flight log (CSV) or a recording (MCAP); raises ValueError (one line)."""
+    from companion.flightlog import read_flight_log
+
+    with open(path, "rb") as f:
+        head = f.read(8)
+    if head.startswith(b"\x89MCAP"):
+        from companion.recording.reader import read_recording
+
+        rec = read_recording(path)
+        if rec.truncated:
+            print(f"svt-companion: warning: {path} ends early (cut off); read up to its last chunk", file=sys.stderr)
+        return rec.ticks
+    return read_flight_log(path).ticks
+
+
+def _log_report(
+    path: str,
+    plot: str | None,
+    as_json: bool,
+    video: str | None = None,
+    still: str | None = None,
+    still_at: float | None = None,
+) -> int:
     import json
 
     from companion.core.metrics import compute_metrics
-    from companion.flightlog import FlightLogError, read_flight_log
 
     try:
-        log = read_flight_log(path)
-    except (FlightLogError, OSError) as e:
+        ticks = _read_ticks(path)
+    except OSError as e:
+        print(f"svt-companion: error: cannot open {path}: {e.strerror}", file=sys.stderr)
+        return EXIT_BAD_INPUT
+    except ValueError as e:  # FlightLogError, RecordingError
         print(f"svt-companion: error: {e}", file=sys.stderr)
         return EXIT_BAD_INPUT
-    if not log.ticks:
+    if not ticks:
         print(f"svt-companion: error: {path}: the log has no ticks", file=sys.stderr)
         return EXIT_BAD_INPUT
-    m = compute_metrics(log.ticks).to_dict()
+    if video or still:
+        from companion.recording.reader import RecordingError, is_mcap
+        from companion.recording.video import render_video
+
+        if not is_mcap(path):
+            print(f"svt-companion: error: {path}: --video and --still need an MCAP recording", file=sys.stderr)
+            return EXIT_BAD_INPUT
+        try:
+            vid = render_video(path, video, still=still, still_at_s=still_at)
+        except RecordingError as e:
+            print(f"svt-companion: error: {e}", file=sys.stderr)
+            return EXIT_BAD_INPUT
+    m = compute_metrics(ticks).to_dict()
     if plot:
         from companion.plot import plot_run
 
-        plot_run(log.ticks, plot, Path(path).stem)
+        plot_run(ticks, plot, Path(path).stem)
     if as_json:
         print(json.dumps(m, sort_keys=True))
     else:
@@ -90,7 +132,7 @@ def _log_report(path: str, plot: str | None, as_json: bool) -> int:
             v = m.get(k)
             return "n/a" if not isinstance(v, int | float) else format(scale * v, fmt)
 
-        print(f"{path}: {len(log.ticks)} ticks, {log.ticks[-1].t_s - log.ticks[0].t_s:.1f} s")
+        print(f"{path}: {len(ticks)} ticks, {ticks[-1].t_s - ticks[0].t_s:.1f} s")
         print(
             f"  AE {f('ae_m', '.3f')} m   FTV {f('ftv', '.1f', 100)} %   tau_as {f('tau_as_s', '.2f')} s   "
             f"d_max {f('d_max_m', '.2f')} m"
@@ -98,6 +140,10 @@ def _log_report(path: str, plot: str | None, as_json: bool) -> int:
         print(f"  switches {m.get('switches')}   loss episodes {m.get('loss_episodes')}")
         if plot:
             print(f"  plot: {plot}")
+        if video:
+            print(f"  video: {video} ({vid.frames} frames at {vid.fps:g} fps, {vid.size_bytes / 1e6:.1f} MB)")
+        if still:
+            print(f"  still: {still}")
     return 0
 
 
@@ -150,7 +196,7 @@ def main(argv: Sequence[str] | None = None) -> int:
             return EXIT_BAD_INPUT
         return _run(cfg)
     if args.command == "log-report":
-        return _log_report(args.log, args.plot, args.json)
+        return _log_report(args.log, args.plot, args.json, args.video, args.still, args.still_at)
     raise AssertionError(args.command)  # argparse allows only the commands above
 
 

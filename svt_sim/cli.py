@@ -195,9 +195,7 @@ def main(argv: list[str] | None = None) -> int:
     run.add_argument("--plot", type=Path, help="figure of the run (PNG)")
     run.add_argument("--json", action="store_true", help="print one JSON object")
     run.add_argument("--mcap", type=Path, help="record the flight as MCAP (docs/visualize.md)")
-    run.add_argument(
-        "--mcap-image-hz", type=float, default=10.0, help="camera frames recorded per second (default 10)"
-    )
+    run.add_argument("--mcap-image-hz", type=float, default=10.0, help="camera frames recorded per second (default 10)")
     table = sub.add_parser("table", help="reproduce the paper's Tables I-IV and a stress table")
     table.add_argument("--runs", type=int, default=4, help="seeds per cell")
     table.add_argument("--out", type=Path, default=Path("results"))

@@ -301,7 +301,9 @@ def run_flight(cfg: SimConfig, recorder: Recorder | None = None) -> FlightResult
         if recorder is not None:
             if out.switch is not None:
                 recorder.on_event(
-                    RecordedEvent(t, "mode_switch", f"{prev_mode.value} -> {out.mode.value}", (("reason", out.switch.value),))
+                    RecordedEvent(
+                        t, "mode_switch", f"{prev_mode.value} -> {out.mode.value}", (("reason", out.switch.value),)
+                    )
                 )
             recorder.on_tick(ticks[-1])
         prev_mode = out.mode

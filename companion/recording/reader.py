@@ -20,7 +20,7 @@ from mcap_protobuf.decoder import DecoderFactory
 
 from companion.core.types import TickRecord
 
-from .recorder import TOPIC_EVENTS, TOPIC_FENCE, TOPIC_TICK
+from .recorder import CLOCK_METADATA, TOPIC_EVENTS, TOPIC_FENCE, TOPIC_TICK
 from .ticks import tick_from_json
 
 __all__ = ["Message", "Recording", "RecordingError", "is_mcap", "iter_messages", "read_recording"]
@@ -60,6 +60,10 @@ class Recording:
     fence_ned_m: tuple[tuple[float, float, float], tuple[float, float, float]] | None  # (lo, hi)
     truncated: bool = False
     schemas: dict[str, str] = field(default_factory=dict)  # topic -> schema name
+    time_offset_ns: int = 0  # recording clock (message timestamps) = the pipeline's t_s + this
+
+    def tick_time_ns(self, i: int) -> int:
+        return round(self.ticks[i].t_s * 1e9) + self.time_offset_ns
 
 
 def iter_messages(
@@ -143,7 +147,11 @@ def read_recording(path: str | Path) -> Recording:
                     (max(q[0] for q in pts), max(q[1] for q in pts), max(q[2] for q in pts)),
                 )
     meta = _metadata(p)
-    return Recording(p, ticks, docs, events, meta, counts, fence, truncated[0], schemas)
+    try:
+        offset = int(meta.get(CLOCK_METADATA, {}).get("time_offset_ns", "0"))
+    except ValueError:
+        raise RecordingError(f"recording {p}: bad {CLOCK_METADATA} metadata") from None
+    return Recording(p, ticks, docs, events, meta, counts, fence, truncated[0], schemas, offset)
 
 
 def _metadata(p: Path) -> dict[str, dict[str, str]]:

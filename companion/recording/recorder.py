@@ -85,6 +85,7 @@ TOPICS: dict[str, str] = {
     TOPIC_EVENTS: "foxglove.Log",
 }
 PROFILE = "svt"
+CLOCK_METADATA = "svt.clock"  # {"time_offset_ns": ...}: message timestamps = the pipeline's t_s + this
 
 
 class RecorderError(RuntimeError):
@@ -193,8 +194,9 @@ class Recorder:
                 self._writer = foxglove.open_mcap(params.mcap_path, context=self._ctx, writer_options=opts)
             except Exception as e:  # the SDK raises its own error types for file problems
                 raise RecorderError(f"cannot create recording {params.mcap_path}: {e}") from None
+            self._writer.write_metadata(CLOCK_METADATA, {"time_offset_ns": str(self._offset_ns)})
             if metadata:
-                self._writer.write_metadata("svt", {str(k): _meta_str(v) for k, v in metadata.items()})
+                self._writer.write_metadata("svt.run", {str(k): _meta_str(v) for k, v in metadata.items()})
         if params.server_port is not None:
             try:
                 self._server = foxglove.start_server(
@@ -219,9 +221,7 @@ class Recorder:
         self._ch_fence = SceneUpdateChannel(TOPIC_FENCE, context=c)
         self._ch_tick = foxglove.Channel(
             TOPIC_TICK,
-            schema=foxglove.Schema(
-                name=TICK_SCHEMA_NAME, encoding="jsonschema", data=json.dumps(TICK_SCHEMA).encode()
-            ),
+            schema=foxglove.Schema(name=TICK_SCHEMA_NAME, encoding="jsonschema", data=json.dumps(TICK_SCHEMA).encode()),
             message_encoding="json",
             context=c,
         )

@@ -90,7 +90,7 @@ def _quat(R: F64 | None = None, q: Sequence[float] | None = None) -> Quaternion:
     return Quaternion(x=float(q[0]), y=float(q[1]), z=float(q[2]), w=float(q[3]))
 
 
-def _vec(p: Sequence[float]) -> Vector3:
+def _vec(p: Sequence[float] | F64) -> Vector3:
     return Vector3(x=float(p[0]), y=float(p[1]), z=float(p[2]))
 
 
@@ -141,12 +141,18 @@ def _ellipsoid(p: F64, cov: F64 | None, rgb: Sequence[float]) -> SpherePrimitive
             V[:, 2] = -V[:, 2]
         size = 2.0 * N_SIGMA * np.sqrt(np.clip(w, 0.0, None))
         size = np.maximum(size, 0.02)
-        return SpherePrimitive(pose=Pose(position=_vec(p), orientation=_quat(V)), size=_vec(size), color=_colour(rgb, 0.35))
-    return SpherePrimitive(pose=Pose(position=_vec(p), orientation=_quat()), size=_vec((0.05, 0.05, 0.05)), color=_colour(rgb, 0.8))
+        return SpherePrimitive(
+            pose=Pose(position=_vec(p), orientation=_quat(V)), size=_vec(size), color=_colour(rgb, 0.35)
+        )
+    return SpherePrimitive(
+        pose=Pose(position=_vec(p), orientation=_quat()), size=_vec((0.05, 0.05, 0.05)), color=_colour(rgb, 0.8)
+    )
 
 
 def _sphere(p: F64, d_m: float, rgb: Sequence[float], a: float = 1.0) -> SpherePrimitive:
-    return SpherePrimitive(pose=Pose(position=_vec(p), orientation=_quat()), size=_vec((d_m, d_m, d_m)), color=_colour(rgb, a))
+    return SpherePrimitive(
+        pose=Pose(position=_vec(p), orientation=_quat()), size=_vec((d_m, d_m, d_m)), color=_colour(rgb, a)
+    )
 
 
 def _box_lines(lo: F64, hi: F64, rgb: Sequence[float]) -> LinePrimitive:
@@ -180,12 +186,17 @@ def tracker_scene(t_ns: int, rec: TickRecord) -> SceneUpdate:
     if _finite(rec.p_target_true_ned_m):
         ents.append(
             SceneEntity(
-                timestamp=ts, frame_id=FRAME_WORLD, id="target_true", spheres=[_sphere(rec.p_target_true_ned_m, 0.08, (1.0, 1.0, 1.0))]
+                timestamp=ts,
+                frame_id=FRAME_WORLD,
+                id="target_true",
+                spheres=[_sphere(rec.p_target_true_ned_m, 0.08, (1.0, 1.0, 1.0))],
             )
         )
     if _finite(rec.p_pursuer_ned_m):
         ents.append(
-            SceneEntity(timestamp=ts, frame_id=FRAME_WORLD, id="pursuer", spheres=[_sphere(rec.p_pursuer_ned_m, 0.15, mode_rgb)])
+            SceneEntity(
+                timestamp=ts, frame_id=FRAME_WORLD, id="pursuer", spheres=[_sphere(rec.p_pursuer_ned_m, 0.15, mode_rgb)]
+            )
         )
         v = rec.v_cmd_ned_m_s
         speed = float(np.linalg.norm(v)) if _finite(v) else 0.0
@@ -246,7 +257,9 @@ def fence_scene(t_ns: int, fence: Geofence) -> SceneUpdate:
     hi = np.array([fence.north_max_m, fence.east_max_m, -fence.alt_min_m])
     ts = timestamp(t_ns)
     return SceneUpdate(
-        entities=[SceneEntity(timestamp=ts, frame_id=FRAME_WORLD, id="geofence", lines=[_box_lines(lo, hi, (0.9, 0.1, 0.1))])]
+        entities=[
+            SceneEntity(timestamp=ts, frame_id=FRAME_WORLD, id="geofence", lines=[_box_lines(lo, hi, (0.9, 0.1, 0.1))])
+        ]
     )
 
 

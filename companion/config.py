@@ -47,6 +47,7 @@ __all__ = [
     "CompanionConfig",
     "ConfigError",
     "ControlConfig",
+    "FoxgloveConfig",
     "LogConfig",
     "LogLevel",
     "MqttConfig",
@@ -183,6 +184,15 @@ class LogConfig:
     dir: Path = field(default=Path("/var/log/svt-companion"))  # flight logs, one per run
     level: LogLevel = field(default=LogLevel.INFO)
     flight_log: bool = True  # write the per-tick flight log
+    mcap: bool = False  # also record the run as flight-*.mcap beside it (docs/visualize.md)
+    mcap_image_hz: float = 10.0  # camera frames kept per second in the recording and the live view (0: none)
+
+
+@dataclass(frozen=True)
+class FoxgloveConfig:
+    # The live view: a Foxglove WebSocket server streaming the recording's channels. 0 = off.
+    port: int = 0
+    host: str = "127.0.0.1"  # the address it binds; 0.0.0.0 exposes the camera to the whole network
 
 
 @dataclass(frozen=True)
@@ -231,6 +241,13 @@ _SERVICE_LIMITS: dict[type, dict[str, Limit]] = {
         "reconnect_min_s": Limit(lo=0.01, hi=60.0),
         "reconnect_max_s": Limit(lo=0.1, hi=600.0),
         "event_queue_size": Limit(lo=1, hi=100_000),
+    },
+    LogConfig: {
+        "mcap_image_hz": Limit(lo=0.0, hi=100.0),
+    },
+    FoxgloveConfig: {
+        "port": Limit(lo=0, hi=65535),
+        "host": Limit(pattern=r"[A-Za-z0-9_.:-]{1,253}", pattern_doc="a host name or IP address"),
     },
     SupervisorConfig: {
         "takeoff_alt_m": Limit(lo=0.3, hi=50.0),
@@ -317,6 +334,7 @@ class CompanionConfig:
     control: ControlConfig = field(default_factory=ControlConfig)
     mqtt: MqttConfig = field(default_factory=MqttConfig)
     log: LogConfig = field(default_factory=LogConfig)
+    foxglove: FoxgloveConfig = field(default_factory=FoxgloveConfig)
     supervisor: SupervisorConfig = field(default_factory=SupervisorConfig)
     source_path: Path | None = None  # the file it came from (not a key)
 
@@ -345,7 +363,8 @@ class CompanionConfig:
                 f"supervisor on_stop {self.supervisor.on_stop.value}, takeoff {self.supervisor.takeoff_alt_m:g} m, "
                 f"auto_takeoff {self.supervisor.auto_takeoff}, auto_start {self.supervisor.auto_start}",
                 f"mqtt       {mqtt}",
-                f"log        {self.log.dir}",
+                f"log        {self.log.dir}{', MCAP' if self.log.mcap else ''}",
+                f"foxglove   {f'{self.foxglove.host}:{self.foxglove.port}' if self.foxglove.port else 'off'}",
             ]
         )
 

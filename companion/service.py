@@ -32,7 +32,7 @@ import threading
 import time
 from dataclasses import dataclass, field, replace
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
@@ -52,6 +52,9 @@ from companion.core.tracker import Tracker
 from companion.core.types import Mode, PursuerState, TargetEstimate, TargetObservation, TickRecord
 from companion.flightlog import FlightLogWriter
 from companion.supervisor import Action, State, Supervisor, Trigger
+
+if TYPE_CHECKING:  # imported only when recording or streaming is configured (it loads the Foxglove SDK)
+    from companion.recording import Recorder
 
 if sys.version_info >= (3, 11):
     from asyncio import TaskGroup
@@ -101,6 +104,7 @@ class Perception:
         self.link = link
         self.results: collections.deque[FrameResult] = collections.deque(maxlen=256)
         self.hint: TargetEstimate | None = None  # published by the control tick (immutable record)
+        self.recorder: Recorder | None = None
         self._stop = threading.Event()
         self._thread = threading.Thread(target=self._run, name="svt-perception", daemon=True)
         self.t_last_frame_s = -math.inf
@@ -128,6 +132,8 @@ class Perception:
             st = self.link.pose_at(frame.t_capture_s)
             if st is None:
                 self.results.append(FrameResult(frame.t_capture_s, None, time.monotonic(), no_pose=True))
+                if self.recorder is not None:
+                    self.recorder.on_frame(frame.t_capture_s, frame.image, None, None, t_done_s=time.monotonic())
                 continue
             pose = Pose.from_euler(st.p_ned_m, st.roll_rad, st.pitch_rad, st.yaw_rad)
             roi = None
@@ -139,7 +145,10 @@ class Perception:
                 roi = self.observer.roi_from_prediction(p, sigma, pose)
             det = self.observer.detect(frame.image, roi)
             obs = self.observer.to_observation(frame.t_capture_s, det, pose) if det is not None else None
-            self.results.append(FrameResult(frame.t_capture_s, obs, time.monotonic()))
+            t_done = time.monotonic()
+            self.results.append(FrameResult(frame.t_capture_s, obs, t_done))
+            if self.recorder is not None:
+                self.recorder.on_frame(frame.t_capture_s, frame.image, det, roi, pose, t_done_s=t_done)
 
 
 class LogThread:
@@ -220,12 +229,16 @@ class Service:
         if cfg.mqtt.host:
             self.bridge = MqttBridge.from_config(cfg.mqtt, cfg.vehicle.id, lambda: self._status, self._on_command)
         self.flight_log: LogThread | None = None
+        self.recorder: Recorder | None = None
 
     # --- events and commands -------------------------------------------------------------------------------------
     def _event(self, kind: EventKind, message: str, **data: Any) -> None:
         log.info("%s: %s %s", kind.value, message, data or "")
+        ev = Event.make(time.monotonic(), kind, message, **data)
         if self.bridge is not None:
-            self.bridge.post_event(Event.make(time.monotonic(), kind, message, **data))
+            self.bridge.post_event(ev)
+        if self.recorder is not None:
+            self.recorder.on_event(ev)
 
     def _trigger(self, trig: Trigger, detail: str = "") -> None:
         before = self.supervisor.state
@@ -416,9 +429,17 @@ class Service:
             switch_reason=None,
             recovery_pose_ned_m=recovery.pose_ned_m if recovery is not None else None,
             recoverable=recovery.recoverable if recovery is not None else None,
+            rpy_pursuer_rad=np.array((pursuer.roll_rad, pursuer.pitch_rad, pursuer.yaw_rad))
+            if pursuer is not None
+            else None,
+            p_target_cov_ned_m2=est.P[:3, :3] if est is not None else None,
+            reach_lo_ned_m=recovery.box.lo_ned_m if recovery is not None else None,
+            reach_hi_ned_m=recovery.box.hi_ned_m if recovery is not None else None,
         )
         if self.flight_log is not None and self.supervisor.flying:
             self.flight_log.put(rec)
+        if self.recorder is not None:
+            self.recorder.on_tick(rec)
         total_f = max(1, self.stats.frames)
         st = self.link.status()
         self._status = StatusSnapshot(
@@ -502,12 +523,20 @@ class Service:
                 return EXIT_FAILED
             log.warning("autopilot: no landed state; treating the vehicle as possibly in the air")
         in_air = st.in_air or st.landed is not LandedState.ON_GROUND
-        if self.cfg.log.flight_log:
+        name = time.strftime("flight-%Y%m%d-%H%M%S.csv")
+        if self.cfg.log.flight_log or self.cfg.log.mcap:
             self.cfg.log.dir.mkdir(parents=True, exist_ok=True)
-            name = time.strftime("flight-%Y%m%d-%H%M%S.csv")
+        if self.cfg.log.flight_log:
             self.flight_log = LogThread(
                 self.cfg.log.dir / name, {"vehicle": self.cfg.vehicle.id, "tracker": self.cfg.tracker.kind}
             )
+        wants_recorder = self.cfg.log.mcap or self.cfg.foxglove.port
+        if wants_recorder and not self._open_recorder(self.cfg.log.dir / Path(name).with_suffix(".mcap")):
+            if self.flight_log is not None:
+                self.flight_log.close()
+            await self.link.close()
+            return EXIT_FAILED
+        self.perception.recorder = self.recorder
         self.perception.start()
         self._trigger(Trigger.AUTOPILOT_CONNECTED_IN_AIR if in_air else Trigger.AUTOPILOT_CONNECTED)
         self.notifier.ready(f"{self.supervisor.state.value}")
@@ -529,6 +558,11 @@ class Service:
             summary = self.summary()
             log.info("run summary: %s", json.dumps(summary))
             self.perception.stop()
+            if self.recorder is not None:
+                self.recorder.close()
+                if self.flight_log is None and self.recorder.p.mcap_path is not None:  # the summary's only home
+                    with contextlib.suppress(OSError):
+                        self.recorder.p.mcap_path.with_suffix(".summary.json").write_text(json.dumps(summary, indent=1))
             if self.flight_log is not None:
                 self.flight_log.close()
                 with contextlib.suppress(OSError):
@@ -539,6 +573,30 @@ class Service:
                 log.error("autopilot link close: %s", e)
             self.notifier.close()
         return code
+
+    def _open_recorder(self, mcap_path: Path) -> bool:
+        """The MCAP recording and/or the live Foxglove server (companion/recording); False if it cannot start."""
+        from companion.recording import Recorder, RecorderError, RecorderParams
+
+        cfg = self.cfg
+        params = RecorderParams(
+            mcap_path=mcap_path if cfg.log.mcap else None,
+            server_port=cfg.foxglove.port or None,
+            server_host=cfg.foxglove.host,
+            image_hz=cfg.log.mcap_image_hz,
+        )
+        meta = {"vehicle": cfg.vehicle.id, "tracker": cfg.tracker.kind}
+        try:
+            self.recorder = Recorder(
+                params, self.camera, cfg.safety.geofence, time_offset_s=time.time() - time.monotonic(), metadata=meta
+            )
+        except RecorderError as e:
+            log.error("%s", e)
+            print(f"svt-companion: error: {e}", flush=True)
+            return False
+        if self.recorder.port is not None:
+            log.info("Foxglove live view on ws://%s:%d", cfg.foxglove.host, self.recorder.port)
+        return True
 
     def summary(self) -> dict[str, Any]:
         """Counters and timing of this run (also written beside the flight log as *.summary.json)."""
@@ -563,6 +621,7 @@ class Service:
             "camera_fps": _finite_or_none(self.source.stats().fps),
             "camera_dropped": self.source.stats().dropped,
             "flight_log_dropped": self.flight_log.dropped if self.flight_log is not None else 0,
+            "recording": self.recorder.stats() if self.recorder is not None else None,
         }
 
 

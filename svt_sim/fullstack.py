@@ -264,7 +264,7 @@ def with_ground_truth(
 def run_fullstack(cfg: FullStackConfig) -> FullStackResult:
     out = cfg.out_dir
     out.mkdir(parents=True, exist_ok=True)
-    for old in (*out.glob("flight-*.csv"), *out.glob("flight-*.json"), out / "service.log"):
+    for old in (*out.glob("flight-*.csv"), *out.glob("flight-*.json"), *out.glob("flight-*.mcap"), out / "service.log"):
         old.unlink(missing_ok=True)
     use_mqtt = mosquitto_available() if cfg.mqtt is None else cfg.mqtt
     alt0 = -float(make_scenario(cfg.scenario).position(0.0)[2])  # take off to the target's starting altitude

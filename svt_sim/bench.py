@@ -20,6 +20,7 @@ import subprocess
 import sys
 import tempfile
 import time
+from pathlib import Path
 from typing import Any
 
 from .machine import cpu_name
@@ -126,6 +127,75 @@ def bench_instructions(scale: float, camera: str, seed: int) -> dict[str, Any]:
     }
 
 
+LIVE_CONFIGS = ("no recorder", "no client", "reading client", "stalled client")
+
+
+def _live_flight(config: str, duration_s: float, out_dir: Path) -> dict[str, Any]:
+    """One real-time flight of the full stack (mock + service) with the recorder and live view as `config` says;
+    the setpoint intervals at the autopilot over `duration_s` of tracking, and the service's capture -> setpoint."""
+    from companion.recording import TOPICS
+
+    from .fullstack import fly, interval_stats
+    from .live_client import ReadingClient, live_client
+    from .mosquitto import free_port
+
+    port = free_port()
+    sets = [] if config == "no recorder" else ["log.mcap=true", f"foxglove.port={port}"]
+    with fly(out_dir, sets, mqtt=False) as f, contextlib.ExitStack() as clients:
+        counts: dict[str, int] = {}
+        if config == "reading client":
+            counts = clients.enter_context(ReadingClient(port, list(TOPICS))).counts
+        elif config == "stalled client":  # subscribes to everything, then never reads
+            c = clients.enter_context(live_client(port))
+            c.handshake(set(TOPICS))
+            c.subscribe(list(TOPICS))
+        t0 = time.monotonic()
+        time.sleep(duration_s)
+        t1 = time.monotonic()
+        sp = interval_stats([t for t in f.mock.control(f"setpoint_times {t0}")["t_mono_s"] if t <= t1])
+        received = dict(counts)
+    summaries = sorted(out_dir.glob("flight-*.summary.json"))
+    summ = json.loads(summaries[-1].read_text(encoding="utf-8")) if summaries else {}
+    return {
+        "config": config,
+        "setpoints": sp,
+        "frame_to_setpoint_ms": summ.get("frame_to_setpoint_ms"),
+        "tick_interval_ms": summ.get("tick_interval_ms"),
+        "recording": summ.get("recording"),
+        "received": received,
+    }
+
+
+def bench_live(duration_s: float, rounds: int) -> dict[str, Any]:
+    """Tick jitter and capture -> setpoint latency with the live view: no recorder, the recorder and server with no
+    client, a client reading everything, a client that subscribes to everything and never reads. Rounds interleave
+    the configurations (as `speed` does) so that a slow spell of the machine falls on all of them alike."""
+    out: dict[str, Any] = {"duration_s": duration_s, "rounds": rounds, "machine_before": _machine()}
+    runs: dict[str, list[dict[str, Any]]] = {c: [] for c in LIVE_CONFIGS}
+    with tempfile.TemporaryDirectory() as tmp:
+        for r in range(rounds):
+            for c in LIVE_CONFIGS:
+                runs[c].append(_live_flight(c, duration_s, Path(tmp) / f"{r}-{c.replace(' ', '-')}"))
+    out["machine_after"] = _machine()
+
+    def med(c: str, get: Any) -> float | None:
+        vals = [v for v in (get(x) for x in runs[c]) if v is not None]
+        return statistics.median(vals) if vals else None
+
+    out["summary"] = {
+        c: {
+            "jitter_std_ms": med(c, lambda x: x["setpoints"]["jitter_std_ms"]),
+            "interval_p99_ms": med(c, lambda x: x["setpoints"]["interval_p99_ms"]),
+            "rate_hz": med(c, lambda x: x["setpoints"]["rate_hz"]),
+            "latency_median_ms": med(c, lambda x: (x["frame_to_setpoint_ms"] or {}).get("median")),
+            "latency_p99_ms": med(c, lambda x: (x["frame_to_setpoint_ms"] or {}).get("p99")),
+        }
+        for c in LIVE_CONFIGS
+    }
+    out["runs"] = runs
+    return out
+
+
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(prog="svt-bench", description=__doc__)
     sub = p.add_subparsers(dest="cmd")
@@ -147,7 +217,40 @@ def main(argv: list[str] | None = None) -> int:
     lat.add_argument("--frames", type=int, default=2000)
     lat.add_argument("--json", action="store_true")
     lat.add_argument("--seed", type=int, default=0)
+    lv = sub.add_parser("live", help="tick jitter and capture -> setpoint latency with Foxglove clients (real time)")
+    lv.add_argument("--duration", type=float, default=30.0, help="s of tracking per flight")
+    lv.add_argument("--rounds", type=int, default=2)
+    lv.add_argument("--json", action="store_true")
     a = p.parse_args(argv)
+    if a.cmd == "live":
+        if a.duration <= 0 or a.rounds < 1:
+            print("svt-bench: error: --duration must be > 0 and --rounds >= 1", file=sys.stderr)
+            return 2
+        try:
+            res = bench_live(a.duration, a.rounds)
+        except (RuntimeError, TimeoutError, OSError) as e:
+            print(f"svt-bench: error: {e}", file=sys.stderr)
+            return 1
+        if a.json:
+            print(json.dumps(res))
+        else:
+            m0, m1 = res["machine_before"], res["machine_after"]
+            print(
+                f"{m0['cpu']}, {m0['cores']} cores, Python {m0['python']}; load average "
+                f"{m0['load_avg_1_5_15'][0]} before, {m1['load_avg_1_5_15'][0]} after; "
+                f"{a.rounds} rounds of {a.duration:g} s flights, medians"
+            )
+
+            def f(v: Any) -> str:
+                return "n/a" if v is None else f"{v:.2f}"
+
+            print(f"{'':16s}{'jitter (std)':>14s}{'interval p99':>14s}{'latency med':>13s}{'latency p99':>13s}")
+            for c, r in res["summary"].items():
+                print(
+                    f"{c:16s}{f(r['jitter_std_ms']):>11s} ms{f(r['interval_p99_ms']):>11s} ms"
+                    f"{f(r['latency_median_ms']):>10s} ms{f(r['latency_p99_ms']):>10s} ms"
+                )
+        return 0
     if a.cmd == "speed":
         if a.duration <= 0 or a.repeats < 1:
             print("svt-bench: error: --duration must be > 0 and --repeats >= 1", file=sys.stderr)

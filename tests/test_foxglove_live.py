@@ -14,65 +14,20 @@ from __future__ import annotations
 
 import contextlib
 import json
-import struct
 import time
 from pathlib import Path
-from typing import Any
 
 import numpy as np
 import pytest
-from websockets.sync.client import ClientConnection, connect
 
 from companion.flightlog import read_flight_log
 from companion.recording import TOPICS
 from companion.recording.reader import read_recording
 from svt_sim.fullstack import fly, interval_stats
+from svt_sim.live_client import live_client
 from svt_sim.mosquitto import free_port
 
 pytestmark = [pytest.mark.integration, pytest.mark.slow]
-
-SUBPROTOCOLS = ["foxglove.websocket.v1", "foxglove.sdk.v1"]
-OP_MESSAGE_DATA = 0x01
-
-
-def _connect(port: int) -> ClientConnection:
-    deadline = time.monotonic() + 20.0
-    while True:
-        try:
-            return connect(
-                f"ws://127.0.0.1:{port}",
-                subprotocols=SUBPROTOCOLS,
-                max_size=None,
-                open_timeout=5.0,  # type: ignore[list-item]
-            )
-        except OSError:
-            if time.monotonic() > deadline:
-                raise
-            time.sleep(0.2)
-
-
-def _handshake(ws: ClientConnection) -> tuple[dict[str, Any], dict[str, dict[str, Any]]]:
-    """serverInfo, then advertisements until every recorder topic has been advertised."""
-    info = json.loads(ws.recv(timeout=10.0))
-    channels: dict[str, dict[str, Any]] = {}
-    deadline = time.monotonic() + 10.0
-    while set(TOPICS) - set(channels) and time.monotonic() < deadline:
-        msg = ws.recv(timeout=10.0)
-        if isinstance(msg, str):
-            doc = json.loads(msg)
-            if doc.get("op") == "advertise":
-                channels.update({c["topic"]: c for c in doc["channels"]})
-    return info, channels
-
-
-def _subscribe(ws: ClientConnection, channels: dict[str, dict[str, Any]], topics: list[str]) -> dict[int, str]:
-    subs = {i + 1: t for i, t in enumerate(topics)}
-    ws.send(
-        json.dumps(
-            {"op": "subscribe", "subscriptions": [{"id": i, "channelId": channels[t]["id"]} for i, t in subs.items()]}
-        )
-    )
-    return subs
 
 
 def test_live_view_streams_while_a_stalled_client_costs_the_tick_nothing(tmp_path: Path) -> None:
@@ -80,25 +35,23 @@ def test_live_view_streams_while_a_stalled_client_costs_the_tick_nothing(tmp_pat
     sets = ["log.mcap=true", "log.mcap_image_hz=5", f"foxglove.port={port}"]
     with fly(tmp_path, sets, mqtt=False) as f, contextlib.ExitStack() as clients:
         # a client that subscribes to everything, images included, and then never reads again
-        stalled = clients.enter_context(_connect(port))
-        _, ch_stalled = _handshake(stalled)
-        _subscribe(stalled, ch_stalled, list(TOPICS))
+        stalled = clients.enter_context(live_client(port))
+        stalled.handshake(set(TOPICS))
+        stalled.subscribe(list(TOPICS))
         # (websockets reads in the background only into a small bounded buffer, then leaves the socket unread)
 
-        ws = clients.enter_context(_connect(port))
-        assert ws.subprotocol == "foxglove.sdk.v1"
-        info, channels = _handshake(ws)
+        c = clients.enter_context(live_client(port))
+        assert c.ws.subprotocol == "foxglove.sdk.v1"
+        c.handshake(set(TOPICS))
+        info, channels = c.info, c.channels
         assert info["op"] == "serverInfo" and info["name"] == "svt-companion"
         assert {t: channels[t]["schemaName"] for t in TOPICS} == TOPICS
         assert channels["/camera/image"]["encoding"] == "protobuf" and channels["/svt/tick"]["encoding"] == "json"
-        subs = _subscribe(ws, channels, ["/svt/tick", "/camera/image"])
+        c.subscribe(["/svt/tick", "/camera/image"])
         got: dict[str, list[tuple[int, bytes]]] = {"/svt/tick": [], "/camera/image": []}
         t0 = time.monotonic()
-        while time.monotonic() - t0 < 6.0:
-            msg = ws.recv(timeout=5.0)
-            if isinstance(msg, bytes) and msg[0] == OP_MESSAGE_DATA:
-                sub_id, log_ns = struct.unpack_from("<IQ", msg, 1)
-                got[subs[sub_id]].append((log_ns, msg[13:]))
+        for topic, log_ns, payload in c.messages(6.0):
+            got[topic].append((log_ns, payload))
         t_window = (t0, time.monotonic())
         sp = interval_stats([t for t in f.mock.control(f"setpoint_times {t0}")["t_mono_s"] if t <= t_window[1]])
         out = f.out_dir

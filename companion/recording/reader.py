@@ -14,7 +14,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from mcap.exceptions import EndOfFile, McapError
+from mcap.exceptions import EndOfFile, McapError, RecordLengthLimitExceeded
 from mcap.reader import NonSeekingReader
 from mcap_protobuf.decoder import DecoderFactory
 
@@ -26,6 +26,7 @@ from .ticks import tick_from_json
 __all__ = ["Message", "Recording", "RecordingError", "is_mcap", "iter_messages", "read_recording"]
 
 MAGIC = b"\x89MCAP0\r\n"
+_UNFINISHED = (1 << 64) - 1  # the length the writer puts in a chunk's header until the chunk is finished
 
 
 class RecordingError(ValueError):
@@ -95,7 +96,11 @@ def iter_messages(
                     msg.data,
                     dec(msg.data) if dec is not None else None,
                 )
-        except EndOfFile:
+        except (EndOfFile, RecordLengthLimitExceeded) as e:
+            # the file ends inside a record, or in the chunk being written (its length still the writer's
+            # placeholder, filled in when the chunk is finished): a cut file, readable up to here
+            if isinstance(e, RecordLengthLimitExceeded) and f"length {_UNFINISHED} " not in str(e):
+                raise RecordingError(f"recording {p} is damaged: {e}") from None
             if on_truncated is not None:
                 on_truncated()
         except McapError as e:

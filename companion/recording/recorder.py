@@ -270,9 +270,9 @@ class Recorder:
         if image is None or self.p.image_hz <= 0:
             return False
         period = 1.0 / self.p.image_hz
-        # Slots on a fixed grid, so that the kept rate is image_hz whatever the camera's rate; a frame a little
-        # early for its slot (capture-time jitter) takes it.
-        if t_capture_s < self._t_next_frame_s - 0.25 * period:
+        # Slots on a fixed grid, so that the kept rate is image_hz whatever the camera's rate; a frame up to 1 ms
+        # early for its slot (capture-time jitter, float sums) takes it.
+        if t_capture_s < self._t_next_frame_s - 1e-3:
             return False
         nxt = self._t_next_frame_s + period
         self._t_next_frame_s = nxt if t_capture_s < nxt else t_capture_s + period  # after a gap: a new grid

@@ -1,0 +1,105 @@
+"""A minimal Foxglove WebSocket client (the `websockets` library) for the tests and `svt-bench live`: handshake,
+advertisements, subscriptions, message data. It speaks the foxglove.websocket.v1 specification and offers both the
+protocol's names, as the Foxglove app does (the Foxglove SDK's server accepts `foxglove.sdk.v1`, the same protocol).
+"""
+
+from __future__ import annotations
+
+import contextlib
+import json
+import struct
+import threading
+import time
+from collections.abc import Iterator
+from dataclasses import dataclass, field
+from typing import Any
+
+from websockets.sync.client import ClientConnection, connect
+
+__all__ = ["SUBPROTOCOLS", "LiveClient", "ReadingClient", "live_client"]
+
+SUBPROTOCOLS = ["foxglove.websocket.v1", "foxglove.sdk.v1"]
+OP_MESSAGE_DATA = 0x01
+
+
+@dataclass
+class LiveClient:
+    ws: ClientConnection
+    info: dict[str, Any] = field(default_factory=dict)
+    channels: dict[str, dict[str, Any]] = field(default_factory=dict)  # topic -> advertisement
+    subs: dict[int, str] = field(default_factory=dict)  # subscription id -> topic
+
+    def handshake(self, topics: set[str], timeout_s: float = 10.0) -> None:
+        """serverInfo, then advertisements until every topic in `topics` has been advertised."""
+        self.info = json.loads(self.ws.recv(timeout=timeout_s))
+        deadline = time.monotonic() + timeout_s
+        while topics - set(self.channels) and time.monotonic() < deadline:
+            msg = self.ws.recv(timeout=timeout_s)
+            if isinstance(msg, str):
+                doc = json.loads(msg)
+                if doc.get("op") == "advertise":
+                    self.channels.update({c["topic"]: c for c in doc["channels"]})
+
+    def subscribe(self, topics: list[str]) -> None:
+        start = len(self.subs) + 1
+        new = {start + i: t for i, t in enumerate(topics)}
+        subs = [{"id": i, "channelId": self.channels[t]["id"]} for i, t in new.items()]
+        self.ws.send(json.dumps({"op": "subscribe", "subscriptions": subs}))
+        self.subs.update(new)
+
+    def messages(self, duration_s: float) -> Iterator[tuple[str, int, bytes]]:
+        """(topic, log time ns, payload) of the message data received over `duration_s`."""
+        t_end = time.monotonic() + duration_s
+        while (left := t_end - time.monotonic()) > 0:
+            try:
+                msg = self.ws.recv(timeout=min(left, 1.0))
+            except TimeoutError:
+                continue
+            if isinstance(msg, bytes) and msg[:1] == bytes([OP_MESSAGE_DATA]):
+                sub_id, log_ns = struct.unpack_from("<IQ", msg, 1)
+                yield self.subs.get(sub_id, "?"), log_ns, msg[13:]
+
+
+@contextlib.contextmanager
+def live_client(port: int, host: str = "127.0.0.1", connect_timeout_s: float = 20.0) -> Iterator[LiveClient]:
+    deadline = time.monotonic() + connect_timeout_s
+    while True:
+        try:
+            conn = connect(f"ws://{host}:{port}", subprotocols=SUBPROTOCOLS, max_size=None, open_timeout=5.0)  # type: ignore[arg-type]
+            break
+        except OSError:
+            if time.monotonic() > deadline:
+                raise
+            time.sleep(0.2)
+    with conn as ws:
+        yield LiveClient(ws)
+
+
+class ReadingClient:
+    """A client that subscribes to `topics` and reads everything in a thread of its own, counting messages."""
+
+    def __init__(self, port: int, topics: list[str]) -> None:
+        self.port, self.topics = port, topics
+        self.counts: dict[str, int] = {}
+        self.ready = threading.Event()
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, name="foxglove-reader", daemon=True)
+
+    def __enter__(self) -> ReadingClient:
+        self._thread.start()
+        if not self.ready.wait(30.0):
+            raise RuntimeError(f"no Foxglove server on port {self.port}")
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self._stop.set()
+        self._thread.join(timeout=5.0)
+
+    def _run(self) -> None:
+        with live_client(self.port) as c:
+            c.handshake(set(self.topics))
+            c.subscribe(self.topics)
+            self.ready.set()
+            while not self._stop.is_set():
+                for topic, _, _ in c.messages(0.5):
+                    self.counts[topic] = self.counts.get(topic, 0) + 1

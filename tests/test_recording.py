@@ -1,0 +1,230 @@
+"""Recordings read back with the `mcap` reader: a lockstep flight (`svt-sim run --mcap` and `run_flight` with a
+recorder), a recording cut by SIGKILL, the video and its still, and log-report on MCAP against the CSV."""
+
+from __future__ import annotations
+
+import contextlib
+import json
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+import cv2
+import numpy as np
+import pytest
+from mcap.exceptions import EndOfFile, McapError, RecordLengthLimitExceeded
+from mcap.reader import make_reader
+from mcap.records import Chunk, Message
+from mcap.stream_reader import StreamReader
+
+from companion.cli import main as companion_main
+from companion.core.geometry import default_camera
+from companion.core.params import Geofence
+from companion.core.types import Detection
+from companion.recording import TOPICS, RecordedEvent, Recorder, RecorderParams
+from companion.recording.reader import iter_messages, read_recording
+from companion.recording.ticks import TICK_SCHEMA, tick_from_json, tick_to_json
+from svt_sim.lockstep import SimConfig, run_flight
+
+IMAGE_HZ = 10.0
+
+
+class KeepingRecorder(Recorder):
+    """A Recorder that also keeps a copy of each frame it chose to record, to compare with what it wrote."""
+
+    def __init__(self, *a: Any, **k: Any) -> None:
+        super().__init__(*a, **k)
+        self.kept: list[tuple[float, np.ndarray]] = []
+
+    def on_frame(self, t_capture_s: float, image: Any, *a: Any, **k: Any) -> bool:
+        kept = super().on_frame(t_capture_s, image, *a, **k)
+        if kept:
+            self.kept.append((t_capture_s, image.copy()))
+        return kept
+
+
+@pytest.fixture(scope="module")
+def flight(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, Any, KeepingRecorder]:
+    """A 4 s rendered Ellip-1.0 x2.5 flight (the target is lost and recovered) recorded at 10 Hz."""
+    path = tmp_path_factory.mktemp("rec") / "flight.mcap"
+    cfg = SimConfig(duration_s=4.0, speed_scale=2.5, seed=1)
+    rec = KeepingRecorder(
+        RecorderParams(mcap_path=path, image_hz=IMAGE_HZ), cfg.camera, cfg.safety.geofence, time_offset_s=1.7e9
+    )
+    try:
+        res = run_flight(cfg, rec)
+    finally:
+        rec.close()
+    return path, res, rec
+
+
+def test_schemas_channels_and_counts(flight: tuple[Path, Any, KeepingRecorder]) -> None:
+    path, res, rec = flight
+    with path.open("rb") as f:
+        reader = make_reader(f)
+        summary = reader.get_summary()
+        assert summary is not None and reader.get_header().profile == "svt"
+        got = {c.topic: summary.schemas[c.schema_id].name for c in summary.channels.values()}
+        assert got == TOPICS
+        enc = {c.topic: (c.message_encoding, summary.schemas[c.schema_id].encoding) for c in summary.channels.values()}
+        assert enc["/svt/tick"] == ("json", "jsonschema")
+        assert all(enc[t] == ("protobuf", "protobuf") for t in TOPICS if t != "/svt/tick")
+        tick_schema = next(s for s in summary.schemas.values() if s.name == "svt.TickRecord")
+        assert json.loads(tick_schema.data) == TICK_SCHEMA
+        counts = {summary.channels[k].topic: v for k, v in summary.statistics.channel_message_counts.items()}
+    n_ticks = len(res.ticks)
+    assert n_ticks == 201  # 4 s at 50 Hz, both ends
+    # per tick: the record, the transforms, the tracker's scene; the fence once a second
+    assert counts["/svt/tick"] == counts["/tf"] == counts["/scene/tracker"] == n_ticks
+    assert counts["/scene/geofence"] == 5
+    # per recorded frame: the image, its annotations and the calibration, at the decimation (100 fps -> 10 Hz)
+    n_img = counts["/camera/image"]
+    assert n_img == len(rec.kept) == counts["/camera/annotations"] == counts["/camera/calibration"]
+    assert abs(n_img - 4.0 * IMAGE_HZ) <= 1, n_img
+    t_kept = np.array([t for t, _ in rec.kept])
+    assert np.allclose(np.diff(t_kept), 1.0 / IMAGE_HZ, atol=0.011)  # one camera frame (10 ms) of slack
+    switches = [tk for tk in res.ticks if tk.switch_reason is not None]
+    assert len(switches) >= 3  # first detection, a loss, a reacquisition: this flight loses the target
+    assert counts["/svt/events"] == len(switches)
+    assert rec.stats()["frames_dropped"] == rec.stats()["ticks_dropped"] == 0
+
+
+def test_ticks_round_trip_and_time_never_goes_backwards(flight: tuple[Path, Any, KeepingRecorder]) -> None:
+    path, res, _ = flight
+    r = read_recording(path)
+    assert not r.truncated
+    assert len(r.ticks) == len(res.ticks)
+    for a, b in zip(r.ticks, res.ticks, strict=True):
+        assert a.t_s == b.t_s and a.mode is b.mode and a.switch_reason is b.switch_reason
+        np.testing.assert_array_equal(a.v_cmd_ned_m_s, b.v_cmd_ned_m_s)
+        np.testing.assert_array_equal(a.p_target_true_ned_m, b.p_target_true_ned_m)
+    assert r.tick_docs[-1]["metrics"]["ae_m"] == pytest.approx(res.metrics["ae_m"], rel=0.02)
+    assert r.tick_docs[-1]["metrics"]["ftv"] == pytest.approx(res.metrics["ftv"], rel=1e-9)
+    # log times over the whole file, and each channel's own timestamps, never go backwards
+    log_t = []
+    stamp: dict[str, list[int]] = {}
+    for m in iter_messages(path):
+        log_t.append(m.log_time_ns)
+        ts = getattr(m.decoded, "timestamp", None)
+        if ts is not None and hasattr(ts, "seconds"):
+            stamp.setdefault(m.topic, []).append(ts.seconds * 1_000_000_000 + ts.nanos)
+    assert np.all(np.diff(log_t) >= 0)
+    for topic, t in stamp.items():
+        assert np.all(np.diff(t) >= 0), topic
+    # the recording's clock: simulated time + the offset given
+    assert stamp["/camera/image"][0] == round((r.ticks[0].t_s + 1.7e9) * 1e9) or stamp["/camera/image"][0] > 1.7e18
+
+
+def test_a_decoded_image_matches_the_recorded_frame(flight: tuple[Path, Any, KeepingRecorder]) -> None:
+    path, _, rec = flight
+    kept = {round(t * 1e9) + round(1.7e9 * 1e9): img for t, img in rec.kept}
+    n = 0
+    for m in iter_messages(path, ["/camera/image"]):
+        d = m.decoded
+        assert d.format == "jpeg" and d.frame_id == "camera"
+        img = cv2.imdecode(np.frombuffer(d.data, np.uint8), cv2.IMREAD_UNCHANGED)
+        orig = kept[d.timestamp.seconds * 1_000_000_000 + d.timestamp.nanos]
+        assert img.shape == orig.shape and img.dtype == np.uint8
+        diff = np.abs(img.astype(np.int16) - orig.astype(np.int16))
+        psnr = 10 * np.log10(255.0**2 / max(1e-9, float(np.mean(diff.astype(np.float64) ** 2))))
+        assert psnr > 30.0 and float(np.mean(diff)) < 4.0, (psnr, float(np.mean(diff)))  # JPEG at quality 75
+        n += 1
+    assert n == len(rec.kept)
+
+
+def test_annotations_carry_the_detection_and_the_roi(tmp_path: Path) -> None:
+    """Unit: a frame with a detection and an ROI gives the marker's corners, the ROI rectangle and the text."""
+    from companion.core.observer import Roi
+
+    cam = default_camera()
+    path = tmp_path / "ann.mcap"
+    rec = Recorder(RecorderParams(mcap_path=path, image_hz=5.0, frames_in_flight=8), cam, Geofence(), time_offset_s=0.0)
+    corners = np.array([[300.0, 200.0], [340.0, 201.0], [339.0, 240.0], [301.0, 239.0]])
+    det = Detection(0, corners, np.array([0.0, 0.0, 1.0]), 0.1)
+    img = np.full((480, 640), 128, np.uint8)
+    kept = [rec.on_frame(0.01 * k, img, det, Roi(320.0, 220.0, 50.0, 40.0)) for k in range(100)]
+    rec.on_event(RecordedEvent(0.5, "error", "camera stalled", (("after_s", 0.5),)))
+    rec.close()
+    assert sum(kept) == 5 and kept[0] and kept[20] and not kept[1]
+    anns = [m.decoded for m in iter_messages(path, ["/camera/annotations"])]
+    assert len(anns) == 5
+    loops = [[(p.x, p.y) for p in pa.points] for pa in anns[0].points]
+    assert loops[0] == [tuple(c) for c in corners.tolist()]
+    assert loops[1] == [(270.0, 180.0), (370.0, 180.0), (370.0, 260.0), (270.0, 260.0)]
+    logs = [m.decoded for m in iter_messages(path, ["/svt/events"])]
+    assert [(lg.name, lg.message, int(lg.level)) for lg in logs] == [("error", 'camera stalled {"after_s": 0.5}', 4)]
+
+
+def test_a_writer_that_cannot_keep_up_drops_frames_and_never_blocks(tmp_path: Path) -> None:
+    params = RecorderParams(mcap_path=tmp_path / "fast.mcap", image_hz=100.0, frames_in_flight=2)
+    rec = Recorder(params, default_camera(), Geofence(), time_offset_s=0.0)
+    img = np.random.default_rng(0).integers(0, 255, (480, 640), dtype=np.uint8)  # noise: slow to encode
+    kept = [rec.on_frame(0.01 * k, img, None, None) for k in range(300)]
+    rec.close()
+    st = rec.stats()
+    assert 0 < sum(kept) < 300
+    assert st["frames_written"] == sum(kept) and st["frames_dropped"] == 300 - sum(kept)
+    assert sum(1 for _ in iter_messages(params.mcap_path, ["/camera/image"])) == sum(kept)  # type: ignore[arg-type]
+
+
+def test_tick_json_rejects_a_record_that_is_not_one() -> None:
+    with pytest.raises(ValueError, match="lacks 'mode'"):
+        tick_from_json({"t_s": 1.0})
+    with pytest.raises(ValueError, match="p_pursuer_ned_m"):
+        tick_from_json({**tick_to_json(read_one_tick()), "p_pursuer_ned_m": [1.0, 2.0]})
+
+
+def read_one_tick() -> Any:
+    return run_flight(SimConfig(duration_s=0.1, camera_mode="geometric")).ticks[-1]
+
+
+@pytest.mark.slow
+@pytest.mark.integration
+def test_a_recording_cut_by_sigkill_reads_to_its_last_chunk(tmp_path: Path) -> None:
+    path = tmp_path / "cut.mcap"
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "svt_sim.cli", "run", "--duration", "60", "--mcap", str(path)],
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.DEVNULL,
+    )
+    try:
+        deadline = time.monotonic() + 120.0
+        while not (path.exists() and path.stat().st_size > 1_500_000):  # several chunks written
+            assert proc.poll() is None, "svt-sim ended before it was killed"
+            assert time.monotonic() < deadline, "the recording did not grow"
+            time.sleep(0.1)
+        proc.send_signal(signal.SIGKILL)
+        proc.wait(timeout=10)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait(timeout=10)
+    # what is lost: the summary section (index, statistics), so mcap's seeking reader finds none ...
+    with path.open("rb") as f:
+        try:
+            summary = make_reader(f).get_summary()
+        except McapError:
+            summary = None
+    assert summary is None
+    # ... and the chunk being filled; reading front to back gets everything before it
+    r = read_recording(path)
+    assert r.truncated
+    # everything in the complete chunks was read: mcap's record stream, which stops at the cut
+    chunks = msgs = 0
+    # the cut: a record that ends early, or the chunk being written (its length still a placeholder)
+    with path.open("rb") as f, contextlib.suppress(EndOfFile, RecordLengthLimitExceeded):
+        for record in StreamReader(f, emit_chunks=True).records:
+            chunks += isinstance(record, Chunk)
+    with path.open("rb") as f, contextlib.suppress(EndOfFile, RecordLengthLimitExceeded):
+        for record in StreamReader(f).records:  # chunks unpacked into their messages
+            msgs += isinstance(record, Message)
+    assert chunks >= 3
+    assert sum(r.counts.values()) == msgs
+    assert {"/svt/tick", "/camera/image", "/tf"} <= set(r.counts)
+    t = np.array([tk.t_s for tk in r.ticks])
+    assert np.all(np.diff(t) > 0) and t[0] == 0.0
+    # log-report reads it too, with a warning that it was cut
+    assert companion_main(["log-report", str(path), "--json"]) == 0

@@ -27,6 +27,7 @@ from companion.core.types import Detection
 from companion.recording import TOPICS, RecordedEvent, Recorder, RecorderParams
 from companion.recording.reader import iter_messages, read_recording
 from companion.recording.ticks import TICK_SCHEMA, tick_from_json, tick_to_json
+from svt_sim.cli import main as sim_main
 from svt_sim.lockstep import SimConfig, run_flight
 
 IMAGE_HZ = 10.0
@@ -228,3 +229,86 @@ def test_a_recording_cut_by_sigkill_reads_to_its_last_chunk(tmp_path: Path) -> N
     assert np.all(np.diff(t) > 0) and t[0] == 0.0
     # log-report reads it too, with a warning that it was cut
     assert companion_main(["log-report", str(path), "--json"]) == 0
+
+
+def test_log_report_on_a_recording_matches_the_csv_and_renders_the_video(tmp_path: Path, capsys: Any) -> None:
+    mcap, csv = tmp_path / "run.mcap", tmp_path / "run.csv"
+    args = ["run", "--duration", "3", "--speed-scale", "2.5", "--seed", "1", "--json"]
+    assert sim_main([*args, "--mcap", str(mcap), "--log", str(csv)]) == 0
+    capsys.readouterr()
+    reports = []
+    for p in (csv, mcap):
+        assert companion_main(["log-report", str(p), "--json"]) == 0
+        reports.append(json.loads(capsys.readouterr().out))
+    for k in ("ae_m", "ftv", "switches", "loss_episodes", "d_max_m", "tau_as_s"):
+        assert reports[0][k] == reports[1][k], k
+
+    video, still = tmp_path / "run.mp4", tmp_path / "still.png"
+    assert (
+        companion_main(["log-report", str(mcap), "--video", str(video), "--still", str(still), "--still-at", "1"]) == 0
+    )
+    assert "video:" in capsys.readouterr().out
+    n_img = read_recording(mcap).counts["/camera/image"]
+    cap = cv2.VideoCapture(str(video))
+    frames = []
+    while True:
+        ok, fr = cap.read()
+        if not ok:
+            break
+        frames.append(fr)
+    cap.release()
+    assert len(frames) == n_img and frames[0].shape == (480, 640, 3)
+    img = cv2.imread(str(still))
+    assert img is not None and img.shape == (480, 640, 3)
+    # the overlays are there: the marker outline (green) on the image, the map inset (its dark background) in the
+    # bottom-right corner with the pursuer drawn in the mode's colour
+    b, g, r = (img[..., i].astype(int) for i in range(3))
+    assert int(np.sum((g > 200) & (r < 80) & (b < 80))) > 50
+    inset = img[480 - 206 : 480 - 6, 640 - 206 : 640 - 6]
+    assert float(np.median(inset)) == 30.0
+
+
+def test_video_of_a_recording_without_images_is_a_one_line_error(tmp_path: Path, capsys: Any) -> None:
+    mcap = tmp_path / "geo.mcap"
+    assert sim_main(["run", "--duration", "1", "--camera", "geometric", "--mcap", str(mcap)]) == 0
+    capsys.readouterr()
+    assert companion_main(["log-report", str(mcap), "--video", str(tmp_path / "x.mp4")]) == 2
+    err = capsys.readouterr().err
+    assert len(err.strip().splitlines()) == 1 and "no camera images" in err
+    (tmp_path / "junk.mcap").write_bytes(b"\x89MCAP0\r\n" + b"\x00" * 50)
+    assert companion_main(["log-report", str(tmp_path / "junk.mcap")]) == 2
+    err = capsys.readouterr().err
+    assert len(err.strip().splitlines()) == 1 and "Traceback" not in err
+
+
+def test_config_keys_of_the_recording_and_the_live_view() -> None:
+    from companion.config import ConfigError, parse_config
+
+    cfg = parse_config({})
+    assert (cfg.log.mcap, cfg.log.mcap_image_hz, cfg.foxglove.port, cfg.foxglove.host) == (False, 10.0, 0, "127.0.0.1")
+    cfg = parse_config({"log": {"mcap": True, "mcap_image_hz": 5}, "foxglove": {"port": 8765, "host": "0.0.0.0"}})
+    assert (cfg.log.mcap, cfg.log.mcap_image_hz, cfg.foxglove.port, cfg.foxglove.host) == (True, 5.0, 8765, "0.0.0.0")
+    with pytest.raises(ConfigError) as e:
+        parse_config({"foxglove": {"port": 70000, "host": "a b"}, "log": {"mcap_image_hz": -1}})
+    assert sorted(e.value.problems) == [
+        "config: foxglove.host: must be a host name or IP address, got 'a b'",
+        "config: foxglove.port: must be >= 0 and <= 65535, got 70000",
+        "config: log.mcap_image_hz: must be >= 0 and <= 100, got -1",
+    ]
+
+
+def test_a_port_in_use_is_a_one_line_error(tmp_path: Path) -> None:
+    import socket
+
+    from companion.recording import RecorderError
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        s.listen()
+        port = s.getsockname()[1]
+        with pytest.raises(RecorderError) as e:
+            Recorder(RecorderParams(server_port=port), default_camera(), Geofence(), time_offset_s=0.0)
+    assert f"cannot start the Foxglove server on 127.0.0.1:{port}" in str(e.value) and "\n" not in str(e.value)
+    (tmp_path / "exists.mcap").write_bytes(b"")
+    with pytest.raises(RecorderError, match="cannot create recording"):
+        Recorder(RecorderParams(mcap_path=tmp_path / "exists.mcap"), default_camera(), Geofence(), time_offset_s=0.0)

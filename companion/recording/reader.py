@@ -9,6 +9,7 @@ seeking. `Recording.truncated` says whether the file ended early.
 from __future__ import annotations
 
 import json
+import struct
 from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -103,8 +104,8 @@ def iter_messages(
                 raise RecordingError(f"recording {p} is damaged: {e}") from None
             if on_truncated is not None:
                 on_truncated()
-        except McapError as e:
-            raise RecordingError(f"recording {p} is not a readable MCAP file: {e}") from None
+        except (McapError, struct.error) as e:  # mcap's reader raises struct.error on a garbled record
+            raise RecordingError(f"recording {p} is not a readable MCAP file: {e or type(e).__name__}") from None
 
 
 def read_recording(path: str | Path) -> Recording:
@@ -165,6 +166,6 @@ def _metadata(p: Path) -> dict[str, dict[str, str]]:
         try:
             for rec in NonSeekingReader(f).iter_metadata():
                 out[rec.name] = dict(rec.metadata)
-        except McapError:
+        except (McapError, struct.error):
             pass  # metadata after the cut of a truncated file
     return out

@@ -312,3 +312,25 @@ def test_a_port_in_use_is_a_one_line_error(tmp_path: Path) -> None:
     (tmp_path / "exists.mcap").write_bytes(b"")
     with pytest.raises(RecorderError, match="cannot create recording"):
         Recorder(RecorderParams(mcap_path=tmp_path / "exists.mcap"), default_camera(), Geofence(), time_offset_s=0.0)
+
+
+def test_the_committed_foxglove_layout_is_the_generated_one() -> None:
+    from companion.recording.layout import layout_json
+
+    committed = (Path(__file__).parent.parent / "docs" / "foxglove-layout.json").read_text()
+    assert committed == layout_json()  # regenerate: python -m companion.recording.layout docs/foxglove-layout.json
+    named = {v for v in _strings(json.loads(committed)) if v.startswith("/")}
+    assert {t.split(".")[0].split("[")[0] for t in named} <= set(TOPICS)
+    assert {"/camera/image", "/camera/annotations", "/scene/tracker", "/svt/tick", "/svt/events"} <= {
+        t.split(".")[0] for t in named
+    }
+
+
+def _strings(doc: Any) -> list[str]:
+    if isinstance(doc, str):
+        return [doc]
+    if isinstance(doc, dict):
+        return [s for k, v in doc.items() for s in (*_strings(k), *_strings(v))]
+    if isinstance(doc, list):
+        return [s for v in doc for s in _strings(v)]
+    return []

@@ -244,11 +244,19 @@ def test_log_report_on_a_recording_matches_the_csv_and_renders_the_video(tmp_pat
         assert reports[0][k] == reports[1][k], k
 
     video, still = tmp_path / "run.mp4", tmp_path / "still.png"
+    r = read_recording(mcap)
+    # the still: the first recorded frame whose annotations hold the marker's corners (a green 4-point loop)
+    t_marker = next(
+        _ns(m.decoded.timestamp)
+        for m in iter_messages(mcap, ["/camera/annotations"])
+        if any(len(pa.points) == 4 and pa.outline_color.r < 0.5 for pa in m.decoded.points)  # not the ROI
+    )
+    at = f"{(t_marker - r.tick_time_ns(0)) / 1e9:.3f}"
     assert (
-        companion_main(["log-report", str(mcap), "--video", str(video), "--still", str(still), "--still-at", "1"]) == 0
+        companion_main(["log-report", str(mcap), "--video", str(video), "--still", str(still), "--still-at", at]) == 0
     )
     assert "video:" in capsys.readouterr().out
-    n_img = read_recording(mcap).counts["/camera/image"]
+    n_img = r.counts["/camera/image"]
     cap = cv2.VideoCapture(str(video))
     frames = []
     while True:
@@ -257,15 +265,19 @@ def test_log_report_on_a_recording_matches_the_csv_and_renders_the_video(tmp_pat
             break
         frames.append(fr)
     cap.release()
-    assert len(frames) == n_img and frames[0].shape == (480, 640, 3)
+    assert len(frames) == n_img and frames[0].shape == (480, 640 + 240, 3)
     img = cv2.imread(str(still))
-    assert img is not None and img.shape == (480, 640, 3)
-    # the overlays are there: the marker outline (green) on the image, the map inset (its dark background) in the
-    # bottom-right corner with the pursuer drawn in the mode's colour
-    b, g, r = (img[..., i].astype(int) for i in range(3))
+    assert img is not None and img.shape == (480, 640 + 240, 3)
+    # the overlays are there: the marker outline (green) on the camera frame; the map beside it (its dark
+    # background) with the pursuer and the target estimate drawn on it
+    b, g, r = (img[:, :640, i].astype(int) for i in range(3))
     assert int(np.sum((g > 200) & (r < 80) & (b < 80))) > 50
-    inset = img[480 - 206 : 480 - 6, 640 - 206 : 640 - 6]
-    assert float(np.median(inset)) == 30.0
+    the_map = img[:240, 640:]
+    assert float(np.median(the_map)) == 30.0 and int(np.sum(np.any(the_map != 30, axis=2))) > 200
+
+
+def _ns(ts: Any) -> int:
+    return int(ts.seconds) * 1_000_000_000 + int(ts.nanos)
 
 
 def test_video_of_a_recording_without_images_is_a_one_line_error(tmp_path: Path, capsys: Any) -> None:

@@ -1,7 +1,7 @@
 """A video of what the tracker saw and decided, from a recording: each recorded camera frame with the detected
-marker, the ROI searched and the predicted target, a line with the time, mode and setpoint, and a small top-down map
-(north up) of the pursuer, the target (estimate and, in simulation, the truth), the reach box, the recovery pose
-and the geofence. OpenCV only (cv2.VideoWriter, MPEG-4 Part 2), so it runs wherever the service does.
+marker, the ROI searched and the predicted target, and beside it a small top-down map (north up) of the pursuer, its
+setpoint, the target (estimate and, in simulation, the truth), the reach box, the recovery pose and the geofence,
+with the time, mode and setpoint. OpenCV only (cv2.VideoWriter, MPEG-4 Part 2), so it runs wherever the service does.
 """
 
 from __future__ import annotations
@@ -25,7 +25,7 @@ from .recorder import TOPIC_ANNOTATIONS, TOPIC_IMAGE
 __all__ = ["VideoResult", "render_video"]
 
 U8 = NDArray[np.uint8]
-MAP_PX = 200  # side of the map inset
+MAP_PX = 240  # side of the map beside the camera frame
 _GREEN, _YELLOW, _MAGENTA, _WHITE = (40, 230, 40), (0, 220, 255), (255, 60, 255), (255, 255, 255)
 _ORANGE, _RED, _BLUE, _GREY = (0, 150, 255), (40, 40, 230), (255, 160, 40), (150, 150, 150)
 _MODE_BGR = {"idle": _GREY, "visual": _GREEN, "recovery": _ORANGE, "search": (0, 90, 255), "lost": _RED}
@@ -188,22 +188,26 @@ def render_video(
 
 
 def _compose(img: U8, tk: TickRecord | None, map_img: U8, t_s: float) -> U8:
+    """The camera frame with a side panel: the map on top, the time, mode, setpoint and the legend below it."""
     h, w = img.shape[:2]
+    m = map_img.shape[1]
+    panel = np.full((max(h, m + 150), m, 3), 20, np.uint8)
+    panel[:m] = map_img
+    mode = tk.mode.value if tk is not None else ""
+    lines: list[tuple[str, tuple[int, int, int]]] = [(f"t {t_s:.2f} s", _WHITE)]
     if tk is not None:
         v = tk.v_cmd_ned_m_s
-        mode = tk.mode.value
-        line = f"t {t_s:6.2f} s  {mode.upper():8s} v_sp N {v[0]:+.2f} E {v[1]:+.2f} D {v[2]:+.2f} m/s"
-    else:
-        mode, line = "", f"t {t_s:6.2f} s"
-    cv2.rectangle(img, (0, 0), (w, 22), (0, 0, 0), -1)
-    cv2.putText(img, line, (6, 16), cv2.FONT_HERSHEY_SIMPLEX, 0.5, _MODE_BGR.get(mode, _WHITE), 1, cv2.LINE_AA)
-    m = map_img.shape[0]
-    if h >= m + 30 and w >= m + 10:
-        roi = img[h - m - 6 : h - 6, w - m - 6 : w - 6]
-        roi[:] = map_img
-    cv2.rectangle(img, (0, h - 24), (w - m - 12, h), (0, 0, 0), -1)
-    x = 6
-    for word, col in (("marker", _GREEN), ("ROI", _YELLOW), ("predicted target", _MAGENTA)):
-        cv2.putText(img, word, (x, h - 8), cv2.FONT_HERSHEY_SIMPLEX, 0.45, col, 1, cv2.LINE_AA)
-        x += cv2.getTextSize(word, cv2.FONT_HERSHEY_SIMPLEX, 0.45, 1)[0][0] + 12
-    return img
+        lines += [
+            (mode.upper(), _MODE_BGR.get(mode, _WHITE)),
+            (f"v_sp N {v[0]:+.2f} E {v[1]:+.2f}", _BLUE),
+            (f"     D {v[2]:+.2f} m/s", _BLUE),
+        ]
+    lines += [("marker", _GREEN), ("ROI", _YELLOW), ("predicted target", _MAGENTA)]
+    y = m + 20
+    for text, col in lines:
+        cv2.putText(panel, text, (8, y), cv2.FONT_HERSHEY_SIMPLEX, 0.5, col, 1, cv2.LINE_AA)
+        y += 20
+    out = np.zeros((max(h, panel.shape[0]), w + m, 3), np.uint8)
+    out[:h, :w] = img
+    out[: panel.shape[0], w:] = panel
+    return out

@@ -149,15 +149,12 @@ def _cmd_run(a: argparse.Namespace) -> int:
 
 
 def _recorder(a: argparse.Namespace, cfg: SimConfig) -> Any:
-    import time
+    from companion.recording import RecorderError
 
-    from companion.recording import Recorder, RecorderError, RecorderParams
+    from .lockstep import open_recorder
 
     try:
-        params = RecorderParams(mcap_path=a.mcap, image_hz=a.mcap_image_hz)
-        meta = {"scenario": cfg.name, "tracker": cfg.tracker.kind, "seed": cfg.seed, "speed_scale": cfg.speed_scale}
-        # simulated t = 0 is shown as the wall-clock time the run started
-        return Recorder(params, cfg.camera, cfg.safety.geofence, time_offset_s=time.time(), metadata=meta)
+        return open_recorder(cfg, a.mcap, a.mcap_image_hz)
     except (ValueError, RecorderError) as e:
         raise UsageError(str(e)) from None
 

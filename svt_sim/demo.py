@@ -2,7 +2,10 @@
 world and rendered camera, the companion service against it over MAVLink, and a local Mosquitto if one is installed
 -- then the same flight in the lockstep simulator, the metrics of both side by side, and the plot.
 
-    python -m svt_sim.demo [--duration 60] [--scenario ellip] [--offset 1.0] [--tracker svt] [--speed-scale 1]
+    python -m svt_sim.demo [--duration 60] [--scenario ellip] [--offset 1.0] [--tracker svt] [--speed-scale 1] [--mcap]
+
+--mcap records both flights as MCAP (docs/visualize.md): the service's beside its flight log in OUT/fullstack, the
+simulator's as OUT/lockstep.mcap.
 """
 
 from __future__ import annotations
@@ -18,7 +21,7 @@ from companion.plot import plot_run
 from svt_world.scenarios import SCENARIOS
 
 from .fullstack import FullStackConfig, run_fullstack
-from .lockstep import SimConfig, run_flight
+from .lockstep import SimConfig, open_recorder, run_flight
 
 
 def _f(v: Any, fmt: str) -> str:
@@ -33,6 +36,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--tracker", default="svt", choices=("svt", "baseline"))
     p.add_argument("--speed-scale", type=float, default=1.0)
     p.add_argument("--out", type=Path, default=Path("out"))
+    p.add_argument("--mcap", action="store_true", help="record both flights as MCAP")
     a = p.parse_args(argv)
     if not (a.duration > 0 and a.offset > 0 and a.speed_scale > 0):
         print("svt-demo: error: --duration, --offset and --speed-scale must be > 0", file=sys.stderr)
@@ -51,21 +55,28 @@ def main(argv: list[str] | None = None) -> int:
                 speed_scale=a.speed_scale,
                 duration_s=a.duration,
                 out_dir=out / "fullstack",
+                extra_sets=("log.mcap=true",) if a.mcap else (),
             )
         )
     except (RuntimeError, TimeoutError) as e:
         print(f"svt-demo: error: {e}", file=sys.stderr)
         return 1
     print("lockstep simulator, same flight ...", flush=True)
-    ls = run_flight(
-        SimConfig(
-            scenario=a.scenario,
-            offset_m=a.offset,
-            speed_scale=a.speed_scale,
-            tracker=TrackerParams(kind=a.tracker, offset_m=a.offset),
-            duration_s=a.duration,
-        )
+    sim_cfg = SimConfig(
+        scenario=a.scenario,
+        offset_m=a.offset,
+        speed_scale=a.speed_scale,
+        tracker=TrackerParams(kind=a.tracker, offset_m=a.offset),
+        duration_s=a.duration,
     )
+    recorder = None
+    if a.mcap:
+        recorder = open_recorder(sim_cfg, out / "lockstep.mcap")
+    try:
+        ls = run_flight(sim_cfg, recorder)
+    finally:
+        if recorder is not None:
+            recorder.close()
     plot_path = out / "demo.png"
     plot_run(fs.ticks, plot_path, title=f"{name}: full stack (mock autopilot + svt-companion)")
     m, s = fs.metrics, ls.metrics
@@ -101,6 +112,8 @@ def main(argv: list[str] | None = None) -> int:
     final = fs.extra["mock_final"]
     print(f"service exit code {fs.service_exit}; vehicle {final['mode']}, armed {final['armed']}, {final['landed']}")
     print(f"plot: {plot_path}   flight log: {fs.log_path}")
+    if a.mcap:
+        print(f"recordings: {fs.log_path.with_suffix('.mcap')}, {out / 'lockstep.mcap'}")
     return 0 if fs.service_exit == 0 else 1
 
 

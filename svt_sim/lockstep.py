@@ -42,7 +42,7 @@ from svt_world.scenarios import CsvTrajectory, TargetTrajectory, make_scenario, 
 if TYPE_CHECKING:  # the recorder (and the Foxglove SDK) is imported only by a caller that records
     from companion.recording import Recorder
 
-__all__ = ["FlightResult", "SimConfig", "run_flight"]
+__all__ = ["FlightResult", "SimConfig", "open_recorder", "run_flight"]
 
 F64 = NDArray[np.float64]
 _NAN3 = np.full(3, np.nan)
@@ -151,6 +151,16 @@ def _body_rates(prev: Pose | None, now: Pose, dt_s: float) -> F64:
     d01 = p00 * n01 + p10 * n11 + p20 * n21
     k = 1.0 / (2.0 * dt_s)
     return np.array([(d21 - d12) * k, (d02 - d20) * k, (d10 - d01) * k])
+
+
+def open_recorder(cfg: SimConfig, path: Path, image_hz: float = 10.0) -> Recorder:
+    """A recorder for a flight of `cfg` writing `path` (MCAP, replaced if it exists); simulated t = 0 is shown as the
+    wall-clock time now. Raises ValueError or companion.recording.RecorderError (one line)."""
+    from companion.recording import Recorder, RecorderParams
+
+    meta = {"scenario": cfg.name, "tracker": cfg.tracker.kind, "seed": cfg.seed, "speed_scale": cfg.speed_scale}
+    params = RecorderParams(mcap_path=path, image_hz=image_hz, overwrite=True)
+    return Recorder(params, cfg.camera, cfg.safety.geofence, time_offset_s=time.time(), metadata=meta)
 
 
 def run_flight(cfg: SimConfig, recorder: Recorder | None = None) -> FlightResult:

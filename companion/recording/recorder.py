@@ -118,6 +118,7 @@ class RecordedEvent:
 @dataclass(frozen=True)
 class RecorderParams:
     mcap_path: Path | None = None  # None: no file
+    overwrite: bool = False  # replace an existing file at mcap_path (else: RecorderError)
     server_port: int | None = None  # None: no live server; 0: any free port
     server_host: str = "127.0.0.1"
     image_hz: float = 10.0  # camera frames kept per second (0: none); the rest are not recorded
@@ -191,7 +192,9 @@ class Recorder:
                 compression_threads=0,  # compress in the writer thread: no extra threads on a small computer
             )
             try:
-                self._writer = foxglove.open_mcap(params.mcap_path, context=self._ctx, writer_options=opts)
+                self._writer = foxglove.open_mcap(
+                    params.mcap_path, allow_overwrite=params.overwrite, context=self._ctx, writer_options=opts
+                )
             except Exception as e:  # the SDK raises its own error types for file problems
                 raise RecorderError(f"cannot create recording {params.mcap_path}: {e}") from None
             self._writer.write_metadata(CLOCK_METADATA, {"time_offset_ns": str(self._offset_ns)})

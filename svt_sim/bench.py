@@ -196,6 +196,14 @@ def bench_live(duration_s: float, rounds: int) -> dict[str, Any]:
     return out
 
 
+def _machine_line(res: dict[str, Any], tail: str, used: str = "") -> str:
+    m0, m1 = res["machine_before"], res["machine_after"]
+    return (
+        f"{m0['cpu']}, {m0['cores']} cores, Python {m0['python']}{', ' + used if used else ''}; load average "
+        f"{m0['load_avg_1_5_15'][0]} before, {m1['load_avg_1_5_15'][0]} after{tail}"
+    )
+
+
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(prog="svt-bench", description=__doc__)
     sub = p.add_subparsers(dest="cmd")
@@ -234,12 +242,7 @@ def main(argv: list[str] | None = None) -> int:
         if a.json:
             print(json.dumps(res))
         else:
-            m0, m1 = res["machine_before"], res["machine_after"]
-            print(
-                f"{m0['cpu']}, {m0['cores']} cores, Python {m0['python']}; load average "
-                f"{m0['load_avg_1_5_15'][0]} before, {m1['load_avg_1_5_15'][0]} after; "
-                f"{a.rounds} rounds of {a.duration:g} s flights, medians"
-            )
+            print(_machine_line(res, f"; {a.rounds} rounds of {a.duration:g} s flights, medians"))
 
             def f(v: Any) -> str:
                 return "n/a" if v is None else f"{v:.2f}"
@@ -260,11 +263,7 @@ def main(argv: list[str] | None = None) -> int:
         if a.json:
             print(json.dumps(res))
         else:
-            m0, m1 = res["machine_before"], res["machine_after"]
-            print(
-                f"{m0['cpu']}, {m0['cores']} cores, Python {m0['python']}, one core used; load average "
-                f"{m0['load_avg_1_5_15'][0]} before, {m1['load_avg_1_5_15'][0]} after"
-            )
+            print(_machine_line(res, "", "one core used"))
             for r in res["runs"]:
                 print(
                     f"{r['scenario']}-{r['offset_m']:.1f} x{r['speed_scale']:g} {r['camera']:9s} "

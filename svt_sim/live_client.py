@@ -65,7 +65,14 @@ def live_client(port: int, host: str = "127.0.0.1", connect_timeout_s: float = 2
     deadline = time.monotonic() + connect_timeout_s
     while True:
         try:
-            conn = connect(f"ws://{host}:{port}", subprotocols=SUBPROTOCOLS, max_size=None, open_timeout=5.0)  # type: ignore[arg-type]
+            conn = connect(
+                f"ws://{host}:{port}",
+                subprotocols=SUBPROTOCOLS,  # type: ignore[arg-type]
+                max_size=None,
+                open_timeout=5.0,
+                ping_interval=None,  # a client that stops reading would time its own pings out
+                close_timeout=2.0,
+            )
             break
         except OSError:
             if time.monotonic() > deadline:

@@ -1,10 +1,12 @@
 """Per-tick flight log: a CSV file with a header, one row per TickRecord, and a JSON sidecar with the run's metadata.
 
 Columns (docs/flight-log.md describes each with its unit): scalars by name, NED vectors as three columns with the
-axis in place of `ned` (`p_pursuer_ned_m` -> `p_pursuer_n_m, p_pursuer_e_m, p_pursuer_d_m`), NaN for unknown, enums
-by their value, booleans as 1 / 0 and an empty cell for None. The sidecar `<log>.meta.json` next to `<log>.csv`
-holds the format name and version, the column list and whatever metadata the caller gives (scenario, parameters,
-seed, software version).
+axis in place of `ned` (`p_pursuer_ned_m` -> `p_pursuer_n_m, p_pursuer_e_m, p_pursuer_d_m`), the attitude as roll,
+pitch and yaw, the target's position covariance as its six upper-triangle entries, NaN for unknown, enums by their
+value, booleans as 1 / 0 and an empty cell for None. Version 2 added the columns after `recoverable` (attitude,
+covariance, reach box); a version-1 log without them reads with those fields None. The sidecar `<log>.meta.json`
+next to `<log>.csv` holds the format name and version, the column list and whatever metadata the caller gives
+(scenario, parameters, seed, software version).
 
 A log written while flying stays readable if the process dies: rows are flushed every `flush_every` ticks.
 """
@@ -16,7 +18,7 @@ import dataclasses
 import enum
 import json
 import math
-from collections.abc import Iterable, Mapping
+from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from types import TracebackType
@@ -28,6 +30,7 @@ from companion.core.types import Mode, SwitchReason, TickRecord
 
 __all__ = [
     "COLUMNS",
+    "FIELD_COLUMNS",
     "FORMAT_NAME",
     "FORMAT_VERSION",
     "FlightLog",
@@ -39,7 +42,7 @@ __all__ = [
 ]
 
 FORMAT_NAME = "svt-flight-log"
-FORMAT_VERSION = 1
+FORMAT_VERSION = 2
 
 # TickRecord fields in column order; vectors are expanded to n / e / d columns.
 _SCALARS_HEAD = ("t_s", "mode", "switch_reason", "detected", "frames", "frames_detected")
@@ -54,18 +57,32 @@ _VECTORS = (
     "recovery_pose_ned_m",
 )
 _SCALARS_TAIL = ("recoverable",)
-_OPTIONAL_VECTORS = frozenset({"recovery_pose_ned_m"})
+# version 2: optional everywhere (a version-1 log lacks them)
+_VECTORS_V2 = ("reach_lo_ned_m", "reach_hi_ned_m")
+_RPY = ("roll_pursuer_rad", "pitch_pursuer_rad", "yaw_pursuer_rad")
+_COV_IDX = ((0, 0), (0, 1), (0, 2), (1, 1), (1, 2), (2, 2))
+_COV = tuple(f"p_target_cov_{'ned'[i]}{'ned'[j]}_m2" for i, j in _COV_IDX)
+_OPTIONAL_VECTORS = frozenset({"recovery_pose_ned_m", *_VECTORS_V2})
 
 
 def _vector_columns(field: str) -> tuple[str, str, str]:
     return (field.replace("_ned_", "_n_"), field.replace("_ned_", "_e_"), field.replace("_ned_", "_d_"))
 
 
+_COLUMNS_V2: tuple[str, ...] = (*_RPY, *_COV, *(c for f in _VECTORS_V2 for c in _vector_columns(f)))
 COLUMNS: tuple[str, ...] = (
     *_SCALARS_HEAD,
     *(c for f in _VECTORS for c in _vector_columns(f)),
     *_SCALARS_TAIL,
+    *_COLUMNS_V2,
 )
+# each TickRecord field -> its columns
+FIELD_COLUMNS: dict[str, tuple[str, ...]] = {
+    **{f: (f,) for f in (*_SCALARS_HEAD, *_SCALARS_TAIL)},
+    **{f: _vector_columns(f) for f in (*_VECTORS, *_VECTORS_V2)},
+    "rpy_pursuer_rad": _RPY,
+    "p_target_cov_ned_m2": _COV,
+}
 
 
 class FlightLogError(ValueError):
@@ -102,7 +119,18 @@ def _row(tick: TickRecord) -> list[str]:
         else:
             row.extend(_fmt_float(v) for v in np.asarray(vec, dtype=np.float64).reshape(3))
     row.append("" if tick.recoverable is None else ("1" if tick.recoverable else "0"))
+    row.extend(_floats(tick.rpy_pursuer_rad, 3))
+    cov = tick.p_target_cov_ned_m2
+    row.extend(("nan",) * 6 if cov is None else (_fmt_float(cov[i, j]) for i, j in _COV_IDX))
+    for f in _VECTORS_V2:
+        row.extend(_floats(getattr(tick, f), 3))
     return row
+
+
+def _floats(vec: np.ndarray | None, n: int) -> list[str]:
+    if vec is None:
+        return ["nan"] * n
+    return [_fmt_float(v) for v in np.asarray(vec, dtype=np.float64).reshape(n)]
 
 
 def _json_default(obj: object) -> object:
@@ -200,10 +228,10 @@ def read_flight_log(path: str | Path) -> FlightLog:
         header = next(reader, None)
         if header is None:
             raise FlightLogError(f"flight log {p} is empty (no header)")
-        missing = [c for c in COLUMNS if c not in header]
+        missing = [c for c in COLUMNS if c not in header and c not in _COLUMNS_V2]
         if missing:
             raise FlightLogError(f"flight log {p} lacks column(s) {', '.join(missing)}")
-        idx = {c: header.index(c) for c in COLUMNS}
+        idx = {c: header.index(c) for c in COLUMNS if c in header}
         ticks = []
         for line_no, row in enumerate(reader, start=2):
             if not row:
@@ -235,10 +263,26 @@ def _parse_row(row: list[str], idx: Mapping[str, int]) -> TickRecord:
             raise ValueError(f"{c} must be 0 or 1, got {s!r}")
         return s == "1"
 
-    vectors = {f: vec(f) for f in _VECTORS}
+    def optional(cols: Sequence[str]) -> np.ndarray | None:
+        """None when the log lacks the columns (version 1) or every value is NaN."""
+        if any(c not in idx for c in cols):
+            return None
+        a = np.array([float(cell(c)) for c in cols], dtype=np.float64)
+        return a if np.any(np.isfinite(a)) else None
+
+    vectors: dict[str, np.ndarray | None] = {f: vec(f) for f in _VECTORS}
+    for f in _VECTORS_V2:
+        vectors[f] = optional(_vector_columns(f))
     for f in _OPTIONAL_VECTORS:
-        if not np.any(np.isfinite(vectors[f])):
-            vectors[f] = None  # type: ignore[assignment]
+        v = vectors[f]
+        if v is None or not np.any(np.isfinite(v)):
+            vectors[f] = None
+    cov6 = optional(_COV)
+    cov = None
+    if cov6 is not None:
+        cov = np.empty((3, 3))
+        for (i, j), x in zip(_COV_IDX, cov6.tolist(), strict=True):
+            cov[i, j] = cov[j, i] = x
     reason = cell("switch_reason")
     recoverable = cell("recoverable")
     return TickRecord(
@@ -249,5 +293,7 @@ def _parse_row(row: list[str], idx: Mapping[str, int]) -> TickRecord:
         frames_detected=int(cell("frames_detected")),
         switch_reason=SwitchReason(reason) if reason else None,
         recoverable=None if recoverable == "" else flag("recoverable"),
-        **vectors,
+        rpy_pursuer_rad=optional(_RPY),
+        p_target_cov_ned_m2=cov,
+        **vectors,  # type: ignore[arg-type]
     )

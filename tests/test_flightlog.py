@@ -14,6 +14,7 @@ from companion.core.params import SafetyParams, TrackerParams
 from companion.core.types import Mode, SwitchReason, TickRecord
 from companion.flightlog import (
     COLUMNS,
+    FIELD_COLUMNS,
     FlightLogError,
     FlightLogWriter,
     metadata_path,
@@ -45,6 +46,10 @@ def random_ticks(rng: np.random.Generator, n: int) -> list[TickRecord]:
                 switch_reason=reasons[int(rng.integers(len(reasons)))],
                 recovery_pose_ned_m=rng.normal(size=3) if rng.random() < 0.3 else None,
                 recoverable=[None, True, False][int(rng.integers(3))],
+                rpy_pursuer_rad=rng.normal(size=3) if rng.random() < 0.8 else None,
+                p_target_cov_ned_m2=(lambda a: a @ a.T)(rng.normal(size=(3, 3))) if rng.random() < 0.7 else None,
+                reach_lo_ned_m=(lo := rng.normal(size=3)) if (box := rng.random() < 0.3) else None,
+                reach_hi_ned_m=lo + 1.0 if box else None,
             )
         )
     return out
@@ -62,13 +67,29 @@ def assert_same(a: TickRecord, b: TickRecord) -> None:
 
 def test_every_tick_record_field_has_columns() -> None:
     """If TickRecord grows a field, this fails until the log (and docs/flight-log.md) carry it."""
-    covered = {c.rsplit("_n_", 1)[0] if "_n_" in c else c for c in COLUMNS}
-    for f in dataclasses.fields(TickRecord):
-        base = f.name.split("_ned_")[0] if "_ned_" in f.name else f.name
-        assert base in covered, f.name
+    assert {f.name for f in dataclasses.fields(TickRecord)} == set(FIELD_COLUMNS)
+    mapped = [c for cols in FIELD_COLUMNS.values() for c in cols]
+    assert sorted(mapped) == sorted(COLUMNS)
     doc = (Path(__file__).parent.parent / "docs" / "flight-log.md").read_text(encoding="utf-8")
     for c in COLUMNS:
         assert f"`{c}`" in doc, c
+
+
+def test_a_version_1_log_reads_without_the_version_2_columns(tmp_path: Path) -> None:
+    ticks = random_ticks(np.random.default_rng(3), 20)
+    path = tmp_path / "v2.csv"
+    write_flight_log(path, ticks)
+    lines = path.read_text().splitlines()
+    header = lines[0].split(",")
+    keep = [i for i, c in enumerate(header) if not c.startswith(("roll_", "pitch_", "yaw_", "p_target_cov_", "reach_"))]
+    assert len(header) - len(keep) == 3 + 6 + 6
+    v1 = tmp_path / "v1.csv"
+    v1.write_text("\n".join(",".join(row.split(",")[i] for i in keep) for row in lines) + "\n")
+    back = read_flight_log(v1).ticks
+    assert len(back) == 20
+    for a, b in zip(back, ticks, strict=True):
+        assert a.rpy_pursuer_rad is None and a.p_target_cov_ned_m2 is None and a.reach_lo_ned_m is None
+        np.testing.assert_array_equal(a.p_pursuer_ned_m, b.p_pursuer_ned_m)
 
 
 def test_round_trip_is_exact(tmp_path: Path) -> None:

@@ -611,6 +611,7 @@ class Service:
             "tick_interval_ms": {"median": _ms(pct(iv, 50)), "p99": _ms(pct(iv, 99)), "max": _ms(pct(iv, 100))},
             "frame_to_setpoint_ms": {"median": _ms(pct(lat, 50)), "p99": _ms(pct(lat, 99)), "n": len(lat)},
             "ticks": self.stats.ticks,
+            "process_cpu_s": round(time.process_time(), 3),  # all threads: what the recorder and server cost shows here
             "late_ticks": self.stats.late_ticks,
             "setpoints": self.stats.setpoints,
             "frames": self.stats.frames,

@@ -161,6 +161,8 @@ def _live_flight(config: str, duration_s: float, out_dir: Path) -> dict[str, Any
         "setpoints": sp,
         "frame_to_setpoint_ms": summ.get("frame_to_setpoint_ms"),
         "tick_interval_ms": summ.get("tick_interval_ms"),
+        "process_cpu_s": summ.get("process_cpu_s"),
+        "ticks": summ.get("ticks"),
         "recording": summ.get("recording"),
         "received": received,
     }
@@ -189,6 +191,8 @@ def bench_live(duration_s: float, rounds: int) -> dict[str, Any]:
             "rate_hz": med(c, lambda x: x["setpoints"]["rate_hz"]),
             "latency_median_ms": med(c, lambda x: (x["frame_to_setpoint_ms"] or {}).get("median")),
             "latency_p99_ms": med(c, lambda x: (x["frame_to_setpoint_ms"] or {}).get("p99")),
+            # the service's CPU time per tick over its whole run (all its threads), ms
+            "cpu_ms_per_tick": med(c, lambda x: 1000 * x["process_cpu_s"] / x["ticks"] if x.get("ticks") else None),
         }
         for c in LIVE_CONFIGS
     }
@@ -247,11 +251,14 @@ def main(argv: list[str] | None = None) -> int:
             def f(v: Any) -> str:
                 return "n/a" if v is None else f"{v:.2f}"
 
-            print(f"{'':16s}{'jitter (std)':>14s}{'interval p99':>14s}{'latency med':>13s}{'latency p99':>13s}")
+            print(
+                f"{'':16s}{'jitter (std)':>14s}{'interval p99':>14s}{'latency med':>13s}{'latency p99':>13s}"
+                f"{'CPU/tick':>12s}"
+            )
             for c, r in res["summary"].items():
                 print(
                     f"{c:16s}{f(r['jitter_std_ms']):>11s} ms{f(r['interval_p99_ms']):>11s} ms"
-                    f"{f(r['latency_median_ms']):>10s} ms{f(r['latency_p99_ms']):>10s} ms"
+                    f"{f(r['latency_median_ms']):>10s} ms{f(r['latency_p99_ms']):>10s} ms{f(r['cpu_ms_per_tick']):>9s} ms"
                 )
         return 0
     if a.cmd == "speed":

@@ -258,7 +258,8 @@ def main(argv: list[str] | None = None) -> int:
             for c, r in res["summary"].items():
                 print(
                     f"{c:16s}{f(r['jitter_std_ms']):>11s} ms{f(r['interval_p99_ms']):>11s} ms"
-                    f"{f(r['latency_median_ms']):>10s} ms{f(r['latency_p99_ms']):>10s} ms{f(r['cpu_ms_per_tick']):>9s} ms"
+                    f"{f(r['latency_median_ms']):>10s} ms{f(r['latency_p99_ms']):>10s} ms"
+                    f"{f(r['cpu_ms_per_tick']):>9s} ms"
                 )
         return 0
     if a.cmd == "speed":

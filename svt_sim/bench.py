@@ -177,11 +177,14 @@ def bench_live(duration_s: float, rounds: int) -> dict[str, Any]:
     with tempfile.TemporaryDirectory() as tmp:
         for r in range(rounds):
             for c in LIVE_CONFIGS:
-                runs[c].append(_live_flight(c, duration_s, Path(tmp) / f"{r}-{c.replace(' ', '-')}"))
+                try:
+                    runs[c].append(_live_flight(c, duration_s, Path(tmp) / f"{r}-{c.replace(' ', '-')}"))
+                except (RuntimeError, TimeoutError) as e:  # a flight that never started tracking: say so, go on
+                    runs[c].append({"config": c, "error": str(e)})
     out["machine_after"] = _machine()
 
     def med(c: str, get: Any) -> float | None:
-        vals = [v for v in (get(x) for x in runs[c]) if v is not None]
+        vals = [v for v in (get(x) for x in runs[c] if "error" not in x) if v is not None]
         return statistics.median(vals) if vals else None
 
     out["summary"] = {
@@ -193,6 +196,8 @@ def bench_live(duration_s: float, rounds: int) -> dict[str, Any]:
             "latency_p99_ms": med(c, lambda x: (x["frame_to_setpoint_ms"] or {}).get("p99")),
             # the service's CPU time per tick over its whole run (all its threads), ms
             "cpu_ms_per_tick": med(c, lambda x: 1000 * x["process_cpu_s"] / x["ticks"] if x.get("ticks") else None),
+            "flights": sum("error" not in x for x in runs[c]),
+            "failed": sum("error" in x for x in runs[c]),
         }
         for c in LIVE_CONFIGS
     }
@@ -259,7 +264,8 @@ def main(argv: list[str] | None = None) -> int:
                 print(
                     f"{c:16s}{f(r['jitter_std_ms']):>11s} ms{f(r['interval_p99_ms']):>11s} ms"
                     f"{f(r['latency_median_ms']):>10s} ms{f(r['latency_p99_ms']):>10s} ms"
-                    f"{f(r['cpu_ms_per_tick']):>9s} ms"
+                    f"{f(r['cpu_ms_per_tick']):>9s} ms  ({r['flights']} flights"
+                    + (f", {r['failed']} failed to start tracking)" if r["failed"] else ")")
                 )
         return 0
     if a.cmd == "speed":

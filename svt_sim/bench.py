@@ -146,7 +146,7 @@ def _live_flight(config: str, duration_s: float, out_dir: Path) -> dict[str, Any
         if config == "reading client":
             counts = clients.enter_context(ReadingClient(port, list(TOPICS))).counts
         elif config == "stalled client":  # subscribes to everything, then never reads
-            c = clients.enter_context(live_client(port))
+            c = clients.enter_context(live_client(port, rcvbuf_bytes=4096))
             c.handshake(set(TOPICS))
             c.subscribe(list(TOPICS))
         t0 = time.monotonic()
@@ -154,6 +154,7 @@ def _live_flight(config: str, duration_s: float, out_dir: Path) -> dict[str, Any
         t1 = time.monotonic()
         sp = interval_stats([t for t in f.mock.control(f"setpoint_times {t0}")["t_mono_s"] if t <= t1])
         received = dict(counts)
+    log_text = (out_dir / "service.log").read_text(errors="replace") if (out_dir / "service.log").exists() else ""
     summaries = sorted(out_dir.glob("flight-*.summary.json"))
     summ = json.loads(summaries[-1].read_text(encoding="utf-8")) if summaries else {}
     return {
@@ -165,6 +166,7 @@ def _live_flight(config: str, duration_s: float, out_dir: Path) -> dict[str, Any
         "ticks": summ.get("ticks"),
         "recording": summ.get("recording"),
         "received": received,
+        "client_backed_up": "outbox for client" in log_text,  # the SDK's note that a client's backlog was full
     }
 
 

@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import contextlib
 import json
+import socket
 import struct
 import threading
 import time
@@ -61,12 +62,22 @@ class LiveClient:
 
 
 @contextlib.contextmanager
-def live_client(port: int, host: str = "127.0.0.1", connect_timeout_s: float = 20.0) -> Iterator[LiveClient]:
+def live_client(
+    port: int, host: str = "127.0.0.1", connect_timeout_s: float = 20.0, rcvbuf_bytes: int | None = None
+) -> Iterator[LiveClient]:
+    """A connected client. `rcvbuf_bytes`: a small kernel receive buffer, so that a client that stops reading backs
+    the server up within a second instead of after the loopback's megabytes of buffering."""
     deadline = time.monotonic() + connect_timeout_s
     while True:
+        sock = socket.socket(socket.AF_INET, socket.SOCK_STREAM)
         try:
+            if rcvbuf_bytes is not None:
+                sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, rcvbuf_bytes)
+            sock.settimeout(5.0)
+            sock.connect((host, port))
             conn = connect(
                 f"ws://{host}:{port}",
+                sock=sock,
                 subprotocols=SUBPROTOCOLS,  # type: ignore[arg-type]
                 max_size=None,
                 open_timeout=5.0,
@@ -75,6 +86,7 @@ def live_client(port: int, host: str = "127.0.0.1", connect_timeout_s: float = 2
             )
             break
         except OSError:
+            sock.close()
             if time.monotonic() > deadline:
                 raise
             time.sleep(0.2)

@@ -35,7 +35,7 @@ def test_live_view_streams_while_a_stalled_client_costs_the_tick_nothing(tmp_pat
     sets = ["log.mcap=true", "log.mcap_image_hz=5", f"foxglove.port={port}"]
     with fly(tmp_path, sets, mqtt=False) as f, contextlib.ExitStack() as clients:
         # a client that subscribes to everything, images included, and then never reads again
-        stalled = clients.enter_context(live_client(port))
+        stalled = clients.enter_context(live_client(port, rcvbuf_bytes=4096))
         stalled.handshake(set(TOPICS))
         stalled.subscribe(list(TOPICS))
         # (websockets reads in the background only into a small bounded buffer, then leaves the socket unread)
@@ -62,7 +62,9 @@ def test_live_view_streams_while_a_stalled_client_costs_the_tick_nothing(tmp_pat
     assert all(b - a > 0 for a, b in zip([t["t_s"] for t in ticks], [t["t_s"] for t in ticks][1:], strict=False))
     assert 0.6 * 5 * 6.0 <= len(got["/camera/image"]) <= 1.2 * 5 * 6.0 + 1
     assert any(b"\xff\xd8\xff" in b[:64] for _, b in got["/camera/image"])  # a JPEG inside the CompressedImage
-    # the tick kept its rate with the stalled client connected (as the fault tests ask of a frozen broker)
+    # the stalled client did back the server up (the Foxglove SDK logs it), and the tick kept its rate (as the fault
+    # tests ask of a frozen broker)
+    assert "outbox for client" in (out / "service.log").read_text(errors="replace")
     assert sp["rate_hz"] is not None and abs(sp["rate_hz"] - 50.0) <= 5.0, sp
     assert sp["interval_max_ms"] is not None and sp["interval_max_ms"] < 100.0, sp
 

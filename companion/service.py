@@ -9,7 +9,9 @@ Tasks:
 - actions: carries out the supervisor's actions (arm, takeoff, start offboard, hold, land) one at a time, each
   with a timeout, and feeds the outcomes back as triggers;
 - mqtt: the bridge (optional): status, events, commands;
-- signals: SIGTERM / SIGINT -> the supervisor's configured stop action, then a clean exit.
+- signals: SIGTERM / SIGINT -> the supervisor's configured stop action, then a clean exit;
+- recording (optional, `log.mcap` / `foxglove.port`): frames, ticks and events go to companion.recording.Recorder,
+  whose own thread writes the MCAP file and feeds the live Foxglove server; the callers only enqueue.
 
 Blocking work (camera reads, detection, file writes) stays off the event loop. Nothing the broker, the camera or
 telemetry does can delay the control tick beyond one await with a timeout.

@@ -557,14 +557,15 @@ class Service:
             code = EXIT_FAILED if failures else EXIT_OK
         finally:
             self.notifier.stopping("stopping")
+            if self.recorder is not None:
+                self.perception.recorder = None
+                self.recorder.close()  # before the summary: it reports what was written
             summary = self.summary()
             log.info("run summary: %s", json.dumps(summary))
             self.perception.stop()
-            if self.recorder is not None:
-                self.recorder.close()
-                if self.flight_log is None and self.recorder.p.mcap_path is not None:  # the summary's only home
-                    with contextlib.suppress(OSError):
-                        self.recorder.p.mcap_path.with_suffix(".summary.json").write_text(json.dumps(summary, indent=1))
+            if self.recorder is not None and self.flight_log is None and self.recorder.p.mcap_path is not None:
+                with contextlib.suppress(OSError):
+                    self.recorder.p.mcap_path.with_suffix(".summary.json").write_text(json.dumps(summary, indent=1))
             if self.flight_log is not None:
                 self.flight_log.close()
                 with contextlib.suppress(OSError):

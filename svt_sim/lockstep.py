@@ -159,7 +159,7 @@ def open_recorder(cfg: SimConfig, path: Path, image_hz: float = 10.0) -> Recorde
     from companion.recording import Recorder, RecorderParams
 
     meta = {"scenario": cfg.name, "tracker": cfg.tracker.kind, "seed": cfg.seed, "speed_scale": cfg.speed_scale}
-    params = RecorderParams(mcap_path=path, image_hz=image_hz, overwrite=True)
+    params = RecorderParams(mcap_path=path, image_hz=image_hz, overwrite=True, lossless=True)
     return Recorder(params, cfg.camera, cfg.safety.geofence, time_offset_s=time.time(), metadata=meta)
 
 

@@ -38,7 +38,14 @@ def test_live_view_streams_while_a_stalled_client_costs_the_tick_nothing(tmp_pat
         stalled = clients.enter_context(live_client(port, rcvbuf_bytes=4096))
         stalled.handshake(set(TOPICS))
         stalled.subscribe(list(TOPICS))
-        # (websockets reads in the background only into a small bounded buffer, then leaves the socket unread)
+        # (websockets reads in the background only into a small bounded buffer, then leaves the socket unread). Once
+        # the kernel's buffers are full the server's backlog for it overflows, which the Foxglove SDK logs: measure
+        # from then on.
+        log_path = f.out_dir / "service.log"
+        deadline = time.monotonic() + 90.0
+        while "outbox for client" not in log_path.read_text(errors="replace"):
+            assert time.monotonic() < deadline, "the stalled client never backed the server up"
+            time.sleep(0.5)
 
         c = clients.enter_context(live_client(port))
         assert c.ws.subprotocol == "foxglove.sdk.v1"
@@ -62,9 +69,7 @@ def test_live_view_streams_while_a_stalled_client_costs_the_tick_nothing(tmp_pat
     assert all(b - a > 0 for a, b in zip([t["t_s"] for t in ticks], [t["t_s"] for t in ticks][1:], strict=False))
     assert 0.6 * 5 * 6.0 <= len(got["/camera/image"]) <= 1.2 * 5 * 6.0 + 1
     assert any(b"\xff\xd8\xff" in b[:64] for _, b in got["/camera/image"])  # a JPEG inside the CompressedImage
-    # the stalled client did back the server up (the Foxglove SDK logs it), and the tick kept its rate (as the fault
-    # tests ask of a frozen broker)
-    assert "outbox for client" in (out / "service.log").read_text(errors="replace")
+    # with the stalled client backing the server up, the tick kept its rate (as the fault tests ask of a frozen broker)
     assert sp["rate_hz"] is not None and abs(sp["rate_hz"] - 50.0) <= 5.0, sp
     assert sp["interval_max_ms"] is not None and sp["interval_max_ms"] < 100.0, sp
 

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import contextlib
 import json
+import os
 import signal
 import subprocess
 import sys
@@ -53,7 +54,10 @@ def flight(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, Any, Keeping
     path = tmp_path_factory.mktemp("rec") / "flight.mcap"
     cfg = SimConfig(duration_s=4.0, speed_scale=2.5, seed=1)
     rec = KeepingRecorder(
-        RecorderParams(mcap_path=path, image_hz=IMAGE_HZ), cfg.camera, cfg.safety.geofence, time_offset_s=1.7e9
+        RecorderParams(mcap_path=path, image_hz=IMAGE_HZ, lossless=True),
+        cfg.camera,
+        cfg.safety.geofence,
+        time_offset_s=1.7e9,
     )
     try:
         res = run_flight(cfg, rec)
@@ -190,6 +194,7 @@ def test_a_recording_cut_by_sigkill_reads_to_its_last_chunk(tmp_path: Path) -> N
         [sys.executable, "-m", "svt_sim.cli", "run", "--duration", "60", "--mcap", str(path)],
         stdout=subprocess.DEVNULL,
         stderr=subprocess.DEVNULL,
+        start_new_session=True,  # its own process group: the simulator and the recorder's process die together
     )
     try:
         deadline = time.monotonic() + 120.0
@@ -197,7 +202,7 @@ def test_a_recording_cut_by_sigkill_reads_to_its_last_chunk(tmp_path: Path) -> N
             assert proc.poll() is None, "svt-sim ended before it was killed"
             assert time.monotonic() < deadline, "the recording did not grow"
             time.sleep(0.1)
-        proc.send_signal(signal.SIGKILL)
+        os.killpg(proc.pid, signal.SIGKILL)
         proc.wait(timeout=10)
     finally:
         if proc.poll() is None:

@@ -27,12 +27,14 @@ never earlier than the message logged before it; its own `timestamp` field is th
 
 from __future__ import annotations
 
+import contextlib
 import enum
 import json
 import logging
 import math
+import multiprocessing
 import queue
-import threading
+import signal
 from collections.abc import Iterable, Mapping
 from dataclasses import dataclass
 from pathlib import Path
@@ -119,6 +121,7 @@ class RecordedEvent:
 class RecorderParams:
     mcap_path: Path | None = None  # None: no file
     overwrite: bool = False  # replace an existing file at mcap_path (else: RecorderError)
+    lossless: bool = False  # wait for room instead of dropping (a simulation that runs faster than real time)
     server_port: int | None = None  # None: no live server; 0: any free port
     server_host: str = "127.0.0.1"
     image_hz: float = 10.0  # camera frames kept per second (0: none); the rest are not recorded
@@ -161,26 +164,27 @@ class _Event:
     event: EventLike
 
 
-_STOP = object()
+_STOP = "stop"  # crosses the process boundary: compared by value
 _LEVELS = {"error": LogLevel.Error, "failsafe": LogLevel.Error, "warning": LogLevel.Warning}
 
 
-class Recorder:
-    """See the module docstring. Call `close()` at the end (it drains the queue and finishes the file)."""
+class _Writer:
+    """The writing side, in the recorder's own process: the Foxglove SDK's sinks and channels, the messages."""
 
     def __init__(
         self,
         params: RecorderParams,
         camera: CameraModel,
         geofence: Geofence,
-        *,
-        time_offset_s: float,
-        metadata: Mapping[str, Any] | None = None,
+        offset_ns: int,
+        metadata: Mapping[str, Any] | None,
+        frame_slots: Any,
     ) -> None:
         self.p = params
         self.camera = camera
         self.geofence = geofence
-        self._offset_ns = round(time_offset_s * 1e9)
+        self._offset_ns = offset_ns
+        self._frame_slots = frame_slots
         self._ctx = foxglove.Context()
         self._writer: foxglove.MCAPWriter | None = None
         self._server: foxglove.WebSocketServer | None = None
@@ -230,127 +234,37 @@ class Recorder:
         )
         self._ch_log = LogChannel(TOPIC_EVENTS, context=c)
 
-        self._q: queue.Queue[object] = queue.Queue(maxsize=params.queue_size)
-        self._frame_slots = threading.BoundedSemaphore(max(1, params.frames_in_flight))
-        self._t_next_frame_s = -math.inf
-        self._closed = False
-        # counters (each written by one thread)
-        self.ticks_dropped = 0
-        self.frames_dropped = 0
-        self.events_dropped = 0
         self.frames_written = 0
         self.ticks_written = 0
         self.events_written = 0
-        # writer-thread state
         self._last_log_ns = 0
         self._t_next_fence_ns = -(1 << 62)
         self._last_tick: TickRecord | None = None
         self._metrics = RunningMetrics()
-        self._thread = threading.Thread(target=self._run, name="svt-recorder", daemon=True)
-        self._thread.start()
 
-    # --- what the pipeline calls (any thread; never blocks) ------------------------------------------------------
     @property
     def port(self) -> int | None:
-        """The live server's port (the one bound when `server_port` was 0), or None without a server."""
         return None if self._server is None else int(self._server.port)
 
-    def _ns(self, t_s: float) -> int:
-        return round(t_s * 1e9) + self._offset_ns
-
-    def on_frame(
-        self,
-        t_capture_s: float,
-        image: NDArray[np.uint8] | None,
-        detection: Detection | None,
-        roi: Roi | None,
-        pose: Pose | None = None,
-        *,
-        t_done_s: float | None = None,
-    ) -> bool:
-        """A processed frame: its image, the detection, the ROI searched and the pursuer's pose at capture.
-        Kept at `image_hz` (by capture time); returns whether it was kept. `t_done_s`: when processing ended."""
-        if image is None or self.p.image_hz <= 0:
-            return False
-        period = 1.0 / self.p.image_hz
-        # Slots on a fixed grid, so that the kept rate is image_hz whatever the camera's rate; a frame up to 1 ms
-        # early for its slot (capture-time jitter, float sums) takes it.
-        if t_capture_s < self._t_next_frame_s - 1e-3:
-            return False
-        nxt = self._t_next_frame_s + period
-        self._t_next_frame_s = nxt if t_capture_s < nxt else t_capture_s + period  # after a gap: a new grid
-        if not self._frame_slots.acquire(blocking=False):
-            self.frames_dropped += 1
-            return False
-        item = _Frame(
-            self._ns(t_capture_s),
-            self._ns(t_capture_s if t_done_s is None else t_done_s),
-            image.copy(),  # the source may reuse its buffer
-            detection,
-            roi,
-            pose,
-            t_capture_s,
-        )
-        if not self._put(item):
-            self._frame_slots.release()
-            self.frames_dropped += 1
-            return False
-        return True
-
-    def on_tick(self, record: TickRecord) -> None:
-        if not self._put(_Tick(self._ns(record.t_s), record)):
-            self.ticks_dropped += 1
-
-    def on_event(self, event: EventLike) -> None:
-        if not self._put(_Event(self._ns(event.t_s), event)):
-            self.events_dropped += 1
-
-    def _put(self, item: object) -> bool:
-        if self._closed:
-            return False
-        try:
-            self._q.put_nowait(item)
-        except queue.Full:
-            return False
-        return True
-
-    def stats(self) -> dict[str, Any]:
-        return {
-            "path": None if self.p.mcap_path is None else str(self.p.mcap_path),
-            "port": self.port,
-            "frames_written": self.frames_written,
-            "ticks_written": self.ticks_written,
-            "events_written": self.events_written,
-            "frames_dropped": self.frames_dropped,
-            "ticks_dropped": self.ticks_dropped,
-            "events_dropped": self.events_dropped,
-        }
-
-    def close(self, timeout_s: float = 10.0) -> None:
-        """Drain what is queued, finish the MCAP file (summary and index) and stop the server."""
-        if self._closed:
-            return
-        self._closed = True
-        try:
-            self._q.put(_STOP, timeout=timeout_s)
-        except queue.Full:
-            log.warning("recorder: queue still full after %.0f s; closing without the rest", timeout_s)
-        self._thread.join(timeout=timeout_s)
+    def close(self) -> None:
         if self._writer is not None:
             self._writer.close()
         if self._server is not None:
             self._server.stop()
 
-    # --- the writer thread ----------------------------------------------------------------------------------------
+    def counts(self) -> dict[str, int]:
+        return {
+            "frames_written": self.frames_written,
+            "ticks_written": self.ticks_written,
+            "events_written": self.events_written,
+        }
+
     def _log_ns(self, t_ns: int) -> int:
         self._last_log_ns = max(self._last_log_ns, t_ns)
         return self._last_log_ns
 
-    def _run(self) -> None:
-        while True:
-            item = self._q.get()
-            if item is _STOP:
-                return
+    def write(self, item: object) -> None:
+        if True:
             try:
                 if isinstance(item, _Tick):
                     self._write_tick(item)
@@ -418,6 +332,193 @@ class Recorder:
             log_time=self._log_ns(it.t_ns),
         )
         self.events_written += 1
+
+
+class Recorder:
+    """See the module docstring. Call `close()` at the end (it drains the queue and finishes the file).
+
+    The writing runs in a process of its own (multiprocessing, spawned): a thread would share the interpreter's
+    lock with the control tick, and on a loaded computer a writer thread preempted while holding it stalls the tick
+    for as long as the scheduler keeps it off the CPU (hundreds of ms were measured with 20 runnable processes on 2
+    cores). The callers' cost is a copy of a kept frame and a put on a bounded queue.
+    """
+
+    def __init__(
+        self,
+        params: RecorderParams,
+        camera: CameraModel,
+        geofence: Geofence,
+        *,
+        time_offset_s: float,
+        metadata: Mapping[str, Any] | None = None,
+        start_timeout_s: float = 60.0,
+    ) -> None:
+        self.p = params
+        self._offset_ns = round(time_offset_s * 1e9)
+        ctx = multiprocessing.get_context("spawn")  # no fork of a process with threads (MAVSDK, asyncio)
+        self._q: Any = ctx.Queue(maxsize=params.queue_size)
+        self._frame_slots: Any = ctx.BoundedSemaphore(max(1, params.frames_in_flight))
+        self._conn, child_conn = ctx.Pipe()
+        meta = dict(metadata) if metadata else None
+        self._proc = ctx.Process(
+            target=_writer_main,
+            args=(params, camera, geofence, self._offset_ns, meta, self._q, self._frame_slots, child_conn),
+            name="svt-recorder",
+            daemon=True,
+        )
+        self._proc.start()
+        child_conn.close()
+        if not self._conn.poll(start_timeout_s):
+            self._proc.kill()
+            raise RecorderError(f"the recorder did not start within {start_timeout_s:.0f} s")
+        kind, value = self._conn.recv()
+        if kind == "error":
+            self._proc.join(timeout=5.0)
+            raise RecorderError(str(value))
+        self._port: int | None = value
+        self._t_next_frame_s = -math.inf
+        self._closed = False
+        self._written: dict[str, int] = {"frames_written": 0, "ticks_written": 0, "events_written": 0}
+        # counters (each written by one thread)
+        self.ticks_dropped = 0
+        self.frames_dropped = 0
+        self.events_dropped = 0
+
+    # --- what the pipeline calls (any thread; never blocks) ------------------------------------------------------
+    @property
+    def port(self) -> int | None:
+        """The live server's port (the one bound when `server_port` was 0), or None without a server."""
+        return self._port
+
+    def _ns(self, t_s: float) -> int:
+        return round(t_s * 1e9) + self._offset_ns
+
+    def on_frame(
+        self,
+        t_capture_s: float,
+        image: NDArray[np.uint8] | None,
+        detection: Detection | None,
+        roi: Roi | None,
+        pose: Pose | None = None,
+        *,
+        t_done_s: float | None = None,
+    ) -> bool:
+        """A processed frame: its image, the detection, the ROI searched and the pursuer's pose at capture.
+        Kept at `image_hz` (by capture time); returns whether it was kept. `t_done_s`: when processing ended."""
+        if image is None or self.p.image_hz <= 0:
+            return False
+        period = 1.0 / self.p.image_hz
+        # Slots on a fixed grid, so that the kept rate is image_hz whatever the camera's rate; a frame up to 1 ms
+        # early for its slot (capture-time jitter, float sums) takes it.
+        if t_capture_s < self._t_next_frame_s - 1e-3:
+            return False
+        nxt = self._t_next_frame_s + period
+        self._t_next_frame_s = nxt if t_capture_s < nxt else t_capture_s + period  # after a gap: a new grid
+        if not (self._frame_slots.acquire(True, 60.0) if self.p.lossless else self._frame_slots.acquire(False)):
+            self.frames_dropped += 1
+            return False
+        item = _Frame(
+            self._ns(t_capture_s),
+            self._ns(t_capture_s if t_done_s is None else t_done_s),
+            image.copy(),  # the source may reuse its buffer
+            detection,
+            roi,
+            pose,
+            t_capture_s,
+        )
+        if not self._put(item):
+            self._frame_slots.release()
+            self.frames_dropped += 1
+            return False
+        return True
+
+    def on_tick(self, record: TickRecord) -> None:
+        if not self._put(_Tick(self._ns(record.t_s), record)):
+            self.ticks_dropped += 1
+
+    def on_event(self, event: EventLike) -> None:
+        if not self._put(_Event(self._ns(event.t_s), event)):
+            self.events_dropped += 1
+
+    def _put(self, item: object) -> bool:
+        if self._closed:
+            return False
+        try:
+            if self.p.lossless:
+                self._q.put(item, timeout=60.0)
+            else:
+                self._q.put_nowait(item)
+        except queue.Full:
+            return False
+        return True
+
+    def stats(self) -> dict[str, Any]:
+        return {
+            "path": None if self.p.mcap_path is None else str(self.p.mcap_path),
+            "port": self.port,
+            **self._written,  # known once closed
+            "frames_dropped": self.frames_dropped,
+            "ticks_dropped": self.ticks_dropped,
+            "events_dropped": self.events_dropped,
+        }
+
+    def close(self, timeout_s: float = 30.0) -> None:
+        """Drain what is queued, finish the MCAP file (summary and index) and stop the server."""
+        if self._closed:
+            return
+        self._closed = True
+        try:
+            self._q.put(_STOP, timeout=timeout_s)
+        except queue.Full:
+            log.warning("recorder: queue still full after %.0f s; stopping it without the rest", timeout_s)
+            self._proc.terminate()
+        if self._conn.poll(timeout_s):
+            with contextlib.suppress(EOFError, OSError):
+                kind, value = self._conn.recv()
+                if kind == "stats":
+                    self._written = value
+        self._proc.join(timeout=5.0)
+        if self._proc.is_alive():
+            self._proc.kill()
+        self._q.close()
+        self._q.join_thread()
+
+
+def _writer_main(
+    params: RecorderParams,
+    camera: CameraModel,
+    geofence: Geofence,
+    offset_ns: int,
+    metadata: Mapping[str, Any] | None,
+    q: Any,
+    frame_slots: Any,
+    conn: Any,
+) -> None:
+    """The recorder's process: build the sinks, say whether that worked, then write until told to stop (or until
+    the parent is gone: its end of the queue closed)."""
+    # The parent decides when recording ends: a Ctrl-C or SIGTERM to the process group must not cut the file first.
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    signal.signal(signal.SIGTERM, signal.SIG_IGN)
+    logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
+    try:
+        w = _Writer(params, camera, geofence, offset_ns, metadata, frame_slots)
+    except RecorderError as e:
+        conn.send(("error", str(e)))
+        return
+    conn.send(("ok", w.port))
+    try:
+        while True:
+            try:
+                item = q.get()
+            except (EOFError, OSError):  # the parent died: finish the file with what came
+                break
+            if item == _STOP:
+                break
+            w.write(item)
+    finally:
+        w.close()
+        with contextlib.suppress(OSError):
+            conn.send(("stats", w.counts()))
 
 
 def _meta_str(v: Any) -> str:

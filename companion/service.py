@@ -11,7 +11,7 @@ Tasks:
 - mqtt: the bridge (optional): status, events, commands;
 - signals: SIGTERM / SIGINT -> the supervisor's configured stop action, then a clean exit;
 - recording (optional, `log.mcap` / `foxglove.port`): frames, ticks and events go to companion.recording.Recorder,
-  whose own thread writes the MCAP file and feeds the live Foxglove server; the callers only enqueue.
+  whose own process writes the MCAP file and feeds the live Foxglove server; the callers only enqueue.
 
 Blocking work (camera reads, detection, file writes) stays off the event loop. Nothing the broker, the camera or
 telemetry does can delay the control tick beyond one await with a timeout.

@@ -2,7 +2,7 @@
 
 `Recorder` consumes what the pipeline produces: processed frames (`on_frame`), tick records (`on_tick`) and events
 (`on_event`). Each call only decides what to keep and puts it on a bounded queue (it never blocks: when the queue is
-full the item is dropped and counted). A writer thread turns the items into Foxglove's well-known messages (JPEG
+full the item is dropped and counted). A writer process turns the items into Foxglove's well-known messages (JPEG
 encoding included) and logs them through the Foxglove SDK to its sinks: an MCAP file and/or the Foxglove WebSocket
 server. The server keeps a bounded backlog per client and drops a slow client's oldest messages, so a client that
 never reads costs nothing but that backlog.
@@ -126,7 +126,7 @@ class RecorderParams:
     server_host: str = "127.0.0.1"
     image_hz: float = 10.0  # camera frames kept per second (0: none); the rest are not recorded
     jpeg_quality: int = 75  # 0-100
-    queue_size: int = 1024  # items waiting for the writer thread (a tick, an event or a frame each)
+    queue_size: int = 1024  # items waiting for the writer process (a tick, an event or a frame each)
     frames_in_flight: int = 4  # of which at most this many frames (the big items)
     chunk_size_bytes: int = 256 * 1024  # MCAP chunk: what a SIGKILL can lose at most (uncompressed)
     client_backlog: int = 256  # messages queued per live client before its oldest are dropped
@@ -193,7 +193,7 @@ class _Writer:
                 compression=MCAPCompression.Zstd,
                 profile=PROFILE,
                 chunk_size=params.chunk_size_bytes,
-                compression_threads=0,  # compress in the writer thread: no extra threads on a small computer
+                compression_threads=0,  # compress in the writer process: no extra threads on a small computer
             )
             try:
                 self._writer = foxglove.open_mcap(

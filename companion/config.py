@@ -50,6 +50,7 @@ __all__ = [
     "CompanionConfig",
     "ConfigError",
     "ControlConfig",
+    "FoxgloveConfig",
     "LogConfig",
     "LogLevel",
     "MqttConfig",
@@ -243,6 +244,19 @@ class LogConfig:
     dir: FilePath = Path("/var/log/svt-companion")  # flight logs, one per run
     level: LogLevel = LogLevel.INFO
     flight_log: bool = True  # write the per-tick flight log
+    mcap: bool = False  # also record the run as flight-*.mcap beside it (docs/visualize.md)
+    # camera frames kept per second in the recording and the live view (0: none)
+    mcap_image_hz: float = Field(default=10.0, ge=0.0, le=100.0)
+
+
+@dataclass(frozen=True, config=MODEL_CONFIG)
+class FoxgloveConfig:
+    # The live view: a Foxglove WebSocket server streaming the recording's channels. 0 = off.
+    port: int = Field(default=0, ge=0, le=65535)
+    # the address it binds; 0.0.0.0 exposes the camera to the whole network
+    host: Annotated[str, Field(pattern=r"^[A-Za-z0-9_.:-]{1,253}$"), Matches("a host name or IP address")] = (
+        "127.0.0.1"
+    )
 
 
 @dataclass(frozen=True, config=MODEL_CONFIG)
@@ -279,6 +293,7 @@ class CompanionConfig:
     control: ControlConfig = Field(default_factory=ControlConfig)
     mqtt: MqttConfig = Field(default_factory=MqttConfig)
     log: LogConfig = Field(default_factory=LogConfig)
+    foxglove: FoxgloveConfig = Field(default_factory=FoxgloveConfig)
     supervisor: SupervisorConfig = Field(default_factory=SupervisorConfig)
     source_path: Path | None = None  # the file it came from (not a key)
 
@@ -330,7 +345,8 @@ class CompanionConfig:
                 f"supervisor on_stop {self.supervisor.on_stop.value}, takeoff {self.supervisor.takeoff_alt_m:g} m, "
                 f"auto_takeoff {self.supervisor.auto_takeoff}, auto_start {self.supervisor.auto_start}",
                 f"mqtt       {mqtt}",
-                f"log        {self.log.dir}",
+                f"log        {self.log.dir}{', MCAP' if self.log.mcap else ''}",
+                f"foxglove   {f'{self.foxglove.host}:{self.foxglove.port}' if self.foxglove.port else 'off'}",
             ]
         )
 

@@ -9,7 +9,9 @@ Tasks:
 - actions: carries out the supervisor's actions (arm, takeoff, start offboard, hold, land) one at a time, each
   with a timeout, and feeds the outcomes back as triggers;
 - mqtt: the bridge (optional): status, events, commands;
-- signals: SIGTERM / SIGINT -> the supervisor's configured stop action, then a clean exit.
+- signals: SIGTERM / SIGINT -> the supervisor's configured stop action, then a clean exit;
+- recording (optional, `log.mcap` / `foxglove.port`): frames, ticks and events go to companion.recording.Recorder,
+  whose own process writes the MCAP file and feeds the live Foxglove server; the callers only enqueue.
 
 Blocking work (camera reads, detection, file writes) stays off the event loop. Nothing the broker, the camera or
 telemetry does can delay the control tick beyond one await with a timeout.
@@ -33,7 +35,7 @@ import time
 from collections.abc import Callable
 from dataclasses import dataclass, field, replace
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
@@ -52,6 +54,9 @@ from companion.core.types import Mode, PursuerState, TickRecord
 from companion.flightlog import FlightLogWriter
 from companion.preflight import PREFLIGHT_PARAMS, evaluate, failures, limits_from_config
 from companion.supervisor import Action, State, Supervisor, Trigger
+
+if TYPE_CHECKING:  # imported only when recording or streaming is configured (it loads the Foxglove SDK)
+    from companion.recording import Recorder
 
 if sys.version_info >= (3, 11):
     from asyncio import TaskGroup
@@ -139,6 +144,7 @@ class Perception:
         self.results: collections.deque[FrameResult] = collections.deque(maxlen=256)
         self.notices: collections.deque[str] = collections.deque(maxlen=64)  # thread-safe appends, for events
         self.reopens = 0
+        self.recorder: Recorder | None = None
         self._stop = threading.Event()
         self._thread = threading.Thread(target=self._run, name="svt-perception", daemon=True)
 
@@ -195,11 +201,18 @@ class Perception:
                 continue
             st_c = self.link.pose_at(frame.t_capture_s)
             if st_c is None:
-                self.results.append(FrameResult(FrameInput(frame.t_capture_s, None, None), time.monotonic()))
+                t_done = time.monotonic()
+                self.results.append(FrameResult(FrameInput(frame.t_capture_s, None, None), t_done))
+                if self.recorder is not None:
+                    self.recorder.on_frame(frame.t_capture_s, frame.image, None, None, t_done_s=t_done)
                 continue
             pose = Pose.from_euler(st_c.p_ned_m, st_c.roll_rad, st_c.pitch_rad, st_c.yaw_rad)
-            det = self.observer.detect(frame.image, self._roi(frame.t_capture_s, pose))
-            self.results.append(FrameResult(FrameInput(frame.t_capture_s, pose, det), time.monotonic()))
+            roi = self._roi(frame.t_capture_s, pose)
+            det = self.observer.detect(frame.image, roi)
+            t_done = time.monotonic()
+            self.results.append(FrameResult(FrameInput(frame.t_capture_s, pose, det), t_done))
+            if self.recorder is not None:
+                self.recorder.on_frame(frame.t_capture_s, frame.image, det, roi, pose, t_done_s=t_done)
 
 
 class LogThread:
@@ -272,6 +285,7 @@ class Service:
         if cfg.mqtt.host:
             self.bridge = make_bridge(cfg.mqtt, cfg.vehicle.id, lambda: self._status, self._on_command)
         self.flight_log: LogThread | None = None
+        self.recorder: Recorder | None = None
 
     # --- events and commands -------------------------------------------------------------------------------------
     def _event(self, kind: EventKind, message: str, **data: Any) -> None:
@@ -281,6 +295,8 @@ class Service:
         log.info("%s: %s %s", ev.kind.value, ev.message, dict(ev.data) or "")
         if self.bridge is not None:
             self.bridge.post_event(ev)
+        if self.recorder is not None:
+            self.recorder.on_event(ev)
 
     def _trigger(self, trig: Trigger, detail: str = "") -> None:
         before = self.supervisor.state
@@ -402,6 +418,8 @@ class Service:
         rec = out.record
         if self.flight_log is not None and self.supervisor.flying:
             self.flight_log.put(rec)
+        if self.recorder is not None:
+            self.recorder.on_tick(rec)
         c = self.pipeline.counters
         est_p = rec.p_target_est_ned_m
         st = self.link.status()
@@ -502,12 +520,20 @@ class Service:
             print(f"svt-companion: error: {e}", flush=True)
             await self.link.close()
             return EXIT_FAILED
-        if self.cfg.log.flight_log:
+        name = time.strftime("flight-%Y%m%d-%H%M%S.csv")
+        if self.cfg.log.flight_log or self.cfg.log.mcap:
             self.cfg.log.dir.mkdir(parents=True, exist_ok=True)
-            name = time.strftime("flight-%Y%m%d-%H%M%S.csv")
+        if self.cfg.log.flight_log:
             self.flight_log = LogThread(
                 self.cfg.log.dir / name, {"vehicle": self.cfg.vehicle.id, "tracker": self.cfg.tracker.kind}
             )
+        wants_recorder = self.cfg.log.mcap or self.cfg.foxglove.port
+        if wants_recorder and not self._open_recorder(self.cfg.log.dir / Path(name).with_suffix(".mcap")):
+            if self.flight_log is not None:
+                self.flight_log.close()
+            await self.link.close()
+            return EXIT_FAILED
+        self.perception.recorder = self.recorder
         self.perception.start()
         code = EXIT_OK
         try:
@@ -525,9 +551,15 @@ class Service:
             code = EXIT_FAILED if failures else EXIT_OK
         finally:
             self.notifier.stopping("stopping")
+            if self.recorder is not None:
+                self.perception.recorder = None
+                self.recorder.close()  # before the summary: it reports what was written
             summary = self.summary()
             log.info("run summary: %s", json.dumps(summary))
             self.perception.stop()
+            if self.recorder is not None and self.flight_log is None and self.recorder.p.mcap_path is not None:
+                with contextlib.suppress(OSError):
+                    self.recorder.p.mcap_path.with_suffix(".summary.json").write_text(json.dumps(summary, indent=1))
             if self.flight_log is not None:
                 self.flight_log.close()
                 with contextlib.suppress(OSError):
@@ -578,6 +610,30 @@ class Service:
             self._trigger(Trigger.AUTOPILOT_CONNECTED_IN_AIR if in_air else Trigger.AUTOPILOT_CONNECTED)
         self.notifier.ready(f"{self.supervisor.state.value}")
 
+    def _open_recorder(self, mcap_path: Path) -> bool:
+        """The MCAP recording and/or the live Foxglove server (companion/recording); False if it cannot start."""
+        from companion.recording import Recorder, RecorderError, RecorderParams
+
+        cfg = self.cfg
+        params = RecorderParams(
+            mcap_path=mcap_path if cfg.log.mcap else None,
+            server_port=cfg.foxglove.port or None,
+            server_host=cfg.foxglove.host,
+            image_hz=cfg.log.mcap_image_hz,
+        )
+        meta = {"vehicle": cfg.vehicle.id, "tracker": cfg.tracker.kind}
+        try:
+            self.recorder = Recorder(
+                params, self.camera, cfg.safety.geofence, time_offset_s=time.time() - time.monotonic(), metadata=meta
+            )
+        except RecorderError as e:
+            log.error("%s", e)
+            print(f"svt-companion: error: {e}", flush=True)
+            return False
+        if self.recorder.port is not None:
+            log.info("Foxglove live view on ws://%s:%d", cfg.foxglove.host, self.recorder.port)
+        return True
+
     def summary(self) -> dict[str, Any]:
         """Counters and timing of this run (also written beside the flight log as *.summary.json)."""
         ob = self.observer.stats
@@ -593,6 +649,7 @@ class Service:
             "tick_interval_ms": {"median": _ms(pct(iv, 50)), "p99": _ms(pct(iv, 99)), "max": _ms(pct(iv, 100))},
             "frame_to_setpoint_ms": {"median": _ms(pct(lat, 50)), "p99": _ms(pct(lat, 99)), "n": len(lat)},
             "ticks": self.stats.ticks,
+            "process_cpu_s": round(time.process_time(), 3),  # all threads: what the recorder and server cost shows here
             "late_ticks": self.stats.late_ticks,
             "setpoints": self.stats.setpoints,
             "frames": c.frames,
@@ -605,6 +662,7 @@ class Service:
             "camera_dropped": cam.dropped,
             "camera_reopens": self.perception.reopens,
             "flight_log_dropped": self.flight_log.dropped if self.flight_log is not None else 0,
+            "recording": self.recorder.stats() if self.recorder is not None else None,
         }
 
 

@@ -3,11 +3,14 @@ world and rendered camera, the companion service against it over MAVLink, and a 
 -- then the same flight in the lockstep simulator, the metrics of both side by side, and the plot.
 
     python -m svt_sim.demo [--duration 60] [--scenario ellip] [--offset 1.0] [--tracker svt] [--speed-scale 1]
-                           [--json]
+                           [--json] [--mcap]
 
 With --json it prints one JSON object instead of the table: `fullstack` and `lockstep`, each with the metrics
 (ae_m, ftv, loss_episodes, switches, tau_as_s, d_max_m), plus `setpoints` (rate and jitter at the autopilot),
 `frame_to_setpoint_ms` and `log_path` (the full stack's CSV flight log).
+
+--mcap records both flights as MCAP (docs/visualize.md): the service's beside its flight log in OUT/fullstack, the
+simulator's as OUT/lockstep.mcap.
 """
 
 from __future__ import annotations
@@ -24,7 +27,7 @@ from companion.evaluation.plot import plot_run
 from svt_world.scenarios import SCENARIOS
 
 from .fullstack import FullStackConfig, run_fullstack
-from .lockstep import SimConfig, run_flight
+from .lockstep import SimConfig, open_recorder, run_flight
 
 METRIC_KEYS = ("ae_m", "ftv", "loss_episodes", "switches", "tau_as_s", "d_max_m")
 
@@ -46,6 +49,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--speed-scale", type=float, default=1.0)
     p.add_argument("--out", type=Path, default=Path("out"))
     p.add_argument("--json", action="store_true", help="print one JSON object (the metrics of both runs)")
+    p.add_argument("--mcap", action="store_true", help="record both flights as MCAP")
     a = p.parse_args(argv)
     if not (a.duration > 0 and a.offset > 0 and a.speed_scale > 0):
         print("svt-demo: error: --duration, --offset and --speed-scale must be > 0", file=sys.stderr)
@@ -66,21 +70,28 @@ def main(argv: list[str] | None = None) -> int:
                 speed_scale=a.speed_scale,
                 duration_s=a.duration,
                 out_dir=out / "fullstack",
+                extra_sets=("log.mcap=true",) if a.mcap else (),
             )
         )
     except (RuntimeError, TimeoutError) as e:
         print(f"svt-demo: error: {e}", file=sys.stderr)
         return 1
     say("lockstep simulator, same flight ...")
-    ls = run_flight(
-        SimConfig(
-            scenario=a.scenario,
-            offset_m=a.offset,
-            speed_scale=a.speed_scale,
-            tracker=TrackerParams(kind=TrackerKind(a.tracker), offset_m=a.offset),
-            duration_s=a.duration,
-        )
+    sim_cfg = SimConfig(
+        scenario=a.scenario,
+        offset_m=a.offset,
+        speed_scale=a.speed_scale,
+        tracker=TrackerParams(kind=TrackerKind(a.tracker), offset_m=a.offset),
+        duration_s=a.duration,
     )
+    recorder = None
+    if a.mcap:
+        recorder = open_recorder(sim_cfg, out / "lockstep.mcap")
+    try:
+        ls = run_flight(sim_cfg, recorder)
+    finally:
+        if recorder is not None:
+            recorder.close()
     plot_path = out / "demo.png"
     plot_run(fs.ticks, plot_path, title=f"{name}: full stack (mock autopilot + svt-companion)")
     m, s = fs.metrics, ls.metrics
@@ -128,6 +139,8 @@ def main(argv: list[str] | None = None) -> int:
     final = fs.extra["mock_final"]
     print(f"service exit code {fs.service_exit}; vehicle {final['mode']}, armed {final['armed']}, {final['landed']}")
     print(f"plot: {plot_path}   flight log: {fs.log_path}")
+    if a.mcap:
+        print(f"recordings: {fs.log_path.with_suffix('.mcap')}, {out / 'lockstep.mcap'}")
     return 0 if fs.service_exit == 0 else 1
 
 

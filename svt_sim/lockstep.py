@@ -13,7 +13,7 @@ import time
 from collections import deque
 from dataclasses import dataclass, field, replace
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 from numpy.typing import NDArray
@@ -36,7 +36,10 @@ from svt_world.camera import CameraMode, CameraSimParams, ExposureMotion, Geomet
 from svt_world.dynamics import PursuerParams, PursuerSim
 from svt_world.scenarios import CsvTrajectory, TargetTrajectory, make_scenario, scenario_name
 
-__all__ = ["FlightResult", "LockstepStepper", "SimConfig", "pipeline_params", "run_flight"]
+if TYPE_CHECKING:  # the recorder (and the Foxglove SDK) is imported only by a caller that records
+    from companion.recording import Recorder
+
+__all__ = ["FlightResult", "LockstepStepper", "SimConfig", "open_recorder", "pipeline_params", "run_flight"]
 
 F64 = NDArray[np.float64]
 _NAN3 = np.full(3, np.nan)
@@ -185,8 +188,19 @@ def pipeline_params(cfg: SimConfig) -> PipelineParams:
     )
 
 
-def run_flight(cfg: SimConfig) -> FlightResult:
-    """One closed-loop flight. Raises ValueError (one line) for bad input."""
+def open_recorder(cfg: SimConfig, path: Path, image_hz: float = 10.0) -> Recorder:
+    """A recorder for a flight of `cfg` writing `path` (MCAP, replaced if it exists); simulated t = 0 is shown as the
+    wall-clock time now. Raises ValueError or companion.recording.RecorderError (one line)."""
+    from companion.recording import Recorder, RecorderParams
+
+    meta = {"scenario": cfg.name, "tracker": cfg.tracker.kind, "seed": cfg.seed, "speed_scale": cfg.speed_scale}
+    params = RecorderParams(mcap_path=path, image_hz=image_hz, overwrite=True, lossless=True)
+    return Recorder(params, cfg.camera, cfg.safety.geofence, time_offset_s=time.time(), metadata=meta)
+
+
+def run_flight(cfg: SimConfig, recorder: Recorder | None = None) -> FlightResult:
+    """One closed-loop flight. Raises ValueError (one line) for bad input. `recorder` gets every processed frame,
+    tick and mode switch (companion/recording)."""
     wall0 = time.perf_counter()
     traj = make_trajectory(cfg)
     yaw = 0.0
@@ -237,7 +251,10 @@ def run_flight(cfg: SimConfig) -> FlightResult:
             _, t_c, pose_c, p_t_c, motion = pending.popleft()
             if rendered is not None:
                 img = rendered.render(pose_c, p_t_c, motion=motion)
-                det = observer.detect(img, pipeline.roi(t_c, pose_c) if cfg.use_roi else None)
+                roi = pipeline.roi(t_c, pose_c) if cfg.use_roi else None
+                det = observer.detect(img, roi)
+                if recorder is not None:
+                    recorder.on_frame(t_c, img, det, roi, pose_c, t_done_s=t)
             else:
                 assert geometric is not None
                 det = geometric.measure(pose_c, p_t_c, motion=motion)
@@ -260,6 +277,10 @@ def run_flight(cfg: SimConfig) -> FlightResult:
         p_true = p_t_frame if t_p_frame == t else traj.position(t)  # ticks fall on every other frame
         out = stepper.tick(t, st, p_true)
         pursuer.command_velocity(t, out.setpoint_ned_m_s, yaw)
+        if recorder is not None:
+            for ev in out.events:
+                recorder.on_event(ev)
+            recorder.on_tick(out.record)
         k_tick += 1
 
     c = pipeline.counters

@@ -227,6 +227,12 @@ class Pipeline:
             switch_reason=switch,
             recovery_pose_ned_m=recovery.pose_ned_m if recovery is not None else None,
             recoverable=recovery.recoverable if recovery is not None else None,
+            rpy_pursuer_rad=(
+                np.array((pursuer.roll_rad, pursuer.pitch_rad, pursuer.yaw_rad)) if pursuer is not None else None
+            ),
+            p_target_cov_ned_m2=est.P[:3, :3] if est is not None else None,
+            reach_lo_ned_m=recovery.box.lo_ned_m if recovery is not None else None,
+            reach_hi_ned_m=recovery.box.hi_ned_m if recovery is not None else None,
         )
         self._frames_since = self._fused_since = 0
         return TickOutput(setpoint, rec, tuple(events), lost_for, outside, reasons, recovery)

@@ -209,3 +209,13 @@ def test_braking_curve_alone_fails_when_another_axis_takes_the_acceleration() ->
     cmds = [np.array(c) * V_FULL for c in ((-2.0, 2.0, 0.0), (2.0, -2.0, 2.0), (-2.0, -1.0, 2.0))]
     assert fly(SafetyFilter(PARAMS, excess_gain=0.0), start, cmds, seconds_each=2.0) < -0.05
     assert fly(SafetyFilter(PARAMS), start, cmds, seconds_each=2.0) >= 0.0
+
+
+def test_conflicting_corrections_never_command_towards_a_wall_beyond_its_curve() -> None:
+    """GIVEN a vehicle at the top wall (no speed allowed upwards) descending faster than the floor's braking curve
+    WHEN a climb is commanded (the floor asks for a climb to brake, the ceiling allows none)
+    THEN the vertical command is zero, not the midway climb into the ceiling."""
+    top = -PARAMS.geofence.alt_max_m
+    out = SafetyFilter(PARAMS).apply(10.0, np.array([0.0, 0.0, -0.5]), state(p=[0.0, 0.0, top], v=[0.0, 0.0, 3.0]))
+    assert out.v_ned_m_s[2] == 0.0
+    assert SafetyReason.GEOFENCE_BRAKE in out.reasons

@@ -169,8 +169,8 @@ class SafetyFilter:
                 excess_lo = max(0.0, -vp[i] - allow_lo)
                 hi = allow_hi - self._excess_gain * excess_hi
                 lo = -allow_lo + self._excess_gain * excess_lo
-                if lo > hi:
-                    lo = hi = 0.5 * (lo + hi)
+                if lo > hi:  # the two walls' corrections conflict: split them, within both braking curves
+                    lo = hi = min(max(0.5 * (lo + hi), -allow_lo), allow_hi)
             if v[i] < lo or v[i] > hi:
                 v[i] = min(max(v[i], lo), hi)
                 if not outside:

@@ -6,7 +6,7 @@ BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 APT_PKGS := mosquitto systemd valgrind
 
-.PHONY: demo test test-fast lint deps sysdeps table clean
+.PHONY: demo test test-fast lint deps sysdeps table mutation clean
 
 sysdeps:
 	@missing=""; for p in $(APT_PKGS); do dpkg -s $$p >/dev/null 2>&1 || missing="$$missing $$p"; done; \
@@ -38,8 +38,14 @@ test-fast: deps
 lint: deps
 	$(BIN)/ruff check . && $(BIN)/mypy
 
+# Planted bugs in the flight-critical modules (docs/testing.md); MODULES=companion/core/safety.py ... for a few.
+MODULES ?=
+MUTATION_JOBS ?= 2
+mutation: deps
+	nice -n 10 $(BIN)/python tools/mutation.py --jobs $(MUTATION_JOBS) $(MODULES)
+
 table: deps
 	$(BIN)/svt-sim table --runs 4 --out results
 
 clean:
-	rm -rf $(VENV) .pytest_cache .mypy_cache .ruff_cache
+	rm -rf $(VENV) .pytest_cache .mypy_cache .ruff_cache mutants

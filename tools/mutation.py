@@ -1,0 +1,117 @@
+"""Mutation testing of the flight-critical modules (docs/testing.md): run mutmut over each module in turn, then write
+the per-module score and the survivors to results/mutation.md.
+
+Usage: python tools/mutation.py [--jobs N] [--report-only] [MODULE.py ...]   (default: every module in
+[tool.mutmut] only_mutate of pyproject.toml). Survivors listed as equivalent in docs/testing.md (a line starting
+with a back-quoted mutant name) are left out of the score, and shown as such.
+"""
+
+from __future__ import annotations
+
+import argparse
+import datetime as dt
+import platform
+import re
+import subprocess
+import sys
+from collections import Counter
+from pathlib import Path
+
+try:
+    import tomllib
+except ImportError:  # Python 3.10
+    import tomli as tomllib
+
+ROOT = Path(__file__).resolve().parent.parent
+MUTMUT = [sys.executable, "-m", "mutmut"]
+DETECTED = ("killed", "timeout")
+EQUIV = re.compile(r"^\s*[-*]?\s*`([\w.ǁ]+__mutmut_\d+)`", re.M)
+
+
+def modules_from_config() -> list[str]:
+    with open(ROOT / "pyproject.toml", "rb") as f:
+        return list(tomllib.load(f)["tool"]["mutmut"]["only_mutate"])
+
+
+def dotted(path: str) -> str:
+    return path.removesuffix(".py").replace("/", ".")
+
+
+def cpu_name() -> str:
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return platform.processor() or platform.machine()
+
+
+def results() -> dict[str, str]:
+    out = subprocess.run([*MUTMUT, "results", "--all", "true"], cwd=ROOT, capture_output=True, text=True, check=True)
+    status = {}
+    for line in out.stdout.splitlines():
+        name, sep, st = line.strip().rpartition(": ")
+        if sep and "__mutmut_" in name:
+            status[name] = st
+    return status
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("modules", nargs="*", help="source files, e.g. companion/core/safety.py")
+    ap.add_argument("--jobs", type=int, default=2, help="mutants tested at once (default 2)")
+    ap.add_argument("--report-only", action="store_true", help="do not run mutmut, report the last results")
+    ap.add_argument("--out", default="results/mutation.md")
+    a = ap.parse_args(argv)
+    known = modules_from_config()
+    mods = a.modules or known
+    unknown = [m for m in mods if m not in known]
+    if unknown:
+        print(f"error: not a mutated module (see [tool.mutmut] only_mutate): {', '.join(unknown)}", file=sys.stderr)
+        return 2
+    times: dict[str, float] = {}
+    if not a.report_only:
+        for m in mods:
+            t0 = dt.datetime.now()
+            print(f"== mutmut: {m}", flush=True)
+            rc = subprocess.run([*MUTMUT, "run", "--max-children", str(a.jobs), f"{dotted(m)}.*"], cwd=ROOT).returncode
+            if rc != 0:
+                print(f"error: mutmut run failed for {m} (exit {rc})", file=sys.stderr)
+                return 1
+            times[m] = (dt.datetime.now() - t0).total_seconds()
+    equivalent = set(EQUIV.findall((ROOT / "docs/testing.md").read_text(encoding="utf-8")))
+    status = results()
+    rows, survivors = [], []
+    for m in mods:
+        mine = {k: v for k, v in status.items() if k.startswith(dotted(m) + ".")}
+        c = Counter(mine.values())
+        eq = sum(1 for k, v in mine.items() if v not in DETECTED and k in equivalent)
+        det = sum(c[s] for s in DETECTED)
+        unchecked = c["not checked"]
+        denom = len(mine) - eq - unchecked
+        score = f"{100.0 * det / denom:.1f} %" if denom else "-"
+        left = sorted(k for k, v in mine.items() if v not in DETECTED and v != "not checked" and k not in equivalent)
+        survivors += [f"- `{k}`: {mine[k]}" for k in left]
+        rows.append(
+            f"| {m} | {len(mine)} | {c['killed']} | {c['timeout']} | {eq} | {len(left)} | {unchecked} | {score} |"
+            + (f" {times[m] / 60:.0f} min |" if m in times else " - |")
+        )
+    head = (
+        f"Mutation testing, {dt.date.today().isoformat()}, {cpu_name()} ({platform.machine()}), "
+        f"mutmut with {a.jobs} processes: `make mutation`\n\n"
+        "| module | mutants | killed | timeout | equivalent | survived | not run | score | time |\n"
+        "| --- | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: |\n"
+    )
+    text = head + "\n".join(rows) + "\n\nSurvivors not listed as equivalent in docs/testing.md:\n\n"
+    text += ("\n".join(survivors) if survivors else "none") + "\n"
+    out = ROOT / a.out
+    out.parent.mkdir(parents=True, exist_ok=True)
+    out.write_text(text, encoding="utf-8")
+    print(text)
+    print(f"written to {a.out}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

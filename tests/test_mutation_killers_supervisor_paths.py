@@ -150,13 +150,22 @@ def test_a_restart_in_the_air_records_why_it_holds() -> None:
     run(
         Supervisor(),
         [
-            (T.AUTOPILOT_CONNECTED_IN_AIR, "", [], S.HOLDING, (T.AUTOPILOT_CONNECTED_IN_AIR, "vehicle already in the air")),
+            (
+                T.AUTOPILOT_CONNECTED_IN_AIR,
+                "",
+                [],
+                S.HOLDING,
+                (T.AUTOPILOT_CONNECTED_IN_AIR, "vehicle already in the air"),
+            ),
             (T.PILOT_TOOK_OVER, "mode POSCTL", [A.STOP_COMMANDING], S.FAILSAFE, (T.PILOT_TOOK_OVER, "mode POSCTL")),
             (T.LOW_HEALTH, "", [A.LAND], S.LANDING, (T.LOW_HEALTH, "")),
             (T.LANDED, "", [], S.LANDED, (T.LANDED, "")),
         ],
     )
-    run(Supervisor(), [(T.AUTOPILOT_CONNECTED_IN_AIR, "restart", [], S.HOLDING, (T.AUTOPILOT_CONNECTED_IN_AIR, "restart"))])
+    run(
+        Supervisor(),
+        [(T.AUTOPILOT_CONNECTED_IN_AIR, "restart", [], S.HOLDING, (T.AUTOPILOT_CONNECTED_IN_AIR, "restart"))],
+    )
 
 
 @pytest.mark.parametrize("on_stop", ["hold", "land"])

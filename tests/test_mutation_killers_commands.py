@@ -1,0 +1,136 @@
+"""Command validation's exact answers (docs/testing.md): the error ack is what the ground station shows, so each
+rejection's one-line message is pinned in full; and the edges of the checks where planted bugs survived."""
+
+from __future__ import annotations
+
+import json
+
+import pytest
+
+from companion.commands import (
+    MAX_PAYLOAD_BYTES,
+    Command,
+    CommandError,
+    CommandKind,
+    ack_json,
+    apply_set,
+    parse_command,
+)
+from companion.core.params import TargetModelParams, TrackerParams
+
+KEYS = "offset_m, vmax_axis_m_s, gain_1_s, feedforward, detection_timeout_s, search_timeout_s, t_recovery_s"
+ID_RULE = "'id' must be a string of 1-64 letters, digits or '_.:-', got"
+
+
+def cmd(**doc: object) -> bytes:
+    return json.dumps(doc).encode()
+
+
+@pytest.mark.parametrize(
+    ("payload", "message"),
+    [
+        (b"", "not valid JSON: Expecting value: line 1 column 1 (char 0)"),
+        (b"\xff", "not valid JSON: 'utf-8' codec can't decode byte 0xff in position 0: invalid start byte"),
+        (b"[1]", "expected a JSON object, got array"),
+        (b"true", "expected a JSON object, got boolean"),
+        (b"1.5", "expected a JSON object, got number"),
+        (b"{}", "missing field 'id'"),
+        (cmd(id=None, command="start"), f"{ID_RULE} null"),
+        (cmd(id=["a"], command="start"), f"{ID_RULE} array"),
+        (cmd(id={"a": 1}, command="start"), f"{ID_RULE} object"),
+        (cmd(id="a", command="start", zz=1, extra=2), "unknown field(s): extra, zz"),
+        (cmd(id="a"), "missing field 'command'"),
+        (cmd(id="a", command=None), "'command' must be a string, got null"),
+        (cmd(id="a", command="x" * 40), f"unknown command {'x' * 32!r} (one of start, stop, hold, land, set)"),
+        (cmd(id="a", command="hold", params=3), "'params' must be an object, got number"),
+        (cmd(id="a", command="hold", params={"b": 1, "a": 2}), "command 'hold' takes no params, got a, b"),
+        (cmd(id="a", command="set"), f"'set' needs params, one or more of {KEYS}"),
+        (cmd(id="a", command="set", params={"k" * 40: 1}), f"params.{'k' * 32}: not settable (settable: {KEYS})"),
+        (cmd(id="a", command="set", params={"feedforward": "x"}), "params.feedforward: expected a number, got string"),
+        (cmd(id="a", command="set", params={"feedforward": 1.5}), "params.feedforward: must be within [0, 1], got 1.5"),
+        (cmd(id="a", command="set", params={"gain_1_s": 0.1}), "params.gain_1_s: must be within [0.2, 3] 1/s, got 0.1"),
+        (b'{"id": "a", "command": "set", "params": {"x": -Infinity}}', "not valid JSON: -Infinity is not allowed"),
+        (b"{" + b" " * MAX_PAYLOAD_BYTES + b"}", f"payload too large: {MAX_PAYLOAD_BYTES + 2} bytes (at most 4096)"),
+    ],
+)
+def test_each_rejection_says_exactly_what_is_wrong(payload: bytes | str, message: str) -> None:
+    """GIVEN a bad payload WHEN it is parsed THEN the CommandError's message is this one line, in full."""
+    with pytest.raises(CommandError) as err:
+        parse_command(payload)
+    assert err.value.message == message
+    assert str(err.value) == err.value.message
+
+
+def test_a_payload_of_exactly_the_limit_is_read() -> None:
+    """GIVEN a command padded to exactly MAX_PAYLOAD_BYTES WHEN parsed THEN it is accepted; one byte more is not."""
+    base = cmd(id="a", command="hold")
+    pad = b" " * (MAX_PAYLOAD_BYTES - len(base))
+    assert parse_command(base[:-1] + pad + b"}").kind is CommandKind.HOLD
+    with pytest.raises(CommandError, match="payload too large"):
+        parse_command(base[:-1] + pad + b" }")
+
+
+def test_a_str_payload_is_counted_in_utf8_bytes() -> None:
+    """GIVEN a str payload whose UTF-8 form is over the limit though it has fewer characters
+    WHEN parsed THEN it is too large."""
+    text = '{"id": "a", "command": "hold", "x": "' + "é" * (MAX_PAYLOAD_BYTES // 2) + '"}'
+    assert len(text) < MAX_PAYLOAD_BYTES
+    with pytest.raises(CommandError, match="payload too large"):
+        parse_command(text)
+
+
+def test_a_str_payload_that_is_not_utf8_is_read_with_replacements() -> None:
+    """GIVEN a str payload with a lone surrogate WHEN parsed THEN it is encoded with replacement characters (no
+    UnicodeError), and so fails as an unknown command."""
+    with pytest.raises(CommandError) as err:
+        parse_command('{"id": "a", "command": "st\udcffart"}')
+    assert err.value.message.startswith("unknown command 'st?art'")
+
+
+def test_disabled_and_not_allowed_name_the_setting() -> None:
+    """GIVEN commands disabled, or a command outside the allowed list WHEN parsed THEN the error names the setting
+    and carries the command's id."""
+    with pytest.raises(CommandError) as err:
+        parse_command(cmd(id="d1", command="hold"), enabled=False)
+    assert err.value.message == "commands are disabled on this vehicle (mqtt.commands_enabled = false)"
+    assert err.value.command_id == "d1"
+    with pytest.raises(CommandError) as err:
+        parse_command(cmd(id="d2", command="land"), allowed=(CommandKind.HOLD,))
+    assert err.value.message == "command 'land' is not allowed on this vehicle (mqtt.allowed_commands)"
+    assert err.value.command_id == "d2"
+
+
+def test_a_set_carries_its_changes_sorted_and_as_floats() -> None:
+    """GIVEN a set of two keys, in reverse order, one an integer WHEN parsed THEN the changes are sorted by key, floats,
+    and changes_dict gives them back by key."""
+    c = parse_command(cmd(id="s", command="set", params={"vmax_axis_m_s": 1, "offset_m": 2.0}))
+    assert c.changes == (("offset_m", 2.0), ("vmax_axis_m_s", 1.0))
+    assert all(type(v) is float for _, v in c.changes)
+    assert c.changes_dict() == {"offset_m": 2.0, "vmax_axis_m_s": 1.0}
+
+
+def test_apply_set_names_what_it_refuses() -> None:
+    """GIVEN a set the parser would never make (an unknown key), a non-set, and a value the tracker refuses
+    WHEN applied THEN each CommandError says why and carries the id."""
+    tracker, model = TrackerParams(), TargetModelParams()
+    with pytest.raises(CommandError) as err:
+        apply_set(Command("x1", CommandKind.SET, (("nope", 1.0),)), tracker, model)
+    assert (err.value.message, err.value.command_id) == ("params.nope: not settable", "x1")
+    with pytest.raises(CommandError) as err:
+        apply_set(Command("x2", CommandKind.LAND), tracker, model)
+    assert (err.value.message, err.value.command_id) == ("not a 'set' command: land", "x2")
+    with pytest.raises(CommandError) as err:
+        apply_set(Command("x3", CommandKind.SET, (("offset_m", -1.0),)), tracker, model)
+    assert err.value.message == "rejected by the tracker: offset must be > 0 m, got -1.0"
+    assert err.value.command_id == "x3"
+    new_tracker, new_model = apply_set(Command("x4", CommandKind.SET, (("t_recovery_s", 2.5),)), tracker, model)
+    assert new_tracker == tracker and new_model.t_recovery_s == 2.5
+
+
+def test_an_error_without_an_id_acks_with_a_null_id() -> None:
+    """GIVEN a payload whose id cannot be read WHEN rejected THEN the error has no id and the ack says null."""
+    with pytest.raises(CommandError) as err:
+        parse_command(b"[]")
+    assert err.value.command_id is None
+    assert json.loads(ack_json(err.value.command_id, err.value.message))["id"] is None
+    assert ack_json("a") == b'{"id":"a","ok":true,"error":null}'

@@ -3,7 +3,8 @@
 The service feeds it what happened and carries out the actions it returns; nothing here talks to the vehicle. Two
 rules a pilot relies on are enforced here, where a test can pin them:
 - after the pilot (or a failsafe) takes the vehicle out of OFFBOARD, the supervisor never re-enters OFFBOARD on its
-  own: only an explicit `start` command does;
+  own: only an explicit `start` command does. The takeover stands across a landing: a `start` from the ground after
+  it takes off and holds, and only the next `start`, in the air, starts tracking;
 - a service that starts while the vehicle is already flying (a restart in flight) holds back and waits for a
   command; `auto_takeoff` applies only on the ground, and `auto_start` only to a flight this service took off.
 """

@@ -229,3 +229,13 @@ def test_a_bad_setting_is_named_with_its_value(name: str) -> None:
     with pytest.raises(ValueError) as err:
         Supervisor(**{name: "loiter"})  # type: ignore[arg-type]
     assert str(err.value) == f"supervisor {name} must be 'hold' or 'land', got 'loiter'"
+
+
+def test_a_trigger_without_a_detail_records_the_default_reason() -> None:
+    """GIVEN triggers handed in without a detail WHEN they change the state THEN the history carries the
+    supervisor's own reason where it has one, else an empty detail."""
+    sv = Supervisor()
+    sv.handle(0.0, T.AUTOPILOT_CONNECTED_IN_AIR)
+    sv.handle(1.0, T.PILOT_TOOK_OVER)
+    sv.handle(2.0, T.LANDED)
+    assert [tr.detail for tr in sv.history] == ["vehicle already in the air", "pilot took over", ""]

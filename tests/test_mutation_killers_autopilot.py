@@ -3,45 +3,10 @@ answer."""
 
 from __future__ import annotations
 
-import numpy as np
 import pytest
+from test_autopilot_rules import air, flying, stream
 
-from px4_sitl_mock.autopilot import (
-    Autopilot,
-    AutopilotParams,
-    CommandResult,
-    FlightMode,
-    LandedState,
-    Setpoint,
-    SetpointFrame,
-    VehicleState,
-)
-
-GROUND = VehicleState(np.zeros(3), np.zeros(3), 0.0)
-
-
-def at(n: float, e: float, alt: float = 1.5) -> VehicleState:
-    return VehicleState(np.array([n, e, -alt]), np.zeros(3), 0.0)
-
-
-def flying(params: AutopilotParams) -> tuple[Autopilot, float]:
-    ap = Autopilot(params)
-    ap.step(0.0, GROUND)
-    assert ap.arm(0.1, True) is CommandResult.ACCEPTED
-    assert ap.takeoff(0.2) is CommandResult.ACCEPTED
-    ap.step(3.0, at(0.0, 0.0))
-    assert ap.mode is FlightMode.HOLD and ap.landed_state is LandedState.IN_AIR
-    return ap, 3.0
-
-
-def stream(ap: Autopilot, t0: float, dur: float, rate_hz: float = 20.0) -> float:
-    t = t0
-    while t < t0 + dur:
-        ap.setpoint(t, Setpoint(SetpointFrame.LOCAL_NED, None, (0.0, 0.0, 0.0), 0.0, None))
-        ap.step(t, at(0.0, 0.0))
-        t += 1.0 / rate_hz
-    return t
-
+from px4_sitl_mock.autopilot import AutopilotParams, CommandResult, FlightMode
 
 # north [-1, 4] m, east [-2, 2] m: a point at 3 m is inside northwards and outside eastwards
 ASYMMETRIC = AutopilotParams(takeoff_alt_m=1.5, fence_ne_m=(-1.0, 4.0, -2.0, 2.0))
@@ -56,7 +21,7 @@ def test_the_fence_box_is_north_by_east_not_east_by_north(n: float, e: float, br
     WHEN the vehicle is at (n, e)
     THEN the fence is breached exactly when n is outside the north range or e outside the east range."""
     ap, t = flying(ASYMMETRIC)
-    ap.step(t + 0.1, at(n, e))
+    ap.step(t + 0.1, air(1.5, n, e))
     assert ap.fence_breached is breached
     assert any("Geofence breached" in text for _, text in ap.statustexts) is breached
 
@@ -67,7 +32,7 @@ def test_offboard_is_refused_when_a_long_enough_stream_has_stopped() -> None:
     THEN PX4 refuses it (TEMPORARILY_REJECTED): the stream must still be arriving, not only have run long enough."""
     ap, t = flying(ASYMMETRIC)
     t = stream(ap, t, 1.2)
-    ap.step(t + 1.0, at(0.0, 0.0))
+    ap.step(t + 1.0, air())
     assert ap.set_mode(t + 1.0, FlightMode.OFFBOARD) is CommandResult.TEMPORARILY_REJECTED
     assert ap.mode is FlightMode.HOLD
     # and the same stream, still arriving, is accepted

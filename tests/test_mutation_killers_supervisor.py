@@ -8,20 +8,11 @@ the vehicle away sees it hover before the companion commands it again.
 
 from __future__ import annotations
 
-from companion.supervisor import Action, State, Supervisor, Trigger
+from test_supervisor import flying as tracking
+
+from companion.supervisor import Action, State, Trigger
 
 T = Trigger
-
-
-def tracking(**kw: object) -> Supervisor:
-    sv = Supervisor(**kw)  # type: ignore[arg-type]
-    sv.handle(0, T.AUTOPILOT_CONNECTED)
-    sv.handle(1, T.CMD_START)
-    sv.handle(2, T.ARMED)
-    sv.handle(3, T.AIRBORNE)
-    sv.handle(4, T.OFFBOARD_STARTED)
-    assert sv.state is State.TRACKING
-    return sv
 
 
 def test_start_while_landing_is_refused() -> None:

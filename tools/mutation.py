@@ -2,8 +2,8 @@
 the per-module score and the survivors to results/mutation.md.
 
 Usage: python tools/mutation.py [--jobs N] [--report-only] [MODULE.py ...]   (default: every module in
-[tool.mutmut] only_mutate of pyproject.toml). Survivors listed as equivalent in docs/testing.md (a line starting
-with a back-quoted mutant name) are left out of the score, and shown as such.
+[tool.mutmut] only_mutate of pyproject.toml). Survivors named (back-quoted) in the "Equivalent mutants" section of
+docs/testing.md are left out of the score, and counted as such.
 """
 
 from __future__ import annotations
@@ -25,7 +25,7 @@ except ImportError:  # Python 3.10
 ROOT = Path(__file__).resolve().parent.parent
 MUTMUT = [sys.executable, "-m", "mutmut"]
 DETECTED = ("killed", "timeout")
-EQUIV = re.compile(r"^\s*[-*]?\s*`([\w.ǁ]+__mutmut_\d+)`", re.M)
+EQUIV = re.compile(r"`([\w.ǁ]+__mutmut_\d+)`")
 
 
 def modules_from_config() -> list[str]:
@@ -80,7 +80,8 @@ def main(argv: list[str] | None = None) -> int:
                 print(f"error: mutmut run failed for {m} (exit {rc})", file=sys.stderr)
                 return 1
             times[m] = (dt.datetime.now() - t0).total_seconds()
-    equivalent = set(EQUIV.findall((ROOT / "docs/testing.md").read_text(encoding="utf-8")))
+    doc = (ROOT / "docs/testing.md").read_text(encoding="utf-8")
+    equivalent = set(EQUIV.findall(doc.partition("\n## Equivalent mutants")[2]))
     status = results()
     rows, survivors = [], []
     for m in mods:

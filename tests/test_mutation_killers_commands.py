@@ -102,8 +102,9 @@ def test_disabled_and_not_allowed_name_the_setting() -> None:
 
 def test_a_set_carries_its_changes_sorted_and_as_floats() -> None:
     """GIVEN a set of two keys, in reverse order, one an integer WHEN parsed THEN the changes are sorted by key, floats,
-    and changes_dict gives them back by key."""
+    and changes_dict gives them back by key; the command keeps its id."""
     c = parse_command(cmd(id="s", command="set", params={"vmax_axis_m_s": 1, "offset_m": 2.0}))
+    assert (c.id, c.kind) == ("s", CommandKind.SET)
     assert c.changes == (("offset_m", 2.0), ("vmax_axis_m_s", 1.0))
     assert all(type(v) is float for _, v in c.changes)
     assert c.changes_dict() == {"offset_m": 2.0, "vmax_axis_m_s": 1.0}

@@ -132,3 +132,29 @@ def test_contains_is_the_geofence_with_a_tolerance() -> None:
     assert sf.contains(np.array(CENTRE))
     assert not sf.contains(np.array([2.6, 0.0, -1.5]))
     assert sf.contains(np.array([2.6, 0.0, -1.5]), tol_m=0.2)
+
+
+def test_a_vehicle_far_from_both_walls_descending_too_fast_is_commanded_up_at_the_ceilings_curve() -> None:
+    """GIVEN a vehicle midway between floor and ceiling (1.2 m from each) descending at 3 m/s, far above the floor's
+    braking curve
+    WHEN any vertical command is given
+    THEN the command is a climb at the ceiling's curve: the most braking allowed without risking the ceiling."""
+    sf = SafetyFilter(PARAMS)
+    allow = sf.v_allow_m_s(1.2)
+    out = sf.apply(1.0, np.array([0.0, 0.0, 0.5]), at((0.0, 0.0, -1.5), v=(0.0, 0.0, 3.0)))
+    assert out.v_ned_m_s[2] == pytest.approx(-allow)
+    assert out.reasons == {SafetyReason.GEOFENCE_BRAKE}
+
+
+@pytest.mark.parametrize("sign", [-1.0, 1.0])
+def test_a_command_exactly_on_the_braking_curve_passes_unchanged(sign: float) -> None:
+    """GIVEN a vehicle at rest 0.4 m from the north or south wall
+    WHEN it is commanded towards that wall at exactly v_allow(0.4)
+    THEN the command passes unchanged, with no brake reason."""
+    sf = SafetyFilter(PARAMS)
+    p = sign * 2.1
+    d = 2.5 - p if sign > 0 else p - -2.5  # as the filter computes it, to the last bit
+    v = sign * sf.v_allow_m_s(d)
+    out = sf.apply(1.0, np.array([v, 0.0, 0.0]), at((p, 0.0, -1.5)))
+    assert out.v_ned_m_s[0] == v
+    assert out.reasons == frozenset()

@@ -87,11 +87,11 @@ def main(argv: list[str] | None = None) -> int:
     for m in mods:
         mine = {k: v for k, v in status.items() if k.startswith(dotted(m) + ".")}
         c = Counter(mine.values())
-        eq = sum(1 for k, v in mine.items() if v not in DETECTED and k in equivalent)
+        eq = sum(1 for k, v in mine.items() if v not in (*DETECTED, "not checked") and k in equivalent)
         det = sum(c[s] for s in DETECTED)
         unchecked = c["not checked"]
         denom = len(mine) - eq - unchecked
-        score = f"{100.0 * det / denom:.1f} %" if denom else "-"
+        score = f"{100.0 * det / denom:.1f} %" if denom > 0 else "-"
         left = sorted(k for k, v in mine.items() if v not in DETECTED and v != "not checked" and k not in equivalent)
         survivors += [f"- `{k}`: {mine[k]}" for k in left]
         rows.append(

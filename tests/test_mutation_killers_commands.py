@@ -19,7 +19,7 @@ from companion.commands import (
 from companion.core.params import TargetModelParams, TrackerParams
 
 KEYS = "offset_m, vmax_axis_m_s, gain_1_s, feedforward, detection_timeout_s, search_timeout_s, t_recovery_s"
-ID_RULE = "'id' must be a string of 1-64 letters, digits or '_.:-', got"
+ID_RULE = "id: expected a string, got"
 
 
 def cmd(**doc: object) -> bytes:
@@ -34,21 +34,27 @@ def cmd(**doc: object) -> bytes:
         (b"[1]", "expected a JSON object, got array"),
         (b"true", "expected a JSON object, got boolean"),
         (b"1.5", "expected a JSON object, got number"),
-        (b"{}", "missing field 'id'"),
+        (b"{}", "id: missing"),
         (cmd(id=None, command="start"), f"{ID_RULE} null"),
         (cmd(id=["a"], command="start"), f"{ID_RULE} array"),
         (cmd(id={"a": 1}, command="start"), f"{ID_RULE} object"),
-        (cmd(id="a", command="start", zz=1, extra=2), "unknown field(s): extra, zz"),
-        (cmd(id="a"), "missing field 'command'"),
-        (cmd(id="a", command=None), "'command' must be a string, got null"),
-        (cmd(id="a", command="x" * 40), f"unknown command {'x' * 32!r} (one of start, stop, hold, land, set)"),
-        (cmd(id="a", command="hold", params=3), "'params' must be an object, got number"),
+        (cmd(id="a", command="start", zz=1, extra=2), "zz: unknown field (known: id, command, params)"),
+        (cmd(id="a"), "command: missing"),
+        (cmd(id="a", command=None), "command: expected a string, got null"),
+        (cmd(id="a", command="x" * 40), f"command: must be one of start, stop, hold, land, set, got {'x' * 40!r}"),
+        (cmd(id="a", command="hold", params=3), "params: expected an object, got number 3"),
         (cmd(id="a", command="hold", params={"b": 1, "a": 2}), "command 'hold' takes no params, got a, b"),
         (cmd(id="a", command="set"), f"'set' needs params, one or more of {KEYS}"),
-        (cmd(id="a", command="set", params={"k" * 40: 1}), f"params.{'k' * 32}: not settable (settable: {KEYS})"),
-        (cmd(id="a", command="set", params={"feedforward": "x"}), "params.feedforward: expected a number, got string"),
-        (cmd(id="a", command="set", params={"feedforward": 1.5}), "params.feedforward: must be within [0, 1], got 1.5"),
-        (cmd(id="a", command="set", params={"gain_1_s": 0.1}), "params.gain_1_s: must be within [0.2, 3] 1/s, got 0.1"),
+        (
+            cmd(id="a", command="set", params={"k" * 40: 1}),
+            f"params.{'k' * 40}: unknown field (known fields of [params]: {KEYS})",
+        ),
+        (
+            cmd(id="a", command="set", params={"feedforward": "x"}),
+            "params.feedforward: expected a number, got string 'x'",
+        ),
+        (cmd(id="a", command="set", params={"feedforward": 1.5}), "params.feedforward: must be >= 0 and <= 1, got 1.5"),
+        (cmd(id="a", command="set", params={"gain_1_s": 0.1}), "params.gain_1_s: must be >= 0.2 and <= 3, got 0.1"),
         (b'{"id": "a", "command": "set", "params": {"x": -Infinity}}', "not valid JSON: -Infinity is not allowed"),
         (b"{" + b" " * MAX_PAYLOAD_BYTES + b"}", f"payload too large: {MAX_PAYLOAD_BYTES + 2} bytes (at most 4096)"),
     ],
@@ -84,7 +90,7 @@ def test_a_str_payload_that_is_not_utf8_is_read_with_replacements() -> None:
     UnicodeError), and so fails as an unknown command."""
     with pytest.raises(CommandError) as err:
         parse_command('{"id": "a", "command": "st\udcffart"}')
-    assert err.value.message.startswith("unknown command 'st?art'")
+    assert err.value.message.endswith("got 'st?art'")
 
 
 def test_disabled_and_not_allowed_name_the_setting() -> None:
@@ -122,7 +128,7 @@ def test_apply_set_names_what_it_refuses() -> None:
     assert (err.value.message, err.value.command_id) == ("not a 'set' command: land", "x2")
     with pytest.raises(CommandError) as err:
         apply_set(Command("x3", CommandKind.SET, (("offset_m", -1.0),)), tracker, model)
-    assert err.value.message == "rejected by the tracker: offset must be > 0 m, got -1.0"
+    assert err.value.message == "rejected by the tracker: offset_m: must be > 0, got -1"
     assert err.value.command_id == "x3"
     new_tracker, new_model = apply_set(Command("x4", CommandKind.SET, (("t_recovery_s", 2.5),)), tracker, model)
     assert new_tracker == tracker and new_model.t_recovery_s == 2.5

@@ -39,6 +39,7 @@ MODE_COLOURS: dict[Mode, str] = {
     Mode.SEARCH: "#fcbba1",
     Mode.LOST: "#bcbddc",
     Mode.HOLD: "#fee391",
+    Mode.PREDICT: "#d9f0a3",
 }
 
 

@@ -11,7 +11,14 @@ from pathlib import Path
 from typing import Any
 
 from companion.core.observer import FullFrameSearch
-from companion.core.params import Geofence, SafetyParams, TargetModelParams, TrackerParams
+from companion.core.params import (
+    TRACKER_KINDS,
+    VISUAL_LAWS,
+    Geofence,
+    SafetyParams,
+    TargetModelParams,
+    TrackerParams,
+)
 from svt_world.camera import CameraSimParams
 from svt_world.dynamics import PursuerParams
 from svt_world.scenarios import SCENARIOS
@@ -40,7 +47,12 @@ def add_flight_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--scenario", default="ellip", help=f"reference trajectory: {', '.join(SCENARIOS)}")
     p.add_argument("--offset", type=float, default=1.0, help="tracking offset along the camera axis, m")
     p.add_argument("--target-csv", type=Path, help="replay a trajectory: header t_s,north_m,east_m,down_m")
-    p.add_argument("--tracker", default="svt", help="svt or baseline")
+    p.add_argument("--tracker", default="svt", help=", ".join(TRACKER_KINDS))
+    p.add_argument(
+        "--visual-law",
+        default=None,
+        help="paper or lead (default: lead for svt-plus, paper otherwise; docs/svt-plus.md)",
+    )
     p.add_argument(
         "--vmax",
         type=float,
@@ -72,8 +84,10 @@ def add_flight_args(p: argparse.ArgumentParser) -> None:
 def build_config(a: argparse.Namespace) -> SimConfig:
     if a.scenario not in SCENARIOS:
         raise UsageError(f"unknown scenario {a.scenario!r} (choose from {', '.join(SCENARIOS)})")
-    if a.tracker not in ("svt", "baseline"):
-        raise UsageError(f"unknown tracker {a.tracker!r} (svt or baseline)")
+    if a.tracker not in TRACKER_KINDS:
+        raise UsageError(f"unknown tracker {a.tracker!r} ({', '.join(TRACKER_KINDS)})")
+    if a.visual_law is not None and a.visual_law not in VISUAL_LAWS:
+        raise UsageError(f"unknown visual law {a.visual_law!r} ({', '.join(VISUAL_LAWS)})")
     if a.camera not in ("rendered", "geometric"):
         raise UsageError(f"unknown camera {a.camera!r} (rendered or geometric)")
     _positive("--offset", a.offset)
@@ -100,7 +114,7 @@ def build_config(a: argparse.Namespace) -> SimConfig:
             offset_m=a.offset,
             target_csv=a.target_csv,
             speed_scale=a.speed_scale,
-            tracker=TrackerParams(kind=a.tracker, offset_m=a.offset, vmax_axis_m_s=a.vmax),
+            tracker=TrackerParams(kind=a.tracker, offset_m=a.offset, vmax_axis_m_s=a.vmax, visual_law=a.visual_law),
             target_model=TargetModelParams(t_recovery_s=a.t_recovery),
             safety=SafetyParams(geofence=fence),
             camera_mode=a.camera,
@@ -135,7 +149,8 @@ def _cmd_run(a: argparse.Namespace) -> int:
     if a.plot:
         from companion.plot import plot_run
 
-        plot_run(res.ticks, a.plot, title=f"{cfg.name} {cfg.tracker.kind} x{cfg.speed_scale:g} seed {cfg.seed}")
+        title = f"{cfg.name} {cfg.tracker.kind} ({cfg.tracker.law} law) x{cfg.speed_scale:g} seed {cfg.seed}"
+        plot_run(res.ticks, a.plot, title=title)
     s = res.summary()
     if a.json:
         print(json.dumps(_jsonable(s), sort_keys=True))
@@ -159,7 +174,7 @@ def _human(s: dict[str, Any]) -> str:
         return "n/a" if v is None or (isinstance(v, float) and not math.isfinite(v)) else format(v, fmt)
 
     return (
-        f"{s['scenario']} {s['tracker']} x{s['speed_scale']:g} seed {s['seed']} ({s['camera']} camera)\n"
+        f"{s['scenario']} {s['tracker']} ({s['visual_law']} law) x{s['speed_scale']:g} seed {s['seed']} ({s['camera']} camera)\n"
         f"  AE {f(s.get('ae_m'), '.3f')} m   FTV {100 * s['ftv']:.1f} %   tau_as {f(s.get('tau_as_s'), '.2f')} s   "
         f"d_max {f(s.get('d_max_m'), '.2f')} m\n"
         f"  switches {s['switches']}   loss episodes {s['loss_episodes']}   geofence violations "
@@ -182,7 +197,7 @@ def main(argv: list[str] | None = None) -> int:
     table.add_argument("--camera", default="rendered", help="rendered or geometric")
     table.add_argument("--duration", type=float, default=60.0)
     table.add_argument("--jobs", type=int, default=0, help="worker processes (default: all cores)")
-    table.add_argument("--only", help="comma-separated subset: I,II,III,IV,stress")
+    table.add_argument("--only", help="comma-separated subset: I,II,III,IV,stress,arms")
     table.add_argument("--no-roi", action="store_true", help="full-frame marker detection on every frame")
     table.add_argument(
         "--full-frame-search",

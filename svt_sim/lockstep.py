@@ -18,7 +18,9 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
+from companion.core.envelope import VehicleEnvelope, envelope_from_params
 from companion.core.estimator import TargetEstimator, UpdateResult
+from companion.core.estimator_ca import SingerParams, SingerTargetEstimator
 from companion.core.geometry import CameraModel, Pose, default_camera
 from companion.core.metrics import compute_metrics
 from companion.core.observer import FullFrameSearch, MarkerObserver
@@ -33,6 +35,7 @@ from companion.core.params import (
 )
 from companion.core.safety import SafetyFilter
 from companion.core.shaper import VelocityShaper
+from companion.core.svt_plus import SvtPlusParams, SvtPlusTracker
 from companion.core.tracker import Tracker
 from companion.core.types import Mode, TickRecord
 from svt_world.camera import CameraSimParams, ExposureMotion, GeometricCamera, RenderedCamera
@@ -69,8 +72,12 @@ class SimConfig:
     target_model: TargetModelParams = field(default_factory=TargetModelParams)
     estimator: EstimatorParams = field(default_factory=EstimatorParams)
     safety: SafetyParams = field(default_factory=SafetyParams)
-    shaper_a_max_m_s2: tuple[float, float, float] = ShaperParams().a_max_m_s2
-    shaper_j_max_m_s3: tuple[float, float, float] = ShaperParams().j_max_m_s3
+    # The vehicle's envelope (companion/core/envelope.py): PX4's defaults. The shaper takes its limits from it unless
+    # these lower them, and the simulated vehicle obeys it; every tracker gets the same.
+    envelope: VehicleEnvelope = field(default_factory=envelope_from_params)
+    shaper_a_max_m_s2: tuple[float, float, float] | None = None
+    shaper_j_max_m_s3: tuple[float, float, float] | None = None
+    svt_plus: SvtPlusParams = field(default_factory=SvtPlusParams)
     marker: MarkerParams = field(default_factory=MarkerParams)
     camera: CameraModel = field(default_factory=default_camera)
     camera_mode: str = "rendered"  # or "geometric"
@@ -114,6 +121,7 @@ class FlightResult:
         out.update(
             scenario=self.config.name,
             tracker=self.config.tracker.kind,
+            visual_law=self.config.tracker.law,
             seed=self.config.seed,
             speed_scale=self.config.speed_scale,
             camera=self.config.camera_mode,
@@ -150,6 +158,17 @@ def _body_rates(prev: Pose | None, now: Pose, dt_s: float) -> F64:
     return np.array([(d21 - d12) * k, (d02 - d20) * k, (d10 - d01) * k])
 
 
+def _lowered(
+    limit: tuple[float, float, float], wanted: tuple[float, float, float] | None, name: str
+) -> tuple[float, float, float]:
+    """The envelope's limit, or the configured one where it is lower; a higher one is an error."""
+    if wanted is None:
+        return limit
+    if any(w > lim + 1e-12 for w, lim in zip(wanted, limit, strict=True)):
+        raise ValueError(f"{name} {wanted} exceeds the vehicle's envelope {tuple(round(x, 2) for x in limit)}")
+    return (float(wanted[0]), float(wanted[1]), float(wanted[2]))
+
+
 def run_flight(cfg: SimConfig) -> FlightResult:
     """One closed-loop flight. Raises ValueError (one line) for bad input."""
     wall0 = time.perf_counter()
@@ -164,15 +183,51 @@ def run_flight(cfg: SimConfig) -> FlightResult:
             f"the geofence excludes the start position N={p0[0]:.2f} E={p0[1]:.2f} alt={-p0[2]:.2f} m "
             "(target(0) - offset)"
         )
-    tracker_params = replace(cfg.tracker, offset_m=cfg.offset_m)
+    env = cfg.envelope
+    a_shaper = _lowered(env.shaper_a_max_m_s2, cfg.shaper_a_max_m_s2, "shaper a_max")
+    j_shaper = _lowered(env.shaper_j_max_m_s3, cfg.shaper_j_max_m_s3, "shaper j_max")
+    pursuer_params = replace(
+        cfg.pursuer,
+        a_max_h_m_s2=env.a_max_h_m_s2,
+        a_max_up_m_s2=env.a_max_up_m_s2,
+        a_max_down_m_s2=env.a_max_down_m_s2,
+        v_max_h_m_s=env.v_max_h_m_s,
+        v_max_up_m_s=env.v_max_up_m_s,
+        v_max_down_m_s=env.v_max_down_m_s,
+    )
+    tracker_params = replace(
+        cfg.tracker,
+        offset_m=cfg.offset_m,
+        lead_tau_s=pursuer_params.tau_v_s + pursuer_params.tau_att_s + pursuer_params.cmd_delay_s,
+        lead_jerk_m_s3=min(j_shaper),
+        pursuer_a_max_m_s2=min(a_shaper),
+    )
     dt_ctrl = 1.0 / cfg.control_rate_hz
     rng = np.random.default_rng(cfg.seed)
 
-    pursuer = PursuerSim(cfg.pursuer, p0, yaw_rad=yaw)
-    estimator = TargetEstimator(cfg.estimator)
-    tracker = Tracker(tracker_params, cfg.target_model, cfg.camera, fence, yaw_rad=yaw, marker_size_m=cfg.marker.size_m)
+    pursuer = PursuerSim(pursuer_params, p0, yaw_rad=yaw)
+    estimator: TargetEstimator = (
+        SingerTargetEstimator(
+            cfg.estimator, SingerParams((cfg.svt_plus.target_a_max_m_s2,) * 3, cfg.svt_plus.maneuver_tau_s)
+        )
+        if tracker_params.law == "lead"
+        else TargetEstimator(cfg.estimator)
+    )
+    tracker = (
+        SvtPlusTracker(
+            tracker_params,
+            cfg.target_model,
+            cfg.camera,
+            fence,
+            yaw_rad=yaw,
+            marker_size_m=cfg.marker.size_m,
+            plus=cfg.svt_plus,
+        )
+        if tracker_params.kind == "svt-plus"
+        else Tracker(tracker_params, cfg.target_model, cfg.camera, fence, yaw_rad=yaw, marker_size_m=cfg.marker.size_m)
+    )
     safety = SafetyFilter(cfg.safety)
-    shaper = VelocityShaper(ShaperParams(dt_ctrl, cfg.shaper_a_max_m_s2, cfg.shaper_j_max_m_s3))
+    shaper = VelocityShaper(ShaperParams(dt_ctrl, a_shaper, j_shaper))
     observer = MarkerObserver(
         cfg.camera,
         cfg.marker,
@@ -298,6 +353,7 @@ def run_flight(cfg: SimConfig) -> FlightResult:
         reach_misses=n_reach_misses,
         recoveries_checked=n_recoveries_checked,
         shaper_fallbacks=shaper.fallbacks,
+        unrecoverable_recoveries=getattr(tracker, "unrecoverable", 0),
         safety_interventions=n_safety_interventions,
     )
     metrics = compute_metrics(ticks, geofence=fence).to_dict()

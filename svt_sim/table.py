@@ -52,6 +52,7 @@ SCEN = [("ellip", 1.0), ("ellip", 1.5), ("ellip", 2.0), ("slem", 1.0), ("slem", 
 STRESS_SCEN = [("ellip", 1.0), ("slem", 1.0), ("ellip", 1.5), ("slem", 1.5)]
 STRESS_SPEEDS = (1.0, 2.0, 3.0)
 T2_VMAX = (0.1, 0.5, 1.0)
+TABLES = ("I", "II", "III", "IV", "stress", "arms")
 T3_TR = (0.75, 1.5, 2.5)
 # At the paper's speed our simulated pursuer never loses the target (Table I), so vmax, t_R and the recovery have
 # nothing to act on; Tables II-IV play the target faster, where recoveries happen.
@@ -59,6 +60,16 @@ T3_TR = (0.75, 1.5, 2.5)
 T2_ROWS = (("ellip", 1.0, 2.0), ("slem", 1.5, 3.0))
 # Table III's rows: (scenario, offset, vmax, speed). Ellip-1.5 keeps the target in view at x2, so it runs at x3.
 T3_ROWS = (("ellip", 1.5, 1.0, 3.0), ("ellip", 1.0, 0.5, 2.0), ("ellip", 1.0, 1.0, 2.0))
+
+
+# The arms of the SVT+ comparison (docs/svt-plus.md): (tracker, visual law); and the ablation arms, each switching
+# on one of SVT+'s mechanisms alone: its loss decision on the paper's law, and the envelope (SVT with the shaper at
+# the former fixed 3 m/s^2 and 15 m/s^3, which the envelope replaced).
+ARMS = (("baseline", "paper"), ("baseline", "lead"), ("svt", "paper"), ("svt", "lead"), ("svt-plus", "lead"))
+ABLATION_ARMS = (("svt-plus", "paper"), ("svt", "paper-fixed-shaper"))
+ARM_SPEEDS = (1.0, 2.0, 3.0)
+ABLATION_SPEEDS = (3.0,)
+FIXED_SHAPER = ((3.0, 3.0, 3.0), (15.0, 15.0, 15.0))
 
 
 @dataclass(frozen=True)
@@ -69,6 +80,11 @@ class Cell:
     speed_scale: float = 1.0
     vmax_m_s: float = 1.0
     t_recovery_s: float = 1.5
+    law: str = "paper"  # or "lead"; "paper-fixed-shaper": the paper's law with the former fixed shaper limits
+
+    @property
+    def arm(self) -> str:
+        return f"{self.tracker} ({self.law})"
 
     @property
     def name(self) -> str:
@@ -80,11 +96,19 @@ def _run_one(job: tuple[Cell, int, str, float, bool, str]) -> dict[str, Any]:
 
     cv2.setNumThreads(1)  # one core per worker process
     cell, seed, camera, duration, use_roi, full_frame = job
+    fixed = cell.law == "paper-fixed-shaper"
     cfg = SimConfig(
         scenario=cell.scenario,
         offset_m=cell.offset_m,
         speed_scale=cell.speed_scale,
-        tracker=TrackerParams(kind=cell.tracker, offset_m=cell.offset_m, vmax_axis_m_s=cell.vmax_m_s),
+        tracker=TrackerParams(
+            kind=cell.tracker,
+            offset_m=cell.offset_m,
+            vmax_axis_m_s=cell.vmax_m_s,
+            visual_law="paper" if fixed else cell.law,
+        ),
+        shaper_a_max_m_s2=FIXED_SHAPER[0] if fixed else None,
+        shaper_j_max_m_s3=FIXED_SHAPER[1] if fixed else None,
         target_model=TargetModelParams(t_recovery_s=cell.t_recovery_s),
         camera_mode=camera,
         use_roi=use_roi,
@@ -110,6 +134,14 @@ def _cells(only: set[str]) -> list[Cell]:
     if "stress" in only:
         cells += [
             Cell(s, o, tr, speed_scale=x) for s, o in STRESS_SCEN for x in STRESS_SPEEDS for tr in ("svt", "baseline")
+        ]
+    if "arms" in only:
+        cells += [Cell(s, o, tr, speed_scale=x, law=law) for s, o in SCEN for x in ARM_SPEEDS for tr, law in ARMS]
+        cells += [
+            Cell(s, o, tr, speed_scale=x, law=law)
+            for s, o in SCEN
+            for x in ABLATION_SPEEDS
+            for tr, law in ABLATION_ARMS
         ]
     seen: dict[Cell, None] = {}
     for c in cells:
@@ -140,12 +172,10 @@ def _progress(done: int, total: int, t0: float) -> None:
 
 
 def run_tables(a: argparse.Namespace) -> int:
-    only = set((a.only or "I,II,III,IV,stress").split(","))
-    unknown = only - {"I", "II", "III", "IV", "stress"}
+    only = set((a.only or "I,II,III,IV,stress,arms").split(","))
+    unknown = only - set(TABLES)
     if unknown:
-        print(
-            f"svt-sim: error: unknown table(s) {', '.join(sorted(unknown))} (I, II, III, IV, stress)", file=sys.stderr
-        )
+        print(f"svt-sim: error: unknown table(s) {', '.join(sorted(unknown))} ({', '.join(TABLES)})", file=sys.stderr)
         return 2
     if a.runs < 1:
         print(f"svt-sim: error: --runs must be >= 1, got {a.runs}", file=sys.stderr)
@@ -297,9 +327,103 @@ def _table_sections(results: dict[Cell, list[dict[str, Any]]], only: set[str]) -
                     f"{_f(fs, '.1f')}% | {_f(fb, '.1f')}% | {_f(fs - fb, '+.1f')} |"
                 )
         out.append("")
+    if "arms" in only:
+        out += _arms_section(results)
     viol = sum(r.get("geofence_violations", 0) for rs in results.values() for r in rs)
     out.append(f"Geofence violations over all {sum(len(v) for v in results.values())} runs: {viol}.")
     return out
+
+
+def _arms_section(results: dict[Cell, list[dict[str, Any]]]) -> list[str]:
+    """SVT+ against the four reference arms, per scenario and speed, with the issue's acceptance test per cell:
+    FTV >= best of the others - 1 point and AE <= best of the others + 0.02 m."""
+    others = [a for a in ARMS if a[0] != "svt-plus"]
+    head = " | ".join(f"AE / FTV {tr} ({law})" for tr, law in ARMS)
+    out = [
+        "### SVT+ against the Baseline and SVT, each with the paper's and the lead law (vmax 1 m/s)",
+        "",
+        f"| scenario | speed | {head} | SVT+ wins the cell |",
+        "|---|---|" + "---|" * len(ARMS) + "---|",
+    ]
+    for x in ARM_SPEEDS:
+        for s, o in SCEN:
+            cells = {arm: _get(results, Cell(s, o, arm[0], speed_scale=x, law=arm[1])) for arm in ARMS}
+            if not all(cells.values()):
+                continue
+            ae = {arm: _mean(rs, "ae_m") for arm, rs in cells.items()}
+            ftv = {arm: 100 * _mean(rs, "ftv") for arm, rs in cells.items()}
+            plus = ARMS[-1]
+            best_ae = min(ae[a] for a in others)
+            best_ftv = max(ftv[a] for a in others)
+            ok_ae, ok_ftv = ae[plus] <= best_ae + 0.02, ftv[plus] >= best_ftv - 1.0
+            verdict = (
+                "yes"
+                if ok_ae and ok_ftv
+                else (
+                    "no: "
+                    + ", ".join(
+                        m
+                        for m, ok in (
+                            (f"AE {ae[plus] - best_ae:+.2f} m", ok_ae),
+                            (f"FTV {ftv[plus] - best_ftv:+.1f} pt", ok_ftv),
+                        )
+                        if not ok
+                    )
+                )
+            )
+            row = " | ".join(f"{_f(ae[a])} / {_f(ftv[a], '.1f')}%" for a in ARMS)
+            out.append(f"| {Cell(s, o).name} | x{x:g} | {row} | {verdict} |")
+    out.append("")
+    abl = [(s, o, x) for s, o in SCEN for x in ABLATION_SPEEDS]
+    if any(_get(results, Cell(s, o, tr, speed_scale=x, law=law)) for s, o, x in abl for tr, law in ABLATION_ARMS):
+        arms = (("svt", "paper"), *ABLATION_ARMS, ("svt", "lead"), ("svt-plus", "lead"))
+        out += [
+            "### Ablation: each of SVT+'s mechanisms alone (AE / FTV)",
+            "",
+            "svt (paper): the reference; svt-plus (paper): the loss decision alone; svt (paper-fixed-shaper): without "
+            "the envelope (the shaper at 3 m/s^2, 15 m/s^3); svt (lead): the lead law alone; svt-plus (lead): all.",
+            "",
+            "| scenario | speed | " + " | ".join(f"{tr} ({law})" for tr, law in arms) + " |",
+            "|---|---|" + "---|" * len(arms),
+        ]
+        for s, o, x in abl:
+            row = []
+            for tr, law in arms:
+                rs = _get(results, Cell(s, o, tr, speed_scale=x, law=law))
+                row.append(f"{_f(_mean(rs, 'ae_m'))} / {_f(100 * _mean(rs, 'ftv'), '.1f')}%")
+            out.append(f"| {Cell(s, o).name} | x{x:g} | " + " | ".join(row) + " |")
+        out.append("")
+    unrec = sum(r.get("unrecoverable_recoveries", 0) for rs in results.values() for r in rs)
+    out.append(f"Recoveries flown to a pose reported unrecoverable within t_R (all arms): {unrec}.")
+    out.append("")
+    return out
+
+
+def _arm_plots(results: dict[Cell, list[dict[str, Any]]], out_dir: Path) -> None:
+    """One bar chart per speed: AE and FTV of every arm per scenario."""
+    import matplotlib.pyplot as plt
+
+    colours = ("tab:gray", "silver", "tab:green", "yellowgreen", "tab:blue")
+    for x in ARM_SPEEDS:
+        if not any(_get(results, Cell(s, o, "svt-plus", speed_scale=x, law="lead")) for s, o in SCEN):
+            continue
+        fig, axes = plt.subplots(1, 2, figsize=(12, 3.8))
+        pos = np.arange(len(SCEN))
+        w = 0.8 / len(ARMS)
+        for k, (tr, law) in enumerate(ARMS):
+            rs = [_get(results, Cell(s, o, tr, speed_scale=x, law=law)) for s, o in SCEN]
+            dx = (k - (len(ARMS) - 1) / 2) * w
+            axes[0].bar(pos + dx, [100 * _mean(r, "ftv") for r in rs], w, label=f"{tr} ({law})", color=colours[k])
+            axes[1].bar(pos + dx, [_mean(r, "ae_m") for r in rs], w, label=f"{tr} ({law})", color=colours[k])
+        for ax, lbl in zip(axes, ("FTV (%)", "AE (m)"), strict=True):
+            ax.set_xticks(pos, [Cell(s, o).name for s, o in SCEN], fontsize=8)
+            ax.set_ylabel(lbl)
+        axes[0].set_title(f"fraction of time visible, target x{x:g}")
+        axes[1].set_title(f"average tracking error, target x{x:g}")
+        axes[1].legend(fontsize=7)
+        fig.tight_layout()
+        fig.savefig(out_dir / f"arms_x{x:g}.png", dpi=110)
+        plt.close(fig)
 
 
 def _plots(results: dict[Cell, list[dict[str, Any]]], out_dir: Path) -> None:
@@ -307,6 +431,8 @@ def _plots(results: dict[Cell, list[dict[str, Any]]], out_dir: Path) -> None:
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
+
+    _arm_plots(results, out_dir)
 
     t1 = [(s, o) for s, o in SCEN if _get(results, Cell(s, o, "svt")) and _get(results, Cell(s, o, "baseline"))]
     if t1:

@@ -5,7 +5,8 @@ What a PX4 multicopter does with a velocity setpoint, reduced to what matters fo
 - PX4's velocity loop turns the error into an acceleration demand; the vehicle follows with a first-order lag whose
   time constant is a few tenths of a second (a tuned 250-450 mm quad: velocity step rise time 0.5-0.8 s, i.e.
   tau ~ 0.25-0.35 s; we default to 0.3 s);
-- the demand is limited like PX4's MPC_ACC_HOR_MAX (5 m/s^2), MPC_ACC_UP_MAX (4) and MPC_ACC_DOWN_MAX (3);
+- the demand is limited by what the tilt and thrust limits allow in offboard velocity control (the lockstep
+  simulator sets these from companion/core/envelope.py; PX4's MPC_ACC_* shape only its own flight tasks);
 - the attitude loop realises the acceleration with its own short lag (~60 ms), and the body tilts with it: the
   camera, fixed to the body, pitches down when the vehicle accelerates forward.
 
@@ -35,9 +36,13 @@ class PursuerParams:
     tau_v_s: float = 0.3  # velocity response time constant
     tau_att_s: float = 0.06  # acceleration (attitude) response time constant
     cmd_delay_s: float = 0.02  # setpoint transport delay
-    a_max_h_m_s2: float = 5.0  # PX4 MPC_ACC_HOR_MAX
-    a_max_up_m_s2: float = 4.0  # PX4 MPC_ACC_UP_MAX
-    a_max_down_m_s2: float = 3.0  # PX4 MPC_ACC_DOWN_MAX
+    a_max_h_m_s2: float = 5.0  # horizontal acceleration limit (the lockstep simulator: the envelope's)
+    a_max_up_m_s2: float = 4.0
+    a_max_down_m_s2: float = 3.0
+    # PX4 constrains the velocity setpoint (MPC_XY_VEL_MAX, MPC_Z_VEL_MAX_UP / _DN; companion/core/envelope.py)
+    v_max_h_m_s: float = 12.0
+    v_max_up_m_s: float = 3.0
+    v_max_down_m_s: float = 1.5
     yaw_rate_max_rad_s: float = math.radians(60.0)
     pos_gain_1_s: float = 1.0  # position hold / goto loop (PX4 MPC_XY_P ~ 0.95)
     pos_v_max_m_s: float = 1.0  # speed of position-controlled moves (hold, takeoff climb)
@@ -73,6 +78,11 @@ class PursuerSim:
         x, y, z = np.asarray(v_ned_m_s, dtype=float).reshape(3).tolist()
         if not (math.isfinite(x) and math.isfinite(y) and math.isfinite(z)):
             return  # PX4 ignores non-finite setpoints
+        pr = self.params
+        h = math.hypot(x, y)
+        if h > pr.v_max_h_m_s:
+            x, y = x * pr.v_max_h_m_s / h, y * pr.v_max_h_m_s / h
+        z = min(max(z, -pr.v_max_up_m_s), pr.v_max_down_m_s)
         self._queue.append((t_s + self.params.cmd_delay_s, "v", (x, y, z)))
         if yaw_rad is not None and math.isfinite(yaw_rad):
             self._yaw_target = float(yaw_rad)

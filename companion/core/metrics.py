@@ -4,7 +4,7 @@ Definitions (each tick stands for the time until the next one; the last tick for
 - V(t) = |(p_target - p_pursuer) - offset|, with the ground-truth target where the record has it, else the estimate.
 - ae_m: time mean of V over the ticks where V is known.
 - ftv: sum(frames_detected) / sum(frames).
-- Stable mode: Mode.VISUAL. Loss episode: a run of RECOVERY / SEARCH / LOST / HOLD ticks entered from VISUAL; it is
+- Stable mode: Mode.VISUAL. Loss episode: a run of RECOVERY / SEARCH / LOST / HOLD / PREDICT ticks entered from VISUAL; it is
   reacquired when it ends in VISUAL. (IDLE is "never seen yet", neither stable nor a loss.)
 - k: the switches from a loss episode back into VISUAL. tau_as_s = T_s / (k - 1) with T_s the time in VISUAL (the
   paper's N0 = 1). With k <= 1 the definition bounds nothing: tau_as_s is None, meaning infinite.
@@ -37,7 +37,7 @@ __all__ = ["LOSS_MODES", "STABLE_MODES", "RunMetrics", "compute_metrics", "fit_j
 F64 = NDArray[np.float64]
 
 STABLE_MODES = frozenset({Mode.VISUAL})
-LOSS_MODES = frozenset({Mode.RECOVERY, Mode.SEARCH, Mode.LOST, Mode.HOLD})
+LOSS_MODES = frozenset({Mode.RECOVERY, Mode.SEARCH, Mode.LOST, Mode.HOLD, Mode.PREDICT})
 
 _MIN_FIT_POINTS = 5
 _MIN_DECAY_RATIO = 1.2  # V must fall by 20 % over the fitted part, or the segment says nothing about decay

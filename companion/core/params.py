@@ -14,6 +14,8 @@ import numpy as np
 from numpy.typing import NDArray
 
 __all__ = [
+    "TRACKER_KINDS",
+    "VISUAL_LAWS",
     "EstimatorParams",
     "Geofence",
     "MarkerParams",
@@ -22,6 +24,9 @@ __all__ = [
     "TargetModelParams",
     "TrackerParams",
 ]
+
+TRACKER_KINDS = ("svt", "baseline", "svt-plus")
+VISUAL_LAWS = ("paper", "lead")
 
 
 def _require(cond: bool, msg: str) -> None:
@@ -147,7 +152,12 @@ class TargetModelParams:
 class TrackerParams:
     """The SVT mode machine and the visual-mode tracking controller."""
 
-    kind: str = "svt"  # "svt" or "baseline"
+    kind: str = "svt"  # "svt", "baseline" or "svt-plus" (TRACKER_KINDS)
+    # The visual law (companion/core/lead.py): "paper" feeds the target's velocity forward; "lead" also feeds its
+    # acceleration over the loop's delay. None: the kind's default (lead for svt-plus, paper otherwise).
+    visual_law: str | None = None
+    lead_tau_s: float = 0.32  # the loop's delay after the estimate: vehicle velocity response + setpoint transport
+    lead_jerk_m_s3: float = 20.0  # the shaper's jerk limit (its ramp lag is part of the delay)
     offset_m: float = 1.0  # wanted distance to the target along the camera axis
     vmax_axis_m_s: float = 1.0  # paper's vmax: speed limit along the camera axis in visual mode
     gain_1_s: float = 1.5  # proportional gain on the position error, 1/s
@@ -163,8 +173,23 @@ class TrackerParams:
     pursuer_v_max_m_s: float = 3.0  # used by the recoverability check (Definition 1)
     pursuer_a_max_m_s2: float = 3.0
 
+    @property
+    def law(self) -> str:
+        """The visual law in force: the explicit choice, else the kind's default."""
+        if self.visual_law is not None:
+            return self.visual_law
+        return "lead" if self.kind == "svt-plus" else "paper"
+
     def __post_init__(self) -> None:
-        _require(self.kind in ("svt", "baseline"), f"tracker kind must be 'svt' or 'baseline', got {self.kind!r}")
+        _require(
+            self.kind in TRACKER_KINDS, f"tracker kind must be one of {', '.join(TRACKER_KINDS)}, got {self.kind!r}"
+        )
+        _require(
+            self.visual_law is None or self.visual_law in VISUAL_LAWS,
+            f"tracker visual_law must be one of {', '.join(VISUAL_LAWS)}, got {self.visual_law!r}",
+        )
+        _require(_finite(self.lead_tau_s) and self.lead_tau_s >= 0, "tracker lead_tau_s must be >= 0")
+        _require(_finite(self.lead_jerk_m_s3) and self.lead_jerk_m_s3 > 0, "tracker lead_jerk_m_s3 must be > 0")
         _require(_finite(self.offset_m) and self.offset_m > 0, f"offset must be > 0 m, got {self.offset_m}")
         _require(
             _finite(self.vmax_axis_m_s) and self.vmax_axis_m_s > 0, f"vmax must be > 0 m/s, got {self.vmax_axis_m_s}"

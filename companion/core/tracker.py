@@ -14,6 +14,9 @@ SEARCH: recovery ran past its time without reacquiring, so the box keeps growing
 
 Baseline: the same loss logic, but HOLD (zero velocity) instead of recovering.
 
+The visual law is the paper's unless `TrackerParams.law` is "lead" (companion/core/lead.py); SVT+ (svt_plus.py)
+subclasses this machine and replaces only what happens on a loss.
+
 Pure: time, pursuer state and the estimate are passed in.
 """
 
@@ -26,6 +29,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from .geometry import CameraModel, Pose, floats3, rot_ned_from_body
+from .lead import feedforward_velocity
 from .params import Geofence, TargetModelParams, TrackerParams
 from .reach import RecoveryPlan, plan_recovery, reach_box
 from .types import Mode, PursuerState, SwitchReason, TargetEstimate
@@ -234,7 +238,8 @@ class Tracker:
         # v = ff v_target + k (p_target - offset - p_pursuer), in floats: this runs every tick in the simulators
         ff, k, off = self.p.feedforward, self.p.gain_1_s, self.p.offset_m
         axis = self._axis
-        pt, vt, pp = floats3(est.p_ned_m), floats3(est.v_ned_m_s), floats3(pursuer.p_ned_m)
+        vt = feedforward_velocity(est, self.p.law == "lead", self.p.lead_tau_s, self.p.lead_jerk_m_s3)
+        pt, pp = floats3(est.p_ned_m), floats3(pursuer.p_ned_m)
         a0, a1, a2 = axis
         v0 = ff * vt[0] + k * (pt[0] - off * a0 - pp[0])
         v1 = ff * vt[1] + k * (pt[1] - off * a1 - pp[1])

@@ -56,13 +56,16 @@ class TargetObservation:
 
 @dataclass(frozen=True, slots=True)
 class TargetEstimate:
-    """The filter's belief at t_s: position, velocity and their 6x6 covariance (NED)."""
+    """The filter's belief at t_s: position, velocity and their 6x6 covariance (NED); the acceleration where the
+    filter estimates it (companion/core/estimator_ca.py), else None."""
 
     t_s: float
     p_ned_m: F64
     v_ned_m_s: F64
     P: F64  # covariance over [p, v]
     t_last_update_s: float  # capture time of the last fused detection (-inf if none)
+    a_ned_m_s2: F64 | None = None
+    P_a: F64 | None = None  # 3x3 covariance of the acceleration, with a_ned_m_s2
 
     @property
     def age_s(self) -> float:
@@ -82,6 +85,7 @@ class Mode(enum.Enum):
     SEARCH = "search"  # recovery timed out: widen from the still-growing reach set
     LOST = "lost"  # search timed out: hold and report the target lost
     HOLD = "hold"  # Baseline's "not visible": hold position
+    PREDICT = "predict"  # SVT+: lost, but flying on the prediction, which comes back into view by itself
 
 
 class SwitchReason(enum.Enum):
@@ -94,6 +98,7 @@ class SwitchReason(enum.Enum):
     SEARCH_TIMEOUT = "search_timeout"
     ESTIMATE_INVALID = "estimate_invalid"
     RESET = "reset"
+    PREDICTION_EXPIRED = "prediction_expired"  # SVT+: the target did not come back when predicted: decide again
 
 
 @dataclass(frozen=True, slots=True)

@@ -1,0 +1,303 @@
+"""SVT+: the Switched Visual Tracker with a recovery decision that is never worse than holding.
+
+The visual mode and the loss detection are SVT's (tracker.py), flown with the lead law (lead.py) on an
+acceleration-estimating filter (estimator_ca.py). What changes is what a loss leads to. At the loss, three ways of
+getting the target back into view are predicted, each as the time until the target's predicted position is back in
+the image (margin `image_margin_px`), over the horizon t_R:
+
+- PREDICT, fly on the prediction: the visual law keeps following the filter's prediction (its acceleration decaying
+  as the Singer model says); the pursuer is modelled as the same first-order velocity loop the lead law assumes.
+- HOLD: stop where it is (the Baseline's choice); the target may come back by itself (a turn at the edge of view).
+- RECOVER: fly to the pose from which the *likely* part of the reach set is in view: the predicted path over
+  [0, t_R] widened by `likely_sigma` standard deviations of the propagated covariance, instead of the whole
+  worst-case box (which in a room is wider than the room and puts every pose on the fence). Its time is the
+  pursuer's shortest time to the pose (Definition 1 (2)); a pose that does not bring that whole box into view or
+  cannot be reached within t_R is not counted as recovering (time infinite) and is reported (`unrecoverable`).
+
+The rule: take the smallest predicted time; on ties prefer PREDICT, then HOLD (proximity is kept). RECOVER is chosen
+only when strictly sooner than holding, and PREDICT only when no later than holding: never worse than holding on
+the prediction. When no option brings the target back within t_R, recover anyway to the likely box (SVT's
+behaviour: it sees more of where the target can be than staying does) and report the pose as unrecoverable.
+A PREDICT or HOLD that runs past its predicted time by `grace_s` without a detection decides again on the newer
+prediction, without the option that failed and without PREDICT (a prediction that failed once is not trusted
+again in this loss), so a loss ends in RECOVERY / SEARCH / LOST as SVT's does. A detection returns to VISUAL as in SVT. The visual law's speed
+limit along the camera axis is raised to `approach_v_max_m_s`, so that the pursuer gets back to the offset.
+
+Pure: time, pursuer state and the estimate are passed in.
+"""
+
+from __future__ import annotations
+
+import enum
+import math
+from dataclasses import dataclass, replace
+
+import numpy as np
+from numpy.typing import NDArray
+
+from .geometry import CameraModel, floats3, rot_z
+from .lead import feedforward_velocity
+from .params import Geofence, TargetModelParams, TrackerParams
+from .reach import ReachBox, RecoveryPlan, plan_recovery
+from .tracker import FENCE_MARGIN_M, Tracker, TrackerOutput
+from .types import Mode, PursuerState, SwitchReason, TargetEstimate
+
+__all__ = ["Action", "RecoveryDecision", "SvtPlusParams", "SvtPlusTracker", "decide_recovery"]
+
+F64 = NDArray[np.float64]
+
+
+class Action(enum.Enum):
+    PREDICT = "predict"
+    HOLD = "hold"
+    RECOVER = "recover"
+
+
+@dataclass(frozen=True)
+class SvtPlusParams:
+    likely_sigma: float = 2.0  # the likely reach set: the predicted path +- this many standard deviations
+    maneuver_tau_s: float = 1.0  # the Singer model's acceleration correlation time (as the filter's)
+    # The target's maximum acceleration as SVT+ models it (the filter's process noise, the loss test's and the reach
+    # sets' bound): the reference trajectories reach 3.9-4.3 m/s^2 at x3, beyond the paper's bound of 2 m/s^2.
+    target_a_max_m_s2: float = 4.0
+    step_s: float = 0.05  # time step of the predictions
+    grace_s: float = 0.3  # a PREDICT / HOLD this long past its predicted time without a detection decides again
+    # The visual law's speed limit along the camera axis (the paper's vmax), raised so that the approach back to the
+    # offset after a loss does not ratchet backwards; the safety filter's limits still apply.
+    approach_v_max_m_s: float = 3.0
+
+    def __post_init__(self) -> None:
+        for name in ("likely_sigma", "maneuver_tau_s", "step_s", "grace_s", "approach_v_max_m_s", "target_a_max_m_s2"):
+            v = getattr(self, name)
+            if not (math.isfinite(v) and v >= 0 and (v > 0 or name in ("likely_sigma", "grace_s"))):
+                raise ValueError(f"svt-plus {name} must be a number > 0, got {v}")
+
+
+@dataclass(frozen=True)
+class RecoveryDecision:
+    action: Action
+    t_predict_s: float  # predicted time until back in view: flying on the prediction (inf: not within t_R)
+    t_hold_s: float  # ... holding
+    t_recover_s: float  # ... recovering (inf unless the pose brings the likely box into view within t_R)
+    plan: RecoveryPlan  # the recovery pose for the likely box (flown only for RECOVER)
+    unrecoverable: bool  # RECOVER chosen with a pose that cannot recover the target within t_R
+
+
+def _target_path(est: TargetEstimate, tau_m: float, times: F64) -> F64:
+    """The filter's mean prediction at `times` after the estimate: Singer's decaying acceleration."""
+    a0 = np.zeros(3) if est.a_ned_m_s2 is None else np.asarray(est.a_ned_m_s2, dtype=float)
+    t = times[:, None]
+    decay = np.exp(-t / tau_m)
+    return est.p_ned_m + est.v_ned_m_s * t + a0 * tau_m * (t - tau_m * (1.0 - decay))
+
+
+def _in_view(
+    camera: CameraModel,
+    bounds: tuple[float, float, float, float],
+    R_rows: list[list[float]],
+    p_target: list[float],
+    p_pursuer: list[float],
+) -> bool:
+    qx, qy, qz = camera.ned_point_to_cam(p_target, p_pursuer, R_rows)
+    if qz <= 1e-6:
+        return False
+    x0, x1, y0, y1 = bounds
+    return x0 <= qx / qz <= x1 and y0 <= qy / qz <= y1
+
+
+def likely_box(est: TargetEstimate, target: TargetModelParams, tau_m: float, n_sigma: float, step_s: float) -> ReachBox:
+    """The hull of the predicted path over [0, t_R], widened by n_sigma of the position's propagated uncertainty
+    (the covariance at the estimate plus the Singer acceleration's spread, a_max / sqrt(3) per axis, integrated
+    twice), clipped to where the target can be."""
+    T = target.t_recovery_s
+    times = np.arange(0.0, T + 1e-9, step_s)
+    path = _target_path(est, tau_m, times)
+    sig_p = np.sqrt(np.clip(np.diag(est.P)[:3], 0.0, None))
+    sig_v = np.sqrt(np.clip(np.diag(est.P)[3:6], 0.0, None))
+    sig_a = np.asarray(target.a_max_m_s2, dtype=float) / math.sqrt(3.0)
+    if est.P_a is not None:
+        sig_a = np.maximum(sig_a, np.sqrt(np.clip(np.diag(est.P_a), 0.0, None)))
+    t = times[:, None]
+    spread = n_sigma * (sig_p + sig_v * t + 0.5 * sig_a * t * t)
+    lo, hi = (path - spread).min(axis=0), (path + spread).max(axis=0)
+    box = ReachBox(lo, hi, T)
+    if target.arena is not None:
+        return box.clipped(np.array(target.arena.lo_ned_m), np.array(target.arena.hi_ned_m))
+    return box.clipped(np.full(3, -np.inf), np.array([np.inf, np.inf, 0.0]))
+
+
+def decide_recovery(
+    est: TargetEstimate,
+    pursuer: PursuerState,
+    params: TrackerParams,
+    target: TargetModelParams,
+    camera: CameraModel,
+    geofence: Geofence,
+    yaw_rad: float,
+    plus: SvtPlusParams,
+    *,
+    allow: frozenset[Action] = frozenset(Action),
+) -> RecoveryDecision:
+    """The decision at a loss (see the module docstring). Pure."""
+    T = target.t_recovery_s
+    dt = plus.step_s
+    n = max(1, int(math.ceil(T / dt)))
+    times = np.arange(1, n + 1) * dt
+    path = _target_path(est, plus.maneuver_tau_s, times)
+    path[:, 2] = np.minimum(path[:, 2], 0.0)  # not below the ground
+    if target.arena is not None:
+        path = np.clip(path, np.array(target.arena.lo_ned_m), np.array(target.arena.hi_ned_m))
+    bounds = camera.normalized_bounds(params.image_margin_px)
+    R_rows = rot_z(yaw_rad).tolist()  # level at hover, yaw held
+    axis = [math.cos(yaw_rad), math.sin(yaw_rad), 0.0]
+    lo_f = np.array(geofence.lo_ned_m) + FENCE_MARGIN_M
+    hi_f = np.array(geofence.hi_ned_m) - FENCE_MARGIN_M
+
+    # HOLD: the vehicle stops from its velocity (first-order loop: it travels v tau more)
+    p_hold = floats3(np.clip(pursuer.p_ned_m + pursuer.v_ned_m_s * params.lead_tau_s, lo_f, hi_f))
+    t_hold = math.inf
+    for i in range(n):
+        if _in_view(camera, bounds, R_rows, path[i].tolist(), p_hold):
+            t_hold = float(times[i])
+            break
+
+    # PREDICT: the visual law on the prediction, the pursuer as the lead law's first-order loop
+    t_pred = math.inf
+    p = floats3(pursuer.p_ned_m)
+    v = floats3(pursuer.v_ned_m_s)
+    tau = max(params.lead_tau_s, dt)
+    k, off, vmax = params.gain_1_s, params.offset_m, params.vmax_axis_m_s
+    a_est = np.zeros(3) if est.a_ned_m_s2 is None else np.asarray(est.a_ned_m_s2, dtype=float)
+    for i in range(n):
+        ti = float(times[i])
+        decay = math.exp(-ti / plus.maneuver_tau_s)
+        est_i = replace(
+            est,
+            p_ned_m=path[i],
+            v_ned_m_s=est.v_ned_m_s + a_est * plus.maneuver_tau_s * (1.0 - decay),
+            a_ned_m_s2=a_est * decay,
+        )
+        vt = feedforward_velocity(est_i, params.law == "lead", params.lead_tau_s, params.lead_jerk_m_s3)
+        pt = path[i].tolist()
+        u = [vt[j] + k * (pt[j] - off * axis[j] - p[j]) for j in range(3)]
+        along = sum(u[j] * axis[j] for j in range(3))
+        if abs(along) > vmax:
+            ex = along - math.copysign(vmax, along)
+            u = [u[j] - ex * axis[j] for j in range(3)]
+        v = [v[j] + (u[j] - v[j]) * dt / tau for j in range(3)]
+        p = [min(max(p[j] + v[j] * dt, float(lo_f[j])), float(hi_f[j])) for j in range(3)]
+        if _in_view(camera, bounds, R_rows, pt, p):
+            t_pred = ti
+            break
+
+    # RECOVER: to the pose that sees the likely box
+    box = likely_box(est, target, plus.maneuver_tau_s, plus.likely_sigma, dt)
+    plan = plan_recovery(
+        box,
+        camera,
+        yaw_rad,
+        geofence,
+        pursuer.p_ned_m,
+        pursuer.v_ned_m_s,
+        t_recovery_s=T,
+        margin_px=params.recovery_margin_px,
+        fence_margin_m=FENCE_MARGIN_M,
+        v_max_m_s=params.pursuer_v_max_m_s,
+        a_max_m_s2=params.pursuer_a_max_m_s2,
+    )
+    t_rec = plan.time_to_reach_s if plan.recoverable else math.inf
+
+    options = []
+    if Action.PREDICT in allow:
+        options.append((t_pred, 0, Action.PREDICT))
+    if Action.HOLD in allow:
+        options.append((t_hold, 1, Action.HOLD))
+    if Action.RECOVER in allow:
+        options.append((t_rec, 2, Action.RECOVER))
+    finite = [o for o in options if math.isfinite(o[0])]
+    action = min(finite)[2] if finite else Action.RECOVER
+    return RecoveryDecision(
+        action=action,
+        t_predict_s=t_pred,
+        t_hold_s=t_hold,
+        t_recover_s=t_rec,
+        plan=plan,
+        unrecoverable=action is Action.RECOVER and not plan.recoverable,
+    )
+
+
+class SvtPlusTracker(Tracker):
+    """SVT's mode machine with SVT+'s loss decision. `decisions` lists every decision taken (for logs / tests);
+    `unrecoverable` counts recoveries flown to a pose that cannot recover the target within t_R."""
+
+    def __init__(
+        self,
+        params: TrackerParams,
+        target_model: TargetModelParams,
+        camera: CameraModel,
+        geofence: Geofence,
+        yaw_rad: float = 0.0,
+        marker_size_m: float = 0.16,
+        plus: SvtPlusParams | None = None,
+    ) -> None:
+        self.plus = plus or SvtPlusParams()
+        params = replace(params, vmax_axis_m_s=max(params.vmax_axis_m_s, self.plus.approach_v_max_m_s))
+        # one model of the target throughout: the filter's, the loss test's and the reach sets'
+        target_model = replace(target_model, a_max_m_s2=(self.plus.target_a_max_m_s2,) * 3)
+        super().__init__(params, target_model, camera, geofence, yaw_rad=yaw_rad, marker_size_m=marker_size_m)
+        self.decision: RecoveryDecision | None = None
+        self.decisions: list[RecoveryDecision] = []
+        self.unrecoverable = 0
+        self._deadline_s = math.inf
+        self._allow: frozenset[Action] = frozenset(Action)
+
+    def update(self, t_s: float, pursuer: PursuerState, estimate: TargetEstimate | None) -> TrackerOutput:
+        out = super().update(t_s, pursuer, estimate)
+        if self.mode not in (Mode.PREDICT, Mode.HOLD):
+            return out
+        valid = estimate is not None and estimate.is_finite()
+        switch = out.switch
+        if valid and t_s > self._deadline_s:
+            assert estimate is not None
+            switch = SwitchReason.PREDICTION_EXPIRED
+            # what failed is not tried again, and a prediction that failed once is not trusted again in this loss
+            dropped = Action.PREDICT if self.mode is Mode.PREDICT else Action.HOLD
+            self._allow = self._allow - {dropped, Action.PREDICT}
+            self._decide(t_s, pursuer, estimate)
+        if self.mode is Mode.PREDICT and valid:
+            assert estimate is not None
+            v = self._visual_command(t_s, pursuer, estimate)
+        elif self.mode is Mode.RECOVERY and self._plan is not None:
+            v = self._goto_command(pursuer, self._plan.pose_ned_m)
+        else:
+            v = np.zeros(3)
+        plan = self._plan if self.mode is Mode.RECOVERY else None
+        return TrackerOutput(v, self.mode, switch, plan, out.predicted_in_view)
+
+    def _lose(self, t_s: float, pursuer: PursuerState, estimate: TargetEstimate | None) -> None:
+        if estimate is None:
+            super()._lose(t_s, pursuer, None)
+            return
+        self._t_loss_s = t_s
+        self._loss_estimate = estimate
+        self._allow = frozenset(Action)
+        self._decide(t_s, pursuer, estimate)
+
+    def _decide(self, t_s: float, pursuer: PursuerState, estimate: TargetEstimate) -> None:
+        d = decide_recovery(
+            estimate, pursuer, self.p, self.tm, self.camera, self.geofence, self.yaw_rad, self.plus, allow=self._allow
+        )
+        self.decision = d
+        self.decisions.append(d)
+        if d.action is Action.RECOVER:
+            self._loss_estimate = estimate
+            self._plan = d.plan
+            self.recoveries += 1
+            self.unrecoverable += d.unrecoverable
+            self._deadline_s = math.inf
+            self._enter(Mode.RECOVERY, t_s)
+            return
+        self._plan = None
+        t_back = d.t_predict_s if d.action is Action.PREDICT else d.t_hold_s
+        self._deadline_s = t_s + t_back + self.plus.grace_s
+        self._enter(Mode.PREDICT if d.action is Action.PREDICT else Mode.HOLD, t_s)

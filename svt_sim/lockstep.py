@@ -22,6 +22,7 @@ from companion.core.envelope import VehicleEnvelope, envelope_from_params
 from companion.core.estimator import TargetEstimator, UpdateResult
 from companion.core.estimator_ca import SingerParams, SingerTargetEstimator
 from companion.core.geometry import CameraModel, Pose, default_camera
+from companion.core.lead import ESTIMATE_LAG_S
 from companion.core.metrics import compute_metrics
 from companion.core.observer import FullFrameSearch, MarkerObserver
 from companion.core.params import (
@@ -78,6 +79,8 @@ class SimConfig:
     shaper_a_max_m_s2: tuple[float, float, float] | None = None
     shaper_j_max_m_s3: tuple[float, float, float] | None = None
     svt_plus: SvtPlusParams = field(default_factory=SvtPlusParams)
+    # the lead law's horizon; None: the vehicle's velocity response + transport delay + the estimate's lag (lead.py)
+    lead_tau_s: float | None = None
     marker: MarkerParams = field(default_factory=MarkerParams)
     camera: CameraModel = field(default_factory=default_camera)
     camera_mode: str = "rendered"  # or "geometric"
@@ -198,7 +201,11 @@ def run_flight(cfg: SimConfig) -> FlightResult:
     tracker_params = replace(
         cfg.tracker,
         offset_m=cfg.offset_m,
-        lead_tau_s=pursuer_params.tau_v_s + pursuer_params.tau_att_s + pursuer_params.cmd_delay_s,
+        lead_tau_s=(
+            pursuer_params.tau_v_s + pursuer_params.cmd_delay_s + ESTIMATE_LAG_S
+            if cfg.lead_tau_s is None
+            else cfg.lead_tau_s
+        ),
         lead_jerk_m_s3=min(j_shaper),
         pursuer_a_max_m_s2=min(a_shaper),
     )
@@ -221,7 +228,12 @@ def run_flight(cfg: SimConfig) -> FlightResult:
             fence,
             yaw_rad=yaw,
             marker_size_m=cfg.marker.size_m,
-            plus=cfg.svt_plus,
+            plus=replace(
+                cfg.svt_plus,
+                v_max_h_m_s=cfg.safety.v_max_h_m_s,
+                v_max_up_m_s=cfg.safety.v_max_up_m_s,
+                v_max_down_m_s=cfg.safety.v_max_down_m_s,
+            ),
         )
         if tracker_params.kind == "svt-plus"
         else Tracker(tracker_params, cfg.target_model, cfg.camera, fence, yaw_rad=yaw, marker_size_m=cfg.marker.size_m)

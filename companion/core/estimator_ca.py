@@ -7,8 +7,8 @@ deviation sigma_m is tied to the target's maximum acceleration: sigma_m^2 = a_ma
 acceleration spread evenly over [-a_max, a_max]). The white noise w has spectral density 2 sigma_m^2 / tau_m. As
 tau_m grows the model tends to constant acceleration; as it shrinks, to constant velocity.
 
-Discretisation: F = expm(A dt) and Q by Van Loan's method (exact for the linear model), cached per dt like the CV
-filter. Gating, re-initialisation, out-of-order rejection and counters are the CV filter's (`TargetEstimator`), whose
+Discretisation: Singer's closed-form F and the exact Q integral by quadrature (`singer_fq`), cached per dt like the
+CV filter. Gating, re-initialisation, out-of-order rejection and counters are the CV filter's (`TargetEstimator`), whose
 update works for any state of the form [p, ...] measured through H = [I 0].
 """
 
@@ -20,7 +20,6 @@ from dataclasses import dataclass
 import numpy as np
 from filterpy.kalman import KalmanFilter
 from numpy.typing import NDArray
-from scipy.linalg import expm
 
 from companion.core.estimator import _CACHE_MAX, TargetEstimator
 from companion.core.params import EstimatorParams
@@ -46,24 +45,34 @@ class SingerParams:
             raise ValueError("Singer initial acceleration sigma must be > 0")
 
 
+_GL_X, _GL_W = np.polynomial.legendre.leggauss(8)
+
+
+def _singer_column(s_s: F64, alpha: float) -> F64:
+    """F(s)[:, 2] per axis: how an acceleration impulse at time 0 shows in [p, v, a] after s (rows: samples)."""
+    e = np.exp(-alpha * s_s)
+    return np.stack([(alpha * s_s - 1.0 + e) / alpha**2, (1.0 - e) / alpha, e], axis=-1)
+
+
 def singer_fq(dt_s: float, a_max_m_s2: tuple[float, float, float], tau_s: float) -> tuple[F64, F64]:
-    """Transition and process noise over dt for the 9-state [p, v, a] (axis-major blocks of 3), Van Loan."""
-    F = np.zeros((9, 9))
+    """Transition and process noise over dt for the 9-state [p, v, a] (blocks of 3 axes).
+
+    F is Singer's closed form; Q = integral over [0, dt] of q f(s) f(s)^T ds with f(s) = F(s)[:, 2] and
+    q = 2 sigma_m^2 / tau_m, by 8-point Gauss-Legendre quadrature (the integrand is smooth: exact to rounding for
+    the periods a tracker uses; tests/test_lead.py checks it against Van Loan's matrix exponential)."""
+    alpha = 1.0 / tau_s
+    e = math.exp(-alpha * dt_s)
+    F1 = np.array([[1.0, dt_s, (alpha * dt_s - 1.0 + e) / alpha**2], [0.0, 1.0, (1.0 - e) / alpha], [0.0, 0.0, e]])
+    s = 0.5 * dt_s * (_GL_X + 1.0)
+    f = _singer_column(s, alpha)
+    base = (f.T * (0.5 * dt_s * _GL_W)) @ f  # integral of f f^T
+    I3 = np.eye(3)
+    F = np.kron(F1, I3)
     Q = np.zeros((9, 9))
     for i, a_max in enumerate(a_max_m_s2):
-        A = np.array([[0.0, 1.0, 0.0], [0.0, 0.0, 1.0], [0.0, 0.0, -1.0 / tau_s]])
-        Qc = np.zeros((3, 3))
-        Qc[2, 2] = 2.0 * (a_max * a_max / 3.0) / tau_s
-        M = np.zeros((6, 6))
-        M[:3, :3] = -A
-        M[:3, 3:] = Qc
-        M[3:, 3:] = A.T
-        E = expm(M * dt_s)
-        Fi = E[3:, 3:].T
-        Qi = Fi @ E[:3, 3:]
+        q = 2.0 * (a_max * a_max / 3.0) / tau_s
         idx = [i, 3 + i, 6 + i]
-        F[np.ix_(idx, idx)] = Fi
-        Q[np.ix_(idx, idx)] = 0.5 * (Qi + Qi.T)
+        Q[np.ix_(idx, idx)] = q * base
     return F, Q
 
 

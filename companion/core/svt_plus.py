@@ -14,13 +14,16 @@ the image (margin `image_margin_px`), over the horizon t_R:
   pursuer's shortest time to the pose (Definition 1 (2)); a pose that does not bring that whole box into view or
   cannot be reached within t_R is not counted as recovering (time infinite) and is reported (`unrecoverable`).
 
-The rule: take the smallest predicted time; on ties prefer PREDICT, then HOLD (proximity is kept). RECOVER is chosen
-only when strictly sooner than holding, and PREDICT only when no later than holding: never worse than holding on
-the prediction. When no option brings the target back within t_R, recover anyway to the likely box (SVT's
-behaviour: it sees more of where the target can be than staying does) and report the pose as unrecoverable.
-A PREDICT or HOLD that runs past its predicted time by `grace_s` without a detection decides again on the newer
-prediction, without the option that failed and without PREDICT (a prediction that failed once is not trusted
-again in this loss), so a loss ends in RECOVERY / SEARCH / LOST as SVT's does. A detection returns to VISUAL as in SVT. The visual law's speed
+The rule: take the smallest predicted time; on ties prefer HOLD, then PREDICT. RECOVER and PREDICT are chosen only
+when strictly sooner than holding: never worse than holding on
+the prediction. When no option brings the target back within t_R, hold (the Baseline's choice) for t_R; if the
+target is still not back, recover to the likely box (SVT's behaviour: that sees more of where the target can be
+than staying does), and report the pose as unrecoverable when it is one (`RecoveryDecision.unrecoverable`, the
+record's `recoverable` field and the `unrecoverable_recoveries` counter): it is never flown silently.
+A PREDICT or HOLD that runs past its predicted time by `grace_s` (a HOLD for want of anything better: t_R) without
+a detection decides again on the newer prediction, without the option that failed and without PREDICT (a
+prediction that failed once is not trusted again in this loss), so a loss ends in RECOVERY / SEARCH / LOST as
+SVT's does. A detection returns to VISUAL as in SVT. The visual law's speed
 limit along the camera axis is raised to `approach_v_max_m_s`, so that the pursuer gets back to the offset.
 
 Pure: time, pursuer state and the estimate are passed in.
@@ -36,7 +39,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from .geometry import CameraModel, floats3, rot_z
-from .lead import feedforward_velocity
+from .lead import ESTIMATE_LAG_S, feedforward_velocity
 from .params import Geofence, TargetModelParams, TrackerParams
 from .reach import ReachBox, RecoveryPlan, plan_recovery
 from .tracker import FENCE_MARGIN_M, Tracker, TrackerOutput
@@ -60,6 +63,12 @@ class SvtPlusParams:
     # The target's maximum acceleration as SVT+ models it (the filter's process noise, the loss test's and the reach
     # sets' bound): the reference trajectories reach 3.9-4.3 m/s^2 at x3, beyond the paper's bound of 2 m/s^2.
     target_a_max_m_s2: float = 4.0
+    # Which options the decision may take (for ablations): all three by default
+    options: frozenset[Action] = frozenset({Action.PREDICT, Action.HOLD, Action.RECOVER})
+    # The speed limits the pursuer flies under (the safety filter's), for the PREDICT option's forward simulation
+    v_max_h_m_s: float = 3.0
+    v_max_up_m_s: float = 1.5
+    v_max_down_m_s: float = 1.0
     step_s: float = 0.05  # time step of the predictions
     grace_s: float = 0.3  # a PREDICT / HOLD this long past its predicted time without a detection decides again
     # The visual law's speed limit along the camera axis (the paper's vmax), raised so that the approach back to the
@@ -165,7 +174,7 @@ def decide_recovery(
     t_pred = math.inf
     p = floats3(pursuer.p_ned_m)
     v = floats3(pursuer.v_ned_m_s)
-    tau = max(params.lead_tau_s, dt)
+    tau = max(params.lead_tau_s - ESTIMATE_LAG_S, dt)  # the vehicle's own response
     k, off, vmax = params.gain_1_s, params.offset_m, params.vmax_axis_m_s
     a_est = np.zeros(3) if est.a_ned_m_s2 is None else np.asarray(est.a_ned_m_s2, dtype=float)
     for i in range(n):
@@ -184,6 +193,10 @@ def decide_recovery(
         if abs(along) > vmax:
             ex = along - math.copysign(vmax, along)
             u = [u[j] - ex * axis[j] for j in range(3)]
+        h = math.hypot(u[0], u[1])
+        if h > plus.v_max_h_m_s:
+            u[0], u[1] = u[0] * plus.v_max_h_m_s / h, u[1] * plus.v_max_h_m_s / h
+        u[2] = min(max(u[2], -plus.v_max_up_m_s), plus.v_max_down_m_s)
         v = [v[j] + (u[j] - v[j]) * dt / tau for j in range(3)]
         p = [min(max(p[j] + v[j] * dt, float(lo_f[j])), float(hi_f[j])) for j in range(3)]
         if _in_view(camera, bounds, R_rows, pt, p):
@@ -209,13 +222,16 @@ def decide_recovery(
 
     options = []
     if Action.PREDICT in allow:
-        options.append((t_pred, 0, Action.PREDICT))
+        options.append((t_pred, 1, Action.PREDICT))
     if Action.HOLD in allow:
-        options.append((t_hold, 1, Action.HOLD))
+        options.append((t_hold, 0, Action.HOLD))
     if Action.RECOVER in allow:
         options.append((t_rec, 2, Action.RECOVER))
     finite = [o for o in options if math.isfinite(o[0])]
-    action = min(finite)[2] if finite else Action.RECOVER
+    if finite:
+        action = min(finite)[2]
+    else:  # nothing is predicted to bring it back within t_R: hold (the Baseline) while that is still allowed
+        action = Action.HOLD if Action.HOLD in allow else Action.RECOVER
     return RecoveryDecision(
         action=action,
         t_predict_s=t_pred,
@@ -242,14 +258,12 @@ class SvtPlusTracker(Tracker):
     ) -> None:
         self.plus = plus or SvtPlusParams()
         params = replace(params, vmax_axis_m_s=max(params.vmax_axis_m_s, self.plus.approach_v_max_m_s))
-        # one model of the target throughout: the filter's, the loss test's and the reach sets'
-        target_model = replace(target_model, a_max_m_s2=(self.plus.target_a_max_m_s2,) * 3)
         super().__init__(params, target_model, camera, geofence, yaw_rad=yaw_rad, marker_size_m=marker_size_m)
         self.decision: RecoveryDecision | None = None
         self.decisions: list[RecoveryDecision] = []
         self.unrecoverable = 0
         self._deadline_s = math.inf
-        self._allow: frozenset[Action] = frozenset(Action)
+        self._allow: frozenset[Action] = self.plus.options
 
     def update(self, t_s: float, pursuer: PursuerState, estimate: TargetEstimate | None) -> TrackerOutput:
         out = super().update(t_s, pursuer, estimate)
@@ -280,7 +294,7 @@ class SvtPlusTracker(Tracker):
             return
         self._t_loss_s = t_s
         self._loss_estimate = estimate
-        self._allow = frozenset(Action)
+        self._allow = self.plus.options
         self._decide(t_s, pursuer, estimate)
 
     def _decide(self, t_s: float, pursuer: PursuerState, estimate: TargetEstimate) -> None:
@@ -299,5 +313,7 @@ class SvtPlusTracker(Tracker):
             return
         self._plan = None
         t_back = d.t_predict_s if d.action is Action.PREDICT else d.t_hold_s
+        if not math.isfinite(t_back):  # a hold for want of anything better lasts t_R
+            t_back = self.tm.t_recovery_s
         self._deadline_s = t_s + t_back + self.plus.grace_s
         self._enter(Mode.PREDICT if d.action is Action.PREDICT else Mode.HOLD, t_s)

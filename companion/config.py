@@ -27,6 +27,8 @@ from pathlib import Path
 from typing import Any
 
 from companion.core.params import (
+    TRACKER_KINDS,
+    VISUAL_LAWS,
     EstimatorParams,
     Geofence,
     MarkerParams,
@@ -251,7 +253,10 @@ _CORE_LIMITS: dict[type, dict[str, Limit]] = {
         "size_m": Limit(lo=0.01, hi=5.0),
     },
     TrackerParams: {
-        "kind": Limit(choices=("svt", "baseline")),
+        "kind": Limit(choices=TRACKER_KINDS),
+        "visual_law": Limit(choices=VISUAL_LAWS),
+        "lead_tau_s": Limit(lo=0.0, hi=5.0),
+        "lead_jerk_m_s3": Limit(lo=0.0, lo_open=True, hi=500.0),
         "offset_m": Limit(lo=0.0, lo_open=True, hi=20.0),
         "vmax_axis_m_s": Limit(lo=0.0, lo_open=True, hi=20.0),
         "gain_1_s": Limit(lo=0.0, lo_open=True, hi=20.0),

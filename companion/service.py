@@ -43,12 +43,12 @@ from companion.adapters.mqtt_bridge import Event, EventKind, MqttBridge, StatusS
 from companion.adapters.sdnotify import NotifyEnv, SdNotifier, TickRateGate
 from companion.commands import Command, CommandError, CommandKind, apply_set
 from companion.config import CompanionConfig
-from companion.core.estimator import TargetEstimator, UpdateResult
+from companion.core.estimator import UpdateResult
 from companion.core.geometry import CameraModel, Pose, rot_y
 from companion.core.observer import FullFrameSearch, MarkerObserver
 from companion.core.safety import SafetyFilter
 from companion.core.shaper import VelocityShaper
-from companion.core.tracker import Tracker
+from companion.core.trackers import make_estimator, make_tracker
 from companion.core.types import Mode, PursuerState, TargetEstimate, TargetObservation, TickRecord
 from companion.flightlog import FlightLogWriter
 from companion.supervisor import Action, State, Supervisor, Trigger
@@ -191,8 +191,8 @@ class Service:
         # (docs/perception.md)
         self.observer = MarkerObserver(self.camera, cfg.marker, use_roi=True, full_frame=FullFrameSearch.BUDGETED)
         self.perception = Perception(self.source, self.observer, self.link)
-        self.estimator = TargetEstimator(cfg.estimator)
-        self.tracker = Tracker(
+        self.estimator = make_estimator(cfg.estimator, cfg.tracker)
+        self.tracker = make_tracker(
             cfg.tracker, cfg.target_model, self.camera, cfg.safety.geofence, marker_size_m=cfg.marker.size_m
         )
         self.safety = SafetyFilter(cfg.safety)
@@ -280,7 +280,7 @@ class Service:
             elif action is Action.START_OFFBOARD:
                 st = link.latest_pose()
                 self._yaw_rad = st.yaw_rad if st is not None else 0.0
-                self.tracker = Tracker(
+                self.tracker = make_tracker(
                     self.tracker.p,
                     self.tracker.tm,
                     self.camera,

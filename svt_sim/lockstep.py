@@ -19,8 +19,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from companion.core.envelope import VehicleEnvelope, envelope_from_params
-from companion.core.estimator import TargetEstimator, UpdateResult
-from companion.core.estimator_ca import SingerParams, SingerTargetEstimator
+from companion.core.estimator import UpdateResult
 from companion.core.geometry import CameraModel, Pose, default_camera
 from companion.core.lead import ESTIMATE_LAG_S
 from companion.core.metrics import compute_metrics
@@ -36,8 +35,8 @@ from companion.core.params import (
 )
 from companion.core.safety import SafetyFilter
 from companion.core.shaper import VelocityShaper
-from companion.core.svt_plus import SvtPlusParams, SvtPlusTracker
-from companion.core.tracker import Tracker
+from companion.core.svt_plus import SvtPlusParams
+from companion.core.trackers import make_estimator, make_tracker
 from companion.core.types import Mode, TickRecord
 from svt_world.camera import CameraSimParams, ExposureMotion, GeometricCamera, RenderedCamera
 from svt_world.dynamics import PursuerParams, PursuerSim
@@ -213,30 +212,15 @@ def run_flight(cfg: SimConfig) -> FlightResult:
     rng = np.random.default_rng(cfg.seed)
 
     pursuer = PursuerSim(pursuer_params, p0, yaw_rad=yaw)
-    estimator: TargetEstimator = (
-        SingerTargetEstimator(
-            cfg.estimator, SingerParams((cfg.svt_plus.target_a_max_m_s2,) * 3, cfg.svt_plus.maneuver_tau_s)
-        )
-        if tracker_params.law == "lead"
-        else TargetEstimator(cfg.estimator)
+    plus = replace(
+        cfg.svt_plus,
+        v_max_h_m_s=cfg.safety.v_max_h_m_s,
+        v_max_up_m_s=cfg.safety.v_max_up_m_s,
+        v_max_down_m_s=cfg.safety.v_max_down_m_s,
     )
-    tracker = (
-        SvtPlusTracker(
-            tracker_params,
-            cfg.target_model,
-            cfg.camera,
-            fence,
-            yaw_rad=yaw,
-            marker_size_m=cfg.marker.size_m,
-            plus=replace(
-                cfg.svt_plus,
-                v_max_h_m_s=cfg.safety.v_max_h_m_s,
-                v_max_up_m_s=cfg.safety.v_max_up_m_s,
-                v_max_down_m_s=cfg.safety.v_max_down_m_s,
-            ),
-        )
-        if tracker_params.kind == "svt-plus"
-        else Tracker(tracker_params, cfg.target_model, cfg.camera, fence, yaw_rad=yaw, marker_size_m=cfg.marker.size_m)
+    estimator = make_estimator(cfg.estimator, tracker_params, plus)
+    tracker = make_tracker(
+        tracker_params, cfg.target_model, cfg.camera, fence, yaw_rad=yaw, marker_size_m=cfg.marker.size_m, plus=plus
     )
     safety = SafetyFilter(cfg.safety)
     shaper = VelocityShaper(ShaperParams(dt_ctrl, a_shaper, j_shaper))

@@ -174,7 +174,8 @@ def _human(s: dict[str, Any]) -> str:
         return "n/a" if v is None or (isinstance(v, float) and not math.isfinite(v)) else format(v, fmt)
 
     return (
-        f"{s['scenario']} {s['tracker']} ({s['visual_law']} law) x{s['speed_scale']:g} seed {s['seed']} ({s['camera']} camera)\n"
+        f"{s['scenario']} {s['tracker']} ({s['visual_law']} law) x{s['speed_scale']:g} seed {s['seed']} "
+        f"({s['camera']} camera)\n"
         f"  AE {f(s.get('ae_m'), '.3f')} m   FTV {100 * s['ftv']:.1f} %   tau_as {f(s.get('tau_as_s'), '.2f')} s   "
         f"d_max {f(s.get('d_max_m'), '.2f')} m\n"
         f"  switches {s['switches']}   loss episodes {s['loss_episodes']}   geofence violations "
@@ -197,7 +198,12 @@ def main(argv: list[str] | None = None) -> int:
     table.add_argument("--camera", default="rendered", help="rendered or geometric")
     table.add_argument("--duration", type=float, default=60.0)
     table.add_argument("--jobs", type=int, default=0, help="worker processes (default: all cores)")
-    table.add_argument("--only", help="comma-separated subset: I,II,III,IV,stress,arms")
+    table.add_argument("--only", help="comma-separated subset: I,II,III,IV,stress,arms,ablation")
+    table.add_argument(
+        "--scheduler",
+        metavar="ADDRESS",
+        help="run the flights on a Dask distributed cluster (e.g. tcp://host:8786) instead of local processes",
+    )
     table.add_argument("--no-roi", action="store_true", help="full-frame marker detection on every frame")
     table.add_argument(
         "--full-frame-search",

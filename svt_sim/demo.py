@@ -1,8 +1,9 @@
 """`make demo`: the main job. A 60 s Ellip-1.0 flight of the full stack in real time -- the mock autopilot with its
 world and rendered camera, the companion service against it over MAVLink, and a local Mosquitto if one is installed
--- then the same flight in the lockstep simulator, the metrics of both side by side, and the plot.
+-- with SVT+ and the target played 2.5x faster, so that it is lost and recovered; then the same trajectory in the
+lockstep simulator with SVT+, the paper's SVT and the Baseline, the metrics side by side, and the plot.
 
-    python -m svt_sim.demo [--duration 60] [--scenario ellip] [--offset 1.0] [--tracker svt] [--speed-scale 1]
+    python -m svt_sim.demo [--duration 60] [--scenario ellip] [--offset 1.0] [--tracker svt-plus] [--speed-scale 2.5]
 """
 
 from __future__ import annotations
@@ -13,7 +14,7 @@ import sys
 from pathlib import Path
 from typing import Any
 
-from companion.core.params import TrackerParams
+from companion.core.params import TRACKER_KINDS, TrackerParams
 from companion.plot import plot_run
 from svt_world.scenarios import SCENARIOS
 
@@ -30,8 +31,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--duration", type=float, default=60.0)
     p.add_argument("--scenario", default="ellip", choices=SCENARIOS)
     p.add_argument("--offset", type=float, default=1.0)
-    p.add_argument("--tracker", default="svt", choices=("svt", "baseline"))
-    p.add_argument("--speed-scale", type=float, default=1.0)
+    p.add_argument("--tracker", default="svt-plus", choices=TRACKER_KINDS)
+    p.add_argument("--speed-scale", type=float, default=2.5)
     p.add_argument("--out", type=Path, default=Path("out"))
     a = p.parse_args(argv)
     if not (a.duration > 0 and a.offset > 0 and a.speed_scale > 0):
@@ -56,35 +57,39 @@ def main(argv: list[str] | None = None) -> int:
     except (RuntimeError, TimeoutError) as e:
         print(f"svt-demo: error: {e}", file=sys.stderr)
         return 1
-    print("lockstep simulator, same flight ...", flush=True)
-    ls = run_flight(
-        SimConfig(
-            scenario=a.scenario,
-            offset_m=a.offset,
-            speed_scale=a.speed_scale,
-            tracker=TrackerParams(kind=a.tracker, offset_m=a.offset),
-            duration_s=a.duration,
-        )
-    )
+    print("lockstep simulator, the same trajectory with each tracker ...", flush=True)
+    kinds = [a.tracker] + [k for k in ("svt-plus", "svt", "baseline") if k != a.tracker]
+    sims = {
+        k: run_flight(
+            SimConfig(
+                scenario=a.scenario,
+                offset_m=a.offset,
+                speed_scale=a.speed_scale,
+                tracker=TrackerParams(kind=k, offset_m=a.offset),
+                duration_s=a.duration,
+            )
+        ).metrics
+        for k in kinds
+    }
     plot_path = out / "demo.png"
     plot_run(fs.ticks, plot_path, title=f"{name}: full stack (mock autopilot + svt-companion)")
-    m, s = fs.metrics, ls.metrics
+    cols = [("full stack", fs.metrics)] + [(f"svt-sim {k}", m) for k, m in sims.items()]
+
+    def ftv(m: dict[str, Any]) -> str:
+        return _f(100 * m["ftv"], ".1f") + " %" if m.get("ftv") is not None else "n/a"
+
     rows = [
-        ("AE (m)", _f(m.get("ae_m"), ".3f"), _f(s.get("ae_m"), ".3f")),
-        (
-            "FTV",
-            _f(100 * m["ftv"], ".1f") + " %" if m.get("ftv") is not None else "n/a",
-            _f(100 * s["ftv"], ".1f") + " %" if s.get("ftv") is not None else "n/a",
-        ),
-        ("loss episodes", str(m.get("loss_episodes")), str(s.get("loss_episodes"))),
-        ("switches", str(m.get("switches")), str(s.get("switches"))),
-        ("tau_as (s)", _f(m.get("tau_as_s"), ".2f"), _f(s.get("tau_as_s"), ".2f")),
-        ("d_max (m)", _f(m.get("d_max_m"), ".2f"), _f(s.get("d_max_m"), ".2f")),
+        ("AE (m)", [_f(m.get("ae_m"), ".3f") for _, m in cols]),
+        ("FTV", [ftv(m) for _, m in cols]),
+        ("loss episodes", [str(m.get("loss_episodes")) for _, m in cols]),
+        ("switches", [str(m.get("switches")) for _, m in cols]),
+        ("tau_as (s)", [_f(m.get("tau_as_s"), ".2f") for _, m in cols]),
+        ("d_max (m)", [_f(m.get("d_max_m"), ".2f") for _, m in cols]),
     ]
     print(f"\n{name}, {a.duration:g} s")
-    print(f"{'':16s}{'full stack':>14s}{'svt-sim':>14s}")
-    for r in rows:
-        print(f"{r[0]:16s}{r[1]:>14s}{r[2]:>14s}")
+    print(f"{'':16s}" + "".join(f"{c:>20s}" for c, _ in cols))
+    for label, vals in rows:
+        print(f"{label:16s}" + "".join(f"{v:>20s}" for v in vals))
     sp = fs.setpoints
     lat = fs.service_summary.get("frame_to_setpoint_ms", {})
     print(

@@ -41,7 +41,7 @@ from companion.core.types import PursuerState
 from svt_world.camera import ExposureMotion, RenderedCamera
 
 from . import lockstep
-from .lockstep import SimConfig, run_flight
+from .lockstep import SimConfig, run_flight, shaper_limits
 from .machine import cpu_name
 
 __all__ = [
@@ -156,7 +156,7 @@ class _Pipeline:
         self.estimator = TargetEstimator(cfg.estimator)
         self.tracker = Tracker(replace(cfg.tracker, offset_m=cfg.offset_m), cfg.target_model, cfg.camera, fence)
         self.safety = SafetyFilter(cfg.safety)
-        self.shaper = VelocityShaper(ShaperParams(dt, cfg.shaper_a_max_m_s2, cfg.shaper_j_max_m_s3))
+        self.shaper = VelocityShaper(ShaperParams(dt, *shaper_limits(cfg)))
 
     def step(self, t_c: float, img: U8, pose: Pose, v_pursuer: F64) -> F64 | None:
         """One frame; returns the corners found (full-image px) or None."""

@@ -171,6 +171,14 @@ def _lowered(
     return (float(wanted[0]), float(wanted[1]), float(wanted[2]))
 
 
+def shaper_limits(cfg: SimConfig) -> tuple[tuple[float, float, float], tuple[float, float, float]]:
+    """The shaper's (a_max, j_max): the envelope's, lowered where the configuration asks."""
+    return (
+        _lowered(cfg.envelope.shaper_a_max_m_s2, cfg.shaper_a_max_m_s2, "shaper a_max"),
+        _lowered(cfg.envelope.shaper_j_max_m_s3, cfg.shaper_j_max_m_s3, "shaper j_max"),
+    )
+
+
 def run_flight(cfg: SimConfig) -> FlightResult:
     """One closed-loop flight. Raises ValueError (one line) for bad input."""
     wall0 = time.perf_counter()
@@ -186,8 +194,7 @@ def run_flight(cfg: SimConfig) -> FlightResult:
             "(target(0) - offset)"
         )
     env = cfg.envelope
-    a_shaper = _lowered(env.shaper_a_max_m_s2, cfg.shaper_a_max_m_s2, "shaper a_max")
-    j_shaper = _lowered(env.shaper_j_max_m_s3, cfg.shaper_j_max_m_s3, "shaper j_max")
+    a_shaper, j_shaper = shaper_limits(cfg)
     pursuer_params = replace(
         cfg.pursuer,
         a_max_h_m_s2=env.a_max_h_m_s2,

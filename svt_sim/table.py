@@ -14,13 +14,14 @@ import os
 import platform
 import sys
 import time
-from collections.abc import Iterable
+from collections.abc import Iterable, Iterator
 from concurrent.futures import ProcessPoolExecutor, as_completed
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 import numpy as np
+from tqdm import tqdm
 
 from companion.core.observer import FullFrameSearch
 from companion.core.params import TargetModelParams, TrackerParams
@@ -52,7 +53,7 @@ SCEN = [("ellip", 1.0), ("ellip", 1.5), ("ellip", 2.0), ("slem", 1.0), ("slem", 
 STRESS_SCEN = [("ellip", 1.0), ("slem", 1.0), ("ellip", 1.5), ("slem", 1.5)]
 STRESS_SPEEDS = (1.0, 2.0, 3.0)
 T2_VMAX = (0.1, 0.5, 1.0)
-TABLES = ("I", "II", "III", "IV", "stress", "arms")
+TABLES = ("I", "II", "III", "IV", "stress", "arms", "ablation")
 T3_TR = (0.75, 1.5, 2.5)
 # At the paper's speed our simulated pursuer never loses the target (Table I), so vmax, t_R and the recovery have
 # nothing to act on; Tables II-IV play the target faster, where recoveries happen.
@@ -91,7 +92,10 @@ class Cell:
         return f"{'Ellip' if self.scenario == 'ellip' else 'SLem'}-{self.offset_m:.1f}"
 
 
-def _run_one(job: tuple[Cell, int, str, float, bool, str]) -> dict[str, Any]:
+Job = tuple["Cell", int, str, float, bool, str]
+
+
+def _run_one(job: Job) -> dict[str, Any]:
     import cv2
 
     cv2.setNumThreads(1)  # one core per worker process
@@ -137,6 +141,7 @@ def _cells(only: set[str]) -> list[Cell]:
         ]
     if "arms" in only:
         cells += [Cell(s, o, tr, speed_scale=x, law=law) for s, o in SCEN for x in ARM_SPEEDS for tr, law in ARMS]
+    if "ablation" in only:
         cells += [
             Cell(s, o, tr, speed_scale=x, law=law)
             for s, o in SCEN
@@ -163,16 +168,39 @@ def _machine() -> str:
     return f"{cpu_name()}, {os.cpu_count()} cores, Python {py}, {system}"
 
 
-def _progress(done: int, total: int, t0: float) -> None:
-    w = 30
-    k = int(w * done / total)
-    eta = (time.monotonic() - t0) / max(done, 1) * (total - done)
-    sys.stderr.write(f"\r[{'#' * k}{'.' * (w - k)}] {done}/{total} runs, ~{eta:.0f} s left ")
-    sys.stderr.flush()
+def _run_local(jobs: list[Job], n_workers: int) -> Iterator[dict[str, Any]]:
+    with ProcessPoolExecutor(max_workers=n_workers) as pool:
+        futs = [pool.submit(_run_one, j) for j in jobs]
+        for fut in as_completed(futs):
+            yield fut.result()
+
+
+def _run_dask(jobs: list[Job], address: str) -> Iterator[dict[str, Any]]:
+    """The same jobs on a Dask distributed cluster; its workers need this package installed (pip install
+    '.[cluster]'). Every job carries its own seed, so the results equal a local run's."""
+    try:
+        from distributed import Client
+        from distributed import as_completed as dask_completed
+    except ImportError:
+        raise TableError("--scheduler needs the 'distributed' package: pip install '.[cluster]'") from None
+    try:
+        client = Client(address, timeout="20s")
+    except (OSError, TimeoutError, ValueError) as e:
+        raise TableError(f"cannot reach the Dask scheduler at {address!r}: {e}") from None
+    try:
+        futs = client.map(_run_one, jobs, pure=False)
+        for fut in dask_completed(futs):
+            yield fut.result()
+    finally:
+        client.close()
+
+
+class TableError(Exception):
+    """Bad input or an unreachable cluster: printed as one line, exit code 2."""
 
 
 def run_tables(a: argparse.Namespace) -> int:
-    only = set((a.only or "I,II,III,IV,stress,arms").split(","))
+    only = set((a.only or ",".join(TABLES)).split(","))
     unknown = only - set(TABLES)
     if unknown:
         print(f"svt-sim: error: unknown table(s) {', '.join(sorted(unknown))} ({', '.join(TABLES)})", file=sys.stderr)
@@ -188,22 +216,26 @@ def run_tables(a: argparse.Namespace) -> int:
     full_frame = getattr(a, "full_frame_search", "budgeted")
     jobs = [(c, seed, a.camera, a.duration, use_roi, full_frame) for c in cells for seed in range(a.runs)]
     n_workers = a.jobs or os.cpu_count() or 1
+    scheduler = getattr(a, "scheduler", None)
     results: dict[Cell, list[dict[str, Any]]] = {c: [] for c in cells}
     t0 = time.monotonic()
-    with ProcessPoolExecutor(max_workers=n_workers) as pool:
-        futs = [pool.submit(_run_one, j) for j in jobs]
-        for i, fut in enumerate(as_completed(futs), start=1):
-            r = fut.result()
+    stream = _run_dask(jobs, scheduler) if scheduler else _run_local(jobs, n_workers)
+    try:
+        for r in tqdm(stream, total=len(jobs), unit="run", file=sys.stderr):
             results[Cell(**r["cell"])].append(r)
-            _progress(i, len(jobs), t0)
-    sys.stderr.write("\n")
+    except TableError as e:
+        print(f"svt-sim: error: {e}", file=sys.stderr)
+        return 2
+    for rs in results.values():
+        rs.sort(key=lambda r: r["seed"])  # completion order differs between runs; the stored order does not
     elapsed = time.monotonic() - t0
+    where = f"on the Dask cluster at {scheduler}" if scheduler else f"with {n_workers} worker processes"
     a.out.mkdir(parents=True, exist_ok=True)
     cmd = "svt-sim table " + " ".join(sys.argv[2:]) if len(sys.argv) > 2 else "svt-sim table"
     header = (
         f"Generated by `{cmd}` ({a.runs} seeds per cell, {a.camera} camera, "
         f"{f'ROI ({full_frame} fallback)' if use_roi else 'full-frame'} marker detection, {a.duration:g} s flights) "
-        f"on {_machine()}, {elapsed / 60:.1f} min with {n_workers} worker processes.\n"
+        f"on {_machine()}, {elapsed / 60:.1f} min {where}.\n"
     )
     md = [header]
     md += _table_sections(results, only)
@@ -327,7 +359,7 @@ def _table_sections(results: dict[Cell, list[dict[str, Any]]], only: set[str]) -
                     f"{_f(fs, '.1f')}% | {_f(fb, '.1f')}% | {_f(fs - fb, '+.1f')} |"
                 )
         out.append("")
-    if "arms" in only:
+    if "arms" in only or "ablation" in only:
         out += _arms_section(results)
     viol = sum(r.get("geofence_violations", 0) for rs in results.values() for r in rs)
     out.append(f"Geofence violations over all {sum(len(v) for v in results.values())} runs: {viol}.")
@@ -387,11 +419,11 @@ def _arms_section(results: dict[Cell, list[dict[str, Any]]]) -> list[str]:
             "|---|---|" + "---|" * len(arms),
         ]
         for s, o, x in abl:
-            row = []
+            cols: list[str] = []
             for tr, law in arms:
                 rs = _get(results, Cell(s, o, tr, speed_scale=x, law=law))
-                row.append(f"{_f(_mean(rs, 'ae_m'))} / {_f(100 * _mean(rs, 'ftv'), '.1f')}%")
-            out.append(f"| {Cell(s, o).name} | x{x:g} | " + " | ".join(row) + " |")
+                cols.append(f"{_f(_mean(rs, 'ae_m'))} / {_f(100 * _mean(rs, 'ftv'), '.1f')}%")
+            out.append(f"| {Cell(s, o).name} | x{x:g} | " + " | ".join(cols) + " |")
         out.append("")
     unrec = sum(r.get("unrecoverable_recoveries", 0) for rs in results.values() for r in rs)
     out.append(f"Recoveries flown to a pose reported unrecoverable within t_R (all arms): {unrec}.")

@@ -78,7 +78,7 @@ def test_the_singer_filter_estimates_a_constant_acceleration():
         f.update(TargetObservation(t, p, 1.0, det))
     est = f.estimate(4.0)
     assert est is not None and est.a_ned_m_s2 is not None
-    p, v, a = target(4.0)
+    _, v, _ = target(4.0)
     assert est.a_ned_m_s2[1] == pytest.approx(A_EAST, abs=0.05)
     assert est.v_ned_m_s[1] == pytest.approx(v[1], abs=0.02)
     assert est.P_a is not None and est.P.shape == (6, 6)

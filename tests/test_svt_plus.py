@@ -137,6 +137,7 @@ def test_a_prediction_that_does_not_come_true_is_not_trusted_again():
         tr.notify_frame(t, False)
         out = tr.update(t, AT_REST, e)
     assert out.mode is Mode.PREDICT
+    assert tr.decision is not None
     deadline = 0.06 + tr.decision.t_predict_s + tr.plus.grace_s
     # WHEN the predicted time and the grace pass without a detection
     t = deadline + 0.02

@@ -4,8 +4,8 @@ Definitions (each tick stands for the time until the next one; the last tick for
 - V(t) = |(p_target - p_pursuer) - offset|, with the ground-truth target where the record has it, else the estimate.
 - ae_m: time mean of V over the ticks where V is known.
 - ftv: sum(frames_detected) / sum(frames).
-- Stable mode: Mode.VISUAL. Loss episode: a run of RECOVERY / SEARCH / LOST / HOLD / PREDICT ticks entered from VISUAL; it is
-  reacquired when it ends in VISUAL. (IDLE is "never seen yet", neither stable nor a loss.)
+- Stable mode: Mode.VISUAL. Loss episode: a run of RECOVERY / SEARCH / LOST / HOLD / PREDICT ticks entered from
+  VISUAL; it is reacquired when it ends in VISUAL. (IDLE is "never seen yet", neither stable nor a loss.)
 - k: the switches from a loss episode back into VISUAL. tau_as_s = T_s / (k - 1) with T_s the time in VISUAL (the
   paper's N0 = 1). With k <= 1 the definition bounds nothing: tau_as_s is None, meaning infinite.
 - d_max_m: per loss episode, max |x(t) - x(t_start)| of the pursuer's coordinate x along the offset direction (north

@@ -156,7 +156,7 @@ class TrackerParams:
     # The visual law (companion/core/lead.py): "paper" feeds the target's velocity forward; "lead" also feeds its
     # acceleration over the loop's delay. None: the kind's default (lead for svt-plus, paper otherwise).
     visual_law: str | None = None
-    # the lead horizon: vehicle velocity response 0.3 s + setpoint transport 0.02 s + the estimate's lag 0.33 s (lead.py)
+    # the lead horizon: vehicle velocity response 0.3 s + setpoint transport 0.02 s + the estimate's lag 0.33 s
     lead_tau_s: float = 0.65
     lead_jerk_m_s3: float = 20.0  # the shaper's jerk limit (its ramp lag is part of the delay)
     offset_m: float = 1.0  # wanted distance to the target along the camera axis

@@ -150,8 +150,8 @@ def decide_recovery(
     """The decision at a loss (see the module docstring). Pure."""
     T = target.t_recovery_s
     dt = plus.step_s
-    n = max(1, int(math.ceil(T / dt)))
-    times = np.arange(1, n + 1) * dt
+    n = max(1, math.ceil(T / dt))
+    times = np.arange(1, n + 1, dtype=np.float64) * dt
     path = _target_path(est, plus.maneuver_tau_s, times)
     path[:, 2] = np.minimum(path[:, 2], 0.0)  # not below the ground
     if target.arena is not None:
@@ -228,10 +228,9 @@ def decide_recovery(
     if Action.RECOVER in allow:
         options.append((t_rec, 2, Action.RECOVER))
     finite = [o for o in options if math.isfinite(o[0])]
-    if finite:
-        action = min(finite)[2]
-    else:  # nothing is predicted to bring it back within t_R: hold (the Baseline) while that is still allowed
-        action = Action.HOLD if Action.HOLD in allow else Action.RECOVER
+    # nothing predicted to bring it back within t_R: hold (the Baseline's choice) while that is still allowed
+    fallback = Action.HOLD if Action.HOLD in allow else Action.RECOVER
+    action = min(finite)[2] if finite else fallback
     return RecoveryDecision(
         action=action,
         t_predict_s=t_pred,

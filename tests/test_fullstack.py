@@ -81,3 +81,19 @@ def test_full_stack_flight_tracks_like_the_lockstep_simulator(tmp_path: Path) ->
     assert fs.service_exit == 0, log_tail
     final = fs.extra["mock_final"]
     assert final["landed"] == "ON_GROUND" and final["p_ned_m"][2] > -0.1, final
+
+
+def test_full_stack_flies_svt_plus(tmp_path: Path) -> None:
+    """SVT+ as the service's `tracker.kind`, 20 s of Ellip-1.0 at the paper's speed: the service tracks with it (its
+    modes on MQTT are SVT+'s) about as the lockstep simulator's SVT+ does (same tolerance as above). The service's
+    shaper still has its configured limits, the simulator's the vehicle envelope: at x1 that changes little."""
+    duration = 20.0
+    fs = run_fullstack(FullStackConfig(tracker="svt-plus", duration_s=duration, out_dir=tmp_path / "fs", mqtt=True))
+    assert set(fs.extra["modes"]) == {"OFFBOARD"}
+    tracking = [s for s in fs.status if s["state"] == "tracking"]
+    assert tracking and sum(s["mode"] == "visual" for s in tracking) > 0.9 * len(tracking)
+    sim = run_flight(SimConfig(tracker=TrackerParams(kind="svt-plus", offset_m=1.0), duration_s=duration))
+    ae, ae_sim = fs.metrics["ae_m"], sim.metrics["ae_m"]
+    print(f"\nSVT+ full stack AE {ae:.3f} m FTV {fs.metrics['ftv']:.3f}; svt-sim AE {ae_sim:.3f} m")
+    assert abs(ae - ae_sim) <= max(0.08, 0.5 * ae_sim), (ae, ae_sim)
+    assert abs(fs.metrics["ftv"] - sim.metrics["ftv"]) <= 0.05

@@ -194,23 +194,13 @@ class TargetEstimator:
 
     # -- internals ---------------------------------------------------------------------------------------------------
 
-    def _initialise(self, z: F64, sigma_m: float, t_s: float) -> None:
-        self._kf.x = np.concatenate([z, np.zeros(3)]).reshape(6, 1)
+    def _initial_state(self, z: F64, sigma_m: float) -> tuple[F64, F64]:
+        """The state and covariance a first detection starts from (the Singer filter adds the acceleration)."""
         vs = self._params.init_vel_sigma_m_s
-        self._kf.P = np.diag([sigma_m**2] * 3 + [vs**2] * 3)
-        self._initialised = True
-        self._t_s = t_s
-        self._t_last_update_s = t_s
-        self._gate_streak = 0
+        return np.concatenate([z, np.zeros(3)]).reshape(6, 1), np.diag([sigma_m**2] * 3 + [vs**2] * 3)
 
-    def _fq(self, dt: float) -> tuple[F64, F64]:
-        # Keyed by whole microseconds: float time makes equal periods differ in the last bits, and a 0.5 us error
-        # in dt is far below anything the model resolves.
-        key = round(dt * 1e6)
-        cached = self._fq_cache.get(key)
-        if cached is not None:
-            return cached
-        dt = key * 1e-6
+    def _model_fq(self, dt: float) -> tuple[F64, F64]:
+        """The model's transition and process noise over dt (uncached)."""
         F = np.eye(6)
         F[0:3, 3:6] = np.eye(3) * dt
         # Piecewise-constant white acceleration: G = [dt^2/2, dt] per axis, Q = G G^T sigma_a^2.
@@ -223,6 +213,23 @@ class TargetEstimator:
         Q[0:3, 3:6] = np.eye(3) * q_pv
         Q[3:6, 0:3] = np.eye(3) * q_pv
         Q[3:6, 3:6] = np.eye(3) * q_vv
+        return F, Q
+
+    def _initialise(self, z: F64, sigma_m: float, t_s: float) -> None:
+        self._kf.x, self._kf.P = self._initial_state(z, sigma_m)
+        self._initialised = True
+        self._t_s = t_s
+        self._t_last_update_s = t_s
+        self._gate_streak = 0
+
+    def _fq(self, dt: float) -> tuple[F64, F64]:
+        # Keyed by whole microseconds: float time makes equal periods differ in the last bits, and a 0.5 us error
+        # in dt is far below anything the model resolves.
+        key = round(dt * 1e6)
+        cached = self._fq_cache.get(key)
+        if cached is not None:
+            return cached
+        F, Q = self._model_fq(key * 1e-6)
         if len(self._fq_cache) >= _CACHE_MAX:
             self._fq_cache.clear()
         self._fq_cache[key] = (F, Q)

@@ -21,7 +21,7 @@ import numpy as np
 from filterpy.kalman import KalmanFilter
 from numpy.typing import NDArray
 
-from companion.core.estimator import _CACHE_MAX, TargetEstimator
+from companion.core.estimator import TargetEstimator
 from companion.core.params import EstimatorParams
 from companion.core.types import TargetEstimate
 
@@ -111,22 +111,9 @@ class SingerTargetEstimator(TargetEstimator):
             P_a=P[6:, 6:].copy(),
         )
 
-    def _initialise(self, z: F64, sigma_m: float, t_s: float) -> None:
-        self._kf.x = np.concatenate([z, np.zeros(6)]).reshape(9, 1)
+    def _initial_state(self, z: F64, sigma_m: float) -> tuple[F64, F64]:
         vs, acs = self._params.init_vel_sigma_m_s, self._singer.init_acc_sigma_m_s2
-        self._kf.P = np.diag([sigma_m**2] * 3 + [vs**2] * 3 + [acs**2] * 3)
-        self._initialised = True
-        self._t_s = t_s
-        self._t_last_update_s = t_s
-        self._gate_streak = 0
+        return np.concatenate([z, np.zeros(6)]).reshape(9, 1), np.diag([sigma_m**2] * 3 + [vs**2] * 3 + [acs**2] * 3)
 
-    def _fq(self, dt: float) -> tuple[F64, F64]:
-        key = round(dt * 1e6)
-        cached = self._fq_cache.get(key)
-        if cached is not None:
-            return cached
-        F, Q = singer_fq(key * 1e-6, self._singer.a_max_m_s2, self._singer.maneuver_tau_s)
-        if len(self._fq_cache) >= _CACHE_MAX:
-            self._fq_cache.clear()
-        self._fq_cache[key] = (F, Q)
-        return F, Q
+    def _model_fq(self, dt: float) -> tuple[F64, F64]:
+        return singer_fq(dt, self._singer.a_max_m_s2, self._singer.maneuver_tau_s)

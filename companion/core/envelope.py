@@ -104,6 +104,9 @@ def envelope_from_params(params: Mapping[str, float] | None = None) -> VehicleEn
     for k in ENVELOPE_PARAMS:
         if not math.isfinite(p[k]):
             raise ValueError(f"PX4 parameter {k} must be finite, got {p[k]}")
+    for k in ("MPC_XY_VEL_MAX", "MPC_Z_VEL_MAX_UP", "MPC_Z_VEL_MAX_DN"):
+        if p[k] <= 0:
+            raise ValueError(f"PX4 parameter {k} must be > 0 m/s, got {p[k]}")
     tilt = math.radians(p["MPC_TILTMAX_AIR"])
     thr_min, thr_max, hover = p["MPC_THR_MIN"], p["MPC_THR_MAX"], p["MPC_THR_HOVER"]
     if not (0.0 < tilt < math.pi / 2):

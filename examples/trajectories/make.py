@@ -62,7 +62,7 @@ def dash() -> list[tuple[float, float, float, float]]:
         q = p + d
         q[1] = min(max(q[1], -1.6), 1.6)
         q[2] = min(max(q[2], -2.2), -0.8)
-        t += float(np.linalg.norm(q - p)) / 2.0
+        t += max(float(np.linalg.norm(q - p)) / 2.0, 0.1)  # a dash clamped at the walls to nothing still takes time
         p = q
         rows.append((t, *p.tolist()))
     return rows

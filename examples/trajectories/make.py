@@ -46,7 +46,9 @@ def depth() -> list[tuple[float, float, float, float]]:
     rows = []
     for k in range(int(T_END / DT) + 1):
         t = k * DT
-        rows.append((t, 1.6 + 0.7 * math.sin(0.9 * t), 0.5 * math.sin(0.45 * t + 0.3), -(1.5 + 0.2 * math.sin(0.7 * t))))
+        rows.append(
+            (t, 1.6 + 0.7 * math.sin(0.9 * t), 0.5 * math.sin(0.45 * t + 0.3), -(1.5 + 0.2 * math.sin(0.7 * t)))
+        )
     return rows
 
 

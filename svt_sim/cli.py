@@ -11,7 +11,7 @@ from pathlib import Path
 from typing import Any
 
 from companion.core.observer import FullFrameSearch
-from companion.core.params import Geofence, SafetyParams, TargetModelParams, TrackerKind, TrackerParams
+from companion.core.params import Geofence, SafetyParams, TargetModelParams, TrackerKind, TrackerParams, VisualLaw
 from companion.core.validation import one_line
 from svt_world.camera import CameraMode, CameraSimParams
 from svt_world.dynamics import PursuerParams
@@ -42,6 +42,11 @@ def add_flight_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--offset", type=float, default=1.0, help="tracking offset along the camera axis, m")
     p.add_argument("--target-csv", type=Path, help="replay a trajectory: header t_s,north_m,east_m,down_m")
     p.add_argument("--tracker", default=TrackerKind.SVT.value, help=" or ".join(k.value for k in TrackerKind))
+    p.add_argument(
+        "--visual-law",
+        default=None,
+        help=" or ".join(v.value for v in VisualLaw) + " (default: lead for svt-plus, else paper; docs/svt-plus.md)",
+    )
     p.add_argument(
         "--vmax",
         type=float,
@@ -75,6 +80,8 @@ def build_config(a: argparse.Namespace) -> SimConfig:
         raise UsageError(f"unknown scenario {a.scenario!r} (choose from {', '.join(SCENARIOS)})")
     if a.tracker not in {k.value for k in TrackerKind}:
         raise UsageError(f"unknown tracker {a.tracker!r} ({' or '.join(k.value for k in TrackerKind)})")
+    if a.visual_law is not None and a.visual_law not in {v.value for v in VisualLaw}:
+        raise UsageError(f"unknown visual law {a.visual_law!r} ({' or '.join(v.value for v in VisualLaw)})")
     if a.camera not in {m.value for m in CameraMode}:
         raise UsageError(f"unknown camera {a.camera!r} ({' or '.join(m.value for m in CameraMode)})")
     _positive("--offset", a.offset)
@@ -101,7 +108,12 @@ def build_config(a: argparse.Namespace) -> SimConfig:
             offset_m=a.offset,
             target_csv=a.target_csv,
             speed_scale=a.speed_scale,
-            tracker=TrackerParams(kind=TrackerKind(a.tracker), offset_m=a.offset, vmax_axis_m_s=a.vmax),
+            tracker=TrackerParams(
+                kind=TrackerKind(a.tracker),
+                offset_m=a.offset,
+                vmax_axis_m_s=a.vmax,
+                visual_law=None if a.visual_law is None else VisualLaw(a.visual_law),
+            ),
             target_model=TargetModelParams(t_recovery_s=a.t_recovery),
             safety=SafetyParams(geofence=fence),
             camera_mode=CameraMode(a.camera),
@@ -140,7 +152,8 @@ def _cmd_run(a: argparse.Namespace) -> int:
     if a.plot:
         from companion.evaluation.plot import plot_run
 
-        plot_run(res.ticks, a.plot, title=f"{cfg.name} {cfg.tracker.kind} x{cfg.speed_scale:g} seed {cfg.seed}")
+        title = f"{cfg.name} {cfg.tracker.kind} ({cfg.tracker.law} law) x{cfg.speed_scale:g} seed {cfg.seed}"
+        plot_run(res.ticks, a.plot, title=title)
     s = res.summary()
     if a.json:
         print(json.dumps(_jsonable(s), sort_keys=True))
@@ -175,7 +188,8 @@ def _human(s: dict[str, Any]) -> str:
         return "n/a" if v is None or (isinstance(v, float) and not math.isfinite(v)) else format(v, fmt)
 
     return (
-        f"{s['scenario']} {s['tracker']} x{s['speed_scale']:g} seed {s['seed']} ({s['camera']} camera)\n"
+        f"{s['scenario']} {s['tracker']} ({s['visual_law']} law) x{s['speed_scale']:g} seed {s['seed']} "
+        f"({s['camera']} camera)\n"
         f"  AE {f(s.get('ae_m'), '.3f')} m   FTV {100 * s['ftv']:.1f} %   tau_as {f(s.get('tau_as_s'), '.2f')} s   "
         f"d_max {f(s.get('d_max_m'), '.2f')} m\n"
         f"  switches {s['switches']}   loss episodes {s['loss_episodes']}   geofence violations "
@@ -200,7 +214,12 @@ def main(argv: list[str] | None = None) -> int:
     table.add_argument("--camera", default=CameraMode.RENDERED.value, help=" or ".join(m.value for m in CameraMode))
     table.add_argument("--duration", type=float, default=60.0)
     table.add_argument("--jobs", type=int, default=0, help="worker processes (default: all cores)")
-    table.add_argument("--only", help="comma-separated subset: I,II,III,IV,stress")
+    table.add_argument("--only", help="comma-separated subset: I,II,III,IV,stress,arms,ablation")
+    table.add_argument(
+        "--scheduler",
+        metavar="ADDRESS",
+        help="run the flights on a Dask distributed cluster (e.g. tcp://host:8786) instead of local processes",
+    )
     table.add_argument("--no-roi", action="store_true", help="full-frame marker detection on every frame")
     table.add_argument(
         "--full-frame-search",

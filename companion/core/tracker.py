@@ -14,6 +14,9 @@ SEARCH: recovery ran past its time without reacquiring, so the box keeps growing
 
 Baseline: the same loss logic, but HOLD (zero velocity) instead of recovering.
 
+The visual law is the paper's unless `TrackerParams.law` is "lead" (companion/core/lead.py); SVT+ (svt_plus.py)
+subclasses this machine and replaces only what happens on a loss.
+
 Pure: time, pursuer state and the estimate are passed in.
 """
 
@@ -26,7 +29,8 @@ import numpy as np
 from numpy.typing import NDArray
 
 from .geometry import CameraModel, Pose, rot_ned_from_body
-from .params import Geofence, TargetModelParams, TrackerKind, TrackerParams
+from .lead import feedforward_velocity
+from .params import Geofence, TargetModelParams, TrackerKind, TrackerParams, VisualLaw
 from .reach import RecoveryPlan, plan_recovery, reach_box
 from .types import Mode, PursuerState, SwitchReason, TargetEstimate
 
@@ -234,7 +238,10 @@ class Tracker:
         """v = ff v_target + k (p_target - offset - p_pursuer), its speed along the camera axis limited to vmax
         (either way: towards the target and backing off)."""
         axis = self.axis_ned
-        v = self.p.feedforward * est.v_ned_m_s + self.p.gain_1_s * (est.p_ned_m - self.offset_ned_m - pursuer.p_ned_m)
+        vt = est.v_ned_m_s
+        if self.p.law is VisualLaw.LEAD:
+            vt = np.array(feedforward_velocity(est, True, self.p.lead_tau_s, self.p.lead_jerk_m_s3))
+        v = self.p.feedforward * vt + self.p.gain_1_s * (est.p_ned_m - self.offset_ned_m - pursuer.p_ned_m)
         along = float(v @ axis)
         lim = self.p.vmax_axis_m_s
         if abs(along) > lim:

@@ -4,6 +4,7 @@ prediction, holds or recovers as the rule says, and never chooses what it predic
 from __future__ import annotations
 
 import math
+from dataclasses import replace
 
 import numpy as np
 import pytest
@@ -169,3 +170,5 @@ def test_a_hold_for_want_of_anything_better_ends_in_a_reported_recovery():
 def test_svt_plus_flies_the_lead_law_faster_along_the_axis():
     tr = _tracker()
     assert tr.p.law == "lead" and tr.p.vmax_axis_m_s >= SvtPlusParams().approach_v_max_m_s
+    tr.set_params(replace(PARAMS, vmax_axis_m_s=1.0))  # a `set` command keeps the approach speed
+    assert tr.p.vmax_axis_m_s >= SvtPlusParams().approach_v_max_m_s

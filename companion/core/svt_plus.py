@@ -258,13 +258,21 @@ class SvtPlusTracker(Tracker):
         plus: SvtPlusParams | None = None,
     ) -> None:
         self.plus = plus or SvtPlusParams()
-        params = replace(params, vmax_axis_m_s=max(params.vmax_axis_m_s, self.plus.approach_v_max_m_s))
-        super().__init__(params, target_model, camera, geofence, yaw_rad=yaw_rad, marker_size_m=marker_size_m)
+        super().__init__(
+            self._raised(params), target_model, camera, geofence, yaw_rad=yaw_rad, marker_size_m=marker_size_m
+        )
         self.decision: RecoveryDecision | None = None
         self.decisions: list[RecoveryDecision] = []
         self.unrecoverable = 0
         self._deadline_s = math.inf
         self._allow: frozenset[Action] = self.plus.options
+
+    def _raised(self, params: TrackerParams) -> TrackerParams:
+        return replace(params, vmax_axis_m_s=max(params.vmax_axis_m_s, self.plus.approach_v_max_m_s))
+
+    def set_params(self, params: TrackerParams, target_model: TargetModelParams | None = None) -> None:
+        """As SVT's, keeping the raised approach speed (a `set` command must not lower it behind SVT+'s back)."""
+        super().set_params(self._raised(params), target_model)
 
     def update(self, t_s: float, pursuer: PursuerState, estimate: TargetEstimate | None) -> TrackerOutput:
         out = super().update(t_s, pursuer, estimate)

@@ -1,16 +1,18 @@
 """`make demo`: the main job. A 60 s Ellip-1.0 flight of the full stack in real time -- the mock autopilot with its
 world and rendered camera, the companion service against it over MAVLink, and a local Mosquitto if one is installed
--- then the same flight in the lockstep simulator, the metrics of both side by side, and the plot.
+-- with SVT+ and the target played 2.5x faster, so that it is lost and recovered; then the same trajectory in the
+lockstep simulator with SVT+, the paper's SVT and the Baseline, the metrics side by side, and the plot.
 
-    python -m svt_sim.demo [--duration 60] [--scenario ellip] [--offset 1.0] [--tracker svt] [--speed-scale 1]
+    python -m svt_sim.demo [--duration 60] [--scenario ellip] [--offset 1.0] [--tracker svt-plus] [--speed-scale 2.5]
                            [--json] [--mcap]
 
-With --json it prints one JSON object instead of the table: `fullstack` and `lockstep`, each with the metrics
-(ae_m, ftv, loss_episodes, switches, tau_as_s, d_max_m), plus `setpoints` (rate and jitter at the autopilot),
+With --json it prints one JSON object instead of the table: `fullstack` and `lockstep` (the lockstep flight with
+the same tracker), each with the metrics (ae_m, ftv, loss_episodes, switches, tau_as_s, d_max_m), `lockstep_trackers`
+(the metrics of the lockstep flight of each tracker), plus `setpoints` (rate and jitter at the autopilot),
 `frame_to_setpoint_ms` and `log_path` (the full stack's CSV flight log).
 
---mcap records both flights as MCAP (docs/visualize.md): the service's beside its flight log in OUT/fullstack, the
-simulator's as OUT/lockstep.mcap.
+--mcap records the full stack's flight and the lockstep flight with the same tracker as MCAP (docs/visualize.md):
+the service's beside its flight log in OUT/fullstack, the simulator's as OUT/lockstep.mcap.
 """
 
 from __future__ import annotations
@@ -45,8 +47,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--duration", type=float, default=60.0)
     p.add_argument("--scenario", default="ellip", choices=SCENARIOS)
     p.add_argument("--offset", type=float, default=1.0)
-    p.add_argument("--tracker", default=TrackerKind.SVT.value, choices=[k.value for k in TrackerKind])
-    p.add_argument("--speed-scale", type=float, default=1.0)
+    p.add_argument("--tracker", default=TrackerKind.SVT_PLUS.value, choices=[k.value for k in TrackerKind])
+    p.add_argument("--speed-scale", type=float, default=2.5)
     p.add_argument("--out", type=Path, default=Path("out"))
     p.add_argument("--json", action="store_true", help="print one JSON object (the metrics of both runs)")
     p.add_argument("--mcap", action="store_true", help="record both flights as MCAP")
@@ -76,31 +78,34 @@ def main(argv: list[str] | None = None) -> int:
     except (RuntimeError, TimeoutError) as e:
         print(f"svt-demo: error: {e}", file=sys.stderr)
         return 1
-    say("lockstep simulator, same flight ...")
-    sim_cfg = SimConfig(
-        scenario=a.scenario,
-        offset_m=a.offset,
-        speed_scale=a.speed_scale,
-        tracker=TrackerParams(kind=TrackerKind(a.tracker), offset_m=a.offset),
-        duration_s=a.duration,
-    )
-    recorder = None
-    if a.mcap:
-        recorder = open_recorder(sim_cfg, out / "lockstep.mcap")
-    try:
-        ls = run_flight(sim_cfg, recorder)
-    finally:
-        if recorder is not None:
-            recorder.close()
+    say("lockstep simulator, the same trajectory with each tracker ...")
+    kinds = [TrackerKind(a.tracker)] + [k for k in TrackerKind if k.value != a.tracker]
+    sims: dict[str, dict[str, Any]] = {}
+    for k in kinds:
+        sim_cfg = SimConfig(
+            scenario=a.scenario,
+            offset_m=a.offset,
+            speed_scale=a.speed_scale,
+            tracker=TrackerParams(kind=k, offset_m=a.offset),
+            duration_s=a.duration,
+        )
+        recorder = None
+        if a.mcap and k.value == a.tracker:
+            recorder = open_recorder(sim_cfg, out / "lockstep.mcap")
+        try:
+            sims[k.value] = run_flight(sim_cfg, recorder).metrics
+        finally:
+            if recorder is not None:
+                recorder.close()
     plot_path = out / "demo.png"
     plot_run(fs.ticks, plot_path, title=f"{name}: full stack (mock autopilot + svt-companion)")
-    m, s = fs.metrics, ls.metrics
     sp = fs.setpoints
     lat = fs.service_summary.get("frame_to_setpoint_ms", {})
     if a.json:
         doc = {
-            "fullstack": {k: m.get(k) for k in METRIC_KEYS},
-            "lockstep": {k: s.get(k) for k in METRIC_KEYS},
+            "fullstack": {k: fs.metrics.get(k) for k in METRIC_KEYS},
+            "lockstep": {k: sims[a.tracker].get(k) for k in METRIC_KEYS},
+            "lockstep_trackers": {t: {k: m.get(k) for k in METRIC_KEYS} for t, m in sims.items()},
             "setpoints": sp,
             "frame_to_setpoint_ms": lat,
             "log_path": str(fs.log_path),
@@ -109,22 +114,23 @@ def main(argv: list[str] | None = None) -> int:
         }
         print(json.dumps(doc, sort_keys=True, default=_json_safe))
         return 0 if fs.service_exit == 0 else 1
+    cols = [("full stack", fs.metrics)] + [(f"svt-sim {k}", m) for k, m in sims.items()]
+
+    def ftv(m: dict[str, Any]) -> str:
+        return _f(100 * m["ftv"], ".1f") + " %" if m.get("ftv") is not None else "n/a"
+
     rows = [
-        ("AE (m)", _f(m.get("ae_m"), ".3f"), _f(s.get("ae_m"), ".3f")),
-        (
-            "FTV",
-            _f(100 * m["ftv"], ".1f") + " %" if m.get("ftv") is not None else "n/a",
-            _f(100 * s["ftv"], ".1f") + " %" if s.get("ftv") is not None else "n/a",
-        ),
-        ("loss episodes", str(m.get("loss_episodes")), str(s.get("loss_episodes"))),
-        ("switches", str(m.get("switches")), str(s.get("switches"))),
-        ("tau_as (s)", _f(m.get("tau_as_s"), ".2f"), _f(s.get("tau_as_s"), ".2f")),
-        ("d_max (m)", _f(m.get("d_max_m"), ".2f"), _f(s.get("d_max_m"), ".2f")),
+        ("AE (m)", [_f(m.get("ae_m"), ".3f") for _, m in cols]),
+        ("FTV", [ftv(m) for _, m in cols]),
+        ("loss episodes", [str(m.get("loss_episodes")) for _, m in cols]),
+        ("switches", [str(m.get("switches")) for _, m in cols]),
+        ("tau_as (s)", [_f(m.get("tau_as_s"), ".2f") for _, m in cols]),
+        ("d_max (m)", [_f(m.get("d_max_m"), ".2f") for _, m in cols]),
     ]
     print(f"\n{name}, {a.duration:g} s")
-    print(f"{'':16s}{'full stack':>14s}{'svt-sim':>14s}")
-    for r in rows:
-        print(f"{r[0]:16s}{r[1]:>14s}{r[2]:>14s}")
+    print(f"{'':16s}" + "".join(f"{c:>20s}" for c, _ in cols))
+    for label, vals in rows:
+        print(f"{label:16s}" + "".join(f"{v:>20s}" for v in vals))
     print(
         f"\nsetpoints at the autopilot: {_f(sp.get('rate_hz'), '.1f')} Hz, interval median "
         f"{_f(sp.get('interval_median_ms'), '.1f')} ms, jitter (std) {_f(sp.get('jitter_std_ms'), '.1f')} ms, "

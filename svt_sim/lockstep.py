@@ -18,7 +18,9 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 from numpy.typing import NDArray
 
+from companion.core.envelope import VehicleEnvelope, envelope_from_params
 from companion.core.geometry import CameraModel, Pose, default_camera
+from companion.core.lead import ESTIMATE_LAG_S
 from companion.core.observer import FullFrameSearch, MarkerObserver
 from companion.core.params import (
     EstimatorParams,
@@ -30,6 +32,7 @@ from companion.core.params import (
     TrackerParams,
 )
 from companion.core.pipeline import FrameInput, Pipeline, PipelineParams, TickOutput
+from companion.core.svt_plus import SvtPlusParams
 from companion.core.types import Mode, PursuerState, TickRecord
 from companion.evaluation.metrics import compute_metrics
 from svt_world.camera import CameraMode, CameraSimParams, ExposureMotion, GeometricCamera, RenderedCamera
@@ -69,8 +72,14 @@ class SimConfig:
     target_model: TargetModelParams = field(default_factory=TargetModelParams)
     estimator: EstimatorParams = field(default_factory=EstimatorParams)
     safety: SafetyParams = field(default_factory=SafetyParams)
-    shaper_a_max_m_s2: tuple[float, float, float] = ShaperParams().a_max_m_s2
-    shaper_j_max_m_s3: tuple[float, float, float] = ShaperParams().j_max_m_s3
+    # The vehicle's envelope (companion/core/envelope.py): PX4's defaults. The shaper takes its limits from it unless
+    # these lower them, and the simulated vehicle obeys it; every tracker gets the same.
+    envelope: VehicleEnvelope = field(default_factory=envelope_from_params)
+    shaper_a_max_m_s2: tuple[float, float, float] | None = None
+    shaper_j_max_m_s3: tuple[float, float, float] | None = None
+    svt_plus: SvtPlusParams = field(default_factory=SvtPlusParams)
+    # the lead law's horizon; None: the vehicle's velocity response + transport delay + the estimate's lag (lead.py)
+    lead_tau_s: float | None = None
     marker: MarkerParams = field(default_factory=MarkerParams)
     camera: CameraModel = field(default_factory=default_camera)
     camera_mode: CameraMode = CameraMode.RENDERED
@@ -117,6 +126,7 @@ class FlightResult:
         out.update(
             scenario=self.config.name,
             tracker=self.config.tracker.kind,
+            visual_law=self.config.tracker.law,
             seed=self.config.seed,
             speed_scale=self.config.speed_scale,
             camera=self.config.camera_mode,
@@ -177,14 +187,59 @@ class LockstepStepper:
         return out
 
 
+def _lowered(
+    limit: tuple[float, float, float], wanted: tuple[float, float, float] | None, name: str
+) -> tuple[float, float, float]:
+    """The envelope's limit, or the configured one where it is lower; a higher one is an error."""
+    if wanted is None:
+        return limit
+    if any(w > lim + 1e-12 for w, lim in zip(wanted, limit, strict=True)):
+        raise ValueError(f"{name} {wanted} exceeds the vehicle's envelope {tuple(round(x, 2) for x in limit)}")
+    return (float(wanted[0]), float(wanted[1]), float(wanted[2]))
+
+
+def shaper_limits(cfg: SimConfig) -> tuple[tuple[float, float, float], tuple[float, float, float]]:
+    """The shaper's (a_max, j_max): the envelope's, lowered where the configuration asks."""
+    return (
+        _lowered(cfg.envelope.shaper_a_max_m_s2, cfg.shaper_a_max_m_s2, "shaper a_max"),
+        _lowered(cfg.envelope.shaper_j_max_m_s3, cfg.shaper_j_max_m_s3, "shaper j_max"),
+    )
+
+
 def pipeline_params(cfg: SimConfig) -> PipelineParams:
+    """The pipeline the simulated vehicle flies: the shaper's limits from the envelope, the lead horizon from the
+    simulated vehicle's response (lead.py)."""
+    a_shaper, j_shaper = shaper_limits(cfg)
+    pr = cfg.pursuer
+    tracker = replace(
+        cfg.tracker,
+        offset_m=cfg.offset_m,
+        lead_tau_s=pr.tau_v_s + pr.cmd_delay_s + ESTIMATE_LAG_S if cfg.lead_tau_s is None else cfg.lead_tau_s,
+        lead_jerk_m_s3=min(j_shaper),
+        pursuer_a_max_m_s2=min(a_shaper),
+    )
     return PipelineParams(
-        tracker=replace(cfg.tracker, offset_m=cfg.offset_m),
+        tracker=tracker,
         target_model=cfg.target_model,
         estimator=cfg.estimator,
         safety=cfg.safety,
-        shaper=ShaperParams(1.0 / cfg.control_rate_hz, cfg.shaper_a_max_m_s2, cfg.shaper_j_max_m_s3),
+        shaper=ShaperParams(1.0 / cfg.control_rate_hz, a_shaper, j_shaper),
         marker=cfg.marker,
+        svt_plus=cfg.svt_plus,
+    )
+
+
+def vehicle_params(cfg: SimConfig) -> PursuerParams:
+    """The simulated vehicle, obeying the envelope."""
+    env = cfg.envelope
+    return replace(
+        cfg.pursuer,
+        a_max_h_m_s2=env.a_max_h_m_s2,
+        a_max_up_m_s2=env.a_max_up_m_s2,
+        a_max_down_m_s2=env.a_max_down_m_s2,
+        v_max_h_m_s=env.v_max_h_m_s,
+        v_max_up_m_s=env.v_max_up_m_s,
+        v_max_down_m_s=env.v_max_down_m_s,
     )
 
 
@@ -216,7 +271,7 @@ def run_flight(cfg: SimConfig, recorder: Recorder | None = None) -> FlightResult
     dt_ctrl = 1.0 / cfg.control_rate_hz
     rng = np.random.default_rng(cfg.seed)
 
-    pursuer = PursuerSim(cfg.pursuer, p0, yaw_rad=yaw)
+    pursuer = PursuerSim(vehicle_params(cfg), p0, yaw_rad=yaw)
     pipeline = Pipeline(pipeline_params(cfg), cfg.camera, yaw_rad=yaw)
     stepper = LockstepStepper(pipeline, cfg.target_model.t_recovery_s)
     observer = MarkerObserver(
@@ -292,6 +347,7 @@ def run_flight(cfg: SimConfig, recorder: Recorder | None = None) -> FlightResult
         reach_misses=stepper.reach_misses,
         recoveries_checked=stepper.recoveries_checked,
         shaper_fallbacks=pipeline.shaper.fallbacks,
+        unrecoverable_recoveries=getattr(pipeline.tracker, "unrecoverable", 0),
         safety_interventions=c.safety_interventions,
     )
     metrics = compute_metrics(stepper.ticks, geofence=fence).to_dict()

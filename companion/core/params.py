@@ -29,6 +29,7 @@ __all__ = [
     "TargetModelParams",
     "TrackerKind",
     "TrackerParams",
+    "VisualLaw",
 ]
 
 
@@ -37,6 +38,17 @@ class TrackerKind(str, enum.Enum):
 
     SVT = "svt"  # the paper's Switched Visual Tracker
     BASELINE = "baseline"  # the paper's baseline: visual tracking only, hold on loss
+    SVT_PLUS = "svt-plus"  # SVT+ (svt_plus.py): the lead law, a loss decision never worse than holding
+
+    def __str__(self) -> str:
+        return self.value
+
+
+class VisualLaw(str, enum.Enum):
+    """The visual mode's law (companion/core/lead.py)."""
+
+    PAPER = "paper"  # the paper's: feed the target's velocity forward
+    LEAD = "lead"  # also feed its acceleration forward over the loop's delay
 
     def __str__(self) -> str:
         return self.value
@@ -161,6 +173,12 @@ class TrackerParams:
     """The SVT mode machine and the visual-mode tracking controller."""
 
     kind: TrackerKind = TrackerKind.SVT
+    # The visual law (companion/core/lead.py). None (a document's ""): the kind's default (lead for svt-plus, paper
+    # otherwise).
+    visual_law: VisualLaw | None = None
+    # the lead horizon: vehicle velocity response 0.3 s + setpoint transport 0.02 s + the estimate's lag 0.33 s
+    lead_tau_s: float = Field(default=0.65, ge=0.0, le=5.0)
+    lead_jerk_m_s3: float = Field(default=20.0, gt=0.0, le=500.0)  # the shaper's jerk limit (its ramp lag is a delay)
     offset_m: float = Field(default=1.0, gt=0.0, le=20.0)  # wanted distance to the target along the camera axis
     # paper's vmax: speed limit along the camera axis (visual)
     vmax_axis_m_s: float = Field(default=1.0, gt=0.0, le=20.0)
@@ -182,6 +200,18 @@ class TrackerParams:
     search_horizon_max_s: float = Field(default=4.0, gt=0.0, le=60.0)  # the search's reach box stops growing here
     pursuer_v_max_m_s: float = Field(default=3.0, gt=0.0, le=30.0)  # used by the recoverability check (Definition 1)
     pursuer_a_max_m_s2: float = Field(default=3.0, gt=0.0, le=30.0)
+
+    @field_validator("visual_law", mode="before")
+    @classmethod
+    def _law_from_document(cls, v: object) -> object:
+        return None if v == "" else v
+
+    @property
+    def law(self) -> VisualLaw:
+        """The visual law in force: the explicit choice, else the kind's default."""
+        if self.visual_law is not None:
+            return self.visual_law
+        return VisualLaw.LEAD if self.kind is TrackerKind.SVT_PLUS else VisualLaw.PAPER
 
 
 @dataclass(frozen=True, config=MODEL_CONFIG)

@@ -20,12 +20,12 @@ immutable prediction the last tick published.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 from numpy.typing import NDArray
 
-from .estimator import TargetEstimator, UpdateResult
+from .estimator import UpdateResult
 from .events import Event, EventKind
 from .geometry import CameraModel, Pose
 from .observer import ROI_SIGMAS, Roi, observation, roi_from_prediction
@@ -33,7 +33,9 @@ from .params import EstimatorParams, MarkerParams, SafetyParams, ShaperParams, T
 from .reach import RecoveryPlan
 from .safety import SafetyFilter, SafetyReason
 from .shaper import VelocityShaper
+from .svt_plus import SvtPlusParams
 from .tracker import Tracker
+from .trackers import make_estimator, make_tracker
 from .types import Detection, Mode, PursuerState, SwitchReason, TargetEstimate, TickRecord
 
 __all__ = ["FrameInput", "Pipeline", "PipelineCounters", "PipelineParams", "TickOutput"]
@@ -55,6 +57,7 @@ class PipelineParams:
     safety: SafetyParams = field(default_factory=SafetyParams)
     shaper: ShaperParams = field(default_factory=ShaperParams)
     marker: MarkerParams = field(default_factory=MarkerParams)
+    svt_plus: SvtPlusParams = field(default_factory=SvtPlusParams)  # SVT+'s own (tracker kind svt-plus)
     stale_frame_s: float = 0.5  # no new frame for this long -> the camera is reported stalled
 
     def __post_init__(self) -> None:
@@ -97,7 +100,12 @@ class Pipeline:
     def __init__(self, params: PipelineParams, camera: CameraModel, *, yaw_rad: float = 0.0) -> None:
         self.params = params
         self.camera = camera
-        self.estimator = TargetEstimator(params.estimator)
+        # SVT+ predicts the pursuer under the safety filter's speed limits
+        s = params.safety
+        self._plus = replace(
+            params.svt_plus, v_max_h_m_s=s.v_max_h_m_s, v_max_up_m_s=s.v_max_up_m_s, v_max_down_m_s=s.v_max_down_m_s
+        )
+        self.estimator = make_estimator(params.estimator, params.tracker, self._plus)
         self.safety = SafetyFilter(params.safety)
         self.shaper = VelocityShaper(params.shaper)
         self.tracker = self._make_tracker(params.tracker, params.target_model, yaw_rad)
@@ -113,13 +121,14 @@ class Pipeline:
         self.t_newest_fused_s = -math.inf  # capture time of the newest fused detection
 
     def _make_tracker(self, tracker: TrackerParams, target_model: TargetModelParams, yaw_rad: float) -> Tracker:
-        return Tracker(
+        return make_tracker(
             tracker,
             target_model,
             self.camera,
             self.params.safety.geofence,
             yaw_rad=yaw_rad,
             marker_size_m=self.params.marker.size_m,
+            plus=self._plus,
         )
 
     @property

@@ -50,6 +50,7 @@ from companion.core.observer import FullFrameSearch, MarkerObserver, Roi
 from companion.core.pipeline import FrameInput, Pipeline, PipelineParams
 from companion.core.types import Mode, PursuerState, TickRecord
 from companion.flightlog import FlightLogWriter
+from companion.preflight import PREFLIGHT_PARAMS, evaluate, failures, limits_from_config
 from companion.supervisor import Action, State, Supervisor, Trigger
 
 if sys.version_info >= (3, 11):
@@ -244,6 +245,7 @@ class Service:
             on_stop=cfg.supervisor.on_stop.value,
             lost_action=cfg.supervisor.lost_action.value,
             lost_timeout_s=cfg.supervisor.lost_timeout_s,
+            low_battery_fraction=cfg.supervisor.low_battery_fraction,
         )
         self.gate = TickRateGate(cfg.control.rate_hz, cfg.control.watchdog_min_rate_fraction)
         self.stats = ServiceStats()
@@ -374,6 +376,9 @@ class Service:
                     self.stats.frame_to_setpoint_s.append(time.monotonic() - self.pipeline.t_newest_fused_s)
         for lev in self.link.drain_events():
             if lev.kind is LinkEventKind.OFFBOARD_ENDED:
+                self._event(
+                    EventKind.FAILSAFE, f"offboard ended ({lev.detail}): stopped commanding", cause="mode_change"
+                )
                 self._trigger(Trigger.PILOT_TOOK_OVER, lev.detail)
             elif lev.kind is LinkEventKind.DISCONNECTED:
                 self._trigger(Trigger.AUTOPILOT_LOST, lev.detail)
@@ -385,6 +390,7 @@ class Service:
         c = self.pipeline.counters
         est_p = rec.p_target_est_ned_m
         st = self.link.status()
+        self._check_battery(st.battery_fraction)
         self._status = StatusSnapshot(
             t_s=t,
             state=self.supervisor.state,
@@ -398,7 +404,40 @@ class Service:
             flight_mode=st.mode.value,
             frame_rate_hz=self.perception.stats().fps,
             tick_rate_hz=self._tick_rate(),
+            battery_fraction=st.battery_fraction,
         )
+
+    def _check_battery(self, fraction: float | None) -> None:
+        """The supervisor decides; this reports it (an event naming the charge) and carries it out."""
+        why = self.supervisor.low_battery(fraction)
+        if why is not None and fraction is not None:
+            self._event(
+                EventKind.FAILSAFE,
+                f"{why}: stop tracking and land",
+                cause="low_battery",
+                battery_fraction=round(fraction, 3),
+                threshold=self.supervisor.low_battery_fraction,
+            )
+            self._trigger(Trigger.LOW_BATTERY, why)
+
+    async def _preflight(self) -> bool:
+        """Read the parameters the companion's safety relies on; an event per wrong one. True when all are ok."""
+        try:
+            params = await self.link.get_params(PREFLIGHT_PARAMS)
+        except LinkError as e:
+            log.error("preflight: %s", e)
+            params = {}
+        bad = failures(evaluate(params, limits_from_config(self.cfg)))
+        for v in bad:
+            self._event(
+                EventKind.FAILSAFE,
+                f"preflight: {v.message()}",
+                cause="preflight",
+                parameter=v.name,
+                value=v.value,
+                expected=v.expected,
+            )
+        return not bad
 
     def _tick_rate(self) -> float | None:
         iv = self.stats.tick_intervals_s
@@ -515,7 +554,11 @@ class Service:
             if st.landed is LandedState.UNKNOWN:
                 log.warning("autopilot: no landed state; treating the vehicle as possibly in the air")
         in_air = st.in_air or st.landed is not LandedState.ON_GROUND
-        self._trigger(Trigger.AUTOPILOT_CONNECTED_IN_AIR if in_air else Trigger.AUTOPILOT_CONNECTED)
+        # before the first arm (a restart in the air has armed already: nothing to gate)
+        if not in_air and self.cfg.supervisor.preflight and not await self._preflight():
+            self._trigger(Trigger.PREFLIGHT_FAILED, "autopilot parameters make a companion failure unsafe")
+        else:
+            self._trigger(Trigger.AUTOPILOT_CONNECTED_IN_AIR if in_air else Trigger.AUTOPILOT_CONNECTED)
         self.notifier.ready(f"{self.supervisor.state.value}")
 
     def summary(self) -> dict[str, Any]:

@@ -3,7 +3,9 @@
 A frame thread renders at the camera's rate while at least one client is connected and the camera is running;
 each client has a sender thread that always sends the newest record (a slow client misses frames, like a camera
 whose reader falls behind, instead of building up a queue). `stopped = True` (fault injection) keeps connections
-open but sends nothing: a camera that stalls.
+open but sends nothing: a camera that stalls. `corrupt = True` sends damaged records instead of frames, one kind
+drawn at random per frame (CORRUPTIONS): a noise image, an image of the wrong size, a capture time from the past,
+a truncated image under an intact header, or a bad magic (the last two put the stream out of step).
 """
 
 from __future__ import annotations
@@ -13,10 +15,31 @@ import socket
 import threading
 import time
 
-from companion.adapters.tcp_camera import encode_frame
+import numpy as np
+
+from companion.adapters.tcp_camera import HEADER, encode_frame
 from px4_sitl_mock.world import FrameRenderer, World
 
-__all__ = ["CameraServer"]
+__all__ = ["CORRUPTIONS", "CameraServer", "corrupt_record"]
+
+CORRUPTIONS = ("noise", "wrong_size", "stale_time", "truncated", "bad_magic")
+
+
+def corrupt_record(kind: str, seq: int, t_capture_s: float, image: np.ndarray, rng: np.random.Generator) -> bytes:
+    """A damaged camera record of one of the CORRUPTIONS kinds, in place of the frame `image`."""
+    h, w = image.shape
+    if kind == "noise":
+        return encode_frame(seq, t_capture_s, rng.integers(0, 256, (h, w), dtype=np.uint8))
+    if kind == "wrong_size":
+        return encode_frame(seq, t_capture_s, image[: h // 2, : w // 2])
+    if kind == "stale_time":
+        return encode_frame(seq, t_capture_s - 30.0, image)
+    good = encode_frame(seq, t_capture_s, image)
+    if kind == "truncated":
+        return good[: HEADER.size + (w * h) // 3]
+    if kind == "bad_magic":
+        return b"XXXX" + good[4:]
+    raise ValueError(f"unknown corruption {kind!r}")
 
 
 class _Client:
@@ -56,7 +79,15 @@ class _Client:
 
 
 class CameraServer:
-    def __init__(self, world: World, renderer: FrameRenderer, fps: float, host: str = "127.0.0.1", port: int = 0):
+    def __init__(
+        self,
+        world: World,
+        renderer: FrameRenderer,
+        fps: float,
+        host: str = "127.0.0.1",
+        port: int = 0,
+        rng: np.random.Generator | None = None,
+    ):
         if not fps > 0:
             raise ValueError(f"camera fps must be > 0, got {fps}")
         self.world = world
@@ -69,6 +100,9 @@ class CameraServer:
         self._lock = threading.Lock()
         self._stop = threading.Event()
         self.stopped = False  # fault injection: the camera stalls
+        self.corrupt = False  # fault injection: damaged records instead of frames
+        self.frames_corrupted = 0
+        self._rng = rng or np.random.default_rng(0)
         self.frames_sent = 0
         self._threads = [
             threading.Thread(target=self._accept_loop, name="camera-accept", daemon=True),
@@ -109,7 +143,12 @@ class CameraServer:
             self.world.step(t_capture)
             snap = self.world.snapshot(t_capture)
             image = self.renderer.render(snap.pose, snap.p_target_ned_m)
-            record = encode_frame(seq, t_capture, image)
+            if self.corrupt:
+                kind = CORRUPTIONS[int(self._rng.integers(len(CORRUPTIONS)))]
+                record = corrupt_record(kind, seq, t_capture, image, self._rng)
+                self.frames_corrupted += 1
+            else:
+                record = encode_frame(seq, t_capture, image)
             seq += 1
             self.frames_sent += 1
             for c in clients:

@@ -190,7 +190,8 @@ def _build(args: argparse.Namespace) -> tuple[World, CameraServer | None, MockAu
                 raise _UsageError(f"--serial {args.serial}: {getattr(exc, 'strerror', None) or exc}") from None
         if not args.no_camera:
             renderer = make_renderer(args.camera_render, world.camera_model, rng, args.camera_fps)
-            camera = CameraServer(world, renderer, args.camera_fps, cam_host, cam_port)
+            cam_rng = np.random.default_rng(args.seed + 2)
+            camera = CameraServer(world, renderer, args.camera_fps, cam_host, cam_port, rng=cam_rng)
         mock = MockAutopilot(
             world,
             camera,

@@ -669,6 +669,7 @@ class MockAutopilot:
                 out: dict[str, object] = {"ok": True, **self.world.snapshot(now).to_json()}
                 out["faults"] = self.faults.to_json()
                 out["camera_stopped"] = bool(self.camera and self.camera.stopped)
+                out["camera_corrupt"] = bool(self.camera and self.camera.corrupt)
                 out["counters"] = {
                     "received": self.received,
                     "bad_packets": self.bad_packets,
@@ -676,6 +677,7 @@ class MockAutopilot:
                     "setpoints": self.setpoints,
                     "setpoints_rejected": self.setpoints_rejected,
                     "frames_sent": self.camera.frames_sent if self.camera else 0,
+                    "frames_corrupted": self.camera.frames_corrupted if self.camera else 0,
                 }
                 return out
             if cmd == "setpoint_times":
@@ -684,10 +686,13 @@ class MockAutopilot:
             if cmd == "target" and args == ["start"]:
                 self.world.start_target(time.monotonic())
                 return {"ok": True}
-            if cmd == "camera" and args and args[0] in ("stop", "start"):
+            if cmd == "camera" and args and args[0] in ("stop", "start", "corrupt", "clean"):
                 if self.camera is None:
                     return {"ok": False, "error": "no camera"}
-                self.camera.stopped = args[0] == "stop"
+                if args[0] in ("stop", "start"):
+                    self.camera.stopped = args[0] == "stop"
+                else:
+                    self.camera.corrupt = args[0] == "corrupt"
                 return {"ok": True}
             if cmd == "loss" and len(args) == 1:
                 v = float(args[0])

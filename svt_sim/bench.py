@@ -147,6 +147,11 @@ def main(argv: list[str] | None = None) -> int:
     lat.add_argument("--frames", type=int, default=2000)
     lat.add_argument("--json", action="store_true")
     lat.add_argument("--seed", type=int, default=0)
+    so = sub.add_parser("soak", help="the full stack under a seeded schedule of combined faults; invariants checked")
+    so.add_argument("--minutes", type=float, default=60.0)
+    so.add_argument("--seed", type=int, default=0)
+    so.add_argument("--out", default="out/soak", help="directory for the runs' logs, the report and the timeline")
+    so.add_argument("--json", action="store_true", help="print the report as one JSON object")
     a = p.parse_args(argv)
     if a.cmd == "speed":
         if a.duration <= 0 or a.repeats < 1:
@@ -204,8 +209,40 @@ def main(argv: list[str] | None = None) -> int:
         res = run_latency_bench(a.frames, a.seed)
         print(json.dumps(res) if a.json else json.dumps(res, indent=1))
         return 0
+    if a.cmd == "soak":
+        return _soak(a.minutes, a.seed, a.out, a.json)
     p.print_help()
     return 2
+
+
+def _soak(minutes: float, seed: int, out: str, as_json: bool) -> int:
+    from pathlib import Path
+
+    from .mosquitto import mosquitto_available
+    from .soak import plot_timeline, run_soak, table
+
+    if not (math.isfinite(minutes) and 0.5 <= minutes <= 24 * 60):
+        print("svt-bench: error: --minutes must be within [0.5, 1440]", file=sys.stderr)
+        return 2
+    if not mosquitto_available():
+        print("svt-bench: error: mosquitto is not installed (Debian: apt install mosquitto)", file=sys.stderr)
+        return 2
+    out_dir = Path(out)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    progress = open(out_dir / "soak.log", "a", buffering=1)  # noqa: SIM115 (closed below)
+    try:
+        res = run_soak(minutes, seed, out_dir, log=lambda s: print(s, file=progress))
+    finally:
+        progress.close()
+    report = res.report
+    png = out_dir / "timeline.png"
+    with contextlib.suppress(ImportError):
+        plot_timeline(res.timeline, png)
+        report["timeline_png"] = str(png)
+    (out_dir / "report.json").write_text(json.dumps(report, indent=1))
+    (out_dir / "timeline.json").write_text(json.dumps(res.timeline))
+    print(json.dumps(report) if as_json else table(report))
+    return 1 if report["violations"] else 0
 
 
 if __name__ == "__main__":

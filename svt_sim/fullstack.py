@@ -40,6 +40,7 @@ __all__ = [
     "interval_stats",
     "publish",
     "run_fullstack",
+    "service_command",
     "start_service",
     "stop_service",
     "wait_state",
@@ -172,7 +173,8 @@ def publish(host: str, port: int, topic: str, payload: bytes, *, qos: int = 1, t
     asyncio.run(asyncio.wait_for(main(), timeout_s))
 
 
-def start_service(mock: MockProcess, out_dir: Path, sets: list[str]) -> subprocess.Popen[bytes]:
+def service_command(mock: MockProcess, out_dir: Path, sets: list[str]) -> list[str]:
+    """`svt-companion run` with examples/sim.toml against this mock, logging to out_dir."""
     assert mock.camera is not None
     host, port = mock.camera
     cmd = [
@@ -191,6 +193,11 @@ def start_service(mock: MockProcess, out_dir: Path, sets: list[str]) -> subproce
     ]
     for s in sets:
         cmd += ["--set", s]
+    return cmd
+
+
+def start_service(mock: MockProcess, out_dir: Path, sets: list[str]) -> subprocess.Popen[bytes]:
+    cmd = service_command(mock, out_dir, sets)
     with (out_dir / "service.log").open("ab") as log:  # the child keeps its own descriptor
         return subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT)
 

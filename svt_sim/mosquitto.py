@@ -5,6 +5,7 @@
         broker.port, broker.ca_file ...
         broker.stop(); broker.start()     # same port, e.g. to test reconnection
         broker.pause(); broker.resume()   # SIGSTOP / SIGCONT: a broker that stalls but keeps its sockets
+    Mosquitto(tmp_path, persistence=True)  # sessions and queued messages survive stop(); start()
 
 The port is picked free by binding port 0; if another process takes it before Mosquitto binds, `start` retries on a
 new port (only the first start; a restart keeps its port and retries binding it for a few seconds).
@@ -68,6 +69,7 @@ class Mosquitto:
         users: dict[str, str] | None = None,
         tls: bool = False,
         port: int | None = None,
+        persistence: bool = False,
     ) -> None:
         if MOSQUITTO is None:
             raise RuntimeError("mosquitto is not installed (Debian package mosquitto)")
@@ -75,6 +77,7 @@ class Mosquitto:
         self.dir.mkdir(parents=True)
         self.users = dict(users or {})
         self.tls = tls
+        self.persistence = persistence  # sessions, queued QoS 1 messages and retained ones survive a restart
         self.port = port or free_port()
         self._fixed_port = port is not None
         self._started_once = False
@@ -105,7 +108,11 @@ class Mosquitto:
         lines = [
             "per_listener_settings false",
             f"listener {self.port} 127.0.0.1",
-            "persistence false",
+            *(
+                ["persistence true", f"persistence_location {self.dir}/", "autosave_interval 0"]
+                if self.persistence
+                else ["persistence false"]
+            ),
             "set_tcp_nodelay true",  # else Nagle + delayed ACK add ~40 ms to every QoS 1 exchange
             # As root, mosquitto drops to user "mosquitto", which cannot read this test's private tmp directory.
             *([f"user {pwd.getpwuid(os.geteuid()).pw_name}"] if os.geteuid() == 0 else []),

@@ -1,0 +1,80 @@
+"""The soak's plan: a pure function of (minutes, seed), with the rules that keep its invariants meaningful."""
+
+from __future__ import annotations
+
+import collections
+import io
+
+import numpy as np
+import pytest
+
+from svt_sim.soak_schedule import (
+    BROKER_CLEAR_S,
+    FAULT_KINDS,
+    PROCESS_GAP_S,
+    make_schedule,
+    wall_trajectory_csv,
+)
+from svt_world.scenarios import CsvTrajectory
+
+
+def test_the_same_seed_gives_the_same_schedule_and_another_seed_another() -> None:
+    a = [r.to_json() for r in make_schedule(60, 7)]
+    b = [r.to_json() for r in make_schedule(60, 7)]
+    c = [r.to_json() for r in make_schedule(60, 8)]
+    assert a == b
+    assert a != c
+
+
+def test_an_hour_has_over_a_hundred_faults_of_every_kind_and_runs_of_each_scenario() -> None:
+    runs = make_schedule(60, 0)
+    kinds = collections.Counter(f.kind for r in runs for f in r.faults)
+    assert sum(kinds.values()) >= 100
+    assert set(kinds) == set(FAULT_KINDS), set(FAULT_KINDS) - set(kinds)
+    assert {r.scenario for r in runs} == {"ellip", "slem", "walls"}
+    assert all(1.5 <= r.speed_scale <= 3.0 for r in runs)
+    # every run but the last ends with low battery
+    assert [r.faults[-1].kind == "low_battery" for r in runs] == [True] * (len(runs) - 1) + [False]
+
+
+@pytest.mark.parametrize("seed", range(5))
+def test_process_faults_are_spaced_and_never_near_a_broker_outage(seed: int) -> None:
+    for r in make_schedule(60, seed):
+        proc = [f for f in r.faults if f.kind in ("kill_9", "sigstop")]
+        broker = [f for f in r.faults if f.kind.startswith("broker_")]
+        for a, b in zip(proc, proc[1:], strict=False):
+            assert b.t_s - (a.t_s + a.duration_s) >= PROCESS_GAP_S
+        for k in (f for f in proc if f.kind == "kill_9"):
+            for w in broker:
+                assert not (w.t_s - BROKER_CLEAR_S < k.t_s < w.t_s + w.duration_s + BROKER_CLEAR_S), (k, w)
+        # one fault per resource at a time
+        by_kind = collections.defaultdict(list)
+        for f in r.faults:
+            by_kind[f.kind].append(f)
+        for fs in by_kind.values():
+            for a, b in zip(fs, fs[1:], strict=False):
+                assert b.t_s >= a.t_s + a.duration_s
+
+
+def test_fault_values_are_in_the_issues_ranges() -> None:
+    faults = [f for r in make_schedule(60, 3) for f in r.faults]
+    assert all(0.10 <= f.value <= 0.50 for f in faults if f.kind == "mavlink_loss")
+    assert all(1.0 <= f.duration_s <= 3.0 for f in faults if f.kind == "sigstop")
+    assert all(f.value >= 200 for f in faults if f.kind == "command_flood")
+
+
+def test_a_bad_length_is_refused() -> None:
+    with pytest.raises(ValueError, match="minutes"):
+        make_schedule(0, 1)
+
+
+def test_the_wall_trajectory_presses_past_the_fence_and_loads_as_a_target() -> None:
+    text = wall_trajectory_csv(5, 2.0, 120.0)
+    path = io.StringIO(text)
+    rows = np.loadtxt(path, delimiter=",", skiprows=1)
+    assert rows[-1, 0] >= 120.0
+    assert np.max(np.abs(rows[:, 1:3])) > 3.0  # beyond the room's fence (2.8 / 2.7 m)
+    traj = CsvTrajectory(rows[:, 0], rows[:, 1:])
+    assert np.allclose(traj.position(0.0), [0.0, 0.0, -1.8])
+    speeds = np.linalg.norm(traj.v_seg, axis=1)
+    assert np.max(speeds) == pytest.approx(0.45 * 2.0, rel=1e-3)

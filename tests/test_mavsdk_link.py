@@ -521,3 +521,30 @@ def test_takeoff_altitude_is_read_and_set_through_px4_parameters() -> None:
                 await link.close()
 
     run(body)
+
+
+def test_a_tripped_watchdog_brakes_instead_of_leaving_the_last_velocity_to_be_flown_on() -> None:
+    """Found by the soak: a caller stalled (machine load) while commanding 1 m/s towards a wall; PX4 flies the last
+    setpoint until COM_OF_LOSS_T runs out, so the vehicle flew on for the watchdog's 0.3 s plus that second and left
+    the geofence. The watchdog's last setpoint is zero velocity: the vehicle brakes as soon as it trips."""
+
+    async def body() -> None:
+        with start_mock("--no-camera", "--geofence", "none") as mock:
+            link = await flying_link(mock, setpoint_stale_s=0.3)
+            try:
+                await link.start_offboard()
+                await stream_velocity(link, (1.0, 0.0, 0.0), 1.5)
+                assert mock.state()["v_ned_m_s"][0] > 0.8
+                t_last = time.monotonic()
+                time.sleep(1.1)  # the caller freezes: the watchdog trips at 0.3 s, COM_OF_LOSS_T would end at 1.3 s
+                st = mock.state()
+                assert st["mode"] == "OFFBOARD"  # PX4's failsafe has not fired yet ...
+                assert abs(st["v_ned_m_s"][0]) < 0.15, st  # ... but the vehicle is no longer flying the old command
+                trip = [e for e in link.drain_events() if e.kind is LinkEventKind.WATCHDOG_TRIPPED]
+                assert len(trip) == 1 and trip[0].t_s - t_last < 0.45
+                st = mock.wait_for(lambda s: s["mode"] == "HOLD", 2.0)  # and then PX4's failsafe, as before
+                assert st["counters"]["setpoints"] > 0
+            finally:
+                await link.close()
+
+    run(body)

@@ -17,6 +17,8 @@ What it does, and why it is built this way (../shared/reference/mavsdk-v4.md):
   offboard-loss failsafe from firing. A watchdog thread (so it also works when the event loop itself is frozen)
   destroys the Offboard plugin when no fresh setpoint came for `setpoint_stale_s`: that stops MAVSDK's re-sending
   without a mode change (offboard.stop() would switch to Hold itself), and PX4's COM_OF_LOSS_T failsafe takes over.
+  Its last act is a zero-velocity setpoint: PX4 flies the last one it got until that failsafe, so the vehicle brakes
+  at once instead of flying a stalled caller's last command on for COM_OF_LOSS_T.
 - Parameters: `get_params(names)` reads PX4 parameters by name (the pre-flight check uses it). MAVSDK's Param plugin
   has only blocking calls: they run on their own one-thread executor, bounded by a timeout, and count as pending
   calls so close() waits for them.
@@ -717,17 +719,24 @@ class MavsdkLink:
         stale_s = self.params.setpoint_stale_s
         while not self._watchdog_stop.wait(0.02):
             tripped = False
+            brake: Any = None
             with self._lock:
                 if (
                     self._ob_state is OffboardState.COMMANDING
                     and time.monotonic() - self._t_setpoint > stale_s
                     and self._offboard is not None
                 ):
+                    brake, yaw_deg = self._offboard, self._yaw_deg
                     self._ob_state = OffboardState.WATCHDOG
                     self._retire_offboard_locked()
                     self.watchdog_trips += 1
                     tripped = True
                 doomed, self._offboard_to_destroy = self._offboard_to_destroy, []
+            if brake is not None:
+                # PX4 flies the last setpoint until COM_OF_LOSS_T runs out: make it zero velocity, so that a stalled
+                # caller's last command (towards a wall, say) is not flown on blind for another second
+                with self._ob_lock, contextlib.suppress(Exception):
+                    brake.set_velocity_ned(VelocityNedYaw(0.0, 0.0, 0.0, yaw_deg))
             for ob in doomed:
                 with self._ob_lock:
                     ob.destroy()  # stops MAVSDK's 20 Hz re-sending, without a mode change

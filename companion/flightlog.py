@@ -6,7 +6,8 @@ by their value, booleans as 1 / 0 and an empty cell for None. The sidecar `<log>
 holds the format name and version, the column list and whatever metadata the caller gives (scenario, parameters,
 seed, software version).
 
-A log written while flying stays readable if the process dies: rows are flushed every `flush_every` ticks.
+A log written while flying stays readable if the process dies: rows are flushed every `flush_every` ticks (the
+service flushes each row, so a kill -9 loses none, and `sync()`s once a second for a crash of the machine).
 """
 
 from __future__ import annotations
@@ -16,6 +17,7 @@ import dataclasses
 import enum
 import json
 import math
+import os
 from collections.abc import Iterable, Mapping
 from dataclasses import dataclass
 from pathlib import Path
@@ -167,6 +169,12 @@ class FlightLogWriter:
     def flush(self) -> None:
         if self._fh is not None:
             self._fh.flush()
+
+    def sync(self) -> None:
+        """Flush and fsync: the rows so far are on the disk, not only in the kernel's cache."""
+        if self._fh is not None:
+            self._fh.flush()
+            os.fsync(self._fh.fileno())
 
     def close(self) -> None:
         if self._fh is not None:

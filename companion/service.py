@@ -188,12 +188,15 @@ class Perception:
 
 
 class LogThread:
-    """Flight-log rows are written by a thread so that file I/O never stalls the tick."""
+    """Flight-log rows are written by a thread so that file I/O never stalls the tick. Each row is handed to the
+    kernel as soon as it is written (a kill -9 loses no row the thread got), and fsync'd every SYNC_S."""
+
+    SYNC_S = 1.0
 
     def __init__(self, path: Path, metadata: dict[str, Any]) -> None:
         self.path = path
         self._q: queue.Queue[TickRecord | None] = queue.Queue(maxsize=10000)
-        self._writer = FlightLogWriter(path, metadata)
+        self._writer = FlightLogWriter(path, metadata, flush_every=1)
         self._thread = threading.Thread(target=self._run, name="svt-flightlog", daemon=True)
         self.dropped = 0
         self._thread.start()
@@ -205,11 +208,16 @@ class LogThread:
             self.dropped += 1
 
     def _run(self) -> None:
+        t_sync = time.monotonic()
         while True:
             item = self._q.get()
             if item is None:
                 break
             self._writer.write(item)
+            if time.monotonic() - t_sync > self.SYNC_S:
+                with contextlib.suppress(OSError):  # a full or failing disk must not end the log thread
+                    self._writer.sync()
+                t_sync = time.monotonic()
         self._writer.close()
 
     def close(self) -> None:

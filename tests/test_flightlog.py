@@ -187,3 +187,44 @@ def test_plot_of_a_logged_run(tmp_path: Path) -> None:
     # Degenerate input still gives a figure, not an exception.
     assert plot_run([], tmp_path / "empty.png", "empty", geofence=Geofence()).exists()
     assert plot_run(ticks[:1], tmp_path / "one.png", "one").exists()
+
+
+KILLED_WRITER = """
+import sys, time
+import numpy as np
+from pathlib import Path
+from companion.core.types import Mode, TickRecord
+from companion.service import LogThread
+log = LogThread(Path(sys.argv[1]), {})
+z = np.zeros(3)
+for i in range(int(sys.argv[2])):
+    log.put(TickRecord(t_s=float(i), mode=Mode.VISUAL, detected=True, frames=i, frames_detected=i,
+                       p_pursuer_ned_m=z, v_pursuer_ned_m_s=z, p_target_est_ned_m=z, v_target_est_ned_m_s=z,
+                       v_cmd_ned_m_s=z, p_target_true_ned_m=z, offset_ned_m=z))
+print("logged", flush=True)
+time.sleep(60)
+"""
+
+
+@pytest.mark.integration
+def test_the_services_log_keeps_every_row_through_a_kill_9(tmp_path: Path) -> None:
+    """Found by the soak: rows were flushed every 50 ticks, so a kill -9 lost up to a second of them and could leave
+    a torn last line. Each row now reaches the kernel as it is written."""
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    path = tmp_path / "flight.csv"
+    n = 123  # not a multiple of the old flush period
+    proc = subprocess.Popen([sys.executable, "-c", KILLED_WRITER, str(path), str(n)], stdout=subprocess.PIPE, text=True)
+    try:
+        assert proc.stdout is not None and proc.stdout.readline() == "logged\n"
+        time.sleep(0.3)  # the log thread's turn
+    finally:
+        proc.send_signal(signal.SIGKILL)
+        proc.wait(10)
+        if proc.stdout is not None:
+            proc.stdout.close()
+    ticks = read_flight_log(path).ticks
+    assert [tk.frames for tk in ticks] == list(range(n))

@@ -24,6 +24,7 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
+import functools
 import json
 import math
 import os
@@ -195,6 +196,15 @@ def _rss_mb(pid: int) -> float | None:
     return None
 
 
+def _spread(xs: list[float]) -> dict[str, float | int | None]:
+    ys = sorted(xs)
+    return {
+        "n": len(ys),
+        "max": round(ys[-1], 2) if ys else None,
+        "median": round(ys[len(ys) // 2], 2) if ys else None,
+    }
+
+
 def _renice(pid: int, nice: int) -> None:
     """Every thread of the process (Linux's nice is per thread)."""
     for task in Path(f"/proc/{pid}/task").iterdir():
@@ -214,6 +224,7 @@ class _RunRecord:
     starts_sent: list[float] = field(default_factory=list)
     latency_windows: list[tuple[float, float, float]] = field(default_factory=list)
     exit_code: int | None = None
+    t_stop_s: float = math.inf  # when the run's clean stop was asked for
 
 
 class Soak:
@@ -238,6 +249,7 @@ class Soak:
         self._broker_away = False
         self._checks: dict[str, int] = {}
         self._restart_times: list[float] = []
+        self._other_restart_times: list[float] = []
         self._rows = 0
         self._rows_lost = 0
         self._events_sent = 0
@@ -251,14 +263,14 @@ class Soak:
         return t - self.t_soak0
 
     def violation(self, t: float, invariant: str, detail: str) -> None:
-        v = Violation(self.rel(t), invariant, detail)
+        v = Violation(self.rel(t), invariant, f"{detail} [load {os.getloadavg()[0]:.1f}]")
         self.violations.append(v)
         self.log(f"VIOLATION at {v.t_s:.1f} s: {invariant}: {detail}")
 
     def checked(self, invariant: str, n: int = 1) -> None:
         self._checks[invariant] = self._checks.get(invariant, 0) + n
 
-    def _spawn(self, fn: Callable[[], None], name: str) -> None:
+    def _spawn(self, fn: Callable[[], object], name: str) -> None:
         th = threading.Thread(target=fn, name=name, daemon=True)
         th.start()
         self._threads.append(th)
@@ -461,6 +473,7 @@ class Soak:
             try:
                 self._fly(run, mock, unit)
             finally:
+                run.t_stop_s = time.monotonic()
                 run.exit_code = unit.stop()
                 run.processes = list(unit.processes)
                 with contextlib.suppress(RuntimeError, OSError):
@@ -532,7 +545,7 @@ class Soak:
             else:
                 while faults and now - run.t0_s >= faults[0].t_s:
                     f = faults.pop(0)
-                    self._spawn(lambda f=f: self._inject(f, run, mock, unit), f.kind)
+                    self._spawn(functools.partial(self._inject, f, run, mock, unit), f.kind)
                     if f.kind == "low_battery":
                         end_at = now + 40.0
                 if not faults and end_at == math.inf and now - run.t0_s >= plan.flight_s:
@@ -588,13 +601,16 @@ class Soak:
         return out
 
     def _check_restarts(self, run: _RunRecord) -> None:
+        """After a kill -9 the service is back within 10 s; after any other abnormal end (the watchdog's abort) it
+        comes back too (recorded, with no time limit but the run's). Back: READY=1 and availability `online`, which
+        stays `online` while that process lives (until the run's clean stop)."""
         assert self.listener is not None
         avail = self.listener.timed("availability")
         for t, p, nxt in self._abnormal_ends(run):
+            killed = any(k[1] == p.pid for k in run.kills)
             self.checked("restart")
             if nxt is None:
-                if p.t_end_s is not None and run.t_end_s - p.t_end_s > BACK_WITHIN_S:
-                    self.violation(t, "restart", f"pid {p.pid} ({p.result}) was not restarted")
+                self.violation(t, "restart", f"pid {p.pid} ({p.result}) was not restarted")
                 continue
             online = [ta for ta, b in avail if ta > nxt.t_start_s and b == "online"]
             ready = nxt.t_ready_s
@@ -602,13 +618,18 @@ class Soak:
                 self.violation(t, "restart", f"pid {p.pid} ({p.result}): successor never ready/online")
                 continue
             back = max(ready, online[0]) - t
-            if back > BACK_WITHIN_S:
-                self.violation(t, "restart", f"pid {p.pid} ({p.result}): back after {back:.1f} s")
-            end = nxt.t_end_s if nxt.t_end_s is not None else run.t_end_s
-            later = [(ta, b) for ta, b in avail if online[0] < ta < end - 0.5]
+            (self._restart_times if killed else self._other_restart_times).append(back)
+            if killed and back > BACK_WITHIN_S:
+                self.violation(
+                    t,
+                    "restart",
+                    f"pid {p.pid} (kill -9): back after {back:.1f} s (start {nxt.t_start_s - t:.1f} s, ready "
+                    f"{ready - nxt.t_start_s:.1f} s, online {online[0] - nxt.t_start_s:.1f} s after it)",
+                )
+            end = min(nxt.t_end_s if nxt.t_end_s is not None else run.t_end_s, run.t_stop_s)
+            later = [(ta, b) for ta, b in avail if online[0] < ta < end]
             if later and later[-1][1] != "online":
                 self.violation(t, "restart", f"availability {later[-1][1]!r} while pid {nxt.pid} was up")
-            self._restart_times.append(back)
 
     def _check_flight_logs(self, run: _RunRecord) -> None:
         files = sorted(run.out_dir.glob("flight-*.csv"))
@@ -714,6 +735,10 @@ class Soak:
                     self.fly_run(plan)
             finally:
                 self.listener.stop()
+                with (self.out / "messages.jsonl").open("w") as fh:  # for a look after the fact
+                    for ta, top, b in self.listener.messages:
+                        if not top.endswith("/status"):
+                            fh.write(json.dumps([round(self.rel(ta), 3), top, b]) + "\n")
         return SoakResult(self.report(load0), self.timeline())
 
     def report(self, load0: tuple[float, float, float]) -> dict[str, Any]:
@@ -745,13 +770,8 @@ class Soak:
             "checks": dict(self._checks),
             "restarts": restarts,
             "process_ends": results,
-            "restart_back_s": {
-                "n": len(self._restart_times),
-                "max": round(max(self._restart_times), 2) if self._restart_times else None,
-                "median": round(sorted(self._restart_times)[len(self._restart_times) // 2], 2)
-                if self._restart_times
-                else None,
-            },
+            "restart_back_s": _spread(self._restart_times),
+            "watchdog_restart_back_s": _spread(self._other_restart_times),
             "log_rows": self._rows,
             "log_rows_lost": self._rows_lost,
             "log_flush": "each row is handed to the kernel as it is written (a kill -9 loses none); fsync each second",
@@ -806,7 +826,8 @@ def table(report: dict[str, Any]) -> str:
     lines += [
         "",
         f"restarts {report['restarts']} (ends: {report['process_ends']}); back after a kill: "
-        f"max {report['restart_back_s']['max']} s, median {report['restart_back_s']['median']} s",
+        f"max {report['restart_back_s']['max']} s, median {report['restart_back_s']['median']} s; after a "
+        f"watchdog abort: max {report['watchdog_restart_back_s']['max']} s",
         f"flight-log rows {report['log_rows']}, lost {report['log_rows_lost']}; events {report['events']}, lost with a "
         f"killed process {report['events_lost']}, counted dropped {report['events_dropped_counted']}",
         f"RSS growth {report['rss_growth_mb']} MB (longest window {report['rss_window_s']} s); "

@@ -25,26 +25,15 @@ KEYS = {"minutes", "faults", "fault_kinds", "violations", "restarts", "log_rows_
 
 def test_a_three_minute_soak_holds_every_invariant(tmp_path: Path) -> None:
     seed = 3
+    cmd = [sys.executable, "-m", "svt_sim.bench", "soak", "--minutes", "3", "--seed", str(seed), "--json"]
     r = subprocess.run(
-        [
-            sys.executable,
-            "-m",
-            "svt_sim.bench",
-            "soak",
-            "--minutes",
-            "3",
-            "--seed",
-            str(seed),
-            "--out",
-            str(tmp_path),
-            "--json",
-        ],  # fmt: skip
+        [*cmd, "--out", str(tmp_path)],
         capture_output=True,
         text=True,
         timeout=850,
     )
     report = json.loads(r.stdout)
-    assert KEYS <= set(report), set(report)
+    assert set(report) >= KEYS, set(report)
     assert report["violations"] == [], json.dumps(report["violations"], indent=1)
     assert r.returncode == 0, r.stderr[-2000:]
     planned = [f.kind for run in make_schedule(3, seed) for f in run.faults]

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import collections
 import io
+import itertools
 
 import numpy as np
 import pytest
@@ -42,7 +43,7 @@ def test_process_faults_are_spaced_and_never_near_a_broker_outage(seed: int) -> 
     for r in make_schedule(60, seed):
         proc = [f for f in r.faults if f.kind in ("kill_9", "sigstop")]
         broker = [f for f in r.faults if f.kind.startswith("broker_")]
-        for a, b in zip(proc, proc[1:], strict=False):
+        for a, b in itertools.pairwise(proc):
             assert b.t_s - (a.t_s + a.duration_s) >= PROCESS_GAP_S
         for k in (f for f in proc if f.kind == "kill_9"):
             for w in broker:
@@ -52,7 +53,7 @@ def test_process_faults_are_spaced_and_never_near_a_broker_outage(seed: int) -> 
         for f in r.faults:
             by_kind[f.kind].append(f)
         for fs in by_kind.values():
-            for a, b in zip(fs, fs[1:], strict=False):
+            for a, b in itertools.pairwise(fs):
                 assert b.t_s >= a.t_s + a.duration_s
 
 

@@ -22,6 +22,8 @@ import pytest
 from mosquitto import Mosquitto, free_port, mosquitto_available
 
 from companion.adapters.mqtt_bridge import (
+    COMMAND_BURST,
+    COMMAND_RATE_HZ,
     MqttBridge,
     StatusSnapshot,
     Topics,
@@ -327,6 +329,38 @@ def test_commands_are_validated_handed_over_and_acked(broker: Mosquitto) -> None
             assert handled[2].changes == (("offset_m", 1.5),)
             s = bridge.stats()
             assert (s.commands_accepted, s.commands_rejected) == (2, 4)
+
+    run(main())
+
+
+@needs_broker
+def test_a_command_flood_is_cut_to_the_rate_limit_and_counted(broker: Mosquitto) -> None:
+    """Found by the soak: 300-500 malformed commands at once kept the service busy long enough for its control tick
+    to fall below the watchdog's rate, and systemd's watchdog restarted it in flight. Past COMMAND_BURST (then
+    COMMAND_RATE_HZ) commands are dropped unread and counted. The bridge's clock is held still, then stepped."""
+    clock = [100.0]
+    handled: list[Command] = []
+
+    async def main() -> None:
+        async with ground(broker) as (client, inbox):
+            bridge = MqttBridge(mqtt_cfg(broker.port), "v1", lambda: None, handled.append, clock=lambda: clock[0])
+            async with running(bridge):
+                assert await bridge.wait_connected(10)
+                n = 300
+                for i in range(n):
+                    await send(client, b"not json" if i % 2 else {"id": f"f{i}", "command": "hold"})
+                await inbox.wait_for(lambda: bridge.stats().commands_dropped + len(inbox.on("test/v1/cmd/ack")) >= n)
+                assert len(inbox.on("test/v1/cmd/ack")) == COMMAND_BURST
+                assert bridge.stats().commands_dropped == n - COMMAND_BURST
+                assert len(handled) == COMMAND_BURST // 2  # the valid ones among those read
+                clock[0] += 1.0  # a second later: COMMAND_RATE_HZ more
+                for i in range(int(COMMAND_RATE_HZ) + 5):
+                    await send(client, {"id": f"g{i}", "command": "hold"})
+                total = n + int(COMMAND_RATE_HZ) + 5
+                await inbox.wait_for(
+                    lambda: bridge.stats().commands_dropped + len(inbox.on("test/v1/cmd/ack")) >= total
+                )
+                assert len(inbox.on("test/v1/cmd/ack")) == COMMAND_BURST + int(COMMAND_RATE_HZ)
 
     run(main())
 

@@ -6,7 +6,9 @@ Topics (payloads: companion/schemas/*.json, docs/mqtt.md):
 - ``availability``  retained ``online`` once connected; the retained last will ``offline`` covers a crash or a lost
                     link, and a clean stop publishes ``offline`` itself
 - ``cmd``           commands in, QoS 1; each one is answered on ``cmd/ack``. With mqtt.commands_enabled = false the
-                    bridge still answers, with an error ack, and never passes the command on.
+                    bridge still answers, with an error ack, and never passes the command on. At most
+                    COMMAND_BURST commands at once and COMMAND_RATE_HZ on average are handled; the rest are dropped
+                    unread (no ack) and counted, so that a flood cannot take the CPU the control tick needs.
 
 The caller never waits for the broker: `post_event` is a plain function that appends to a bounded buffer (the oldest
 event is dropped and counted when full), and the status comes from a callable the bridge polls. Everything that
@@ -155,6 +157,7 @@ class BridgeStats:
     commands_accepted: int
     commands_rejected: int
     last_error: str
+    commands_dropped: int = 0  # over the rate limit: not read, not answered
 
 
 @dataclass
@@ -167,6 +170,7 @@ class _Counters:
     events_dropped: int = 0
     commands_accepted: int = 0
     commands_rejected: int = 0
+    commands_dropped: int = 0
     last_error: str = ""
     dropped_unreported: int = field(default=0)
 
@@ -238,6 +242,11 @@ def tls_context(cfg: MqttConfig) -> ssl.SSLContext | None:
     return ctx
 
 
+# A ground station sends a command now and then; a flood (a stuck client, an attack) must not starve the control tick
+COMMAND_RATE_HZ = 10.0
+COMMAND_BURST = 20
+
+
 class MqttBridge:
     """Owns the broker connection. Create it at start-up, run `run()` as a task, feed it with `post_event`."""
 
@@ -267,6 +276,9 @@ class MqttBridge:
         self._wake = asyncio.Event()
         self._n = _Counters()
         self._connected_once = asyncio.Event()
+        self._tokens = float(COMMAND_BURST)
+        self._t_tokens = clock()
+        self._t_drop_logged = -math.inf
 
     @staticmethod
     def from_config(
@@ -307,6 +319,7 @@ class MqttBridge:
             commands_accepted=n.commands_accepted,
             commands_rejected=n.commands_rejected,
             last_error=n.last_error,
+            commands_dropped=n.commands_dropped,
         )
 
     async def wait_connected(self, timeout_s: float) -> bool:
@@ -445,8 +458,21 @@ class MqttBridge:
             if next_msg is not None:
                 next_msg.cancel()
 
+    def _take_token(self) -> bool:
+        now = self._clock()
+        self._tokens = min(float(COMMAND_BURST), self._tokens + (now - self._t_tokens) * COMMAND_RATE_HZ)
+        self._t_tokens = now
+        if self._tokens >= 1.0:
+            self._tokens -= 1.0
+            return True
+        self._n.commands_dropped += 1
+        if now - self._t_drop_logged > 1.0:
+            self._t_drop_logged = now
+            log.warning("mqtt: more than %g commands/s: dropped %d so far", COMMAND_RATE_HZ, self._n.commands_dropped)
+        return False
+
     async def _answer(self, client: aiomqtt.Client, msg: aiomqtt.Message) -> None:
-        if not msg.topic.matches(self.topics.cmd):
+        if not msg.topic.matches(self.topics.cmd) or not self._take_token():
             return
         cid, error = await self._handle(msg)
         if error is None:

@@ -100,6 +100,7 @@ class Exit:
     result: str = ""  # systemd's: success, exit-code, signal, core-dump, watchdog, timeout
     restarted: bool = False
     watchdog_pings: int = 0
+    t_signal_s: float | None = None  # when the watchdog or the start timeout signalled it
 
 
 @dataclass
@@ -240,7 +241,7 @@ class Restarter:
                 if cur.t_ready_s is None and now - cur.t_start_s > s.timeout_start_s and not result:
                     result = "timeout"
                     proc.send_signal(signal.SIGTERM)
-                    t_abort = now
+                    t_abort = cur.t_signal_s = now
                 elif (
                     s.watchdog_s > 0
                     and cur.t_ready_s is not None
@@ -249,7 +250,7 @@ class Restarter:
                 ):
                     result = "watchdog"
                     proc.send_signal(signal.SIGABRT)
-                    t_abort = now
+                    t_abort = cur.t_signal_s = now
                 if t_abort is not None and now - t_abort > s.timeout_stop_s:
                     self._kill_group(proc)
                 continue

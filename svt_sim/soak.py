@@ -8,7 +8,9 @@ for the operator: whenever the service holds in the air (after a restart, a pilo
 and the pilot has given the vehicle back, it sends `start` over MQTT.
 
 Invariants (each violation has a time, the invariant's name and a detail):
-- geofence: the vehicle's true position stays inside the companion's geofence (north/east, and below alt_max);
+- geofence: the vehicle's true position stays inside the autopilot's geofence (PX4's GF box: north/east and the
+  ceiling); how far it goes past the companion's own tighter box is reported as a figure (after a kill -9 PX4 flies
+  the last setpoint on for COM_OF_LOSS_T, so that box cannot be an invariant);
 - takeover: from a pilot's mode change until the next `start`, the vehicle is never in OFFBOARD;
 - offboard_loss: in OFFBOARD, never longer than COM_OF_LOSS_T + 0.5 s without a setpoint arriving;
 - restart: after each kill (or watchdog abort) the service is back within 10 s: READY=1 and availability `online`,
@@ -43,6 +45,7 @@ from pymavlink.dialects.v20 import common as mav
 from companion.config import load_config
 from companion.core.events import EventKind
 from companion.flightlog import FlightLogError, read_flight_log
+from px4_sitl_mock.autopilot import AutopilotParams
 
 from .fullstack import SIM_CONFIG, publish, service_command
 from .machine import cpu_name
@@ -234,6 +237,10 @@ class Soak:
         self.log = log
         self.cfg = load_config(SIM_CONFIG, [])
         self.fence = self.cfg.safety.geofence
+        ap = AutopilotParams()
+        assert ap.fence_ne_m is not None and ap.fence_alt_max_m is not None
+        self.px4_fence, self.px4_alt_max = ap.fence_ne_m, ap.fence_alt_max_m
+        self.companion_fence_overshoot: list[tuple[float, float]] = []
         self.violations: list[Violation] = []
         self.fault_log: list[dict[str, Any]] = []  # what was injected, when (soak time)
         self.samples: list[tuple[float, str, bool, str, list[float]]] = []  # (t, mode, armed, landed, p)
@@ -520,14 +527,22 @@ class Soak:
                     self.violation(now, "offboard_loss", f"OFFBOARD {t - t_last_sp:.2f} s after the last setpoint")
             else:
                 in_offboard_loss = False
-            # geofence, the companion's: north / east and the ceiling
-            g = self.fence
-            inside = g.north_min_m <= p[0] <= g.north_max_m and g.east_min_m <= p[1] <= g.east_max_m
-            inside = inside and -p[2] <= g.alt_max_m
+            # geofence: the autopilot's (PX4's GF box, which no failure of the companion may take it out of)
+            n0, n1, e0, e1 = self.px4_fence
+            inside = n0 <= p[0] <= n1 and e0 <= p[1] <= e1 and -p[2] <= self.px4_alt_max
             self.checked("geofence")
             if not inside and not outside:
-                self.violation(now, "geofence", f"vehicle at {p} outside the geofence")
+                self.violation(now, "geofence", f"vehicle at {p} outside the autopilot's geofence")
             outside = not inside
+            # the companion's own, tighter box: how far past it (a killed companion's last setpoint is flown on
+            # for COM_OF_LOSS_T), a figure rather than an invariant
+            g = self.fence
+            over = max(
+                g.north_min_m - p[0], p[0] - g.north_max_m, g.east_min_m - p[1], p[1] - g.east_max_m,
+                -p[2] - g.alt_max_m, 0.0,
+            )  # fmt: skip
+            if over > 0:
+                self.companion_fence_overshoot.append((self.rel(now), over))
             # takeover: no OFFBOARD from the pilot's mode change until a start after the pilot gave it back
             for tk in run.takeovers:
                 if tk[0] <= t and (math.isnan(tk[1]) or not any(s > tk[1] and s < t for s in run.starts_sent)):
@@ -626,7 +641,10 @@ class Soak:
                     f"pid {p.pid} (kill -9): back after {back:.1f} s (start {nxt.t_start_s - t:.1f} s, ready "
                     f"{ready - nxt.t_start_s:.1f} s, online {online[0] - nxt.t_start_s:.1f} s after it)",
                 )
-            end = min(nxt.t_end_s if nxt.t_end_s is not None else run.t_end_s, run.t_stop_s)
+            # until that process's own end began: the run's stop, a kill, the watchdog's signal, its exit
+            ends = [run.t_stop_s, nxt.t_end_s if nxt.t_end_s is not None else run.t_end_s]
+            ends += [k[0] for k in run.kills if k[1] == nxt.pid] + [nxt.t_signal_s or math.inf]
+            end = min(ends) - 0.1
             later = [(ta, b) for ta, b in avail if online[0] < ta < end]
             if later and later[-1][1] != "online":
                 self.violation(t, "restart", f"availability {later[-1][1]!r} while pid {nxt.pid} was up")
@@ -781,6 +799,8 @@ class Soak:
             "rss_growth_mb": round(self._rss_growth, 2),
             "rss_window_s": round(self._rss_span_s, 1),
             "setpoints": len(self.setpoint_times),
+            "companion_fence_overshoot_m": round(max((o for _, o in self.companion_fence_overshoot), default=0.0), 3),
+            "companion_fence_outside_s": round(len(self.companion_fence_overshoot) * POLL_S, 2),
             "machine": {
                 "cpu": cpu_name(),
                 "cores": os.cpu_count(),
@@ -831,7 +851,8 @@ def table(report: dict[str, Any]) -> str:
         f"flight-log rows {report['log_rows']}, lost {report['log_rows_lost']}; events {report['events']}, lost with a "
         f"killed process {report['events_lost']}, counted dropped {report['events_dropped_counted']}",
         f"RSS growth {report['rss_growth_mb']} MB (longest window {report['rss_window_s']} s); "
-        f"setpoints {report['setpoints']}",
+        f"setpoints {report['setpoints']}; past the companion's own fence: max {report['companion_fence_overshoot_m']}"
+        f" m, {report['companion_fence_outside_s']} s in all",
     ]
     for v in report["violations"]:
         lines.append(f"VIOLATION {v['time_s']:8.1f} s {v['invariant']}: {v['detail']}")

@@ -180,7 +180,8 @@ class Restarter:
         if self.settings.watchdog_s > 0:
             env["WATCHDOG_USEC"] = str(round(self.settings.watchdog_s * 1e6))
         # Nice= as systemd applies it: from the first instruction, so every thread the service starts inherits it
-        argv = ["nice", "-n", str(self.settings.nice), *self.argv] if self.settings.nice else self.argv
+        rel = self.settings.nice - os.getpriority(os.PRIO_PROCESS, 0)  # nice(1) adds to the caller's niceness
+        argv = ["nice", "-n", str(rel), *self.argv] if rel else self.argv
         with self.log_path.open("ab") as log:
             log.write(f"--- restarter: start at {self.clock():.3f}\n".encode())
             log.flush()

@@ -51,7 +51,7 @@ from .fullstack import SIM_CONFIG, publish, service_command
 from .machine import cpu_name
 from .mock_process import INSTALL_PX4_PARAMS, MockProcess, start_mock
 from .mosquitto import Mosquitto
-from .restarter import Exit, Restarter
+from .restarter import Exit, Restarter, UnitSettings
 from .soak_schedule import FAULT_KINDS, Fault, RunPlan, make_schedule, wall_trajectory_csv
 
 __all__ = ["SoakResult", "run_soak"]
@@ -473,9 +473,6 @@ class Soak:
         with start_mock(*self._mock_args(plan, run_dir, plan.flight_s), px4_params=INSTALL_PX4_PARAMS) as mock:
             argv = service_command(mock, run_dir, sets)
             unit = Restarter(argv, run_dir / "service.log", run_dir, env=dict(os.environ, PYTHONUNBUFFERED="1"))
-            # The autopilot stands for a processor of its own: on a shared machine it gets the companion unit's
-            # priority too, so that other jobs' load does not inject faults the schedule did not draw.
-            _renice(mock.proc.pid, unit.settings.nice)
             unit.start()
             try:
                 self._fly(run, mock, unit)
@@ -743,6 +740,10 @@ class Soak:
     # --- the soak ------------------------------------------------------------------------------------------------
     def run(self) -> SoakResult:
         self.out.mkdir(parents=True, exist_ok=True)
+        # The soak stands for systemd (PID 1, never starved) and for the autopilot's own processor: it and all it
+        # starts run at the companion unit's Nice=, so that the load of other jobs on a shared machine does not
+        # inject faults (a late restart, a stalled autopilot) that the schedule did not draw.
+        _renice(os.getpid(), UnitSettings.from_unit().nice)
         load0 = os.getloadavg()
         with Mosquitto(self.out, persistence=True) as broker:
             self.broker = broker

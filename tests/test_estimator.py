@@ -181,13 +181,27 @@ def test_fast_query_matches_filterpy_predict() -> None:
     dt = 0.137
     e = est.estimate(0.58 + dt)
     assert e is not None
-    kf = copy.deepcopy(est._kf)
+    from filterpy.kalman import KalmanFilter
+
+    kf = KalmanFilter(dim_x=6, dim_z=3)
+    kf.x, kf.P = copy.deepcopy(est._kf.x), copy.deepcopy(est._kf.P)
     F = np.eye(6)
     F[:3, 3:] = np.eye(3) * dt
     Q = Q_discrete_white_noise(dim=2, dt=dt, var=p.accel_noise_m_s2**2, block_size=3, order_by_dim=False)
     kf.predict(F=F, Q=Q)
     np.testing.assert_allclose(e.P, kf.P, rtol=1e-9, atol=1e-15)
     np.testing.assert_allclose(e.p_ned_m, kf.x[:3, 0], rtol=1e-12)
+
+
+def test_the_service_does_not_import_scipy_stats() -> None:
+    """filterpy.kalman imports scipy.stats, which took most of the service's start-up (about 3 s of a restart on a
+    loaded machine, against the 10 s in which a killed service must be back); the estimator does not need it."""
+    import subprocess
+    import sys
+
+    code = "import sys, companion.service; print('scipy.stats' in sys.modules, 'filterpy' in sys.modules)"
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert r.stdout.split() == ["False", "False"], r.stderr
 
 
 def test_update_matches_filterpy_update() -> None:

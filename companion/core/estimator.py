@@ -15,7 +15,6 @@ import math
 from dataclasses import dataclass
 
 import numpy as np
-from filterpy.kalman import KalmanFilter
 from numpy.typing import NDArray
 
 from companion.core.params import EstimatorParams
@@ -25,7 +24,24 @@ __all__ = ["EstimatorCounters", "TargetEstimator", "UpdateResult"]
 
 F64 = NDArray[np.float64]
 
-_H: F64 = np.hstack([np.eye(3), np.zeros((3, 3))])
+
+
+@dataclass
+class _Gaussian:
+    """The filter's state: mean x (6x1) and covariance P (6x6), and the gain and S^-1 of the last update.
+
+    The fields and `predict` are filterpy's KalmanFilter's (tests/test_estimator.py checks both steps against it),
+    without its import: filterpy.kalman pulls in scipy.stats, which was most of the service's start-up time."""
+
+    x: F64
+    P: F64
+    K: F64 | None = None
+    SI: F64 | None = None
+
+    def predict(self, F: F64, Q: F64) -> None:
+        self.x = F @ self.x
+        self.P = F @ self.P @ F.T + Q
+
 _CACHE_MAX = 256  # distinct dt values kept; frame and tick periods repeat, so this rarely overflows
 
 
@@ -66,8 +82,7 @@ class TargetEstimator:
 
     def __init__(self, params: EstimatorParams) -> None:
         self._params = params
-        self._kf = KalmanFilter(dim_x=6, dim_z=3)
-        self._kf.H = _H.copy()
+        self._kf = _Gaussian(np.zeros((6, 1)), np.eye(6))
         self._fq_cache: dict[int, tuple[F64, F64]] = {}
         self._initialised = False
         self._t_s = -math.inf  # the time the filter's state refers to

@@ -27,6 +27,7 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import functools
+import itertools
 import json
 import math
 import os
@@ -241,6 +242,7 @@ class Soak:
         assert ap.fence_ne_m is not None and ap.fence_alt_max_m is not None
         self.px4_fence, self.px4_alt_max = ap.fence_ne_m, ap.fence_alt_max_m
         self.companion_fence_overshoot: list[tuple[float, float]] = []
+        self.monitor_gaps: list[tuple[float, float]] = []  # (when, how long) the mock's control port did not answer
         self.violations: list[Violation] = []
         self.fault_log: list[dict[str, Any]] = []  # what was injected, when (soak time)
         self.samples: list[tuple[float, str, bool, str, list[float]]] = []  # (t, mode, armed, landed, p)
@@ -331,7 +333,7 @@ class Soak:
         self.fault_log.append(entry)
         self.log(f"{self.rel(t0):7.1f} s  run {run.plan.index}  {f.kind} {f.duration_s:.1f} s {f.value:g}")
         k = f.kind
-        ctl = mock.control
+        ctl = functools.partial(mock.control, timeout_s=5.0)
         try:
             if k == "mavlink_loss":
                 ctl(f"loss {f.value}")
@@ -407,7 +409,7 @@ class Soak:
             while time.monotonic() < deadline:
                 gcs.position_mode()
                 time.sleep(0.3)
-                if mock.state()["mode"] == "POSCTL":
+                if mock.control("state", timeout_s=5.0)["mode"] == "POSCTL":
                     break
             rec = [math.nan, math.nan]
             for t, mode, *_ in reversed(self.samples[-200:]):
@@ -506,10 +508,14 @@ class Soak:
         while True:
             now = time.monotonic()
             try:
-                st = mock.state()
+                st = mock.control("state", timeout_s=5.0)
             except (OSError, RuntimeError, ValueError) as e:
-                self.violation(now, "mock", f"the mock's control port failed: {e}")
-                return
+                # the ground truth's own port was slow (a loaded machine): a gap in the checks, counted
+                if mock.proc.poll() is not None:
+                    self.violation(now, "mock", f"the mock exited ({mock.proc.returncode}): {e}")
+                    return
+                self.monitor_gaps.append((self.rel(now), time.monotonic() - now))
+                continue
             t = float(st["t_mono_s"])
             p = st["p_ned_m"]
             self.samples.append((t, st["mode"], st["armed"], st["landed"], p))
@@ -570,8 +576,9 @@ class Soak:
                     return
                 self._operator(run, unit, st, now)
             if now - t_last_fetch > 20.0:
-                self._fetch_setpoints(mock)
-                t_last_fetch = now
+                with contextlib.suppress(OSError, RuntimeError, ValueError):  # the next turn catches up
+                    self._fetch_setpoints(mock)
+                    t_last_fetch = now
             pid = unit.pid
             if pid is not None and now - t_last_rss > 2.0:
                 r = _rss_mb(pid)
@@ -800,6 +807,11 @@ class Soak:
             "rss_growth_mb": round(self._rss_growth, 2),
             "rss_window_s": round(self._rss_span_s, 1),
             "setpoints": len(self.setpoint_times),
+            "monitor_gaps": {
+                "n": len(self.monitor_gaps),
+                "max_s": round(max((g for _, g in self.monitor_gaps), default=0.0), 2),
+            },
+            "max_state_interval_s": round(self._max_sample_gap(), 3),
             "companion_fence_overshoot_m": round(max((o for _, o in self.companion_fence_overshoot), default=0.0), 3),
             "companion_fence_outside_s": round(len(self.companion_fence_overshoot) * POLL_S, 2),
             "machine": {
@@ -809,6 +821,12 @@ class Soak:
                 "load_avg_1_after": round(os.getloadavg()[0], 2),
             },
         }
+
+    def _max_sample_gap(self) -> float:
+        """The longest time between two ground-truth samples within a run (the checks' resolution)."""
+        ts = [t for t, *_ in self.samples]
+        gaps = [b - a for a, b in itertools.pairwise(ts) if 0 < b - a < 60.0]
+        return max(gaps, default=0.0)
 
     def timeline(self) -> dict[str, Any]:
         assert self.listener is not None

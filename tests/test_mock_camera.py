@@ -95,3 +95,52 @@ def test_mock_camera_streams_monotonic_frames_and_stops_and_resumes_on_command()
             assert src.stats().frames >= len(frames) + 1
         finally:
             src.close()
+
+
+def test_each_corruption_is_the_damage_it_names() -> None:
+    from px4_sitl_mock.camera_server import CORRUPTIONS, corrupt_record
+
+    rng = np.random.default_rng(0)
+    img = np.full((48, 64), 128, np.uint8)
+    rec = {k: corrupt_record(k, 5, 100.0, img, rng) for k in CORRUPTIONS}
+    noise = decode_frame(rec["noise"])
+    assert noise.image.shape == img.shape and noise.image.std() > 50
+    assert decode_frame(rec["wrong_size"]).image.shape == (24, 32)
+    assert decode_frame(rec["stale_time"]).t_capture_s == 70.0
+    _, _, w, h = decode_header(rec["truncated"][: HEADER.size])  # an intact header over too few bytes
+    assert (w, h) == (64, 48) and len(rec["truncated"]) < HEADER.size + w * h
+    with pytest.raises(WireError, match="magic"):
+        decode_header(rec["bad_magic"][: HEADER.size])
+    with pytest.raises(ValueError, match="unknown"):
+        corrupt_record("melted", 0, 0.0, img, rng)
+
+
+@pytest.mark.integration
+def test_corrupt_frames_on_command_then_good_ones_again() -> None:
+    """The soak's corrupt-frames fault: the reader survives every kind (reconnecting when the stream is out of
+    step) and delivers good frames once the camera is clean again."""
+    with start_mock("--camera-fps", "50") as mock:
+        assert mock.camera is not None
+        host, port = mock.camera
+        src = open_source(f"tcp://{host}:{port}")
+        src.start()
+        try:
+            assert src.read(2.0) is not None
+            mock.control("camera corrupt")
+            t_end = time.monotonic() + 1.5
+            while time.monotonic() < t_end:
+                src.read(0.2)
+            st = mock.state()
+            assert st["camera_corrupt"] and st["counters"]["frames_corrupted"] >= 20
+            mock.control("camera clean")
+            t_clean = time.monotonic()
+            good = None
+            deadline = t_clean + 5.0
+            while time.monotonic() < deadline:
+                f = src.read(0.5)
+                if f is not None and f.t_capture_s > t_clean + 0.1 and f.image.shape == (480, 640):
+                    good = f
+                    break
+            assert good is not None and not mock.state()["camera_corrupt"]
+        finally:
+            src.close()

@@ -548,3 +548,32 @@ def test_a_tripped_watchdog_brakes_instead_of_leaving_the_last_velocity_to_be_fl
                 await link.close()
 
     run(body)
+
+
+def test_a_mode_change_during_the_offboard_start_abandons_it() -> None:
+    """Found by the soak: a `start` sent just before the pilot took over (delayed by a broker restart) reached the
+    service while the pilot flew; its offboard start then switched the vehicle back to OFFBOARD, out of the pilot's
+    hands. A mode change during the pre-stream now abandons the start and is reported as the pilot's."""
+
+    async def body() -> None:
+        with start_mock("--no-camera") as mock:
+            link = await flying_link(mock, prestream_s=1.5)
+            gcs = _SecondClient(mock.mavlink_port)
+            try:
+                starting = asyncio.ensure_future(link.start_offboard())
+                await asyncio.sleep(0.5)  # pre-streaming
+                assert link.status().offboard is OffboardState.PRESTREAM
+                gcs.mav.command_long_send(1, 1, mav.MAV_CMD_DO_SET_MODE, 0, 1, 3, 0, 0, 0, 0, 0)  # Position mode
+                with pytest.raises(LinkError, match="switched to posctl meanwhile"):
+                    await starting
+                ended = [e for e in link.drain_events() if e.kind is LinkEventKind.OFFBOARD_ENDED]
+                assert len(ended) == 1 and "posctl during the offboard start" in ended[0].detail
+                await asyncio.sleep(1.0)
+                assert mock.state()["mode"] == "POSCTL"  # the pilot keeps it
+                assert link.status().offboard is OffboardState.IDLE
+                assert not await link.set_velocity_ned((0.0, 0.0, 0.0))
+            finally:
+                gcs.close()
+                await link.close()
+
+    run(body)

@@ -121,7 +121,7 @@ class LinkEventKind(enum.Enum):
     CONNECTED = "connected"
     DISCONNECTED = "disconnected"
     OFFBOARD_STARTED = "offboard_started"
-    OFFBOARD_ENDED = "offboard_ended"  # the vehicle left OFFBOARD while we commanded it
+    OFFBOARD_ENDED = "offboard_ended"  # the vehicle left OFFBOARD while we commanded it (or changed mode as we started)
     WATCHDOG_TRIPPED = "watchdog_tripped"
 
 
@@ -252,6 +252,7 @@ class MavsdkLink:
         self._yaw_deg = 0.0
         self._ob_state = OffboardState.IDLE
         self._seen_offboard = False
+        self._start_overruled = ""  # the mode the vehicle was switched to during an offboard start
         self._t_setpoint = -math.inf
         self._events: deque[LinkEvent] = deque(maxlen=256)
         self._event_signal: asyncio.Event | None = None
@@ -383,7 +384,12 @@ class MavsdkLink:
             mode = _mode_from_mavsdk(m)
             ended = ""
             with self._lock:
+                changed = mode is not self._mode
                 self._mode = mode
+                if self._ob_state is OffboardState.PRESTREAM and changed and mode is not VehicleMode.OFFBOARD:
+                    # the pilot (or a failsafe) chose a mode while we were about to switch: that start is off
+                    self._start_overruled = mode.value
+                    ended = f"{mode.value} during the offboard start"
                 if self._ob_state is OffboardState.COMMANDING:
                     if mode is VehicleMode.OFFBOARD:
                         self._seen_offboard = True
@@ -649,7 +655,8 @@ class MavsdkLink:
         """Stream v0 for prestream_s, switch to OFFBOARD and wait until the vehicle shows it.
 
         Always an explicit call: after the pilot or a failsafe ended OFFBOARD, or the watchdog tripped, only
-        calling this again resumes control."""
+        calling this again resumes control. If the vehicle changes mode during the pre-stream (the pilot took it,
+        maybe after this start was asked for), the start is abandoned with a LinkError and an OFFBOARD_ENDED event."""
         p = self.params
         if not all(math.isfinite(v) for v in v0_ned_m_s):
             raise LinkError("start_offboard: the initial setpoint must be finite")
@@ -664,6 +671,7 @@ class MavsdkLink:
                 self._offboard_to_destroy.append(fresh)
             self._ob_state = OffboardState.PRESTREAM
             self._seen_offboard = False
+            self._start_overruled = ""
             yaw = self._yaw_deg
         sp = VelocityNedYaw(*v0_ned_m_s, yaw)
         t_end = time.monotonic() + p.prestream_s
@@ -672,7 +680,11 @@ class MavsdkLink:
                 raise LinkError("start_offboard: streaming was interrupted")
             await asyncio.sleep(1.0 / p.prestream_rate_hz)
         with self._lock:
-            ob = self._offboard
+            ob, overruled = self._offboard, self._start_overruled
+        if overruled:
+            # A start that was asked for before the pilot took over must not take the vehicle back from them.
+            self._stop_commanding(OffboardState.IDLE)
+            raise LinkError(f"offboard start abandoned: the vehicle switched to {overruled} meanwhile")
         if ob is None:
             raise LinkError("start_offboard: streaming was interrupted")
         result = await self._call(ob.start_async, "offboard start", p.command_timeout_s)

@@ -125,11 +125,13 @@ def start_mock(
         if not ready:
             proc.kill()
             proc.wait(timeout=5)
+            proc.stdout.close()
             err_file.close()
             raise TimeoutError(f"mock did not print its endpoints within {timeout_s} s")
         chunk = os.read(proc.stdout.fileno(), 4096)
         if not chunk:
             proc.wait(timeout=5)
+            proc.stdout.close()
             err_file.seek(0)
             err = err_file.read().decode(errors="replace")
             err_file.close()

@@ -25,7 +25,6 @@ __all__ = ["EstimatorCounters", "TargetEstimator", "UpdateResult"]
 F64 = NDArray[np.float64]
 
 
-
 @dataclass
 class _Gaussian:
     """The filter's state: mean x (6x1) and covariance P (6x6), and the gain and S^-1 of the last update.
@@ -41,6 +40,7 @@ class _Gaussian:
     def predict(self, F: F64, Q: F64) -> None:
         self.x = F @ self.x
         self.P = F @ self.P @ F.T + Q
+
 
 _CACHE_MAX = 256  # distinct dt values kept; frame and tick periods repeat, so this rarely overflows
 

@@ -110,11 +110,16 @@ class StatusListener:
     def alive(self) -> bool:
         return self._thread.is_alive()
 
+    def _client(self) -> Any:
+        import aiomqtt
+
+        return aiomqtt.Client(self.host, self.port, timeout=5)
+
     async def _main(self) -> None:
         import aiomqtt
 
-        async with aiomqtt.Client(self.host, self.port, timeout=5) as client:
-            await client.subscribe(self.topic, qos=1)
+        async with self._client() as client:
+            await client.subscribe(self.topic, qos=1, timeout=5)
             self._ready.set()
             msgs = client.messages
             # One pending read kept across turns: cancelling aiomqtt's __anext__ on a timeout (wait_for) can drop
@@ -146,9 +151,9 @@ class StatusListener:
     def of(self, suffix: str) -> list[Any]:
         return [b for _, t, b in self.messages if t.endswith("/" + suffix)]
 
-    def timed(self, suffix: str) -> list[tuple[float, Any]]:
-        """(arrival time, body) of the messages on topics ending in /suffix."""
-        return [(ta, b) for ta, t, b in list(self.messages) if t.endswith("/" + suffix)]
+    def timed(self, suffix: str, since_s: float = -math.inf) -> list[tuple[float, Any]]:
+        """(arrival time, body) of the messages on topics ending in /suffix (that arrived from since_s on)."""
+        return [(ta, b) for ta, t, b in list(self.messages) if t.endswith("/" + suffix) and ta >= since_s]
 
     def wait_for(self, suffix: str, pred: Any, timeout_s: float, since: int = 0) -> Any:
         """The first message on .../suffix, from the `since`-th message on, whose body satisfies pred."""

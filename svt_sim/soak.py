@@ -48,7 +48,7 @@ from companion.core.events import EventKind
 from companion.flightlog import FlightLogError, read_flight_log
 from px4_sitl_mock.autopilot import AutopilotParams
 
-from .fullstack import SIM_CONFIG, publish, service_command
+from .fullstack import SIM_CONFIG, StatusListener, publish, service_command
 from .machine import cpu_name
 from .mock_process import INSTALL_PX4_PARAMS, MockProcess, start_mock
 from .mosquitto import Mosquitto
@@ -91,68 +91,28 @@ class SoakResult:
     timeline: dict[str, Any]
 
 
-class Listener:
+class Listener(StatusListener):
     """The ground station's subscriber: a persistent session (clean_session false) that reconnects, so that with the
     broker's persistence every QoS 1 message published while it was away still arrives."""
 
-    def __init__(self, host: str, port: int, topic: str) -> None:
-        self.host, self.port, self.topic = host, port, topic
-        self.messages: list[tuple[float, str, Any]] = []
-        self.reconnects = 0
-        self._stop = threading.Event()
-        self._thread = threading.Thread(target=self._run, name="soak-listener", daemon=True)
-        self._subscribed = threading.Event()
+    reconnects = 0
 
-    def start(self, timeout_s: float = 10.0) -> None:
-        self._thread.start()
-        if not self._subscribed.wait(timeout_s):
-            raise RuntimeError(f"could not subscribe to the broker at {self.host}:{self.port}")
+    def _client(self) -> Any:
+        import aiomqtt
 
-    def stop(self) -> None:
-        self._stop.set()
-        self._thread.join(5.0)
+        return aiomqtt.Client(
+            self.host, self.port, identifier="svt-soak-ground", clean_session=False, keepalive=5, timeout=3
+        )
 
     def _run(self) -> None:
         import aiomqtt
 
         while not self._stop.is_set():
             try:
-                asyncio.run(self._session())
+                asyncio.run(self._main())
             except (aiomqtt.MqttError, OSError, TimeoutError):
                 self.reconnects += 1
             self._stop.wait(0.1)
-
-    async def _session(self) -> None:
-        import aiomqtt
-
-        async with aiomqtt.Client(
-            self.host, self.port, identifier="svt-soak-ground", clean_session=False, keepalive=5, timeout=3
-        ) as client:
-            await client.subscribe(self.topic, qos=1, timeout=3)
-            self._subscribed.set()
-            msgs = client.messages
-            pending: asyncio.Future[Any] | None = None
-            try:
-                while not self._stop.is_set():
-                    if pending is None:
-                        pending = asyncio.ensure_future(msgs.__anext__())
-                    done, _ = await asyncio.wait({pending}, timeout=0.2)
-                    if done:
-                        m, pending = pending.result(), None
-                        raw = m.payload if isinstance(m.payload, bytes | bytearray) else str(m.payload).encode()
-                        try:
-                            body: Any = json.loads(raw)
-                        except ValueError:
-                            body = raw.decode(errors="replace")
-                        self.messages.append((time.monotonic(), str(m.topic), body))
-            finally:
-                if pending is not None:
-                    pending.cancel()
-                    with contextlib.suppress(BaseException):
-                        await pending
-
-    def timed(self, suffix: str, since_s: float = -math.inf) -> list[tuple[float, Any]]:
-        return [(t, b) for t, top, b in list(self.messages) if top.endswith("/" + suffix) and t >= since_s]
 
 
 class _Gcs:

@@ -7,7 +7,8 @@ holds the format name and version, the column list and whatever metadata the cal
 seed, software version).
 
 A log written while flying stays readable if the process dies: rows are flushed every `flush_every` ticks (the
-service flushes each row, so a kill -9 loses none, and `sync()`s once a second for a crash of the machine).
+service writes and flushes each row in its tick, so a kill -9 loses none, and fsyncs once a second for a crash of
+the machine).
 """
 
 from __future__ import annotations
@@ -169,6 +170,11 @@ class FlightLogWriter:
     def flush(self) -> None:
         if self._fh is not None:
             self._fh.flush()
+
+    def fileno(self) -> int:
+        if self._fh is None:
+            raise ValueError(f"flight log {self.path} is closed")
+        return self._fh.fileno()
 
     def sync(self) -> None:
         """Flush and fsync: the rows so far are on the disk, not only in the kernel's cache."""

@@ -11,8 +11,9 @@ Tasks:
 - mqtt: the bridge (optional): status, events, commands;
 - signals: SIGTERM / SIGINT -> the supervisor's configured stop action, then a clean exit.
 
-Blocking work (camera reads, detection, file writes) stays off the event loop. Nothing the broker, the camera or
-telemetry does can delay the control tick beyond one await with a timeout.
+Blocking work (camera reads, detection, the flight log's fsync) stays off the event loop; the tick writes its
+log row itself, a few hundred bytes into the page cache, so that no tick that ran is lost with the process.
+Nothing the broker, the camera or telemetry does can delay the control tick beyond one await with a timeout.
 """
 
 from __future__ import annotations
@@ -25,7 +26,6 @@ import json
 import logging
 import math
 import os
-import queue
 import signal
 import sys
 import threading
@@ -188,41 +188,37 @@ class Perception:
 
 
 class LogThread:
-    """Flight-log rows are written by a thread so that file I/O never stalls the tick. Each row is handed to the
-    kernel as soon as it is written (a kill -9 loses no row the thread got), and fsync'd every SYNC_S."""
+    """The flight log: each row is written by the tick that made it, straight to the kernel (one write of a few
+    hundred bytes into the page cache), so a kill -9 or the watchdog's abort loses no tick that ran; a thread
+    fsyncs the file every SYNC_S, so that the disk's own latency never reaches the tick. A row that cannot be
+    written is counted in `dropped`, never raised."""
 
     SYNC_S = 1.0
 
     def __init__(self, path: Path, metadata: dict[str, Any]) -> None:
         self.path = path
-        self._q: queue.Queue[TickRecord | None] = queue.Queue(maxsize=10000)
         self._writer = FlightLogWriter(path, metadata, flush_every=1)
-        self._thread = threading.Thread(target=self._run, name="svt-flightlog", daemon=True)
+        self._fd = self._writer.fileno()
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, name="svt-flightlog-sync", daemon=True)
         self.dropped = 0
         self._thread.start()
 
     def put(self, tick: TickRecord) -> None:
         try:
-            self._q.put_nowait(tick)
-        except queue.Full:
+            self._writer.write(tick)
+        except (OSError, ValueError):  # a full or failing disk must not stop the tick
             self.dropped += 1
 
     def _run(self) -> None:
-        t_sync = time.monotonic()
-        while True:
-            item = self._q.get()
-            if item is None:
-                break
-            self._writer.write(item)
-            if time.monotonic() - t_sync > self.SYNC_S:
-                with contextlib.suppress(OSError):  # a full or failing disk must not end the log thread
-                    self._writer.sync()
-                t_sync = time.monotonic()
-        self._writer.close()
+        while not self._stop.wait(self.SYNC_S):
+            with contextlib.suppress(OSError):  # the rows are flushed as written: fsync needs only the descriptor
+                os.fsync(self._fd)
 
     def close(self) -> None:
-        self._q.put(None)
+        self._stop.set()
         self._thread.join(timeout=5.0)
+        self._writer.close()
 
 
 class Service:

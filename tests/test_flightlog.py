@@ -209,18 +209,17 @@ time.sleep(60)
 @pytest.mark.integration
 def test_the_services_log_keeps_every_row_through_a_kill_9(tmp_path: Path) -> None:
     """Found by the soak: rows were flushed every 50 ticks, so a kill -9 lost up to a second of them and could leave
-    a torn last line. Each row now reaches the kernel as it is written."""
+    a torn last line; then, written by a thread of their own, a starved thread lost 63 rows to the watchdog's abort.
+    Each row now reaches the kernel in the call that logs it: killed at once after the last call, none is lost."""
     import signal
     import subprocess
     import sys
-    import time
 
     path = tmp_path / "flight.csv"
     n = 123  # not a multiple of the old flush period
     proc = subprocess.Popen([sys.executable, "-c", KILLED_WRITER, str(path), str(n)], stdout=subprocess.PIPE, text=True)
     try:
         assert proc.stdout is not None and proc.stdout.readline() == "logged\n"
-        time.sleep(0.3)  # the log thread's turn
     finally:
         proc.send_signal(signal.SIGKILL)
         proc.wait(10)

@@ -373,7 +373,7 @@ class Service:
                 sent = await asyncio.wait_for(self.link.set_velocity_ned(out.setpoint_ned_m_s, self._yaw_rad), 0.1)
             except (LinkError, TimeoutError) as e:
                 sent = False
-                self._event(EventKind.ERROR, f"setpoint not sent: {e}")
+                self._event(EventKind.ERROR, f"setpoint not sent: {e or 'MAVSDK did not take it within 0.1 s'}")
             if sent:
                 self.stats.setpoints += 1
                 if out.record.detected:

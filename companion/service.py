@@ -63,6 +63,7 @@ __all__ = ["Service", "run_service"]
 log = logging.getLogger("svt.service")
 EXIT_OK = 0
 EXIT_FAILED = 1
+SETPOINT_TIMEOUT_S = 0.1  # the tick's wait for MAVSDK to take a setpoint
 
 
 @dataclass(frozen=True)
@@ -370,10 +371,12 @@ class Service:
             if policy is not None:
                 self._trigger(*policy)
             try:
-                sent = await asyncio.wait_for(self.link.set_velocity_ned(out.setpoint_ned_m_s, self._yaw_rad), 0.1)
+                sending = self.link.set_velocity_ned(out.setpoint_ned_m_s, self._yaw_rad)
+                sent = await asyncio.wait_for(sending, SETPOINT_TIMEOUT_S)
             except (LinkError, TimeoutError) as e:
                 sent = False
-                self._event(EventKind.ERROR, f"setpoint not sent: {e or 'MAVSDK did not take it within 0.1 s'}")
+                why = str(e) or f"MAVSDK did not take it within {SETPOINT_TIMEOUT_S} s"
+                self._event(EventKind.ERROR, f"setpoint not sent: {why}")
             if sent:
                 self.stats.setpoints += 1
                 if out.record.detected:

@@ -154,6 +154,7 @@ class FlightLogWriter:
         self._fh: IO[str] | None = self.path.open("w", newline="", encoding="utf-8")
         self._csv = csv.writer(self._fh, lineterminator="\n")
         self._csv.writerow(COLUMNS)
+        self._fh.flush()  # a process killed before its first row leaves a log that parses (no rows), not an empty file
 
     @property
     def rows(self) -> int:

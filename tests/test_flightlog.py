@@ -227,3 +227,14 @@ def test_the_services_log_keeps_every_row_through_a_kill_9(tmp_path: Path) -> No
             proc.stdout.close()
     ticks = read_flight_log(path).ticks
     assert [tk.frames for tk in ticks] == list(range(n))
+
+
+def test_a_log_with_no_row_yet_already_parses(tmp_path: Path) -> None:
+    """Found by the soak: a service killed between opening its log and its first row left an empty file, which does
+    not parse ("no header"). The header reaches the kernel when the log is opened."""
+    path = tmp_path / "flight.csv"
+    w = FlightLogWriter(path, {"vehicle": "t"})
+    try:
+        assert read_flight_log(path).ticks == []  # read while the writer still has it open
+    finally:
+        w.close()

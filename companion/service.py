@@ -64,6 +64,7 @@ log = logging.getLogger("svt.service")
 EXIT_OK = 0
 EXIT_FAILED = 1
 SETPOINT_TIMEOUT_S = 0.1  # the tick's wait for MAVSDK to take a setpoint
+BATTERY_WAIT_S = 5.0  # at start-up on the ground, for the battery's first report
 
 
 @dataclass(frozen=True)
@@ -561,6 +562,12 @@ class Service:
             if st.landed is LandedState.UNKNOWN:
                 log.warning("autopilot: no landed state; treating the vehicle as possibly in the air")
         in_air = st.in_air or st.landed is not LandedState.ON_GROUND
+        if not in_air and self.supervisor.low_battery_fraction > 0:
+            # The battery has its own message: a restart after a low-battery landing must know the charge before
+            # auto_takeoff could arm (the supervisor's "no new flight" is this process's memory only).
+            with contextlib.suppress(LinkError):
+                st = await link.wait_until(lambda s: s.battery_fraction is not None, BATTERY_WAIT_S, "battery")
+            self._check_battery(st.battery_fraction)
         # before the first arm (a restart in the air has armed already: nothing to gate)
         if not in_air and self.cfg.supervisor.preflight and not await self._preflight():
             self._trigger(Trigger.PREFLIGHT_FAILED, "autopilot parameters make a companion failure unsafe")

@@ -325,3 +325,29 @@ def test_absolute_mqtt_secret_paths_are_kept_and_checked(tmp_path: Path) -> None
     assert cfg.mqtt.password_file == empty
     with pytest.raises(ConfigError):
         load_config(SIM_CONFIG, ["mqtt.host=127.0.0.1", "mqtt.username=svt", f"mqtt.password_file={tmp_path / 'no'}"])
+
+
+@pytest.mark.slow
+def test_a_start_on_the_ground_with_a_low_battery_does_not_take_off(tmp_path: Path) -> None:
+    """Found by the soak: after a low-battery landing the service was restarted (the watchdog), and the new process,
+    which had not yet heard from the battery when it got ready, armed and took off by auto_takeoff. It now waits for
+    the battery's first report before it is ready on the ground."""
+    from svt_sim.mock_process import INSTALL_PX4_PARAMS
+
+    with start_mock(*MOCK, px4_params=INSTALL_PX4_PARAMS) as mock:
+        mock.control("battery 0.19")
+        proc = start_service(mock, tmp_path, ["supervisor.low_battery_fraction=0.2", 'mqtt.host=""'])
+        log = tmp_path / "service.log"
+        try:
+            deadline = time.monotonic() + 90.0
+            while "waiting_for_autopilot -> ready" not in (log.read_text() if log.exists() else ""):
+                assert proc.poll() is None and time.monotonic() < deadline, log.read_text()[-2000:]
+                time.sleep(0.2)
+            time.sleep(3.0)  # auto_takeoff would have armed by now
+            st = mock.state()
+            assert not st["armed"] and st["landed"] == "ON_GROUND", st
+            text = log.read_text()
+            assert "battery 19 % below 20 %" in text and "-> arming" not in text
+        finally:
+            code = stop_service(proc)
+        assert code == 0

@@ -202,6 +202,7 @@ class Soak:
         assert ap.fence_ne_m is not None and ap.fence_alt_max_m is not None
         self.px4_fence, self.px4_alt_max = ap.fence_ne_m, ap.fence_alt_max_m
         self.companion_fence_overshoot: list[tuple[float, float]] = []
+        self.stop_timeouts: list[tuple[float, int, str]] = []  # a clean stop SIGKILLed after TimeoutStopSec
         self.monitor_gaps: list[tuple[float, float]] = []  # (when, how long) the mock's control port did not answer
         self.violations: list[Violation] = []
         self.fault_log: list[dict[str, Any]] = []  # what was injected, when (soak time)
@@ -574,6 +575,9 @@ class Soak:
         for i, p in enumerate(procs):
             if p.result in ("", "success") or p.t_end_s is None:
                 continue
+            if p.t_end_s >= run.t_stop_s:  # the run's own stop, past TimeoutStopSec: reported apart
+                self.stop_timeouts.append((self.rel(p.t_end_s), p.pid, p.result))
+                continue
             kill = [k for k in run.kills if k[1] == p.pid]
             t = kill[0][0] if kill else p.t_end_s
             out.append((t, p, procs[i + 1] if i + 1 < len(procs) else None))
@@ -653,7 +657,7 @@ class Soak:
     def _check_events(self, run: _RunRecord, chunks: list[str]) -> None:
         assert self.listener is not None
         got = [(ta, b) for ta, b in self.listener.timed("event") if isinstance(b, dict)]
-        killed = {p.pid for _, p, _ in self._abnormal_ends(run)}
+        killed = {p.pid for p in run.processes if p.result not in ("", "success")}
         for p, chunk in zip(run.processes, chunks, strict=False):
             end = p.t_end_s if p.t_end_s is not None else run.t_end_s
             logged = []
@@ -756,6 +760,7 @@ class Soak:
             "checks": dict(self._checks),
             "restarts": restarts,
             "process_ends": results,
+            "stop_timeouts": sorted(set(self.stop_timeouts)),
             "restart_back_s": _spread(self._restart_times),
             "watchdog_restart_back_s": _spread(self._other_restart_times),
             "log_rows": self._rows,

@@ -6,7 +6,7 @@ BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 APT_PKGS := mosquitto systemd valgrind socat
 
-.PHONY: demo test test-fast lint deps sysdeps table clean
+.PHONY: demo test test-fast lint deps sysdeps table soak clean
 
 sysdeps:
 	@missing=""; for p in $(APT_PKGS); do dpkg -s $$p >/dev/null 2>&1 || missing="$$missing $$p"; done; \
@@ -40,6 +40,10 @@ lint: deps
 
 table: deps
 	$(BIN)/svt-sim table --runs 4 --out results
+
+# the fault campaign of the README: an hour of the full stack under seeded, combined faults (runs as root: Nice=-5)
+soak: sysdeps deps
+	$(BIN)/svt-bench soak --minutes 60 --seed 0 --out out/soak
 
 clean:
 	rm -rf $(VENV) .pytest_cache .mypy_cache .ruff_cache

@@ -38,7 +38,7 @@ def test_a_three_minute_soak_holds_every_invariant(tmp_path: Path) -> None:
     assert r.returncode == 0, r.stderr[-2000:]
     planned = [f.kind for run in make_schedule(3, seed) for f in run.faults]
     assert report["faults"] == len(planned), report["faults_not_injected"]
-    assert report["fault_kinds"] == {k: planned.count(k) for k in sorted(set(planned))} | report["fault_kinds"]
+    assert report["fault_kinds"] == {k: planned.count(k) for k in set(planned)}
     assert report["log_rows"] > 1000 and report["events"] > 10
     assert (tmp_path / "timeline.png").stat().st_size > 10_000
     assert json.loads((tmp_path / "report.json").read_text()) == report

@@ -232,6 +232,9 @@ def _soak(minutes: float, seed: int, out: str, as_json: bool) -> int:
     progress = open(out_dir / "soak.log", "a", buffering=1)  # noqa: SIM115 (closed below)
     try:
         res = run_soak(minutes, seed, out_dir, log=lambda s: print(s, file=progress))
+    except (RuntimeError, OSError, TimeoutError) as e:  # a broker or mock that cannot start, a full disk
+        print(f"svt-bench: error: the soak could not run: {e}", file=sys.stderr)
+        return 1
     finally:
         progress.close()
     report = res.report

@@ -290,7 +290,8 @@ class Soak:
     # --- faults --------------------------------------------------------------------------------------------------
     def _inject(self, f: Fault, run: _RunRecord, mock: MockProcess, unit: Restarter) -> None:
         t0 = time.monotonic()
-        entry: dict[str, Any] = {"t_s": round(self.rel(t0), 3), "run": run.plan.index, **f.to_json()}
+        # t_s: from the soak's start (the plan's t_s, from the run's first OFFBOARD, becomes t_plan_s)
+        entry: dict[str, Any] = {**f.to_json(), "t_plan_s": f.t_s, "t_s": round(self.rel(t0), 3), "run": run.plan.index}
         self.fault_log.append(entry)
         self.log(f"{self.rel(t0):7.1f} s  run {run.plan.index}  {f.kind} {f.duration_s:.1f} s {f.value:g}")
         k = f.kind

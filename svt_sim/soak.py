@@ -225,6 +225,7 @@ class Soak:
         self._events_sent = 0
         self._events_lost_kill = 0
         self._events_dropped = 0
+        self._events_duplicated = 0
         self._rss_growth = 0.0
         self._rss_span_s = 0.0
 
@@ -657,7 +658,15 @@ class Soak:
 
     def _check_events(self, run: _RunRecord, chunks: list[str]) -> None:
         assert self.listener is not None
-        got = [(ta, b) for ta, b in self.listener.timed("event") if isinstance(b, dict)]
+        got = []
+        seen: set[tuple[object, object, object]] = set()
+        for ta, b in self.listener.timed("event"):
+            key = (b.get("t_s"), b.get("kind"), b.get("message")) if isinstance(b, dict) else None
+            if key is None or key in seen:  # QoS 1 is at least once: a re-delivery after a broker restart
+                self._events_duplicated += key is not None
+                continue
+            seen.add(key)
+            got.append((ta, b))
         killed = {p.pid for p in run.processes if p.result not in ("", "success")}
         for p, chunk in zip(run.processes, chunks, strict=False):
             end = p.t_end_s if p.t_end_s is not None else run.t_end_s
@@ -770,6 +779,7 @@ class Soak:
             "events": self._events_sent,
             "events_lost": self._events_lost_kill,
             "events_dropped_counted": self._events_dropped,
+            "events_duplicated": self._events_duplicated,
             "rss_growth_mb": round(self._rss_growth, 2),
             "rss_window_s": round(self._rss_span_s, 1),
             "setpoints": len(self.setpoint_times),

@@ -8,7 +8,9 @@ covariance, reach box); a version-1 log without them reads with those fields Non
 next to `<log>.csv` holds the format name and version, the column list and whatever metadata the caller gives
 (scenario, parameters, seed, software version).
 
-A log written while flying stays readable if the process dies: rows are flushed every `flush_every` ticks.
+A log written while flying stays readable if the process dies: rows are flushed every `flush_every` ticks (the
+service writes and flushes each row in its tick, so a kill -9 loses none, and fsyncs once a second for a crash of
+the machine).
 """
 
 from __future__ import annotations
@@ -18,6 +20,7 @@ import dataclasses
 import enum
 import json
 import math
+import os
 from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -179,6 +182,7 @@ class FlightLogWriter:
         self._fh: IO[str] | None = self.path.open("w", newline="", encoding="utf-8")
         self._csv = csv.writer(self._fh, lineterminator="\n")
         self._csv.writerow(COLUMNS)
+        self._fh.flush()  # a process killed before its first row leaves a log that parses (no rows), not an empty file
 
     @property
     def rows(self) -> int:
@@ -195,6 +199,17 @@ class FlightLogWriter:
     def flush(self) -> None:
         if self._fh is not None:
             self._fh.flush()
+
+    def fileno(self) -> int:
+        if self._fh is None:
+            raise ValueError(f"flight log {self.path} is closed")
+        return self._fh.fileno()
+
+    def sync(self) -> None:
+        """Flush and fsync: the rows so far are on the disk, not only in the kernel's cache."""
+        if self._fh is not None:
+            self._fh.flush()
+            os.fsync(self._fh.fileno())
 
     def close(self) -> None:
         if self._fh is not None:

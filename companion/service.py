@@ -13,8 +13,9 @@ Tasks:
 - recording (optional, `log.mcap` / `foxglove.port`): frames, ticks and events go to companion.recording.Recorder,
   whose own process writes the MCAP file and feeds the live Foxglove server; the callers only enqueue.
 
-Blocking work (camera reads, detection, file writes) stays off the event loop. Nothing the broker, the camera or
-telemetry does can delay the control tick beyond one await with a timeout.
+Blocking work (camera reads, detection, the flight log's fsync) stays off the event loop; the tick writes its
+log row itself, a few hundred bytes into the page cache, so that no tick that ran is lost with the process.
+Nothing the broker, the camera or telemetry does can delay the control tick beyond one await with a timeout.
 """
 
 from __future__ import annotations
@@ -27,7 +28,6 @@ import json
 import logging
 import math
 import os
-import queue
 import signal
 import sys
 import threading
@@ -68,6 +68,8 @@ __all__ = ["Service", "run_service"]
 log = logging.getLogger("svt.service")
 EXIT_OK = 0
 EXIT_FAILED = 1
+SETPOINT_TIMEOUT_S = 0.1  # the tick's wait for MAVSDK to take a setpoint
+BATTERY_WAIT_S = 5.0  # at start-up on the ground, for the battery's first report
 
 
 @dataclass(frozen=True)
@@ -216,33 +218,37 @@ class Perception:
 
 
 class LogThread:
-    """Flight-log rows are written by a thread so that file I/O never stalls the tick."""
+    """The flight log: each row is written by the tick that made it, straight to the kernel (one write of a few
+    hundred bytes into the page cache), so a kill -9 or the watchdog's abort loses no tick that ran; a thread
+    fsyncs the file every SYNC_S, so that the disk's own latency never reaches the tick. A row that cannot be
+    written is counted in `dropped`, never raised."""
+
+    SYNC_S = 1.0
 
     def __init__(self, path: Path, metadata: dict[str, Any]) -> None:
         self.path = path
-        self._q: queue.Queue[TickRecord | None] = queue.Queue(maxsize=10000)
-        self._writer = FlightLogWriter(path, metadata)
-        self._thread = threading.Thread(target=self._run, name="svt-flightlog", daemon=True)
+        self._writer = FlightLogWriter(path, metadata, flush_every=1)
+        self._fd = self._writer.fileno()
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, name="svt-flightlog-sync", daemon=True)
         self.dropped = 0
         self._thread.start()
 
     def put(self, tick: TickRecord) -> None:
         try:
-            self._q.put_nowait(tick)
-        except queue.Full:
+            self._writer.write(tick)
+        except (OSError, ValueError):  # a full or failing disk must not stop the tick
             self.dropped += 1
 
     def _run(self) -> None:
-        while True:
-            item = self._q.get()
-            if item is None:
-                break
-            self._writer.write(item)
-        self._writer.close()
+        while not self._stop.wait(self.SYNC_S):
+            with contextlib.suppress(OSError):  # the rows are flushed as written: fsync needs only the descriptor
+                os.fsync(self._fd)
 
     def close(self) -> None:
-        self._q.put(None)
+        self._stop.set()
         self._thread.join(timeout=5.0)
+        self._writer.close()
 
 
 class Service:
@@ -397,10 +403,12 @@ class Service:
             if policy is not None:
                 self._trigger(*policy)
             try:
-                sent = await asyncio.wait_for(self.link.set_velocity_ned(out.setpoint_ned_m_s, self._yaw_rad), 0.1)
+                sending = self.link.set_velocity_ned(out.setpoint_ned_m_s, self._yaw_rad)
+                sent = await asyncio.wait_for(sending, SETPOINT_TIMEOUT_S)
             except (LinkError, TimeoutError) as e:
                 sent = False
-                self._event(EventKind.ERROR, f"setpoint not sent: {e}")
+                why = str(e) or f"MAVSDK did not take it within {SETPOINT_TIMEOUT_S} s"
+                self._event(EventKind.ERROR, f"setpoint not sent: {why}")
             if sent:
                 self.stats.setpoints += 1
                 if out.record.detected:
@@ -603,6 +611,12 @@ class Service:
             if st.landed is LandedState.UNKNOWN:
                 log.warning("autopilot: no landed state; treating the vehicle as possibly in the air")
         in_air = st.in_air or st.landed is not LandedState.ON_GROUND
+        if not in_air and self.supervisor.low_battery_fraction > 0:
+            # The battery has its own message: a restart after a low-battery landing must know the charge before
+            # auto_takeoff could arm (the supervisor's "no new flight" is this process's memory only).
+            with contextlib.suppress(LinkError):
+                st = await link.wait_until(lambda s: s.battery_fraction is not None, BATTERY_WAIT_S, "battery")
+            self._check_battery(st.battery_fraction)
         # before the first arm (a restart in the air has armed already: nothing to gate)
         if not in_air and self.cfg.supervisor.preflight and not await self._preflight():
             self._trigger(Trigger.PREFLIGHT_FAILED, "autopilot parameters make a companion failure unsafe")

@@ -40,6 +40,7 @@ __all__ = [
     "interval_stats",
     "publish",
     "run_fullstack",
+    "service_command",
     "start_service",
     "stop_service",
     "wait_state",
@@ -109,11 +110,16 @@ class StatusListener:
     def alive(self) -> bool:
         return self._thread.is_alive()
 
+    def _client(self) -> Any:
+        import aiomqtt
+
+        return aiomqtt.Client(self.host, self.port, timeout=5)
+
     async def _main(self) -> None:
         import aiomqtt
 
-        async with aiomqtt.Client(self.host, self.port, timeout=5) as client:
-            await client.subscribe(self.topic, qos=1)
+        async with self._client() as client:
+            await client.subscribe(self.topic, qos=1, timeout=5)
             self._ready.set()
             msgs = client.messages
             # One pending read kept across turns: cancelling aiomqtt's __anext__ on a timeout (wait_for) can drop
@@ -145,9 +151,9 @@ class StatusListener:
     def of(self, suffix: str) -> list[Any]:
         return [b for _, t, b in self.messages if t.endswith("/" + suffix)]
 
-    def timed(self, suffix: str) -> list[tuple[float, Any]]:
-        """(arrival time, body) of the messages on topics ending in /suffix."""
-        return [(ta, b) for ta, t, b in list(self.messages) if t.endswith("/" + suffix)]
+    def timed(self, suffix: str, since_s: float = -math.inf) -> list[tuple[float, Any]]:
+        """(arrival time, body) of the messages on topics ending in /suffix (that arrived from since_s on)."""
+        return [(ta, b) for ta, t, b in list(self.messages) if t.endswith("/" + suffix) and ta >= since_s]
 
     def wait_for(self, suffix: str, pred: Any, timeout_s: float, since: int = 0) -> Any:
         """The first message on .../suffix, from the `since`-th message on, whose body satisfies pred."""
@@ -172,7 +178,8 @@ def publish(host: str, port: int, topic: str, payload: bytes, *, qos: int = 1, t
     asyncio.run(asyncio.wait_for(main(), timeout_s))
 
 
-def start_service(mock: MockProcess, out_dir: Path, sets: list[str]) -> subprocess.Popen[bytes]:
+def service_command(mock: MockProcess, out_dir: Path, sets: list[str]) -> list[str]:
+    """`svt-companion run` with examples/sim.toml against this mock, logging to out_dir."""
     assert mock.camera is not None
     host, port = mock.camera
     cmd = [
@@ -191,6 +198,11 @@ def start_service(mock: MockProcess, out_dir: Path, sets: list[str]) -> subproce
     ]
     for s in sets:
         cmd += ["--set", s]
+    return cmd
+
+
+def start_service(mock: MockProcess, out_dir: Path, sets: list[str]) -> subprocess.Popen[bytes]:
+    cmd = service_command(mock, out_dir, sets)
     with (out_dir / "service.log").open("ab") as log:  # the child keeps its own descriptor
         return subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT)
 

@@ -82,8 +82,9 @@ class SingerTargetEstimator(TargetEstimator):
     def __init__(self, params: EstimatorParams, singer: SingerParams | None = None) -> None:
         super().__init__(params)
         self._singer = singer or SingerParams()
-        self._kf = KalmanFilter(dim_x=9, dim_z=3)
-        self._kf.H = np.hstack([np.eye(3), np.zeros((3, 6))])
+        kf = KalmanFilter(dim_x=9, dim_z=3)
+        kf.H = np.hstack([np.eye(3), np.zeros((3, 6))])
+        self._kf = kf  # type: ignore[assignment]  # the same x / P fields as the base's Gaussian
 
     def estimate(self, t_s: float) -> TargetEstimate | None:
         if not self._initialised or not math.isfinite(t_s):

@@ -18,10 +18,9 @@ import math
 from dataclasses import dataclass
 
 import numpy as np
-from filterpy.kalman import KalmanFilter
 from numpy.typing import NDArray
 
-from companion.core.estimator import TargetEstimator
+from companion.core.estimator import TargetEstimator, _Gaussian
 from companion.core.params import EstimatorParams
 from companion.core.types import TargetEstimate
 
@@ -82,9 +81,7 @@ class SingerTargetEstimator(TargetEstimator):
     def __init__(self, params: EstimatorParams, singer: SingerParams | None = None) -> None:
         super().__init__(params)
         self._singer = singer or SingerParams()
-        kf = KalmanFilter(dim_x=9, dim_z=3)
-        kf.H = np.hstack([np.eye(3), np.zeros((3, 6))])
-        self._kf = kf  # type: ignore[assignment]  # the same x / P fields as the base's Gaussian
+        self._kf = _Gaussian(np.zeros((9, 1)), np.eye(9))  # the base's update is H = [I 0] for any state size
 
     def estimate(self, t_s: float) -> TargetEstimate | None:
         if not self._initialised or not math.isfinite(t_s):

@@ -17,6 +17,8 @@ import sys
 from collections import Counter
 from pathlib import Path
 
+from svt_sim.machine import cpu_name
+
 try:
     import tomllib
 except ImportError:  # Python 3.10
@@ -35,16 +37,6 @@ def modules_from_config() -> list[str]:
 
 def dotted(path: str) -> str:
     return path.removesuffix(".py").replace("/", ".")
-
-
-def cpu_name() -> str:
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                return line.split(":", 1)[1].strip()
-    except OSError:
-        pass
-    return platform.processor() or platform.machine()
 
 
 def results() -> dict[str, str]:

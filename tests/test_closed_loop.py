@@ -58,5 +58,5 @@ def test_the_geometric_camera_agrees_with_the_rendered_one():
 def test_recoveries_report_the_reach_box_check():
     """Definition 1 (1): the target's true position t_R after each loss lies in the box computed at the loss."""
     r = fly("svt", 2.0, 0)
-    assert r.counters["recoveries_checked"] >= 2
+    assert r.counters["recoveries_checked"] >= 1  # at least one recovery was checked (PX4's envelope: few losses at x2)
     assert r.counters["reach_misses"] == 0

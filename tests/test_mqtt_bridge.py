@@ -348,7 +348,8 @@ def test_a_command_flood_is_cut_to_the_rate_limit_and_counted(broker: Mosquitto)
 
     async def main() -> None:
         async with ground(broker) as (client, inbox):
-            bridge = MqttBridge(mqtt_cfg(broker.port), "v1", lambda: None, handled.append, clock=lambda: clock[0])
+            cfg = mqtt_cfg(broker.port)
+            bridge = MqttBridge(cfg, "v1", lambda: None, desk(cfg, handled.append), clock=lambda: clock[0])
             async with running(bridge):
                 assert await bridge.wait_connected(10)
                 n = 300

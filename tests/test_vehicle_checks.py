@@ -21,7 +21,7 @@ from mock_process import start_mock
 from mosquitto import mosquitto_available
 from pymavlink.dialects.v20 import common as mav
 
-from companion.schemas import load_schema, validate
+from companion.schemas import validate
 from svt_sim.fullstack import SIM_CONFIG, fly, wait_state
 
 pytestmark = [
@@ -88,8 +88,8 @@ def test_a_bad_parameter_set_keeps_the_service_out_of_ready_and_says_which(tmp_p
         assert not st["armed"] and st["landed"] == "ON_GROUND", st
         status = f.listener.of("status")
         assert status and all(s["state"] in ("waiting_for_autopilot", "preflight_failed") for s in status)
-        assert [s for s in status if validate(s, load_schema("status"))] == []
-        assert [e for e in f.listener.of("event") if validate(e, load_schema("event"))] == []
+        assert [s for s in status if validate(s, "status")] == []
+        assert [e for e in f.listener.of("event") if validate(e, "event")] == []
         # a start command does nothing either
         ack = f.command({"id": "s1", "command": "start"})
         assert not ack["ok"] and "preflight_failed" in ack["error"], ack

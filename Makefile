@@ -30,7 +30,8 @@ demo: sysdeps deps
 test: sysdeps deps
 	$(BIN)/ruff check .
 	$(BIN)/mypy
-	$(BIN)/python -m pytest -n 2 --dist loadgroup
+	$(BIN)/python -m pytest -n 2 --dist loadgroup -m 'not soak'
+	$(BIN)/python -m pytest -m soak
 
 test-fast: deps
 	$(BIN)/python -m pytest -m 'not slow and not integration'

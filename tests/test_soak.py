@@ -16,6 +16,7 @@ from svt_sim.soak_schedule import make_schedule
 pytestmark = [
     pytest.mark.integration,
     pytest.mark.slow,
+    pytest.mark.soak,
     pytest.mark.timeout(900),
     pytest.mark.skipif(not mosquitto_available(), reason="mosquitto is not installed"),
 ]

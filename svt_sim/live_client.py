@@ -1,6 +1,7 @@
 """A minimal Foxglove WebSocket client (the `websockets` library) for the tests and `svt-bench live`: handshake,
-advertisements, subscriptions, message data. It speaks the foxglove.websocket.v1 specification and offers both the
-protocol's names, as the Foxglove app does (the Foxglove SDK's server accepts `foxglove.sdk.v1`, the same protocol).
+advertisements, subscriptions, message data. It speaks the foxglove.websocket.v1 specification and offers that name
+alone by default, as clients built on @foxglove/ws-protocol do (Lichtblick among them); the Foxglove app offers both
+names (`APP_SUBPROTOCOLS`).
 """
 
 from __future__ import annotations
@@ -17,9 +18,10 @@ from typing import Any
 
 from websockets.sync.client import ClientConnection, connect
 
-__all__ = ["SUBPROTOCOLS", "LiveClient", "ReadingClient", "live_client"]
+__all__ = ["APP_SUBPROTOCOLS", "SPEC_SUBPROTOCOL", "LiveClient", "ReadingClient", "live_client"]
 
-SUBPROTOCOLS = ["foxglove.websocket.v1", "foxglove.sdk.v1"]
+SPEC_SUBPROTOCOL = "foxglove.websocket.v1"
+APP_SUBPROTOCOLS = ("foxglove.websocket.v1", "foxglove.sdk.v1")
 OP_MESSAGE_DATA = 0x01
 
 
@@ -63,7 +65,11 @@ class LiveClient:
 
 @contextlib.contextmanager
 def live_client(
-    port: int, host: str = "127.0.0.1", connect_timeout_s: float = 20.0, rcvbuf_bytes: int | None = None
+    port: int,
+    host: str = "127.0.0.1",
+    connect_timeout_s: float = 20.0,
+    rcvbuf_bytes: int | None = None,
+    subprotocols: tuple[str, ...] = (SPEC_SUBPROTOCOL,),
 ) -> Iterator[LiveClient]:
     """A connected client. `rcvbuf_bytes`: a small kernel receive buffer, so that a client that stops reading backs
     the server up within a second instead of after the loopback's megabytes of buffering."""
@@ -78,7 +84,7 @@ def live_client(
             conn = connect(
                 f"ws://{host}:{port}",
                 sock=sock,
-                subprotocols=SUBPROTOCOLS,  # type: ignore[arg-type]
+                subprotocols=list(subprotocols),  # type: ignore[arg-type]
                 max_size=None,
                 open_timeout=5.0,
                 ping_interval=None,  # a client that stops reading would time its own pings out

@@ -4,10 +4,10 @@ A Foxglove WebSocket client (the `websockets` library) gets serverInfo and the a
 receives the service's messages, while a second client that subscribes and then never reads stays connected: the
 setpoint rate at the autopilot must not suffer. The run's `flight-*.mcap` is then read back with the mcap reader.
 
-The client offers the protocol under both its names, as the Foxglove app does: `foxglove.websocket.v1` (the
-ws-protocol specification) and `foxglove.sdk.v1`, the name the Foxglove SDK's server (and foxglove_bridge >= 3)
-accepts for the same protocol; the server must pick the latter, and everything after the handshake follows the
-foxglove.websocket.v1 specification (op names, the binary message-data layout).
+The reading client offers only `foxglove.websocket.v1`, the ws-protocol specification's name, as clients built on
+@foxglove/ws-protocol do (Lichtblick among them), and must get that name back; the stalled one offers both names, as
+the Foxglove app does, and gets `foxglove.sdk.v1`. Everything after the handshake follows the foxglove.websocket.v1
+specification (op names, the binary message-data layout).
 """
 
 from __future__ import annotations
@@ -24,7 +24,7 @@ from companion.flightlog import read_flight_log
 from companion.recording import TOPICS
 from companion.recording.reader import read_recording
 from svt_sim.fullstack import fly, interval_stats
-from svt_sim.live_client import live_client
+from svt_sim.live_client import APP_SUBPROTOCOLS, live_client
 from svt_sim.mosquitto import free_port
 
 pytestmark = [pytest.mark.integration, pytest.mark.slow]
@@ -35,7 +35,8 @@ def test_live_view_streams_while_a_stalled_client_costs_the_tick_nothing(tmp_pat
     sets = ["log.mcap=true", "log.mcap_image_hz=5", f"foxglove.port={port}"]
     with fly(tmp_path, sets, mqtt=False) as f, contextlib.ExitStack() as clients:
         # a client that subscribes to everything, images included, and then never reads again
-        stalled = clients.enter_context(live_client(port, rcvbuf_bytes=4096))
+        stalled = clients.enter_context(live_client(port, rcvbuf_bytes=4096, subprotocols=APP_SUBPROTOCOLS))
+        assert stalled.ws.subprotocol == "foxglove.sdk.v1"
         stalled.handshake(set(TOPICS))
         stalled.subscribe(list(TOPICS))
         # (websockets reads in the background only into a small bounded buffer, then leaves the socket unread). Once
@@ -48,7 +49,7 @@ def test_live_view_streams_while_a_stalled_client_costs_the_tick_nothing(tmp_pat
             time.sleep(0.5)
 
         c = clients.enter_context(live_client(port))
-        assert c.ws.subprotocol == "foxglove.sdk.v1"
+        assert c.ws.subprotocol == "foxglove.websocket.v1"
         c.handshake(set(TOPICS))
         info, channels = c.info, c.channels
         assert info["op"] == "serverInfo" and info["name"] == "svt-companion"

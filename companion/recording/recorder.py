@@ -61,6 +61,7 @@ from companion.core.params import Geofence
 from companion.core.types import Detection, TickRecord
 
 from . import scene
+from .relay import SubprotocolRelay
 from .ticks import TICK_SCHEMA, TICK_SCHEMA_NAME, RunningMetrics, tick_to_json
 
 __all__ = ["TOPICS", "EventLike", "RecordedEvent", "Recorder", "RecorderError", "RecorderParams"]
@@ -188,6 +189,7 @@ class _Writer:
         self._ctx = foxglove.Context()
         self._writer: foxglove.MCAPWriter | None = None
         self._server: foxglove.WebSocketServer | None = None
+        self._relay: SubprotocolRelay | None = None
         if params.mcap_path is not None:
             opts = MCAPWriteOptions(
                 compression=MCAPCompression.Zstd,
@@ -206,16 +208,17 @@ class _Writer:
                 self._writer.write_metadata("svt.run", {str(k): _meta_str(v) for k, v in metadata.items()})
         if params.server_port is not None:
             try:
+                # the SDK's server on a loopback port of its own, behind the relay that takes both protocol names
                 self._server = foxglove.start_server(
                     name="svt-companion",
-                    host=params.server_host,
-                    port=params.server_port,
+                    host="127.0.0.1",
+                    port=0,
                     context=self._ctx,
                     message_backlog_size=params.client_backlog,
                 )
+                self._relay = SubprotocolRelay(params.server_host, params.server_port, int(self._server.port))
             except Exception as e:
-                if self._writer is not None:
-                    self._writer.close()
+                self.close()
                 raise RecorderError(
                     f"cannot start the Foxglove server on {params.server_host}:{params.server_port}: {e}"
                 ) from None
@@ -244,13 +247,18 @@ class _Writer:
 
     @property
     def port(self) -> int | None:
-        return None if self._server is None else int(self._server.port)
+        return None if self._relay is None else self._relay.port
 
     def close(self) -> None:
         if self._writer is not None:
             self._writer.close()
+            self._writer = None
+        if self._relay is not None:
+            self._relay.stop()
+            self._relay = None
         if self._server is not None:
             self._server.stop()
+            self._server = None
 
     def counts(self) -> dict[str, int]:
         return {
@@ -264,19 +272,18 @@ class _Writer:
         return self._last_log_ns
 
     def write(self, item: object) -> None:
-        if True:
-            try:
-                if isinstance(item, _Tick):
-                    self._write_tick(item)
-                elif isinstance(item, _Frame):
-                    try:
-                        self._write_frame(item)
-                    finally:
-                        self._frame_slots.release()
-                elif isinstance(item, _Event):
-                    self._write_event(item)
-            except Exception:  # a bad record must not end the recording
-                log.exception("recorder: could not write %s", type(item).__name__)
+        try:
+            if isinstance(item, _Tick):
+                self._write_tick(item)
+            elif isinstance(item, _Frame):
+                try:
+                    self._write_frame(item)
+                finally:
+                    self._frame_slots.release()
+            elif isinstance(item, _Event):
+                self._write_event(item)
+        except Exception:  # a bad record must not end the recording
+            log.exception("recorder: could not write %s", type(item).__name__)
 
     def _write_tick(self, it: _Tick) -> None:
         rec = it.rec

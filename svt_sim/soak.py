@@ -63,6 +63,10 @@ BACK_WITHIN_S = 10.0
 RSS_LIMIT_MB = 20.0
 RSS_WARMUP_S = 60.0
 POLL_S = 0.05
+# a start sent this long before the pilot's takeover may still be on its way to OFFBOARD (pre-stream, ACK)...
+CROSSED_START_S = 10.0
+# ...and must then be given back within this (the link's wait for OFFBOARD, offboard_confirm_s = 3 s, then Hold)
+GIVE_BACK_S = 5.0
 _EXCEPTION_MARKS = (
     "Traceback (most recent call last)",
     "Task exception was never retrieved",
@@ -202,6 +206,7 @@ class Soak:
         assert ap.fence_ne_m is not None and ap.fence_alt_max_m is not None
         self.px4_fence, self.px4_alt_max = ap.fence_ne_m, ap.fence_alt_max_m
         self.companion_fence_overshoot: list[tuple[float, float]] = []
+        self.crossed_starts: list[tuple[float, float]] = []  # (time, s in OFFBOARD before it was given back)
         self.stop_timeouts: list[tuple[float, int, str]] = []  # a clean stop SIGKILLed after TimeoutStopSec
         self.monitor_gaps: list[tuple[float, float]] = []  # (when, how long) the mock's control port did not answer
         self.violations: list[Violation] = []
@@ -389,6 +394,29 @@ class Soak:
             gcs.close()
             self._pilot_has_it = False
 
+    def _check_takeover(self, now: float, t: float, mode: str, tk: list[float], run: _RunRecord) -> None:
+        """tk: [t_confirmed, t_given_back or nan] and, once OFFBOARD was seen in the pilot's time, its first
+        sample's time and whether it was flagged (0/1)."""
+        if len(tk) == 2:
+            if mode != "OFFBOARD":
+                return
+            tk += [t, 0.0]
+        if tk[3]:
+            return
+        crossed = any(tk[0] - CROSSED_START_S <= s <= tk[0] for s in run.starts_sent)
+        if not crossed:
+            tk[3] = 1.0
+            self.violation(now, "takeover", "OFFBOARD after the pilot's takeover without a start")
+        elif mode != "OFFBOARD":
+            tk[3] = 1.0  # given back: a figure, not a violation
+            self.crossed_starts.append((self.rel(now), t - tk[2]))
+        elif t - tk[2] > GIVE_BACK_S:
+            tk[3] = 1.0
+            self.violation(
+                now, "takeover", f"OFFBOARD for {t - tk[2]:.1f} s after the pilot's takeover, from a start sent "
+                "just before it, not given back",
+            )  # fmt: skip
+
     # --- the operator --------------------------------------------------------------------------------------------
     def _operator(self, run: _RunRecord, unit: Restarter, st: dict[str, Any], now: float) -> None:
         """Send `start` when the service holds in the air (or waits on the ground) and the pilot has let go."""
@@ -509,13 +537,13 @@ class Soak:
             )  # fmt: skip
             if over > 0:
                 self.companion_fence_overshoot.append((self.rel(now), over))
-            # takeover: no OFFBOARD from the pilot's mode change until a start after the pilot gave it back
+            # takeover: no OFFBOARD from the pilot's mode change until a start after the pilot gave it back. One
+            # exception the protocol forces: a start sent just before the takeover whose OFFBOARD command was in
+            # flight when the pilot switched lands after them; the companion must give it back (Hold) at once.
             for tk in run.takeovers:
                 if tk[0] <= t and (math.isnan(tk[1]) or not any(s > tk[1] and s < t for s in run.starts_sent)):
                     self.checked("takeover")
-                    if st["mode"] == "OFFBOARD" and len(tk) == 2:
-                        tk.append(t)  # flagged once
-                        self.violation(now, "takeover", "OFFBOARD after the pilot's takeover without a start")
+                    self._check_takeover(now, t, st["mode"], tk, run)
             if math.isnan(run.t0_s):
                 if st["mode"] == "OFFBOARD":
                     run.t0_s = now
@@ -789,6 +817,9 @@ class Soak:
             },
             "max_state_interval_s": round(self._max_sample_gap(), 3),
             "companion_fence_overshoot_m": round(max((o for _, o in self.companion_fence_overshoot), default=0.0), 3),
+            "takeover_crossed_starts": [
+                {"time_s": round(t, 2), "offboard_s": round(d, 2)} for t, d in self.crossed_starts
+            ],
             "companion_fence_outside_s": round(len(self.companion_fence_overshoot) * POLL_S, 2),
             "machine": {
                 "cpu": cpu_name(),

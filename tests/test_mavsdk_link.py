@@ -10,6 +10,7 @@ import math
 import subprocess
 import sys
 import textwrap
+import threading
 import time
 from collections.abc import Awaitable, Callable
 from typing import Any
@@ -573,6 +574,56 @@ def test_a_mode_change_during_the_offboard_start_abandons_it() -> None:
                 assert link.status().offboard is OffboardState.IDLE
                 assert not await link.set_velocity_ned((0.0, 0.0, 0.0))
             finally:
+                gcs.close()
+                await link.close()
+
+    run(body)
+
+
+def test_a_mode_change_that_crosses_our_offboard_command_is_given_back() -> None:
+    """The pilot's mode change and our OFFBOARD command in flight at once (0.3 s each way on the link): theirs reaches
+    the vehicle first, ours lands after it and takes the vehicle from them, and the link learns of their mode only
+    while its start is waiting for the ACK. The start is abandoned and the vehicle put in Hold at once, not flown
+    on in OFFBOARD."""
+
+    async def body() -> None:
+        with start_mock("--no-camera") as mock:
+            link = await flying_link(mock, prestream_s=1.0)
+            gcs = _SecondClient(mock.mavlink_port)
+            modes: list[str] = []
+            watching = threading.Event()
+            try:
+                mock.control("latency 0.3")
+
+                def watch() -> None:  # the vehicle's modes, as they change
+                    while not watching.is_set():
+                        try:
+                            m = mock.state()["mode"]
+                        except OSError:
+                            return
+                        if not modes or modes[-1] != m:
+                            modes.append(m)
+                        time.sleep(0.01)
+
+                watcher = threading.Thread(target=watch, daemon=True)
+                watcher.start()
+                t0 = time.monotonic()
+                starting = asyncio.ensure_future(link.start_offboard())
+                # ours leaves at t0 + 1.0 and arrives at 1.3; theirs leaves at 0.85 and arrives at 1.15, and the
+                # link can see it at 1.45 at the earliest: after its last look before the switch
+                await asyncio.sleep(max(0.0, t0 + 0.85 - time.monotonic()))
+                gcs.mav.command_long_send(1, 1, mav.MAV_CMD_DO_SET_MODE, 0, 1, 3, 0, 0, 0, 0, 0)  # Position mode
+                with pytest.raises(LinkError, match="switched to posctl meanwhile") as err:
+                    await starting
+                await asyncio.sleep(1.0)
+                watching.set()
+                assert modes == ["HOLD", "POSCTL", "OFFBOARD", "HOLD"], modes  # crossed as planned, then given back
+                assert "it is in Hold now" in str(err.value)
+                assert mock.state()["mode"] == "HOLD"
+                assert link.status().offboard is OffboardState.IDLE
+                assert not await link.set_velocity_ned((0.0, 0.0, 0.0))
+            finally:
+                watching.set()
                 gcs.close()
                 await link.close()
 

@@ -5,6 +5,8 @@ from __future__ import annotations
 import collections
 import io
 import itertools
+import math
+from typing import Any
 
 import numpy as np
 import pytest
@@ -79,3 +81,38 @@ def test_the_wall_trajectory_presses_past_the_fence_and_loads_as_a_target() -> N
     assert np.allclose(traj.position(0.0), [0.0, 0.0, -1.8])
     speeds = np.linalg.norm(traj.v_seg, axis=1)
     assert np.max(speeds) == pytest.approx(0.45 * 2.0, rel=1e-3)
+
+
+def _takeover_checker(tmp_path: Any, starts: list[float]) -> tuple[Any, Any, list[float]]:
+    from svt_sim.soak import Soak, _RunRecord
+
+    soak = Soak(3, 0, tmp_path)
+    run = _RunRecord(plan=soak.plan[0], out_dir=tmp_path, starts_sent=list(starts))
+    tk = [100.0, math.nan]  # the pilot's mode confirmed at t = 100 s, not given back
+    run.takeovers.append(tk)
+    return soak, run, tk
+
+
+@pytest.mark.parametrize(
+    ("starts", "offboard_s", "violated", "crossed"),
+    [
+        ([], 0.5, True, 0),  # OFFBOARD in the pilot's time with no start anywhere near: always a violation
+        ([80.0], 0.5, True, 0),  # a start long before the takeover is no excuse
+        ([98.5], 1.0, False, 1),  # a start just before it, whose OFFBOARD landed after the pilot's mode: given back
+        ([98.5], 6.0, True, 0),  # ... but not given back within GIVE_BACK_S
+    ],
+)
+def test_the_takeover_check_allows_only_a_crossed_start_that_is_given_back(
+    tmp_path: Any, starts: list[float], offboard_s: float, violated: bool, crossed: int
+) -> None:
+    soak, run, tk = _takeover_checker(tmp_path, starts)
+    samples = [(100.2 + 0.05 * i, "POSCTL") for i in range(4)]
+    t_off = 100.4
+    samples += [(t_off + 0.05 * i, "OFFBOARD") for i in range(int(offboard_s / 0.05))]
+    samples += [(t_off + offboard_s + 0.05 * i, "HOLD") for i in range(4)]
+    for t, mode in samples:
+        soak._check_takeover(t, t, mode, tk, run)
+    assert [v.invariant for v in soak.violations] == (["takeover"] if violated else [])
+    assert len(soak.crossed_starts) == crossed
+    if crossed:
+        assert soak.crossed_starts[0][1] == pytest.approx(offboard_s, abs=0.06)

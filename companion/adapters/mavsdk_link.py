@@ -12,7 +12,8 @@ What it does, and why it is built this way (../shared/reference/mavsdk-v4.md):
   COM_OF_LOSS_T; a short stream survives a lost datagram and older firmware); the vehicle's flight mode (not
   `is_active()`, which only means "MAVSDK is streaming") decides whether we are in control. When the vehicle leaves
   OFFBOARD (the pilot took over, a failsafe) the link stops commanding, reports an event and never re-enters
-  OFFBOARD by itself.
+  OFFBOARD by itself. A mode chosen by someone else during a start abandons it; if that choice crossed our OFFBOARD
+  command in flight, so that ours landed after theirs, the link puts the vehicle in Hold at once.
 - Watchdog: MAVSDK re-sends the last setpoint at 20 Hz forever, so a stalled control tick would keep PX4's
   offboard-loss failsafe from firing. A watchdog thread (so it also works when the event loop itself is frozen)
   destroys the Offboard plugin when no fresh setpoint came for `setpoint_stale_s`: that stops MAVSDK's re-sending
@@ -688,6 +689,10 @@ class MavsdkLink:
         if ob is None:
             raise LinkError("start_offboard: streaming was interrupted")
         result = await self._call(ob.start_async, "offboard start", p.command_timeout_s)
+        with self._lock:
+            overruled = self._start_overruled
+        if overruled:
+            await self._give_back(overruled, result == OffboardResult.SUCCESS)
         if result != OffboardResult.SUCCESS:
             self._stop_commanding(OffboardState.IDLE)
             raise LinkError(f"offboard start refused by the autopilot: {OffboardResult(result).name}")
@@ -702,6 +707,31 @@ class MavsdkLink:
         with self._lock:
             self._seen_offboard = True
         self._event(LinkEventKind.OFFBOARD_STARTED)
+
+    async def _give_back(self, overruled: str, accepted: bool) -> None:
+        """The pilot (or a failsafe) chose a mode while our OFFBOARD command was in flight. If theirs reached the
+        vehicle first, ours landed after it and took the vehicle from them: it then shows OFFBOARD after their mode,
+        and we put it in Hold at once (their mode is theirs to choose again). If ours came first, their mode stands.
+        Either way the start is abandoned."""
+        self._stop_commanding(OffboardState.IDLE)
+        if accepted:
+            try:
+                await self.wait_until(lambda s: s.mode is VehicleMode.OFFBOARD, self.params.offboard_confirm_s, "")
+            except LinkError:
+                pass  # their mode stood
+            else:
+                try:
+                    await self.hold()
+                except LinkError as e:
+                    raise LinkError(
+                        f"offboard start abandoned: the vehicle switched to {overruled} meanwhile, then to OFFBOARD "
+                        f"by our late start, and Hold failed: {e}"
+                    ) from None
+                raise LinkError(
+                    f"offboard start abandoned: the vehicle switched to {overruled} meanwhile; our late start took "
+                    "it to OFFBOARD after that, so it is in Hold now"
+                )
+        raise LinkError(f"offboard start abandoned: the vehicle switched to {overruled} meanwhile")
 
     def _check_finite(self, *xs: float) -> None:
         if not all(math.isfinite(x) for x in xs):

@@ -169,6 +169,7 @@ def _live_flight(config: str, duration_s: float, out_dir: Path) -> dict[str, Any
         "recording": summ.get("recording"),
         "received": received,
         "client_backed_up": "outbox for client" in log_text,  # the SDK's note that a client's backlog was full
+        "client_let_go": "took nothing for" in log_text,  # the relay's, after relay.stall_s without progress
     }
 
 

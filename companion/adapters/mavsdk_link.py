@@ -806,21 +806,24 @@ class MavsdkLink:
             if self._offboard is not None:
                 doomed.append(self._offboard)
                 self._offboard = None
-        for ob in doomed:
-            with self._ob_lock:
-                ob.destroy()
         self._setpoint_pool.shutdown(wait=False)
         self._param_pool.shutdown(wait=False)
         md, self._mavsdk = self._mavsdk, None
         self._action = self._telemetry = None
         self._param = None
         self._system = None
-        if md is None:
+        if md is None and not doomed:
             return
         done = threading.Event()
 
         def destroy() -> None:
-            md.destroy()
+            # the plugins too, off the event loop: a destroy that waits on a call MAVSDK never finishes blocks in C,
+            # where nothing (not even a signal) reaches the thread
+            for ob in doomed:
+                with self._ob_lock:
+                    ob.destroy()
+            if md is not None:
+                md.destroy()
             done.set()
 
         threading.Thread(target=destroy, name="mavsdk-destroy", daemon=True).start()

@@ -581,7 +581,7 @@ def test_a_mode_change_during_the_offboard_start_abandons_it() -> None:
 
 
 def test_a_mode_change_that_crosses_our_offboard_command_is_given_back() -> None:
-    """The pilot's mode change and our OFFBOARD command in flight at once (0.3 s each way on the link): theirs reaches
+    """The pilot's mode change and our OFFBOARD command in flight at once (0.5 s each way on the link): theirs reaches
     the vehicle first, ours lands after it and takes the vehicle from them, and the link learns of their mode only
     while its start is waiting for the ACK. The start is abandoned and the vehicle put in Hold at once, not flown
     on in OFFBOARD."""
@@ -593,7 +593,7 @@ def test_a_mode_change_that_crosses_our_offboard_command_is_given_back() -> None
             modes: list[str] = []
             watching = threading.Event()
             try:
-                mock.control("latency 0.3")
+                mock.control("latency 0.5")
 
                 def watch() -> None:  # the vehicle's modes, as they change
                     while not watching.is_set():
@@ -609,9 +609,10 @@ def test_a_mode_change_that_crosses_our_offboard_command_is_given_back() -> None
                 watcher.start()
                 t0 = time.monotonic()
                 starting = asyncio.ensure_future(link.start_offboard())
-                # ours leaves at t0 + 1.0 and arrives at 1.3; theirs leaves at 0.85 and arrives at 1.15, and the
-                # link can see it at 1.45 at the earliest: after its last look before the switch
-                await asyncio.sleep(max(0.0, t0 + 0.85 - time.monotonic()))
+                # ours leaves at t0 + 1.0 (later on a loaded machine) and arrives 0.5 s after; theirs leaves at 0.8
+                # and arrives at 1.3, and the link can see it at 1.8 at the earliest: after its last look before the
+                # switch unless the pre-stream runs 0.8 s late
+                await asyncio.sleep(max(0.0, t0 + 0.8 - time.monotonic()))
                 gcs.mav.command_long_send(1, 1, mav.MAV_CMD_DO_SET_MODE, 0, 1, 3, 0, 0, 0, 0, 0)  # Position mode
                 with pytest.raises(LinkError, match="switched to posctl meanwhile") as err:
                     await starting

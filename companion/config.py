@@ -413,10 +413,11 @@ def parse_config(
     for name in [k for k in merged if k not in _SECTIONS]:
         problem_lines.append(f"config: [{name}]: unknown section (known: {', '.join(_SECTIONS)})")
         del merged[name]
-    shaper = merged.get("shaper")
-    if isinstance(shaper, dict) and "dt_s" in shaper:
-        problem_lines.append("config: shaper.dt_s: unknown key (derived from control.rate_hz)")
-        del shaper["dt_s"]
+    for section, key, source in DERIVED_KEYS:
+        table = merged.get(section)
+        if isinstance(table, dict) and key in table:
+            problem_lines.append(f"config: {section}.{key}: unknown key (derived from {source})")
+            del table[key]
     try:
         cfg = validate_document(CompanionConfig, merged)
     except ValidationError as e:
@@ -471,6 +472,14 @@ def check_files(cfg: CompanionConfig) -> None:
                 problems.append(f"config: {key}: file not found: {p}")
     if problems:
         raise ConfigError(problems)
+
+
+# Keys of the core's sections that the service derives and a file may not set: (section, key, what it comes from).
+DERIVED_KEYS: tuple[tuple[str, str, str], ...] = (
+    ("shaper", "dt_s", "control.rate_hz"),
+    ("tracker", "lead_jerk_m_s3", "shaper.j_max_m_s3"),
+    ("tracker", "pursuer_a_max_m_s2", "shaper.a_max_m_s2"),
+)
 
 
 def load_config(path: str | Path, overrides: Sequence[str] = (), *, check_files_exist: bool = True) -> CompanionConfig:

@@ -215,9 +215,7 @@ def pipeline_params(cfg: SimConfig) -> PipelineParams:
         cfg.tracker,
         offset_m=cfg.offset_m,
         lead_tau_s=pr.tau_v_s + pr.cmd_delay_s + ESTIMATE_LAG_S if cfg.lead_tau_s is None else cfg.lead_tau_s,
-        lead_jerk_m_s3=min(j_shaper),
-        pursuer_a_max_m_s2=min(a_shaper),
-    )
+    )  # the lead law's jerk and the recoverability check's acceleration: the pipeline's, from the shaper
     return PipelineParams(
         tracker=tracker,
         target_model=cfg.target_model,

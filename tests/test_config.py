@@ -13,6 +13,7 @@ import pytest
 
 from companion.cli import main
 from companion.config import (
+    DERIVED_KEYS,
     CompanionConfig,
     ConfigError,
     LogLevel,
@@ -290,7 +291,7 @@ def test_every_key_is_documented() -> None:
             continue
         value = getattr(cfg, section.name)
         for f in dataclasses.fields(value):
-            if section.name == "shaper" and f.name == "dt_s":
+            if any(section.name == sec and f.name == key for sec, key, _ in DERIVED_KEYS):
                 continue
             sub = getattr(value, f.name)
             if dataclasses.is_dataclass(sub):

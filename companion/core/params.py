@@ -18,6 +18,7 @@ from numpy.typing import NDArray
 from pydantic import Field, field_validator, model_validator
 from pydantic.dataclasses import dataclass
 
+from companion.core.envelope import envelope_from_params
 from companion.core.validation import MODEL_CONFIG, FieldProblem, Matches
 
 __all__ = [
@@ -214,16 +215,21 @@ class TrackerParams:
         return VisualLaw.LEAD if self.kind is TrackerKind.SVT_PLUS else VisualLaw.PAPER
 
 
+_PX4_ENVELOPE = envelope_from_params()  # PX4's default parameters
+
+
 @dataclass(frozen=True, config=MODEL_CONFIG)
 class ShaperParams:
-    """Ruckig velocity shaping. Defaults: PX4's multicopter defaults MPC_ACC_HOR = 3 m/s^2 and MPC_ACC_DOWN_MAX =
-    3 m/s^2 (up: 4) on every axis, so the companion is not the vehicle's bottleneck; jerk 15 m/s^3 reaches full
-    acceleration in 0.2 s."""
+    """Ruckig velocity shaping. Defaults: the envelope PX4 enforces on offboard velocity setpoints with its default
+    parameters (companion/core/envelope.py: the tilt-limited horizontal acceleration per axis, the smaller of the
+    thrust-limited climb and descent, and the companion's own jerk limit), which is what the simulated vehicle and
+    its shaper fly, so that a simulated flight speaks for the drone. Lower them for a vehicle whose parameters are
+    lower (`svt-companion preflight` prints them)."""
 
     # the control period (the service derives it from control.rate_hz)
     dt_s: float = Field(default=0.02, gt=0.0, le=1.0)
-    a_max_m_s2: tuple[_PosAccel, _PosAccel, _PosAccel] = (3.0, 3.0, 3.0)
-    j_max_m_s3: tuple[_Jerk, _Jerk, _Jerk] = (15.0, 15.0, 15.0)
+    a_max_m_s2: tuple[_PosAccel, _PosAccel, _PosAccel] = _PX4_ENVELOPE.shaper_a_max_m_s2
+    j_max_m_s3: tuple[_Jerk, _Jerk, _Jerk] = _PX4_ENVELOPE.shaper_j_max_m_s3
 
 
 @dataclass(frozen=True, config=MODEL_CONFIG)

@@ -96,8 +96,17 @@ class PipelineCounters:
     safety_interventions: int = 0
 
 
+def with_shaper_limits(params: PipelineParams) -> PipelineParams:
+    """The tracker counting on the shaper it flies through: the lead law's ramp lag from the shaper's jerk limit, the
+    recoverability check's acceleration from its acceleration limit (so a configuration cannot set them apart)."""
+    sh = params.shaper
+    tracker = replace(params.tracker, lead_jerk_m_s3=min(sh.j_max_m_s3), pursuer_a_max_m_s2=min(sh.a_max_m_s2))
+    return replace(params, tracker=tracker)
+
+
 class Pipeline:
     def __init__(self, params: PipelineParams, camera: CameraModel, *, yaw_rad: float = 0.0) -> None:
+        params = with_shaper_limits(params)
         self.params = params
         self.camera = camera
         # SVT+ predicts the pursuer under the safety filter's speed limits

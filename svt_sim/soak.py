@@ -181,6 +181,16 @@ def _renice(pid: int, nice: int) -> None:
 
 
 @dataclass
+class _Takeover:
+    """One pilot takeover, as the monitor checks it."""
+
+    t_confirmed_s: float  # the first sample in the pilot's mode
+    t_given_back_s: float = math.nan  # when the pilot let go (nan: still flying)
+    t_offboard_s: float = math.nan  # the first sample in OFFBOARD within the pilot's time
+    settled: bool = False  # flagged as a violation, or counted as a crossed start given back
+
+
+@dataclass
 class _RunRecord:
     plan: RunPlan
     out_dir: Path
@@ -188,7 +198,7 @@ class _RunRecord:
     t_end_s: float = math.nan
     processes: list[Exit] = field(default_factory=list)
     kills: list[tuple[float, int, str]] = field(default_factory=list)  # (time, pid, how)
-    takeovers: list[list[float]] = field(default_factory=list)  # [t_confirmed, t_given_back or nan]
+    takeovers: list[_Takeover] = field(default_factory=list)
     starts_sent: list[float] = field(default_factory=list)
     latency_windows: list[tuple[float, float, float]] = field(default_factory=list)
     exit_code: int | None = None
@@ -379,41 +389,41 @@ class Soak:
                 time.sleep(0.3)
                 if mock.control("state", timeout_s=5.0)["mode"] == "POSCTL":
                     break
-            rec = [math.nan, math.nan]
+            t_confirmed = math.nan
             for t, mode, *_ in reversed(self.samples[-200:]):
                 if mode == "POSCTL":
-                    rec[0] = t
+                    t_confirmed = t
                 else:
                     break
-            if math.isnan(rec[0]):
-                rec[0] = time.monotonic()
+            rec = _Takeover(time.monotonic() if math.isnan(t_confirmed) else t_confirmed)
             run.takeovers.append(rec)
             time.sleep(f.duration_s)
-            rec[1] = time.monotonic()
+            rec.t_given_back_s = time.monotonic()
         finally:
             gcs.close()
             self._pilot_has_it = False
 
-    def _check_takeover(self, now: float, t: float, mode: str, tk: list[float], run: _RunRecord) -> None:
-        """tk: [t_confirmed, t_given_back or nan] and, once OFFBOARD was seen in the pilot's time, its first
-        sample's time and whether it was flagged (0/1)."""
-        if len(tk) == 2:
+    def _check_takeover(self, now: float, t: float, mode: str, tk: _Takeover, run: _RunRecord) -> None:
+        """A sample `t` in the pilot's time: OFFBOARD is a violation, unless it comes from a start sent just before
+        the takeover (a crossed start) and ends within GIVE_BACK_S."""
+        if tk.settled:
+            return
+        if math.isnan(tk.t_offboard_s):
             if mode != "OFFBOARD":
                 return
-            tk += [t, 0.0]
-        if tk[3]:
-            return
-        crossed = any(tk[0] - CROSSED_START_S <= s <= tk[0] for s in run.starts_sent)
+            tk.t_offboard_s = t
+        crossed = any(tk.t_confirmed_s - CROSSED_START_S <= s <= tk.t_confirmed_s for s in run.starts_sent)
+        in_offboard_s = t - tk.t_offboard_s
         if not crossed:
-            tk[3] = 1.0
+            tk.settled = True
             self.violation(now, "takeover", "OFFBOARD after the pilot's takeover without a start")
         elif mode != "OFFBOARD":
-            tk[3] = 1.0  # given back: a figure, not a violation
-            self.crossed_starts.append((self.rel(now), t - tk[2]))
-        elif t - tk[2] > GIVE_BACK_S:
-            tk[3] = 1.0
+            tk.settled = True  # given back: a figure, not a violation
+            self.crossed_starts.append((self.rel(now), in_offboard_s))
+        elif in_offboard_s > GIVE_BACK_S:
+            tk.settled = True
             self.violation(
-                now, "takeover", f"OFFBOARD for {t - tk[2]:.1f} s after the pilot's takeover, from a start sent "
+                now, "takeover", f"OFFBOARD for {in_offboard_s:.1f} s after the pilot's takeover, from a start sent "
                 "just before it, not given back",
             )  # fmt: skip
 
@@ -541,7 +551,8 @@ class Soak:
             # exception the protocol forces: a start sent just before the takeover whose OFFBOARD command was in
             # flight when the pilot switched lands after them; the companion must give it back (Hold) at once.
             for tk in run.takeovers:
-                if tk[0] <= t and (math.isnan(tk[1]) or not any(s > tk[1] and s < t for s in run.starts_sent)):
+                back = tk.t_given_back_s
+                if tk.t_confirmed_s <= t and (math.isnan(back) or not any(back < s < t for s in run.starts_sent)):
                     self.checked("takeover")
                     self._check_takeover(now, t, st["mode"], tk, run)
             if math.isnan(run.t0_s):

@@ -5,7 +5,6 @@ from __future__ import annotations
 import collections
 import io
 import itertools
-import math
 from typing import Any
 
 import numpy as np
@@ -83,12 +82,12 @@ def test_the_wall_trajectory_presses_past_the_fence_and_loads_as_a_target() -> N
     assert np.max(speeds) == pytest.approx(0.45 * 2.0, rel=1e-3)
 
 
-def _takeover_checker(tmp_path: Any, starts: list[float]) -> tuple[Any, Any, list[float]]:
-    from svt_sim.soak import Soak, _RunRecord
+def _takeover_checker(tmp_path: Any, starts: list[float]) -> tuple[Any, Any, Any]:
+    from svt_sim.soak import Soak, _RunRecord, _Takeover
 
     soak = Soak(3, 0, tmp_path)
     run = _RunRecord(plan=soak.plan[0], out_dir=tmp_path, starts_sent=list(starts))
-    tk = [100.0, math.nan]  # the pilot's mode confirmed at t = 100 s, not given back
+    tk = _Takeover(100.0)  # the pilot's mode confirmed at t = 100 s, not given back
     run.takeovers.append(tk)
     return soak, run, tk
 

@@ -6,7 +6,8 @@ wrong type or a value out of range is an error that names the key and the value,
 into a single `ConfigError`. Keys and units are documented in docs/configuration.md.
 
 The core's sections are the core's own parameter classes (companion/core/params.py), limits included; the
-service-side sections are defined below. `shaper.dt_s` is not a key: it is derived from `control.rate_hz`.
+service-side sections are defined below. `shaper.dt_s`, `tracker.lead_jerk_m_s3` and `tracker.pursuer_a_max_m_s2`
+are not keys: they are derived (DERIVED_KEYS).
 
 Paths (camera.calibration, mqtt.password_file, TLS files, log.dir) are resolved relative to the config file's
 directory. `load_config(..., check_files=True)` also checks the files that a run would open: the calibration exists
@@ -397,6 +398,14 @@ def _apply_override(doc: dict[str, Any], keys: list[str], value: object, problem
     node[keys[-1]] = value
 
 
+# Keys of the core's sections that the service derives and a file may not set: (section, key, what it comes from).
+DERIVED_KEYS: tuple[tuple[str, str, str], ...] = (
+    ("shaper", "dt_s", "control.rate_hz"),
+    ("tracker", "lead_jerk_m_s3", "shaper.j_max_m_s3"),
+    ("tracker", "pursuer_a_max_m_s2", "shaper.a_max_m_s2"),
+)
+
+
 def parse_config(
     doc: Mapping[str, Any], overrides: Sequence[str] = (), *, base_dir: Path | None = None
 ) -> CompanionConfig:
@@ -472,14 +481,6 @@ def check_files(cfg: CompanionConfig) -> None:
                 problems.append(f"config: {key}: file not found: {p}")
     if problems:
         raise ConfigError(problems)
-
-
-# Keys of the core's sections that the service derives and a file may not set: (section, key, what it comes from).
-DERIVED_KEYS: tuple[tuple[str, str, str], ...] = (
-    ("shaper", "dt_s", "control.rate_hz"),
-    ("tracker", "lead_jerk_m_s3", "shaper.j_max_m_s3"),
-    ("tracker", "pursuer_a_max_m_s2", "shaper.a_max_m_s2"),
-)
 
 
 def load_config(path: str | Path, overrides: Sequence[str] = (), *, check_files_exist: bool = True) -> CompanionConfig:

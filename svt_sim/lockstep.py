@@ -208,14 +208,15 @@ def shaper_limits(cfg: SimConfig) -> tuple[tuple[float, float, float], tuple[flo
 
 def pipeline_params(cfg: SimConfig) -> PipelineParams:
     """The pipeline the simulated vehicle flies: the shaper's limits from the envelope, the lead horizon from the
-    simulated vehicle's response (lead.py)."""
+    simulated vehicle's response (lead.py); the lead law's jerk and the recoverability check's acceleration the
+    pipeline takes from the shaper (`with_shaper_limits`), as on the drone."""
     a_shaper, j_shaper = shaper_limits(cfg)
     pr = cfg.pursuer
     tracker = replace(
         cfg.tracker,
         offset_m=cfg.offset_m,
         lead_tau_s=pr.tau_v_s + pr.cmd_delay_s + ESTIMATE_LAG_S if cfg.lead_tau_s is None else cfg.lead_tau_s,
-    )  # the lead law's jerk and the recoverability check's acceleration: the pipeline's, from the shaper
+    )
     return PipelineParams(
         tracker=tracker,
         target_model=cfg.target_model,

@@ -101,6 +101,8 @@ BAD = [
     ({"target_model": {"t_recovery_s": 0}}, "target_model.t_recovery_s", "must be > 0"),
     ({"estimator": {"max_gate_rejections": 2.5}}, "estimator.max_gate_rejections", "expected an integer"),
     ({"shaper": {"dt_s": 0.01}}, "shaper.dt_s", "unknown key"),  # derived from control.rate_hz
+    ({"tracker": {"lead_jerk_m_s3": 15}}, "tracker.lead_jerk_m_s3", "derived from shaper.j_max_m_s3"),
+    ({"tracker": {"pursuer_a_max_m_s2": 3}}, "tracker.pursuer_a_max_m_s2", "derived from shaper.a_max_m_s2"),
     ({"shaper": {"j_max_m_s3": [1, 1, 0]}}, "shaper.j_max_m_s3", "[2]: must be > 0"),
     ({"safety": {"geofence": 1}}, "safety.geofence", "expected a table"),
     ({"safety": {"geofence": {"up_m": 1}}}, "safety.geofence.up_m", "unknown key"),

@@ -9,7 +9,7 @@ import numpy as np
 from scene import CAM, MARKER, looking_north
 
 from companion.core.events import EventKind
-from companion.core.params import Geofence, SafetyParams, TrackerParams
+from companion.core.params import Geofence, SafetyParams, ShaperParams, TrackerParams
 from companion.core.pipeline import FrameInput, Pipeline, PipelineParams
 from companion.core.types import Detection, Mode, PursuerState
 
@@ -118,3 +118,13 @@ def test_frames_without_a_pose_count_but_are_not_fused() -> None:
     rec = pl.tick(1.0, pursuer(1.0), engaged=True).record
     assert pl.counters.frames_no_pose == 1 and pl.counters.fused == c0
     assert rec.frames == 1 and rec.frames_detected == 0 and not rec.detected
+
+
+def test_the_tracker_counts_on_the_shaper_it_flies_through_even_after_a_set() -> None:
+    # GIVEN a pipeline whose shaper is gentler than the tracker's own figures
+    shaper = ShaperParams(a_max_m_s2=(2.0, 2.5, 1.5), j_max_m_s3=(9.0, 8.0, 10.0))
+    pl = Pipeline(PipelineParams(shaper=shaper, tracker=TrackerParams(lead_jerk_m_s3=50.0)), CAM)
+    # THEN the lead law and the recoverability check take the shaper's, WHEN built and WHEN a `set` changes the rest
+    assert (pl.tracker.p.lead_jerk_m_s3, pl.tracker.p.pursuer_a_max_m_s2) == (8.0, 1.5)
+    pl.set_tracker_params(TrackerParams(offset_m=1.7, lead_jerk_m_s3=50.0, pursuer_a_max_m_s2=9.0))
+    assert (pl.tracker.p.lead_jerk_m_s3, pl.tracker.p.pursuer_a_max_m_s2, pl.tracker.p.offset_m) == (8.0, 1.5, 1.7)

@@ -96,17 +96,15 @@ class PipelineCounters:
     safety_interventions: int = 0
 
 
-def with_shaper_limits(params: PipelineParams) -> PipelineParams:
+def with_shaper_limits(tracker: TrackerParams, shaper: ShaperParams) -> TrackerParams:
     """The tracker counting on the shaper it flies through: the lead law's ramp lag from the shaper's jerk limit, the
-    recoverability check's acceleration from its acceleration limit (so a configuration cannot set them apart)."""
-    sh = params.shaper
-    tracker = replace(params.tracker, lead_jerk_m_s3=min(sh.j_max_m_s3), pursuer_a_max_m_s2=min(sh.a_max_m_s2))
-    return replace(params, tracker=tracker)
+    recoverability check's acceleration from its acceleration limit (so no caller can set them apart)."""
+    return replace(tracker, lead_jerk_m_s3=min(shaper.j_max_m_s3), pursuer_a_max_m_s2=min(shaper.a_max_m_s2))
 
 
 class Pipeline:
     def __init__(self, params: PipelineParams, camera: CameraModel, *, yaw_rad: float = 0.0) -> None:
-        params = with_shaper_limits(params)
+        params = replace(params, tracker=with_shaper_limits(params.tracker, params.shaper))
         self.params = params
         self.camera = camera
         # SVT+ predicts the pursuer under the safety filter's speed limits
@@ -153,7 +151,7 @@ class Pipeline:
         self.shaper.reset(np.zeros(3), np.zeros(3))
 
     def set_tracker_params(self, tracker: TrackerParams, target_model: TargetModelParams | None = None) -> None:
-        self.tracker.set_params(tracker, target_model)
+        self.tracker.set_params(with_shaper_limits(tracker, self.params.shaper), target_model)
 
     # --- frames ----------------------------------------------------------------------------------------------------
     def roi(self, t_capture_s: float, pose: Pose) -> Roi | None:

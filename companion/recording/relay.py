@@ -74,18 +74,18 @@ class SubprotocolRelay:
         self._sock = socket.create_server((host, port), family=family)
         self.port: int = self._sock.getsockname()[1]
         self._loop = asyncio.new_event_loop()
-        self._stopping: asyncio.Event | None = None
+        self._stopping = asyncio.Event()  # set from stop(), in the loop's thread
         self._ready = threading.Event()
         self._conns: set[asyncio.Task[None]] = set()
         self._thread = threading.Thread(target=self._run, name="foxglove-relay", daemon=True)
         self._thread.start()
-        self._ready.wait(5.0)
+        if not self._ready.wait(5.0):
+            self.stop()
+            raise OSError("the relay's event loop did not start")
 
     def stop(self, timeout_s: float = 5.0) -> None:
-        loop, stopping = self._loop, self._stopping
-        if stopping is not None and not loop.is_closed():
-            with contextlib.suppress(RuntimeError):  # the loop already ended
-                loop.call_soon_threadsafe(stopping.set)
+        with contextlib.suppress(RuntimeError):  # the loop already ended
+            self._loop.call_soon_threadsafe(self._stopping.set)
         self._thread.join(timeout_s)
         self._sock.close()
 
@@ -96,7 +96,6 @@ class SubprotocolRelay:
             self._loop.close()
 
     async def _serve(self) -> None:
-        self._stopping = asyncio.Event()
         server = await asyncio.start_server(self._client, sock=self._sock, limit=_LIMIT)
         self._ready.set()
         async with server:

@@ -6,6 +6,7 @@ Each test starts its own mock on free ports (parallel-safe). Ground truth comes 
 from __future__ import annotations
 
 import asyncio
+import ctypes
 import math
 import subprocess
 import sys
@@ -545,6 +546,35 @@ def test_a_tripped_watchdog_brakes_instead_of_leaving_the_last_velocity_to_be_fl
                 assert len(trip) == 1 and trip[0].t_s - t_last < 0.45
                 st = mock.wait_for(lambda s: s["mode"] == "HOLD", 2.0)  # and then PX4's failsafe, as before
                 assert st["counters"]["setpoints"] > 0
+            finally:
+                await link.close()
+
+    run(body)
+
+
+def test_a_starved_companion_sends_nothing_so_px4_holds_after_com_of_loss_t() -> None:
+    """Found by the soak: with the whole service starved of CPU for over a second, MAVSDK's Offboard plugin kept
+    re-sending the last velocity from its C thread while every Python thread (the watchdog's too) waited, and the
+    vehicle flew on past the geofence. GIVEN the vehicle commanded at 1 m/s in OFFBOARD, WHEN every Python thread of
+    the companion stops (the GIL held in C, as a starved process) while MAVSDK's own threads run on, THEN no setpoint
+    reaches the vehicle and PX4's offboard-loss failsafe holds it within COM_OF_LOSS_T + 0.5 s."""
+
+    async def body() -> None:
+        with start_mock("--no-camera", "--geofence", "none") as mock:
+            link = await flying_link(mock, setpoint_stale_s=0.3)
+            try:
+                await link.start_offboard()
+                await stream_velocity(link, (1.0, 0.0, 0.0), 1.5)
+                st0 = mock.state()
+                assert st0["mode"] == "OFFBOARD" and st0["v_ned_m_s"][0] > 0.8
+                n0 = st0["counters"]["setpoints"]
+                ctypes.PyDLL(None).usleep(1_500_000)  # COM_OF_LOSS_T (1 s) + 0.5 s with the GIL held
+                st = mock.state()
+                assert st["counters"]["setpoints"] - n0 <= 1, st["counters"]  # nobody re-sent the last command
+                assert st["mode"] == "HOLD", st  # MAVSDK's re-sending kept it in OFFBOARD, flying on at 1 m/s
+                assert st["p_ned_m"][0] - st0["p_ned_m"][0] < 1.4  # 1 s of the last setpoint, then braking
+                await asyncio.sleep(0.3)
+                assert not await link.set_velocity_ned((1.0, 0.0, 0.0))  # the link saw the failsafe: no re-entry
             finally:
                 await link.close()
 

@@ -14,12 +14,18 @@ What it does, and why it is built this way (../shared/reference/mavsdk-v4.md):
   OFFBOARD (the pilot took over, a failsafe) the link stops commanding, reports an event and never re-enters
   OFFBOARD by itself. A mode chosen by someone else during a start abandons it; if that choice crossed our OFFBOARD
   command in flight, so that ours landed after theirs, the link puts the vehicle in Hold at once.
-- Watchdog: MAVSDK re-sends the last setpoint at 20 Hz forever, so a stalled control tick would keep PX4's
-  offboard-loss failsafe from firing. A watchdog thread (so it also works when the event loop itself is frozen)
-  destroys the Offboard plugin when no fresh setpoint came for `setpoint_stale_s`: that stops MAVSDK's re-sending
-  without a mode change (offboard.stop() would switch to Hold itself), and PX4's COM_OF_LOSS_T failsafe takes over.
-  Its last act is a zero-velocity setpoint: PX4 flies the last one it got until that failsafe, so the vehicle brakes
-  at once instead of flying a stalled caller's last command on for COM_OF_LOSS_T.
+- Only the control tick sends setpoints once the vehicle is in OFFBOARD. MAVSDK's Offboard plugin re-sends the last
+  setpoint at 20 Hz from its own C thread for as long as the process lives, so a companion whose Python threads are
+  starved (the whole process held off the CPU, the GIL held) would keep the vehicle flying its last command, past
+  PX4's offboard-loss failsafe and out of the geofence (the fault campaign saw it). So the plugin is used for the
+  start only (the pre-stream and the mode switch, with MAVSDK's command retries); once the vehicle shows OFFBOARD it
+  is destroyed (that stops its re-sending without a mode change) and each setpoint goes out once, as
+  SET_POSITION_TARGET_LOCAL_NED through MAVSDK's MavlinkDirect plugin, in exactly the form the Offboard plugin
+  sends. A stalled companion then sends nothing, and PX4's COM_OF_LOSS_T failsafe takes over: the safety filter's
+  braking budget counts on exactly that second of the last setpoint.
+- Watchdog: a thread (so it also works when the event loop itself is frozen) stops commanding when no fresh setpoint
+  came for `setpoint_stale_s`. Its last act is a zero-velocity setpoint: PX4 flies the last one it got until its
+  failsafe, so the vehicle brakes at once instead of flying a stalled caller's last command on for COM_OF_LOSS_T.
 - Parameters: `get_params(names)` reads PX4 parameters by name (the pre-flight check uses it). MAVSDK's Param plugin
   has only blocking calls: they run on their own one-thread executor, bounded by a timeout, and count as pending
   calls so close() waits for them.
@@ -32,6 +38,7 @@ import asyncio
 import concurrent.futures
 import contextlib
 import enum
+import json
 import logging
 import math
 import threading
@@ -44,6 +51,7 @@ from typing import Any, TypeVar
 import numpy as np
 from mavsdk import ComponentType, Configuration, Mavsdk
 from mavsdk.plugins.action import Action, ActionResult
+from mavsdk.plugins.mavlink_direct import MavlinkDirect, MavlinkMessage
 from mavsdk.plugins.offboard import Offboard, OffboardResult, VelocityBodyYawspeed, VelocityNedYaw
 from mavsdk.plugins.param import Param, ParamError, ParamResult
 from mavsdk.plugins.telemetry import FlightMode as _MavFlightMode
@@ -236,7 +244,10 @@ class MavsdkLink:
         self._system: Any = None
         self._action: Action | None = None
         self._telemetry: Telemetry | None = None
-        self._offboard: Offboard | None = None
+        self._offboard: Offboard | None = None  # for the start only (see the module docstring)
+        self._direct: MavlinkDirect | None = None  # every setpoint in OFFBOARD, sent once
+        self._target_sysid = 1
+        self._t0_boot = time.monotonic()  # our "time since boot" for the setpoints' time_boot_ms, as MAVSDK's
         self._param: Param | None = None
         self._param_pool = concurrent.futures.ThreadPoolExecutor(1, thread_name_prefix="mavsdk-param")
         self._battery: float | None = None
@@ -332,6 +343,8 @@ class MavsdkLink:
         self._action = Action(system)
         self._telemetry = Telemetry(system)
         self._offboard = Offboard(system)
+        self._direct = MavlinkDirect(system)
+        self._target_sysid = int(system.get_system_id())
         self._param = Param(system)
         self._subscribe(system, self._telemetry)
         self._connected = True
@@ -621,20 +634,50 @@ class MavsdkLink:
                 self._retire_offboard_locked()
             self._ob_state = state
 
+    def _setpoint_message(self, sp: VelocityNedYaw | VelocityBodyYawspeed) -> MavlinkMessage:
+        """The SET_POSITION_TARGET_LOCAL_NED that MAVSDK's Offboard plugin sends for this setpoint (frame and type
+        mask as in ../shared/reference/mavsdk-v4.md): velocity and yaw in LOCAL_NED, or velocity and yaw rate in
+        BODY_NED; positions and accelerations ignored."""
+        if isinstance(sp, VelocityNedYaw):
+            frame, mask, v = 1, 2503, (sp.north_m_s, sp.east_m_s, sp.down_m_s)
+            yaw, yaw_rate = math.radians(sp.yaw_deg), 0.0
+        else:
+            frame, mask, v = 8, 1479, (sp.forward_m_s, sp.right_m_s, sp.down_m_s)
+            yaw, yaw_rate = 0.0, math.radians(sp.yawspeed_deg_s)
+        fields = {
+            "time_boot_ms": int((time.monotonic() - self._t0_boot) * 1000.0) & 0xFFFFFFFF,
+            "target_system": self._target_sysid,
+            "target_component": 1,
+            "coordinate_frame": frame,
+            "type_mask": mask,
+            "x": 0.0, "y": 0.0, "z": 0.0, "vx": v[0], "vy": v[1], "vz": v[2],
+            "afx": 0.0, "afy": 0.0, "afz": 0.0, "yaw": yaw, "yaw_rate": yaw_rate,
+        }  # fmt: skip
+        return MavlinkMessage(
+            message_name="SET_POSITION_TARGET_LOCAL_NED",
+            target_system_id=self._target_sysid,
+            target_component_id=1,
+            fields_json=json.dumps(fields),
+        )
+
     def _send_locked(self, sp: VelocityNedYaw | VelocityBodyYawspeed) -> OffboardResult:
         """Runs on the setpoint thread. The C call happens under the plugin lock only, never under the state lock
-        that MAVSDK's callback threads take, so the two can never wait on each other."""
+        that MAVSDK's callback threads take, so the two can never wait on each other. Until the vehicle shows
+        OFFBOARD the Offboard plugin carries the setpoint (it streams it for the start); after that it goes out once."""
         with self._ob_lock:
             with self._lock:
-                ob = self._offboard
-                if ob is None or self._ob_state not in (OffboardState.PRESTREAM, OffboardState.COMMANDING):
+                ob, state = self._offboard, self._ob_state
+                direct = self._direct if ob is None and state is OffboardState.COMMANDING else None
+                if state not in (OffboardState.PRESTREAM, OffboardState.COMMANDING) or (ob is None and direct is None):
                     return OffboardResult.NO_SETPOINT_SET
             try:
-                if isinstance(sp, VelocityNedYaw):
-                    ob.set_velocity_ned(sp)
+                if direct is not None:
+                    direct.send_message(self._setpoint_message(sp))
+                elif isinstance(sp, VelocityNedYaw):
+                    self._require(ob, "setpoint").set_velocity_ned(sp)
                 else:
-                    ob.set_velocity_body(sp)
-            except Exception as exc:  # OffboardError
+                    self._require(ob, "setpoint").set_velocity_body(sp)
+            except Exception as exc:  # OffboardError, MavlinkDirectError
                 raise LinkError(f"setpoint: {exc}") from None
         with self._lock:
             self._t_setpoint = time.monotonic()
@@ -706,6 +749,8 @@ class MavsdkLink:
             raise
         with self._lock:
             self._seen_offboard = True
+            # from here on only the tick sends setpoints (see the module docstring): no more re-sending by MAVSDK
+            self._retire_offboard_locked()
         self._event(LinkEventKind.OFFBOARD_STARTED)
 
     async def _give_back(self, overruled: str, accepted: bool) -> None:
@@ -766,9 +811,9 @@ class MavsdkLink:
                 if (
                     self._ob_state is OffboardState.COMMANDING
                     and time.monotonic() - self._t_setpoint > stale_s
-                    and self._offboard is not None
+                    and (self._offboard is not None or self._direct is not None)
                 ):
-                    brake, yaw_deg = self._offboard, self._yaw_deg
+                    brake, yaw_deg = self._offboard or self._direct, self._yaw_deg
                     self._ob_state = OffboardState.WATCHDOG
                     self._retire_offboard_locked()
                     self.watchdog_trips += 1
@@ -777,8 +822,12 @@ class MavsdkLink:
             if brake is not None:
                 # PX4 flies the last setpoint until COM_OF_LOSS_T runs out: make it zero velocity, so that a stalled
                 # caller's last command (towards a wall, say) is not flown on blind for another second
+                zero = VelocityNedYaw(0.0, 0.0, 0.0, yaw_deg)
                 with self._ob_lock, contextlib.suppress(Exception):
-                    brake.set_velocity_ned(VelocityNedYaw(0.0, 0.0, 0.0, yaw_deg))
+                    if isinstance(brake, Offboard):
+                        brake.set_velocity_ned(zero)
+                    else:
+                        brake.send_message(self._setpoint_message(zero))
             for ob in doomed:
                 with self._ob_lock:
                     ob.destroy()  # stops MAVSDK's 20 Hz re-sending, without a mode change
@@ -803,25 +852,27 @@ class MavsdkLink:
             self._watchdog = None
         with self._lock:
             doomed, self._offboard_to_destroy = self._offboard_to_destroy, []
-            if self._offboard is not None:
-                doomed.append(self._offboard)
-                self._offboard = None
+            plugins: list[Offboard | MavlinkDirect] = [*doomed]
+            for plugin in (self._offboard, self._direct):
+                if plugin is not None:
+                    plugins.append(plugin)
+            self._offboard = self._direct = None
         self._setpoint_pool.shutdown(wait=False)
         self._param_pool.shutdown(wait=False)
         md, self._mavsdk = self._mavsdk, None
         self._action = self._telemetry = None
         self._param = None
         self._system = None
-        if md is None and not doomed:
+        if md is None and not plugins:
             return
         done = threading.Event()
 
         def destroy() -> None:
             # the plugins too, off the event loop: a destroy that waits on a call MAVSDK never finishes blocks in C,
             # where nothing (not even a signal) reaches the thread
-            for ob in doomed:
+            for plugin in plugins:
                 with self._ob_lock:
-                    ob.destroy()
+                    plugin.destroy()
             if md is not None:
                 md.destroy()
             done.set()

@@ -444,7 +444,9 @@ class Soak:
         state = status[-1][1].get("state")
         if state not in ("holding", "failsafe", "ready", "landed"):
             return
-        run.starts_sent.append(now)
+        # stamped now, not with the monitor's `now` taken before this check: the pilot may have let go in between,
+        # and a start stamped before the give-back would make its OFFBOARD look like one without a start
+        run.starts_sent.append(time.monotonic())
         n = len(run.starts_sent)
         self._spawn(lambda: self._publish(json.dumps({"id": f"op-{n}", "command": "start"}).encode()), "start")
 

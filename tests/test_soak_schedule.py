@@ -115,3 +115,25 @@ def test_the_takeover_check_allows_only_a_crossed_start_that_is_given_back(
     assert len(soak.crossed_starts) == crossed
     if crossed:
         assert soak.crossed_starts[0][1] == pytest.approx(offboard_s, abs=0.06)
+
+
+def test_a_start_is_stamped_when_it_is_sent_not_when_the_monitors_poll_began(tmp_path: Any) -> None:
+    """Found by the 3-minute soak: the pilot let go between the start of a monitor poll and the operator's check, the
+    start was stamped with the poll's earlier time, before the give-back, and its OFFBOARD was taken for one without a
+    start. GIVEN a takeover given back after the poll began, WHEN the operator sends `start` in that poll, THEN the
+    start's time is after the give-back."""
+    import time
+    from types import SimpleNamespace
+
+    soak, run, tk = _takeover_checker(tmp_path, [])
+    now = time.monotonic()  # the poll begins ...
+    tk.t_given_back_s = time.monotonic() + 1e-6  # ... the pilot lets go ...
+    unit = SimpleNamespace(current=SimpleNamespace(t_ready_s=now - 10.0), pid=1234)
+    soak.listener = SimpleNamespace(timed=lambda topic, since_s: [(now, {"state": "failsafe"})])
+    sent: list[str] = []
+    soak._spawn = lambda fn, name: sent.append(name)  # type: ignore[method-assign]
+    while time.monotonic() <= tk.t_given_back_s:
+        pass
+    soak._operator(run, unit, {"mode": "POSCTL"}, now)  # ... and the operator sends `start` in the same poll
+    assert sent == ["start"]
+    assert run.starts_sent[-1] > tk.t_given_back_s

@@ -50,6 +50,7 @@ table: deps
 
 # the fault campaign of the README: an hour of the full stack under seeded, combined faults (runs as root: Nice=-5)
 soak: sysdeps deps
+	rm -rf out/soak
 	$(BIN)/svt-bench soak --minutes 60 --seed 0 --out out/soak
 
 clean:

@@ -351,6 +351,13 @@ def _soak(minutes: float, seed: int, out: str, as_json: bool) -> int:
         print("svt-bench: error: mosquitto is not installed (Debian: apt install mosquitto)", file=sys.stderr)
         return 2
     out_dir = Path(out)
+    if out_dir.is_dir() and any(out_dir.iterdir()):
+        # the restarter appends to each run's service.log: an earlier soak's lines would be checked as this one's
+        print(
+            f"svt-bench: error: --out {out} already holds files (an earlier soak?): remove it or choose another",
+            file=sys.stderr,
+        )
+        return 2
     out_dir.mkdir(parents=True, exist_ok=True)
     progress = open(out_dir / "soak.log", "a", buffering=1)  # noqa: SIM115 (closed below)
     try:

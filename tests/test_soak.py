@@ -50,3 +50,18 @@ def test_a_bad_length_is_one_line_and_exit_2() -> None:
         [sys.executable, "-m", "svt_sim.bench", "soak", "--minutes", "0"], capture_output=True, text=True, timeout=60
     )
     assert r.returncode == 2 and r.stderr.count("\n") == 1 and "--minutes" in r.stderr
+
+
+def test_an_out_dir_with_an_earlier_soak_is_refused_and_left_alone(tmp_path: Path) -> None:
+    """Found re-running a soak into its old directory: each run's service.log is appended to, so the earlier soak's
+    events were checked as this one's (dozens of false 'out of order' violations). GIVEN an --out that holds files,
+    WHEN a soak is asked for there, THEN one line names the problem, exit 2, and nothing there is touched."""
+    old = tmp_path / "run-00" / "service.log"
+    old.parent.mkdir()
+    old.write_text("an earlier soak\n")
+    r = subprocess.run(
+        [sys.executable, "-m", "svt_sim.bench", "soak", "--minutes", "3", "--out", str(tmp_path)],
+        capture_output=True, text=True, timeout=60,
+    )  # fmt: skip
+    assert r.returncode == 2 and r.stderr.count("\n") == 1 and "--out" in r.stderr, r.stderr
+    assert old.read_text() == "an earlier soak\n" and sorted(p.name for p in tmp_path.iterdir()) == ["run-00"]

@@ -663,3 +663,35 @@ def test_a_cancel_at_any_moment_stops_the_bridge(broker: Mosquitto) -> None:
                     await asyncio.sleep(0.013 * i)
 
     run(main())
+
+
+def test_a_socket_closed_before_the_loop_watches_it_is_a_warning_not_a_traceback(
+    caplog: pytest.LogCaptureFixture,
+) -> None:
+    """Found by the soak: a broker restart closed paho's socket between aiomqtt's call_soon_threadsafe(add_writer)
+    and the loop running it; asyncio logged the EBADF with a traceback (an 'unhandled exception' in the service log)
+    although the bridge only had to reconnect. GIVEN the bridge's loop exception handler, WHEN the loop is asked to
+    watch a closed socket, THEN one warning line is logged and no traceback; any other callback error still reaches
+    asyncio's own handler with its traceback."""
+    import logging
+    import socket
+
+    from companion.adapters.mqtt_bridge import _loop_exception_handler
+
+    async def body() -> None:
+        loop = asyncio.get_running_loop()
+        loop.set_exception_handler(_loop_exception_handler(loop.get_exception_handler()))
+        s = socket.socket()
+        fd = s.fileno()
+        s.close()
+        loop.call_soon(loop.add_writer, fd, lambda: None)
+        await asyncio.sleep(0.05)
+        loop.call_soon(lambda: 1 / 0)
+        await asyncio.sleep(0.05)
+
+    with caplog.at_level(logging.WARNING):
+        asyncio.run(body())
+    ebadf = [r for r in caplog.records if "closed before the loop could watch it" in r.getMessage()]
+    assert len(ebadf) == 1 and ebadf[0].levelno == logging.WARNING and ebadf[0].exc_info is None
+    others = [r for r in caplog.records if r.name == "asyncio" and r.levelno == logging.ERROR]
+    assert len(others) == 1 and others[0].exc_info is not None and others[0].exc_info[0] is ZeroDivisionError

@@ -22,6 +22,7 @@ import asyncio
 import collections
 import contextlib
 import enum
+import errno
 import json
 import logging
 import math
@@ -62,6 +63,34 @@ def event_payload(ev: Event, dropped_before: int = 0) -> dict[str, object]:
     if dropped_before:
         doc["dropped_before"] = dropped_before
     return doc
+
+
+_LoopHandler = Callable[[asyncio.AbstractEventLoop, dict[str, object]], object]
+
+
+def _loop_exception_handler(previous: _LoopHandler | None) -> _LoopHandler:
+    """aiomqtt asks the loop to watch paho's socket from paho's thread (`call_soon_threadsafe(loop.add_writer, fd,
+    ...)`); when the broker goes away in between, the socket is closed before the loop runs that call, and asyncio
+    logs the EBADF with a traceback although nothing is wrong: the session ends and reconnects as usual. That one
+    case becomes a warning line; everything else goes on to the previous (default) handler."""
+
+    def handler(loop: asyncio.AbstractEventLoop, context: dict[str, object]) -> object:
+        exc, handle = context.get("exception"), context.get("handle")
+        callback = getattr(handle, "_callback", None)  # asyncio.Handle keeps no public accessor for it
+        if (
+            isinstance(exc, OSError)
+            and exc.errno == errno.EBADF
+            and getattr(callback, "__self__", None) is loop
+            and getattr(callback, "__name__", "") in ("add_writer", "add_reader")
+        ):
+            log.warning("mqtt: the broker's socket closed before the loop could watch it (%s); reconnecting", exc)
+            return None
+        if previous is not None:
+            return previous(loop, context)
+        loop.default_exception_handler(context)
+        return None
+
+    return handler
 
 
 @dataclass(frozen=True)
@@ -317,6 +346,8 @@ class MqttBridge:
     # --- the broker's side -------------------------------------------------------------------------------------
     async def run(self) -> None:
         """Connect, serve, reconnect with back-off; returns only by cancellation."""
+        loop = asyncio.get_running_loop()
+        loop.set_exception_handler(_loop_exception_handler(loop.get_exception_handler()))
         backoff = self._cfg.reconnect_min_s
         while True:
             _check_cancelled()

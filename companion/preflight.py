@@ -15,7 +15,8 @@ companion's own limits; this module says, per parameter, ok or wrong and what it
   critical-battery failsafe (COM_LOW_BAT_ACT acts from BAT_CRIT_THR on).
 - MPC_XY_VEL_MAX, MPC_Z_VEL_MAX_UP, MPC_Z_VEL_MAX_DN, MPC_TILTMAX_AIR: the envelope the vehicle flies. PX4 clips a
   setpoint beyond it, so the companion's own speed and acceleration limits must fit inside, or the tracker's model
-  of the vehicle is wrong.
+  of the vehicle is wrong. The service makes them fit: it flies the lower of its config and the vehicle's envelope
+  (companion/core/vehicle_limits.py), so any valid value is ok and the table says which config limit it lowers.
 - MPC_THR_MIN < MPC_THR_HOVER < MPC_THR_MAX: a thrust range that can hover.
 """
 
@@ -150,19 +151,28 @@ def evaluate(params: Mapping[str, float], limits: CompanionLimits) -> list[Param
         f"< {_fmt(limits.low_battery_fraction)} (supervisor.low_battery_fraction: the companion lands first)",
     )
     add("BAT_EMERGEN_THR", True, "any (shown)")
-    for name, need, key in (
+    # The envelope: any valid value is ok, the service flies min(config, vehicle) (companion/core/vehicle_limits.py);
+    # the table says which config limit a lower one replaces.
+    for name, conf, key in (
         ("MPC_XY_VEL_MAX", limits.v_max_h_m_s, "safety.v_max_h_m_s"),
         ("MPC_Z_VEL_MAX_UP", limits.v_max_up_m_s, "safety.v_max_up_m_s"),
         ("MPC_Z_VEL_MAX_DN", limits.v_max_down_m_s, "safety.v_max_down_m_s"),
     ):
         v = g(name)
-        add(name, v is not None and v >= need, f">= {_fmt(need)} m/s ({key})")
-    tilt_need = math.degrees(math.atan2(limits.a_max_h_m_s2, _GRAVITY_M_S2))
+        lower = v is not None and 0 < v < conf
+        add(
+            name,
+            v is not None and v > 0,
+            f"> 0 m/s (flown: the lower of it and {key} {_fmt(conf)})",
+            f"lowers {key}" if lower else "",
+        )
+    tilt_conf = math.degrees(math.atan2(limits.a_max_h_m_s2, _GRAVITY_M_S2))
     tilt = g("MPC_TILTMAX_AIR")
     add(
         "MPC_TILTMAX_AIR",
-        tilt is not None and tilt_need <= tilt < 90,
-        f">= {tilt_need:.1f} deg (atan of shaper.a_max / g) and < 90",
+        tilt is not None and 0 < tilt < 90,
+        f"> 0 and < 90 deg (below {tilt_conf:.1f} deg, atan of shaper.a_max / g, it lowers shaper.a_max)",
+        "lowers shaper.a_max_m_s2" if tilt is not None and 0 < tilt < tilt_conf else "",
     )
     lo, hover, hi = g("MPC_THR_MIN"), g("MPC_THR_HOVER"), g("MPC_THR_MAX")
     thr_ok = lo is not None and hover is not None and hi is not None and 0 <= lo < hover < hi <= 1

@@ -46,11 +46,13 @@ from companion.adapters.mqtt_bridge import MqttBridge, StatusSnapshot
 from companion.adapters.sdnotify import NotifyEnv, SdNotifier, TickRateGate
 from companion.commands import Command, CommandDesk, CommandError, CommandHandler, CommandKind, apply_set
 from companion.config import CompanionConfig, MqttConfig, read_password, tls_context
+from companion.core.envelope import envelope_read
 from companion.core.events import Event, EventKind
 from companion.core.geometry import CameraModel, Pose, rot_y
 from companion.core.observer import FullFrameSearch, MarkerObserver, Roi
 from companion.core.pipeline import FrameInput, Pipeline, PipelineParams
 from companion.core.types import Mode, PursuerState, TickRecord
+from companion.core.vehicle_limits import within_envelope
 from companion.flightlog import FlightLogWriter
 from companion.preflight import PREFLIGHT_PARAMS, evaluate, failures, limits_from_config
 from companion.supervisor import Action, State, Supervisor, Trigger
@@ -461,13 +463,40 @@ class Service:
             )
             self._trigger(Trigger.LOW_BATTERY, why)
 
-    async def _preflight(self) -> bool:
-        """Read the parameters the companion's safety relies on; an event per wrong one. True when all are ok."""
+    async def _read_params(self) -> dict[str, float]:
+        """The autopilot's parameters the envelope and the pre-flight check need, in one read ({} if it failed)."""
         try:
-            params = await self.link.get_params(PREFLIGHT_PARAMS)
+            return await self.link.get_params(PREFLIGHT_PARAMS)
         except LinkError as e:
-            log.error("preflight: %s", e)
-            params = {}
+            log.error("autopilot parameters: %s", e)
+            return {}
+
+    def _fly_envelope(self, params: dict[str, float]) -> str | None:
+        """Fly the configured limits lowered to the vehicle's envelope (companion/core/vehicle_limits.py): one log
+        line and an event saying which came from the vehicle. An envelope that cannot be known (the read failed or
+        left a parameter out, or a value is impossible) is not guessed: returns why, and nothing flies."""
+        try:
+            env = envelope_read(params)
+        except ValueError as e:
+            why = f"vehicle envelope unknown: {e}"
+            self._event(EventKind.FAILSAFE, f"{why}; not flying on guessed limits", cause="envelope")
+            return why
+        flown = within_envelope(self.pipeline.params.shaper, self.pipeline.params.safety, env)
+        self.pipeline.set_limits(flown.shaper, flown.safety)
+        data: dict[str, Any] = {"from_vehicle": ",".join(x.key for x in flown.lowered)}
+        data |= {f"shaper_a_max_{ax}_m_s2": round(a, 4) for ax, a in zip("ned", flown.shaper.a_max_m_s2, strict=True)}
+        sf = flown.safety
+        data |= {
+            "v_max_h_m_s": sf.v_max_h_m_s,
+            "v_max_up_m_s": sf.v_max_up_m_s,
+            "v_max_down_m_s": sf.v_max_down_m_s,
+            "brake_accel_m_s2": round(sf.brake_accel_m_s2, 4),
+        }
+        self._event(EventKind.INFO, flown.describe(), cause="envelope", **data)
+        return None
+
+    def _preflight(self, params: dict[str, float]) -> bool:
+        """Judge the parameters the companion's safety relies on; an event per wrong one. True when all are ok."""
         bad = failures(evaluate(params, limits_from_config(self.cfg)))
         for v in bad:
             self._event(
@@ -617,8 +646,13 @@ class Service:
             with contextlib.suppress(LinkError):
                 st = await link.wait_until(lambda s: s.battery_fraction is not None, BATTERY_WAIT_S, "battery")
             self._check_battery(st.battery_fraction)
-        # before the first arm (a restart in the air has armed already: nothing to gate)
-        if not in_air and self.cfg.supervisor.preflight and not await self._preflight():
+        params = await self._read_params()
+        # the envelope in the air too (a `start` after a restart flies offboard); the check only before the first
+        # arm (a restart in the air has armed already: nothing to gate)
+        unknown = self._fly_envelope(params)
+        if unknown is not None:
+            self._trigger(Trigger.PREFLIGHT_FAILED, unknown)
+        elif not in_air and self.cfg.supervisor.preflight and not self._preflight(params):
             self._trigger(Trigger.PREFLIGHT_FAILED, "autopilot parameters make a companion failure unsafe")
         else:
             self._trigger(Trigger.AUTOPILOT_CONNECTED_IN_AIR if in_air else Trigger.AUTOPILOT_CONNECTED)

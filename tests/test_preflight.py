@@ -49,9 +49,14 @@ def test_px4_defaults_fail_on_the_offboard_loss_action_only() -> None:
         ({"COM_OBL_RC_ACT": 5, "GF_ACTION": 1}, {"GF_ACTION"}),  # a warning does not stop a breach
         ({"COM_OBL_RC_ACT": 5, "GF_ACTION": 5}, set()),
         ({"COM_OBL_RC_ACT": 5, "BAT_CRIT_THR": 0.25}, {"BAT_CRIT_THR"}),  # the autopilot would act first
-        ({"COM_OBL_RC_ACT": 5, "MPC_XY_VEL_MAX": 2.0}, {"MPC_XY_VEL_MAX"}),  # below safety.v_max_h_m_s 3
-        ({"COM_OBL_RC_ACT": 5, "MPC_Z_VEL_MAX_DN": 0.5}, {"MPC_Z_VEL_MAX_DN"}),
-        ({"COM_OBL_RC_ACT": 5, "MPC_TILTMAX_AIR": 10.0}, {"MPC_TILTMAX_AIR"}),  # atan(3 / g) = 17 deg needed
+        # a lower envelope is flown, not refused (companion/core/vehicle_limits.py); an impossible one is wrong
+        ({"COM_OBL_RC_ACT": 5, "MPC_XY_VEL_MAX": 2.0}, set()),
+        ({"COM_OBL_RC_ACT": 5, "MPC_Z_VEL_MAX_DN": 0.5}, set()),
+        ({"COM_OBL_RC_ACT": 5, "MPC_TILTMAX_AIR": 10.0}, set()),
+        ({"COM_OBL_RC_ACT": 5, "MPC_XY_VEL_MAX": 0.0}, {"MPC_XY_VEL_MAX"}),
+        ({"COM_OBL_RC_ACT": 5, "MPC_Z_VEL_MAX_UP": -1.0}, {"MPC_Z_VEL_MAX_UP"}),
+        ({"COM_OBL_RC_ACT": 5, "MPC_TILTMAX_AIR": 90.0}, {"MPC_TILTMAX_AIR"}),
+        ({"COM_OBL_RC_ACT": 5, "MPC_TILTMAX_AIR": 0.0}, {"MPC_TILTMAX_AIR"}),
         ({"COM_OBL_RC_ACT": 5, "MPC_THR_HOVER": 0.02}, {"MPC_THR_MIN", "MPC_THR_HOVER", "MPC_THR_MAX"}),
     ],
 )
@@ -76,3 +81,18 @@ def test_the_table_has_one_row_per_parameter_and_the_verdict() -> None:
     assert table[-1] == "preflight: FAILED (2 wrong)"
     ok = format_table(evaluate({**px4_defaults(), "COM_OBL_RC_ACT": 5}, LIMITS)).splitlines()
     assert ok[-1] == "preflight: ok" and all("WRONG" not in r for r in ok)
+
+
+@pytest.mark.parametrize(
+    ("name", "value", "lowers"),
+    [
+        ("MPC_XY_VEL_MAX", 2.0, "safety.v_max_h_m_s"),  # below safety.v_max_h_m_s 3
+        ("MPC_Z_VEL_MAX_DN", 0.5, "safety.v_max_down_m_s"),
+        ("MPC_TILTMAX_AIR", 10.0, "shaper.a_max_m_s2"),  # the shaper's 6.9 m/s^2 per axis needs 35 deg
+    ],
+)
+def test_a_lower_envelope_is_ok_and_the_table_says_which_limit_it_lowers(name: str, value: float, lowers: str) -> None:
+    verdicts = {v.name: v for v in evaluate({**px4_defaults(), "COM_OBL_RC_ACT": 5, name: value}, LIMITS)}
+    assert verdicts[name].ok and verdicts[name].meaning == f"lowers {lowers}"
+    defaults = {v.name: v for v in evaluate(px4_defaults(), LIMITS)}
+    assert defaults[name].ok and defaults[name].meaning == ""

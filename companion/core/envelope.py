@@ -34,7 +34,14 @@ import math
 from collections.abc import Mapping
 from dataclasses import dataclass
 
-__all__ = ["JERK_MAX_M_S3", "PX4_DEFAULTS", "VehicleEnvelope", "envelope_from_params"]
+__all__ = [
+    "ENVELOPE_PARAMS",
+    "JERK_MAX_M_S3",
+    "PX4_DEFAULTS",
+    "VehicleEnvelope",
+    "envelope_from_params",
+    "envelope_read",
+]
 
 GRAVITY_M_S2 = 9.80665
 JERK_MAX_M_S3 = 20.0
@@ -128,3 +135,13 @@ def envelope_from_params(params: Mapping[str, float] | None = None) -> VehicleEn
         a_max_up_m_s2=max(g * (thr_max / hover - 1.0), 1e-3),
         a_max_down_m_s2=max(g * (1.0 - thr_min / hover), 1e-3),
     )
+
+
+def envelope_read(params: Mapping[str, float]) -> VehicleEnvelope:
+    """The envelope of a vehicle whose parameters were read: every ENVELOPE_PARAMS entry must be in `params` (PX4's
+    default for one the autopilot did not answer is not that vehicle's). Raises ValueError naming what is missing
+    or wrong."""
+    missing = [k for k in ENVELOPE_PARAMS if k not in params]
+    if missing:
+        raise ValueError(f"the autopilot did not answer {', '.join(missing)}")
+    return envelope_from_params(params)

@@ -104,18 +104,10 @@ def with_shaper_limits(tracker: TrackerParams, shaper: ShaperParams) -> TrackerP
 
 class Pipeline:
     def __init__(self, params: PipelineParams, camera: CameraModel, *, yaw_rad: float = 0.0) -> None:
-        params = replace(params, tracker=with_shaper_limits(params.tracker, params.shaper))
-        self.params = params
         self.camera = camera
-        # SVT+ predicts the pursuer under the safety filter's speed limits
-        s = params.safety
-        self._plus = replace(
-            params.svt_plus, v_max_h_m_s=s.v_max_h_m_s, v_max_up_m_s=s.v_max_up_m_s, v_max_down_m_s=s.v_max_down_m_s
-        )
-        self.estimator = make_estimator(params.estimator, params.tracker, self._plus)
-        self.safety = SafetyFilter(params.safety)
-        self.shaper = VelocityShaper(params.shaper)
-        self.tracker = self._make_tracker(params.tracker, params.target_model, yaw_rad)
+        self._set_limits(params, params.shaper, params.safety)
+        self.estimator = make_estimator(self.params.estimator, self.params.tracker, self._plus)
+        self.tracker = self._make_tracker(self.params.tracker, self.params.target_model, yaw_rad)
         self.counters = PipelineCounters()
         self._hint: TargetEstimate | None = None  # the prediction the last tick published, for the next ROI
         self._frames_since = 0
@@ -126,6 +118,25 @@ class Pipeline:
         self._t_first_tick_s: float | None = None
         self._camera_stalled = False
         self.t_newest_fused_s = -math.inf  # capture time of the newest fused detection
+
+    def _set_limits(self, params: PipelineParams, shaper: ShaperParams, safety: SafetyParams) -> None:
+        self.params = replace(params, shaper=shaper, safety=safety, tracker=with_shaper_limits(params.tracker, shaper))
+        # SVT+ predicts the pursuer under the safety filter's speed limits
+        self._plus = replace(
+            params.svt_plus,
+            v_max_h_m_s=safety.v_max_h_m_s,
+            v_max_up_m_s=safety.v_max_up_m_s,
+            v_max_down_m_s=safety.v_max_down_m_s,
+        )
+        self.safety = SafetyFilter(safety)
+        self.shaper = VelocityShaper(shaper)
+
+    def set_limits(self, shaper: ShaperParams, safety: SafetyParams) -> None:
+        """Fly other shaper and safety limits (the service: the vehicle's envelope, read once connected). The
+        tracker keeps its parameters (a `set` command's too) and counts on the new shaper; it, the safety filter and
+        the shaper start over, as `engage` does: call it before engaging. The target estimate is kept."""
+        self._set_limits(replace(self.params, tracker=self.tracker.p, target_model=self.tracker.tm), shaper, safety)
+        self.tracker = self._make_tracker(self.params.tracker, self.params.target_model, self.tracker.yaw_rad)
 
     def _make_tracker(self, tracker: TrackerParams, target_model: TargetModelParams, yaw_rad: float) -> Tracker:
         return make_tracker(

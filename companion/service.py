@@ -463,19 +463,22 @@ class Service:
             )
             self._trigger(Trigger.LOW_BATTERY, why)
 
-    async def _read_params(self) -> dict[str, float]:
-        """The autopilot's parameters the envelope and the pre-flight check need, in one read ({} if it failed)."""
+    async def _read_params(self) -> tuple[dict[str, float], str | None]:
+        """The autopilot's parameters the envelope and the pre-flight check need, in one read; on a failed read,
+        ({}, why)."""
         try:
-            return await self.link.get_params(PREFLIGHT_PARAMS)
+            return await self.link.get_params(PREFLIGHT_PARAMS), None
         except LinkError as e:
             log.error("autopilot parameters: %s", e)
-            return {}
+            return {}, str(e)
 
-    def _fly_envelope(self, params: dict[str, float]) -> str | None:
+    def _fly_envelope(self, params: dict[str, float], read_error: str | None) -> str | None:
         """Fly the configured limits lowered to the vehicle's envelope (companion/core/vehicle_limits.py): one log
         line and an event saying which came from the vehicle. An envelope that cannot be known (the read failed or
         left a parameter out, or a value is impossible) is not guessed: returns why, and nothing flies."""
         try:
+            if read_error is not None:
+                raise ValueError(read_error)
             env = envelope_read(params)
         except ValueError as e:
             why = f"vehicle envelope unknown: {e}"
@@ -646,10 +649,10 @@ class Service:
             with contextlib.suppress(LinkError):
                 st = await link.wait_until(lambda s: s.battery_fraction is not None, BATTERY_WAIT_S, "battery")
             self._check_battery(st.battery_fraction)
-        params = await self._read_params()
+        params, read_error = await self._read_params()
         # the envelope in the air too (a `start` after a restart flies offboard); the check only before the first
         # arm (a restart in the air has armed already: nothing to gate)
-        unknown = self._fly_envelope(params)
+        unknown = self._fly_envelope(params, read_error)
         if unknown is not None:
             self._trigger(Trigger.PREFLIGHT_FAILED, unknown)
         elif not in_air and self.cfg.supervisor.preflight and not self._preflight(params):

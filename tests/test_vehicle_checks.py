@@ -3,12 +3,14 @@ with the real MAVSDK client + a real Mosquitto):
 
 - the pre-flight check, alone (`svt-companion preflight`) and in the service, with PX4's defaults (wrong: the
   offboard-loss failsafe would hand a vehicle without RC to Return) and with the install guide's parameters;
+- the vehicle's envelope: the service reads it from the parameters and flies the lower of it and its config;
 - the low-battery rule: the companion stops tracking and lands before the autopilot's own battery failsafe;
 - a second MAVLink client (a ground station, the pilot's switch) ending OFFBOARD: the companion stops and says so.
 """
 
 from __future__ import annotations
 
+import itertools
 import socket
 import subprocess
 import sys
@@ -21,8 +23,14 @@ from mock_process import start_mock
 from mosquitto import mosquitto_available
 from pymavlink.dialects.v20 import common as mav
 
+from companion.config import load_config
+from companion.core.envelope import ENVELOPE_PARAMS, envelope_read
+from companion.core.vehicle_limits import within_envelope
+from companion.flightlog import read_flight_log
 from companion.schemas import validate
+from px4_sitl_mock.autopilot import PX4_PARAM_BY_NAME, AutopilotParams, param_value
 from svt_sim.fullstack import SIM_CONFIG, fly, wait_state
+from svt_sim.mock_process import INSTALL_PX4_PARAMS
 
 pytestmark = [
     pytest.mark.integration,
@@ -101,8 +109,48 @@ def test_the_install_guides_parameters_pass_and_it_flies(tmp_path: Path) -> None
         assert f.listener is not None
         preflight = [e for e in f.listener.of("event") if e["data"].get("cause") == "preflight"]
         assert preflight == []
+        # PX4's default envelope is above every configured limit: the config's fly, none from the vehicle
+        (env,) = [e for e in f.listener.of("event") if e["data"].get("cause") == "envelope"]
+        cfg = load_config(SIM_CONFIG, check_files_exist=False)
+        assert env["kind"] == "info" and env["data"]["from_vehicle"] == "", env
+        a_flown = [env["data"][f"shaper_a_max_{ax}_m_s2"] for ax in "ned"]
+        assert a_flown == pytest.approx(cfg.shaper.a_max_m_s2, abs=1e-4)
+        assert env["data"]["v_max_h_m_s"] == cfg.safety.v_max_h_m_s
         states = [e["message"] for e in f.listener.of("event") if e["kind"] == "state_change"]
         assert states[:2] == ["waiting_for_autopilot -> arming", "arming -> taking_off"], states  # ready, then on
+
+
+def test_a_lowered_envelope_is_the_one_the_service_flies(tmp_path: Path) -> None:
+    """GIVEN a vehicle whose tilt limit (5 deg: 0.61 m/s^2 per horizontal axis) and horizontal speed limit (2 m/s) are
+    below the config's shaper and safety limits, WHEN the service connects and flies, THEN it says the vehicle set
+    them and its shaped commands never accelerate beyond the vehicle's limit, though they reach it."""
+    lowered = ("MPC_TILTMAX_AIR=5", "MPC_XY_VEL_MAX=2")
+    with fly(tmp_path, until_offboard_s=90.0, px4_params=(*INSTALL_PX4_PARAMS, *lowered)) as f:
+        assert f.listener is not None
+        time.sleep(4.0)  # the approach from the takeoff point to the standoff ramps at the limit
+        (env,) = [e for e in f.listener.of("event") if e["data"].get("cause") == "envelope"]
+        ap = AutopilotParams()  # the mock's defaults, but for the two lowered
+        vehicle = {n: param_value(ap, PX4_PARAM_BY_NAME[n]) for n in ENVELOPE_PARAMS}
+        vehicle |= {"MPC_TILTMAX_AIR": 5.0, "MPC_XY_VEL_MAX": 2.0}
+        cfg = load_config(SIM_CONFIG, check_files_exist=False)
+        want = within_envelope(cfg.shaper, cfg.safety, envelope_read(vehicle))
+        assert env["kind"] == "info" and "MPC_TILTMAX_AIR" in env["message"] and "MPC_XY_VEL_MAX" in env["message"]
+        assert set(env["data"]["from_vehicle"].split(",")) == {x.key for x in want.lowered}
+        a_want = want.shaper.a_max_m_s2
+        assert [env["data"][f"shaper_a_max_{ax}_m_s2"] for ax in "ned"] == pytest.approx(a_want, abs=1e-4)
+        assert a_want[0] < 0.62 and env["data"]["v_max_h_m_s"] == 2.0
+        assert f.mock.state()["mode"] == "OFFBOARD"
+    ticks = read_flight_log(f.flight_log()).ticks
+    dt = 1.0 / cfg.control.rate_hz
+    dv = [
+        abs(b.v_cmd_ned_m_s[i] - a.v_cmd_ned_m_s[i]) / dt
+        for a, b in itertools.pairwise(ticks)
+        if any(a.v_cmd_ned_m_s) and any(b.v_cmd_ned_m_s)  # both engaged (not the step to zero on landing)
+        for i in (0, 1)
+    ]
+    assert len(dv) > 100
+    assert max(dv) <= a_want[0] + 1e-6  # the shaper flies the vehicle's limit ...
+    assert max(dv) > 0.9 * a_want[0]  # ... and reaches it: the config's 6.9 m/s^2 would show here
 
 
 def test_low_battery_stops_tracking_and_lands_before_the_autopilot_failsafe(tmp_path: Path) -> None:

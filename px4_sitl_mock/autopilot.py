@@ -180,7 +180,7 @@ class AutopilotParams:
     z_vel_max_up_m_s: float = 3.0  # MPC_Z_VEL_MAX_UP
     z_vel_max_dn_m_s: float = 1.5  # MPC_Z_VEL_MAX_DN
     tilt_max_air_deg: float = 45.0  # MPC_TILTMAX_AIR
-    thr_min: float = 0.05  # MPC_THR_MIN
+    thr_min: float = 0.12  # MPC_THR_MIN (PX4: mc_pos_control/multicopter_position_control_params.c; 0.05 is its @min)
     thr_max: float = 1.0  # MPC_THR_MAX
     thr_hover: float = 0.5  # MPC_THR_HOVER
     # the mock's own

@@ -9,11 +9,12 @@ from dataclasses import replace
 import numpy as np
 import pytest
 
-from companion.core.envelope import PX4_DEFAULTS, envelope_from_params, envelope_read
+from companion.core.envelope import ENVELOPE_PARAMS, PX4_DEFAULTS, envelope_from_params, envelope_read
 from companion.core.geometry import CameraModel
 from companion.core.params import SafetyParams, ShaperParams, TrackerParams
 from companion.core.pipeline import Pipeline, PipelineParams
 from companion.core.vehicle_limits import within_envelope
+from px4_sitl_mock.autopilot import PX4_PARAM_BY_NAME, AutopilotParams, param_value
 
 PX4 = envelope_from_params()
 
@@ -81,6 +82,21 @@ def test_no_limit_is_ever_raised(params: dict[str, float]) -> None:
     assert flown.safety.v_max_down_m_s == min(sf.v_max_down_m_s, env.v_max_down_m_s)
     assert flown.safety.brake_accel_m_s2 == min(sf.brake_accel_m_s2, *env.shaper_a_max_m_s2)
     assert all(x.flown < x.configured for x in flown.lowered)
+
+
+def test_a_config_equal_to_the_vehicle_is_not_lowered_by_the_float32_read() -> None:
+    # GIVEN a config whose speed limit is the vehicle's MPC_XY_VEL_MAX 3.1, read back as MAVLink carries it (float32,
+    # 3.0999999)
+    read = {k: float(np.float32(v)) for k, v in (PX4_DEFAULTS | {"MPC_XY_VEL_MAX": 3.1}).items()}
+    assert read["MPC_XY_VEL_MAX"] < 3.1
+    # WHEN merged, THEN no limit is said to be the vehicle's
+    assert within_envelope(ShaperParams(), SafetyParams(v_max_h_m_s=3.1), envelope_read(read)).lowered == ()
+
+
+def test_the_mock_serves_the_cores_px4_defaults() -> None:
+    ap = AutopilotParams()
+    served = {n: param_value(ap, PX4_PARAM_BY_NAME[n]) for n in ENVELOPE_PARAMS}
+    assert served == pytest.approx(dict(PX4_DEFAULTS))
 
 
 def test_a_parameter_the_vehicle_did_not_answer_is_not_filled_with_a_default() -> None:

@@ -24,6 +24,7 @@ from .params import SafetyParams, ShaperParams
 
 __all__ = ["FlownLimits", "Lowered", "within_envelope"]
 
+_FLOAT32_REL = 1e-6
 _ACC_H = "MPC_TILTMAX_AIR, MPC_THR_MAX, MPC_THR_HOVER"
 _ACC_Z = "MPC_THR_MIN, MPC_THR_MAX, MPC_THR_HOVER"
 
@@ -65,7 +66,8 @@ def within_envelope(shaper: ShaperParams, safety: SafetyParams, env: VehicleEnve
     lowered: list[Lowered] = []
 
     def low(key: str, configured: float, vehicle: float, source: str) -> float:
-        if vehicle < configured:
+        # MAVLink carries parameters as float32: a vehicle equal to the config reads back a few 1e-7 below it
+        if vehicle < configured * (1.0 - _FLOAT32_REL):
             lowered.append(Lowered(key, configured, vehicle, source))
             return vehicle
         return configured

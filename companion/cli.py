@@ -160,6 +160,8 @@ def _log_report(
 def _preflight(cfg: CompanionConfig) -> int:
     """Connect to the autopilot named in the config, read the parameters, print the table; 1 if any is wrong."""
     from companion.adapters.mavsdk_link import LinkError, LinkParams, MavsdkLink, route_mavsdk_logs
+    from companion.core.envelope import envelope_read
+    from companion.core.vehicle_limits import within_envelope
     from companion.preflight import PREFLIGHT_PARAMS, evaluate, failures, format_table, limits_from_config
 
     # MAVSDK's chatter (connection, components) goes to logging: warnings and worse reach stderr, the rest not
@@ -187,8 +189,14 @@ def _preflight(cfg: CompanionConfig) -> int:
         return EXIT_FAILED
     verdicts = evaluate(params, limits_from_config(cfg))
     print(f"autopilot {cfg.autopilot.url}")
+    try:  # what the service would fly on this vehicle
+        print(within_envelope(cfg.shaper, cfg.safety, envelope_read(params)).describe())
+        unknown = False
+    except ValueError as e:
+        print(f"vehicle envelope unknown: {e} (the service would not fly)")
+        unknown = True
     print(format_table(verdicts))
-    return EXIT_FAILED if failures(verdicts) else 0
+    return EXIT_FAILED if failures(verdicts) or unknown else 0
 
 
 def _load(path: str, overrides: Sequence[str], check_files: bool = True) -> CompanionConfig | None:

@@ -60,16 +60,21 @@ def test_preflight_command_prints_the_table_and_fails_on_px4_defaults() -> None:
     with start_mock("--no-camera", px4_params=()) as mock:
         bad = preflight_cli(mock.mavsdk_url)
     assert bad.returncode == 1, bad.stderr
-    rows = {line.split()[0]: line for line in bad.stdout.splitlines()[2:-1]}
+    lines = bad.stdout.splitlines()
+    assert lines[1].startswith("vehicle envelope: no limit below the config's"), lines[1]
+    rows = {line.split()[0]: line for line in lines[3:-1]}
     assert "WRONG" in rows["COM_OBL_RC_ACT"] and "0 (Position)" in rows["COM_OBL_RC_ACT"]
     assert " ok " in rows["COM_OF_LOSS_T"] and rows["COM_OF_LOSS_T"].split()[1] == "1"
     assert bad.stdout.splitlines()[-1] == "preflight: FAILED (2 wrong)"
 
-    with start_mock("--no-camera") as mock:  # the install guide's COM_OBL_RC_ACT=5
+    # the install guide's COM_OBL_RC_ACT=5, on a vehicle slower than the config: flown, not refused
+    with start_mock("--no-camera", px4_params=(*INSTALL_PX4_PARAMS, "MPC_XY_VEL_MAX=2")) as mock:
         good = preflight_cli(mock.mavsdk_url)
     assert good.returncode == 0, good.stdout + good.stderr
     assert good.stdout.splitlines()[-1] == "preflight: ok"
     assert "WRONG" not in good.stdout
+    assert "from the vehicle: safety.v_max_h_m_s 3 -> 2 (MPC_XY_VEL_MAX)" in good.stdout.splitlines()[1]
+    assert "lowers safety.v_max_h_m_s" in next(r for r in good.stdout.splitlines() if r.startswith("MPC_XY_VEL_MAX"))
 
 
 def test_preflight_command_without_an_autopilot_is_a_one_line_error() -> None:

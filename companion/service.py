@@ -476,12 +476,14 @@ class Service:
         """Fly the configured limits lowered to the vehicle's envelope (companion/core/vehicle_limits.py): one log
         line and an event saying which came from the vehicle. An envelope that cannot be known (the read failed or
         left a parameter out, or a value is impossible) is not guessed: returns why, and nothing flies."""
-        try:
-            if read_error is not None:
-                raise ValueError(read_error)
-            env = envelope_read(params)
-        except ValueError as e:
-            why = f"vehicle envelope unknown: {e}"
+        env = None
+        if read_error is None:
+            try:
+                env = envelope_read(params)
+            except ValueError as e:
+                read_error = str(e)
+        if env is None:
+            why = f"vehicle envelope unknown: {read_error}"
             self._event(EventKind.FAILSAFE, f"{why}; not flying on guessed limits", cause="envelope")
             return why
         flown = within_envelope(self.pipeline.params.shaper, self.pipeline.params.safety, env)

@@ -86,7 +86,8 @@ def test_full_stack_flight_tracks_like_the_lockstep_simulator(tmp_path: Path) ->
 def test_full_stack_flies_svt_plus(tmp_path: Path) -> None:
     """SVT+ as the service's `tracker.kind`, 20 s of Ellip-1.0 at the paper's speed: the service tracks with it (its
     modes on MQTT are SVT+'s) about as the lockstep simulator's SVT+ does (same tolerance as above). The service's
-    shaper still has its configured limits, the simulator's the vehicle envelope: at x1 that changes little."""
+    shaper flies the lower of its config and the envelope it read from the mock (PX4's defaults), the simulator's that
+    same default envelope."""
     duration = 20.0
     fs = run_fullstack(FullStackConfig(tracker="svt-plus", duration_s=duration, out_dir=tmp_path / "fs", mqtt=True))
     assert set(fs.extra["modes"]) == {"OFFBOARD"}

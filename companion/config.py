@@ -255,7 +255,9 @@ class FoxgloveConfig:
     # The live view: a Foxglove WebSocket server streaming the recording's channels. 0 = off.
     port: int = Field(default=0, ge=0, le=65535)
     # the address it binds; 0.0.0.0 exposes the camera to the whole network
-    host: Annotated[str, Field(pattern=r"^[A-Za-z0-9_.:-]{1,253}$"), Matches("a host name or IP address")] = "127.0.0.1"
+    host: Annotated[str, Field(pattern=r"^[A-Za-z0-9_.:-]{1,253}$"), Matches("a host name or IP address")] = (
+        "127.0.0.1"
+    )
 
 
 @dataclass(frozen=True, config=MODEL_CONFIG)

@@ -202,12 +202,15 @@ def _motion_kernel(d_px: F64) -> NDArray[np.float32] | None:
     xs, ys = r + ts * d_px[0], r + ts * d_px[1]
     x0, y0 = np.floor(xs).astype(int), np.floor(ys).astype(int)
     fx, fy = (xs - x0).astype(np.float32), (ys - y0).astype(np.float32)
-    np.add.at(k, (y0, x0), (1 - fx) * (1 - fy))
-    np.add.at(k, (y0, x0 + 1), fx * (1 - fy))
-    np.add.at(k, (y0 + 1, x0), (1 - fx) * fy)
-    np.add.at(k, (y0 + 1, x0 + 1), fx * fy)
+    # The four bilinear taps of every sample, accumulated in one call (in the same order as four calls would).
+    rows = np.concatenate([y0, y0, y0 + 1, y0 + 1])
+    cols = np.concatenate([x0, x0 + 1, x0, x0 + 1])
+    np.add.at(k, (rows, cols), np.concatenate([(1 - fx) * (1 - fy), fx * (1 - fy), (1 - fx) * fy, fx * fy]))
     k /= k.sum()
     return k
+
+
+_BODY_SIGNS = np.array([[-1.0, 1.0], [1.0, 1.0], [1.0, -1.0], [-1.0, -1.0]])  # (right, up) of TL, TR, BR, BL
 
 
 def _check_pinhole(camera: CameraModel) -> None:
@@ -273,13 +276,13 @@ class RenderedCamera:
             return np.full((H, W), 110, dtype=np.uint8)
         wall = self.wall
         density = cam.fx_px * z_axis_ned[0] / dist_m  # image px per wall metre near the image centre
-        k = int(np.clip(math.floor(math.log2(max(1.0, wall.px_per_m / density)) + 0.5), 0, len(wall.levels) - 1))
+        k = min(math.floor(math.log2(max(1.0, wall.px_per_m / density)) + 0.5), len(wall.levels) - 1)
         s = (2**k) / wall.px_per_m
         A = np.array([[s, 0.0, wall.east0_m], [0.0, s, wall.down0_m], [0.0, 0.0, 1.0]])
         M = np.column_stack([R_cn @ EAST, R_cn @ DOWN, R_cn @ (self.params.wall_north_m * NORTH - c)])
         Hm = self._K @ M @ A
         out = cv2.warpPerspective(
-            wall.levels[k], Hm, (W, H), flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT, borderValue=110
+            wall.levels[k], Hm, (W, H), flags=cv2.INTER_NEAREST, borderMode=cv2.BORDER_CONSTANT, borderValue=110
         )
         return np.asarray(out, dtype=np.uint8)
 
@@ -296,7 +299,7 @@ class RenderedCamera:
         cx0, cy0 = (w0 - 1) / 2.0, (h0 - 1) / 2.0
         # Body corners (texture edges) in NED, to bound the patch.
         half_w, half_h = (w0 / 2.0) / ppm0, (h0 / 2.0) / ppm0
-        body = np.array([p_t + sx * half_w * r + sy * half_h * u for sx, sy in ((-1, 1), (1, 1), (1, -1), (-1, -1))])
+        body = p_t + _BODY_SIGNS[:, :1] * half_w * r + _BODY_SIGNS[:, 1:] * half_h * u
         p_cam = cam.ned_to_cam(body, pose)
         if np.any(p_cam[:, 2] < 0.05):
             return
@@ -312,7 +315,7 @@ class RenderedCamera:
         z = float(np.mean(p_cam[:, 2]))
         side_img = cam.fx_px * L / z
         side_tex0 = tex.module_px * tex.marker_modules
-        k = int(np.clip(math.floor(math.log2(max(1.0, side_tex0 / max(side_img, 1e-3)))), 0, len(tex.levels) - 1))
+        k = min(math.floor(math.log2(max(1.0, side_tex0 / max(side_img, 1e-3)))), len(tex.levels) - 1)
         s = (2**k) / ppm0
         # Level-k pixel (i, j) sits on level-0 pixel 2^k (i, j) (pyrDown); metres from the marker centre, y up.
         A = np.array([[s, 0.0, -cx0 / ppm0], [0.0, -s, cy0 / ppm0], [0.0, 0.0, 1.0]])

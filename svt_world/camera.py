@@ -4,9 +4,9 @@ World side: this module knows the truth (where the target is) and may import com
 it. Two modes with one contract -- "what would the observer report for this frame":
 
 - `RenderedCamera.render(...)` draws a 640x480 grey frame: a cluttered room wall mapped by a homography (so it moves
-  with the camera), the target's back (dark body, white quiet zone, the ArUco marker) warped by its own homography,
-  lens blur, motion blur over the exposure along the marker's image motion, and sensor noise. The caller runs the
-  real `MarkerObserver` on it.
+  with the camera; sampled nearest-neighbour, see `RenderedCamera._background`), the target's back (dark body, white
+  quiet zone, the ArUco marker) warped bilinearly by its own homography, lens blur, motion blur over the exposure
+  along the marker's image motion, and sensor noise. The caller runs the real `MarkerObserver` on it.
 - `GeometricCamera.measure(...)` projects the marker's corners, decides visibility, draws a dropout from a detection
   probability and perturbs the corners and the position with a noise model, all FITTED to what RenderedCamera +
   MarkerObserver show (`python -m svt_world.fit_camera_model`, docs/camera-model.md). It returns the
@@ -266,6 +266,14 @@ class RenderedCamera:
 
     # --- pieces ------------------------------------------------------------------------------------------------
     def _background(self, pose: Pose) -> U8:
+        """The wall as the camera sees it, sampled nearest-neighbour from the mip level nearest the image's resolution.
+
+        The wall is clutter for the detector, not a measurement: what matters is that a full-frame search on it costs
+        and rejects about what a real room does. Nearest-neighbour warps it in half the time of bilinear (the warp was
+        the renderer's largest cost), and on the same flight's frames the full detector took within 2-7 % of its time
+        on the bilinear wall and found about as many decoy markers (docs/camera-model.md). Warping at half resolution
+        and upsampling, cheaper still, smoothed the clutter enough that the detector rejected ~45 % fewer candidates.
+        The target is drawn over it with bilinear sampling, unchanged."""
         cam = self.camera
         W, H = cam.width_px, cam.height_px
         R_cn = self.camera.R_ned_cam(pose).T  # NED -> camera

@@ -270,7 +270,7 @@ class RenderedCamera:
 
         The wall is clutter for the detector, not a measurement: what matters is that a full-frame search on it costs
         and rejects about what a real room does. Nearest-neighbour warps it in half the time of bilinear (the warp was
-        the renderer's largest cost), and on the same flight's frames the full detector took within 2-6 % of its time
+        the renderer's largest cost), and on the same flight's frames the full detector took within 7 % of its time
         on the bilinear wall and found about as many decoy markers (docs/camera-model.md, "The wall's sampling").
         Warping at half resolution and upsampling, about as cheap, smoothed the clutter so that the detector rejected
         ~45 % fewer candidates. The target is drawn over it with bilinear sampling, unchanged."""

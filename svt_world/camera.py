@@ -4,9 +4,9 @@ World side: this module knows the truth (where the target is) and may import com
 it. Two modes with one contract -- "what would the observer report for this frame":
 
 - `RenderedCamera.render(...)` draws a 640x480 grey frame: a cluttered room wall mapped by a homography (so it moves
-  with the camera), the target's back (dark body, white quiet zone, the ArUco marker) warped by its own homography,
-  lens blur, motion blur over the exposure along the marker's image motion, and sensor noise. The caller runs the
-  real `MarkerObserver` on it.
+  with the camera; sampled nearest-neighbour, see `RenderedCamera._background`), the target's back (dark body, white
+  quiet zone, the ArUco marker) warped bilinearly by its own homography, lens blur, motion blur over the exposure
+  along the marker's image motion, and sensor noise. The caller runs the real `MarkerObserver` on it.
 - `GeometricCamera.measure(...)` projects the marker's corners, decides visibility, draws a dropout from a detection
   probability and perturbs the corners and the position with a noise model, all FITTED to what RenderedCamera +
   MarkerObserver show (`python -m svt_world.fit_camera_model`, docs/camera-model.md). It returns the
@@ -202,12 +202,15 @@ def _motion_kernel(d_px: F64) -> NDArray[np.float32] | None:
     xs, ys = r + ts * d_px[0], r + ts * d_px[1]
     x0, y0 = np.floor(xs).astype(int), np.floor(ys).astype(int)
     fx, fy = (xs - x0).astype(np.float32), (ys - y0).astype(np.float32)
-    np.add.at(k, (y0, x0), (1 - fx) * (1 - fy))
-    np.add.at(k, (y0, x0 + 1), fx * (1 - fy))
-    np.add.at(k, (y0 + 1, x0), (1 - fx) * fy)
-    np.add.at(k, (y0 + 1, x0 + 1), fx * fy)
+    # The four bilinear taps of every sample, accumulated in one call (in the same order as four calls would).
+    rows = np.concatenate([y0, y0, y0 + 1, y0 + 1])
+    cols = np.concatenate([x0, x0 + 1, x0, x0 + 1])
+    np.add.at(k, (rows, cols), np.concatenate([(1 - fx) * (1 - fy), fx * (1 - fy), (1 - fx) * fy, fx * fy]))
     k /= k.sum()
     return k
+
+
+_BODY_SIGNS = np.array([[-1.0, 1.0], [1.0, 1.0], [1.0, -1.0], [-1.0, -1.0]])  # (right, up) of TL, TR, BR, BL
 
 
 def _check_pinhole(camera: CameraModel) -> None:
@@ -263,6 +266,14 @@ class RenderedCamera:
 
     # --- pieces ------------------------------------------------------------------------------------------------
     def _background(self, pose: Pose) -> U8:
+        """The wall as the camera sees it, sampled nearest-neighbour from the mip level nearest the image's resolution.
+
+        The wall is clutter for the detector, not a measurement: what matters is that a full-frame search on it costs
+        and rejects about what a real room does. Nearest-neighbour warps it in half the time of bilinear (the warp was
+        the renderer's largest cost), and on the same flight's frames the full detector took within 7 % of its time
+        on the bilinear wall and found about as many decoy markers (docs/camera-model.md, "The wall's sampling").
+        Warping at half resolution and upsampling, about as cheap, smoothed the clutter so that the detector rejected
+        ~45 % fewer candidates. The target is drawn over it with bilinear sampling, unchanged."""
         cam = self.camera
         W, H = cam.width_px, cam.height_px
         R_cn = self.camera.R_ned_cam(pose).T  # NED -> camera
@@ -273,13 +284,13 @@ class RenderedCamera:
             return np.full((H, W), 110, dtype=np.uint8)
         wall = self.wall
         density = cam.fx_px * z_axis_ned[0] / dist_m  # image px per wall metre near the image centre
-        k = int(np.clip(math.floor(math.log2(max(1.0, wall.px_per_m / density)) + 0.5), 0, len(wall.levels) - 1))
+        k = min(math.floor(math.log2(max(1.0, wall.px_per_m / density)) + 0.5), len(wall.levels) - 1)
         s = (2**k) / wall.px_per_m
         A = np.array([[s, 0.0, wall.east0_m], [0.0, s, wall.down0_m], [0.0, 0.0, 1.0]])
         M = np.column_stack([R_cn @ EAST, R_cn @ DOWN, R_cn @ (self.params.wall_north_m * NORTH - c)])
         Hm = self._K @ M @ A
         out = cv2.warpPerspective(
-            wall.levels[k], Hm, (W, H), flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT, borderValue=110
+            wall.levels[k], Hm, (W, H), flags=cv2.INTER_NEAREST, borderMode=cv2.BORDER_CONSTANT, borderValue=110
         )
         return np.asarray(out, dtype=np.uint8)
 
@@ -296,7 +307,7 @@ class RenderedCamera:
         cx0, cy0 = (w0 - 1) / 2.0, (h0 - 1) / 2.0
         # Body corners (texture edges) in NED, to bound the patch.
         half_w, half_h = (w0 / 2.0) / ppm0, (h0 / 2.0) / ppm0
-        body = np.array([p_t + sx * half_w * r + sy * half_h * u for sx, sy in ((-1, 1), (1, 1), (1, -1), (-1, -1))])
+        body = p_t + _BODY_SIGNS[:, :1] * half_w * r + _BODY_SIGNS[:, 1:] * half_h * u
         p_cam = cam.ned_to_cam(body, pose)
         if np.any(p_cam[:, 2] < 0.05):
             return
@@ -312,7 +323,7 @@ class RenderedCamera:
         z = float(np.mean(p_cam[:, 2]))
         side_img = cam.fx_px * L / z
         side_tex0 = tex.module_px * tex.marker_modules
-        k = int(np.clip(math.floor(math.log2(max(1.0, side_tex0 / max(side_img, 1e-3)))), 0, len(tex.levels) - 1))
+        k = min(math.floor(math.log2(max(1.0, side_tex0 / max(side_img, 1e-3)))), len(tex.levels) - 1)
         s = (2**k) / ppm0
         # Level-k pixel (i, j) sits on level-0 pixel 2^k (i, j) (pyrDown); metres from the marker centre, y up.
         A = np.array([[s, 0.0, -cx0 / ppm0], [0.0, -s, cy0 / ppm0], [0.0, 0.0, 1.0]])

@@ -36,7 +36,7 @@ import signal
 import socket
 import threading
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -178,6 +178,17 @@ def _renice(pid: int, nice: int) -> None:
     for task in Path(f"/proc/{pid}/task").iterdir():
         with contextlib.suppress(OSError):
             os.setpriority(os.PRIO_PROCESS, int(task.name), nice)
+
+
+def first_in_mode(samples: Sequence[tuple[Any, ...]], mode: str, since_s: float) -> float:
+    """When the vehicle entered `mode` for its latest spell in it, but not before since_s (samples: (t, mode, ...)
+    in time order); since_s itself if none of the samples shows it."""
+    t_first = math.nan
+    for t, m, *_ in reversed(samples):
+        if m != mode or t < since_s:
+            break
+        t_first = t
+    return since_s if math.isnan(t_first) else max(since_s, t_first)
 
 
 @dataclass
@@ -383,19 +394,20 @@ class Soak:
         gcs = _Gcs(mock.mavlink_port)
         self._pilot_has_it = True
         try:
-            deadline = time.monotonic() + 5.0
+            # A pilot takes the vehicle from the companion, not from themselves: while it is still in the pilot's
+            # mode (the last takeover, and a start already on its way), wait until that start lands, as a pilot
+            # watching the vehicle would. Selecting the mode it is already in changes nothing the companion could see.
+            t_cmd = time.monotonic()
+            while time.monotonic() < t_cmd + f.duration_s and mock.control("state", timeout_s=5.0)["mode"] == "POSCTL":
+                time.sleep(0.1)
+            t_cmd = time.monotonic()
+            deadline = t_cmd + 5.0
             while time.monotonic() < deadline:
                 gcs.position_mode()
                 time.sleep(0.3)
                 if mock.control("state", timeout_s=5.0)["mode"] == "POSCTL":
                     break
-            t_confirmed = math.nan
-            for t, mode, *_ in reversed(self.samples[-200:]):
-                if mode == "POSCTL":
-                    t_confirmed = t
-                else:
-                    break
-            rec = _Takeover(time.monotonic() if math.isnan(t_confirmed) else t_confirmed)
+            rec = _Takeover(first_in_mode(self.samples[-200:], "POSCTL", since_s=t_cmd))
             run.takeovers.append(rec)
             time.sleep(f.duration_s)
             rec.t_given_back_s = time.monotonic()

@@ -10,10 +10,12 @@ from typing import Any
 import numpy as np
 import pytest
 
+from svt_sim.soak import first_in_mode
 from svt_sim.soak_schedule import (
     BROKER_CLEAR_S,
     FAULT_KINDS,
     PROCESS_GAP_S,
+    Fault,
     make_schedule,
     wall_trajectory_csv,
 )
@@ -137,3 +139,44 @@ def test_a_start_is_stamped_when_it_is_sent_not_when_the_monitors_poll_began(tmp
     soak._operator(run, unit, {"mode": "POSCTL"}, now)  # ... and the operator sends `start` in the same poll
     assert sent == ["start"]
     assert run.starts_sent[-1] > tk.t_given_back_s
+
+
+def test_a_takeover_waits_for_the_vehicle_to_leave_the_pilots_mode_and_starts_at_the_pilots_command(
+    tmp_path: Any, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """Found by the hour's soak: a takeover came 0.3 s after the last one was given back, while the vehicle was still
+    in POSCTL and the operator's `start` was on its way. Selecting POSCTL again changed nothing the companion could
+    see, the start then took the vehicle to OFFBOARD, and the check dated the takeover from the earlier one's
+    POSCTL. GIVEN the vehicle still in the pilot's mode, WHEN a takeover is injected, THEN the pilot waits until the
+    vehicle leaves it before selecting POSCTL, and the takeover counts from that command, not from the old spell."""
+    import time
+    from types import SimpleNamespace
+
+    import svt_sim.soak as soak_mod
+
+    soak, run, _ = _takeover_checker(tmp_path, [])
+    run.takeovers.clear()
+    modes = iter(["POSCTL"] * 5 + ["OFFBOARD"] * 2 + ["POSCTL"] * 100)  # still theirs, the start lands, theirs again
+    sent: list[float] = []
+
+    class Gcs:
+        def __init__(self, port: int) -> None:
+            pass
+
+        def position_mode(self) -> None:
+            sent.append(time.monotonic())
+
+        def close(self) -> None:
+            pass
+
+    monkeypatch.setattr(soak_mod, "_Gcs", Gcs)
+    mock = SimpleNamespace(mavlink_port=0, control=lambda what, timeout_s: {"mode": next(modes)})
+    t0 = time.monotonic()
+    soak.samples = [(t0 - 5.0 + 0.05 * i, "POSCTL", True, "in_air", [0.0, 0.0, -1.5]) for i in range(100)]
+    soak._takeover(Fault(t_s=0.0, kind="takeover", duration_s=1.0, value=0.0), run, mock)
+    assert sent and sent[0] > t0 + 0.4  # no POSCTL selected while the vehicle was still in it
+    (tk,) = run.takeovers
+    assert tk.t_confirmed_s >= sent[0] - 1e-3  # not the earlier spell's first POSCTL sample (t0 - 5 s)
+    assert first_in_mode([(1.0, "OFFBOARD"), (2.0, "POSCTL"), (3.0, "POSCTL")], "POSCTL", since_s=0.0) == 2.0
+    assert first_in_mode([(1.0, "POSCTL"), (2.0, "POSCTL")], "POSCTL", since_s=1.5) == 2.0
+    assert first_in_mode([(1.0, "OFFBOARD")], "POSCTL", since_s=1.5) == 1.5

@@ -121,3 +121,63 @@ def test_fallback_then_ruckig_resume_without_jump() -> None:
     check_limits(vs, accs)
     assert shaper.fallbacks == 5
     np.testing.assert_allclose(vs[-1], [0.0, 1.0, 0.0], atol=1e-6)
+
+
+def test_reset_without_a_state_is_rest_and_takes_any_sequence() -> None:
+    """GIVEN a shaper that has been moving, WHEN reset() is called with no state (a fresh start) or with plain
+    sequences, THEN it is at rest (or exactly at the given state) and its next step is Ruckig's, not the fallback."""
+    shaper = VelocityShaper(PARAMS)
+    run(shaper, [(2.0, -1.0, 0.5)] * 20)
+    shaper.reset()
+    np.testing.assert_array_equal(shaper.v_ned_m_s, 0.0)
+    np.testing.assert_array_equal(shaper.a_ned_m_s2, 0.0)
+    assert shaper.v_ned_m_s.shape == shaper.a_ned_m_s2.shape == (3,)
+    shaper.reset([0.5, 0.25, -0.125], (1.0, -1.0, 0.5))  # type: ignore[arg-type]
+    np.testing.assert_array_equal(shaper.v_ned_m_s, [0.5, 0.25, -0.125])
+    np.testing.assert_array_equal(shaper.a_ned_m_s2, [1.0, -1.0, 0.5])
+    shaper.reset(np.zeros(3), np.array([0.0, math.nan, 0.0]))
+    np.testing.assert_array_equal(shaper.a_ned_m_s2, 0.0)
+    assert shaper.a_ned_m_s2.shape == (3,)
+    shaper.reset(np.array([math.nan, 0.0, 0.0]), np.zeros(3))
+    assert shaper.v_ned_m_s.shape == (3,)
+    # a column vector is a 3-vector too, integers are floats, and a braking acceleration is clipped as any other
+    shaper.reset(np.array([[0.5], [0.0], [0.0]]), np.array([[-50.0], [0.0], [0.0]]))
+    assert shaper.v_ned_m_s.shape == shaper.a_ned_m_s2.shape == (3,)
+    np.testing.assert_array_equal(shaper.a_ned_m_s2, [-3.0, 0.0, 0.0])
+    shaper.reset([1, 0, 0], [0, 1, 0])  # type: ignore[arg-type]
+    assert shaper.v_ned_m_s.dtype == shaper.a_ned_m_s2.dtype == np.float64
+    assert not shaper.step(np.array([0.1, 0.0, 0.0])).fallback
+
+
+def test_when_ruckig_fails_on_a_finite_target_the_fallback_still_heads_for_it() -> None:
+    """GIVEN a target Ruckig cannot take (finite but absurd, 1e12 m/s), WHEN the shaper falls back, THEN it accelerates
+    towards that target within its limits (it does not brake to zero as it does for a NaN target)."""
+    shaper = VelocityShaper(PARAMS)
+    vs, accs = run(shaper, [(1e12, -1e12, 0.0)] * 30)
+    check_limits(vs, accs)
+    assert shaper.fallbacks == 30
+    assert vs[-1][0] > 1.0 and vs[-1][1] < -1.0 and vs[-1][2] == 0.0
+    assert np.all(np.diff(vs[:, 0]) >= 0.0) and np.all(np.diff(vs[:, 1]) <= 0.0)
+
+
+def test_the_fallback_brakes_to_zero_in_jerk_limited_time() -> None:
+    """GIVEN the vehicle's velocity (1, -1, 0.5) m/s, WHEN only NaN targets come (the fallback brakes to zero), THEN
+    each axis closes on zero monotonically until it lands exactly on it, within the jerk-limited minimum time
+    a/j + v/a (2 sqrt(v/j) when a_max is not reached) plus two ticks, and the limits hold throughout. (After
+    landing, the acceleration left over ramps down at j_max and the velocity rings around zero by a few cm/s: the
+    fallback's documented behaviour, bounded here.)"""
+    shaper = VelocityShaper(PARAMS)
+    v0 = np.array([1.0, -1.0, 0.5])
+    shaper.reset(v0, np.zeros(3))
+    vs, accs = run(shaper, [(math.nan, math.nan, math.nan)] * 60)
+    check_limits(vs, accs)
+    for i in range(3):
+        x = vs[:, i] * np.sign(v0[i])
+        first = int(np.argmax(x == 0.0))
+        assert x[first] == 0.0, i  # it lands exactly on the target
+        assert np.all(np.diff(x[: first + 1]) <= 1e-12) and np.all(x[: first + 1] >= 0.0)  # never past it before
+        t_min = A_MAX[i] / J_MAX[i] + abs(v0[i]) / A_MAX[i]
+        if abs(v0[i]) < A_MAX[i] ** 2 / J_MAX[i]:
+            t_min = 2.0 * math.sqrt(abs(v0[i]) / J_MAX[i])
+        assert first * PARAMS.dt_s <= t_min + 2 * PARAMS.dt_s, (i, first, t_min)
+        assert np.max(np.abs(x[first:])) <= 0.05

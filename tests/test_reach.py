@@ -171,3 +171,51 @@ def test_min_time_with_overshoot_comes_back():
     # moving away from the goal at 2 m/s: stop first (2/3 s), then cover the lost ground and more
     t = min_time_to_reach_s(1.0, -2.0, 3.0, 3.0)
     assert t == pytest.approx(2.0 / 3.0 + min_time_to_reach_s(1.0 + 4.0 / 6.0, 0.0, 3.0, 3.0))
+
+
+@pytest.mark.parametrize(
+    ("lo", "hi", "want_lo", "want_hi"),
+    [
+        ((3.0, -0.5, -2.0), (4.0, 0.5, -1.0), (2.5, -0.5, -2.0), (2.5, 0.5, -1.0)),  # past the north wall
+        ((-4.0, -0.5, -2.0), (-3.0, 0.5, -1.0), (-2.5, -0.5, -2.0), (-2.5, 0.5, -1.0)),  # past the south wall
+        ((-1.0, -3.0, -2.0), (1.0, 3.0, -1.0), (-1.0, -2.4, -2.0), (1.0, 2.4, -1.0)),  # wider than the room
+    ],
+)
+def test_a_reach_box_outside_the_fence_is_clipped_onto_its_nearest_face(lo, hi, want_lo, want_hi) -> None:
+    """GIVEN a reach box that misses the fence on one side, or overhangs it on both, WHEN it is clipped to the
+    fence, THEN what is left lies inside the fence: a box beyond a wall collapses onto that wall."""
+    from companion.core.reach import ReachBox
+
+    fence = Geofence()
+    box = ReachBox(np.array(lo), np.array(hi), 1.0).clipped(np.array(fence.lo_ned_m), np.array(fence.hi_ned_m))
+    np.testing.assert_array_equal(box.lo_ned_m, want_lo)
+    np.testing.assert_array_equal(box.hi_ned_m, want_hi)
+
+
+def test_the_recovery_pose_is_planned_for_where_the_camera_is_not_the_body() -> None:
+    """GIVEN a camera mounted 0.1 m forward, 0.08 m right and 0.05 m below the body's centre, pitched 15 deg up,
+    WHEN the recovery pose is planned, THEN it is the pose planned for a camera at the body's centre that stands
+    where this camera stands, moved back by the lever arm; and sideways, where the box leaves room, the camera keeps
+    its place (the vertical axis is the one the box fills, so the stand-off is set by it)."""
+    pitched = _cameras()[2]
+    cam = CameraModel(
+        640, 480, 457.0, 457.0, 320.0, 240.0, R_body_cam=pitched.R_body_cam, t_body_cam_m=np.array([0.1, 0.08, 0.05])
+    )
+    centred = CameraModel(640, 480, 457.0, 457.0, 320.0, 240.0, R_body_cam=cam.R_body_cam)
+    box = reach_box(np.array([1.5, 0.0, -1.6]), np.zeros(3), (0.2, 0.2, 0.2), 0.5)
+    p_body = np.array([-1.0, 0.05, -1.5])
+    lever = rot_z(0.0) @ cam.t_body_cam_m
+
+    def plan(camera: CameraModel, p: np.ndarray):
+        return plan_recovery(
+            box, camera, 0.0, NO_FENCE, p, np.zeros(3), t_recovery_s=1.5, margin_px=10, fence_margin_m=0.0,
+            v_max_m_s=3.0, a_max_m_s2=3.0,
+        )  # fmt: skip
+
+    mine, ref = plan(cam, p_body), plan(centred, p_body + lever)
+    np.testing.assert_allclose(mine.pose_ned_m + lever, ref.pose_ned_m, atol=1e-9)
+    R_nc = cam.R_ned_cam(Pose(p_body, rot_z(0.0)))
+    x_now = (cam.camera_position_ned(Pose(p_body, rot_z(0.0))) @ R_nc)[0]
+    x_plan = (cam.camera_position_ned(Pose(mine.pose_ned_m, rot_z(0.0))) @ R_nc)[0]
+    assert x_plan == pytest.approx(x_now, abs=1e-9)
+    assert mine.corners_in_view == 8

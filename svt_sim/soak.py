@@ -183,12 +183,12 @@ def _renice(pid: int, nice: int) -> None:
 def first_in_mode(samples: Sequence[tuple[Any, ...]], mode: str, since_s: float) -> float:
     """When the vehicle entered `mode` for its latest spell in it, but not before since_s (samples: (t, mode, ...)
     in time order); since_s itself if none of the samples shows it."""
-    t_first = math.nan
+    t_first = since_s
     for t, m, *_ in reversed(samples):
         if m != mode or t < since_s:
             break
         t_first = t
-    return since_s if math.isnan(t_first) else max(since_s, t_first)
+    return t_first
 
 
 @dataclass
@@ -397,15 +397,17 @@ class Soak:
             # A pilot takes the vehicle from the companion, not from themselves: while it is still in the pilot's
             # mode (the last takeover, and a start already on its way), wait until that start lands, as a pilot
             # watching the vehicle would. Selecting the mode it is already in changes nothing the companion could see.
+            def in_posctl() -> bool:
+                return bool(mock.control("state", timeout_s=5.0)["mode"] == "POSCTL")
+
             t_cmd = time.monotonic()
-            while time.monotonic() < t_cmd + f.duration_s and mock.control("state", timeout_s=5.0)["mode"] == "POSCTL":
+            while time.monotonic() < t_cmd + f.duration_s and in_posctl():
                 time.sleep(0.1)
             t_cmd = time.monotonic()
-            deadline = t_cmd + 5.0
-            while time.monotonic() < deadline:
+            while time.monotonic() < t_cmd + 5.0:
                 gcs.position_mode()
                 time.sleep(0.3)
-                if mock.control("state", timeout_s=5.0)["mode"] == "POSCTL":
+                if in_posctl():
                     break
             rec = _Takeover(first_in_mode(self.samples[-200:], "POSCTL", since_s=t_cmd))
             run.takeovers.append(rec)

@@ -6,6 +6,7 @@ Each test starts its own mock on free ports (parallel-safe). Ground truth comes 
 from __future__ import annotations
 
 import asyncio
+import contextlib
 import ctypes
 import math
 import subprocess
@@ -13,7 +14,7 @@ import sys
 import textwrap
 import threading
 import time
-from collections.abc import Awaitable, Callable
+from collections.abc import AsyncIterator, Awaitable, Callable
 from typing import Any
 
 import numpy as np
@@ -39,6 +40,19 @@ async def flying_link(mock: MockProcess, **params: Any) -> MavsdkLink:
     await link.arm()
     await link.takeoff()
     return link
+
+
+@contextlib.asynccontextmanager
+async def commanding_north() -> AsyncIterator[tuple[MockProcess, MavsdkLink]]:
+    """A mock without a fence and a link (watchdog at 0.3 s) that has flown 1 m/s north in OFFBOARD for 1.5 s."""
+    with start_mock("--no-camera", "--geofence", "none") as mock:
+        link = await flying_link(mock, setpoint_stale_s=0.3)
+        try:
+            await link.start_offboard()
+            await stream_velocity(link, (1.0, 0.0, 0.0), 1.5)
+            yield mock, link
+        finally:
+            await link.close()
 
 
 def p_of(state: dict[str, Any]) -> np.ndarray:
@@ -531,23 +545,17 @@ def test_a_tripped_watchdog_brakes_instead_of_leaving_the_last_velocity_to_be_fl
     the geofence. The watchdog's last setpoint is zero velocity: the vehicle brakes as soon as it trips."""
 
     async def body() -> None:
-        with start_mock("--no-camera", "--geofence", "none") as mock:
-            link = await flying_link(mock, setpoint_stale_s=0.3)
-            try:
-                await link.start_offboard()
-                await stream_velocity(link, (1.0, 0.0, 0.0), 1.5)
-                assert mock.state()["v_ned_m_s"][0] > 0.8
-                t_last = time.monotonic()
-                time.sleep(1.1)  # the caller freezes: the watchdog trips at 0.3 s, COM_OF_LOSS_T would end at 1.3 s
-                st = mock.state()
-                assert st["mode"] == "OFFBOARD"  # PX4's failsafe has not fired yet ...
-                assert abs(st["v_ned_m_s"][0]) < 0.15, st  # ... but the vehicle is no longer flying the old command
-                trip = [e for e in link.drain_events() if e.kind is LinkEventKind.WATCHDOG_TRIPPED]
-                assert len(trip) == 1 and trip[0].t_s - t_last < 0.45
-                st = mock.wait_for(lambda s: s["mode"] == "HOLD", 2.0)  # and then PX4's failsafe, as before
-                assert st["counters"]["setpoints"] > 0
-            finally:
-                await link.close()
+        async with commanding_north() as (mock, link):
+            assert mock.state()["v_ned_m_s"][0] > 0.8
+            t_last = time.monotonic()
+            time.sleep(1.1)  # the caller freezes: the watchdog trips at 0.3 s, COM_OF_LOSS_T would end at 1.3 s
+            st = mock.state()
+            assert st["mode"] == "OFFBOARD"  # PX4's failsafe has not fired yet ...
+            assert abs(st["v_ned_m_s"][0]) < 0.15, st  # ... but the vehicle is no longer flying the old command
+            trip = [e for e in link.drain_events() if e.kind is LinkEventKind.WATCHDOG_TRIPPED]
+            assert len(trip) == 1 and trip[0].t_s - t_last < 0.45
+            st = mock.wait_for(lambda s: s["mode"] == "HOLD", 2.0)  # and then PX4's failsafe, as before
+            assert st["counters"]["setpoints"] > 0
 
     run(body)
 
@@ -560,23 +568,17 @@ def test_a_starved_companion_sends_nothing_so_px4_holds_after_com_of_loss_t() ->
     reaches the vehicle and PX4's offboard-loss failsafe holds it within COM_OF_LOSS_T + 0.5 s."""
 
     async def body() -> None:
-        with start_mock("--no-camera", "--geofence", "none") as mock:
-            link = await flying_link(mock, setpoint_stale_s=0.3)
-            try:
-                await link.start_offboard()
-                await stream_velocity(link, (1.0, 0.0, 0.0), 1.5)
-                st0 = mock.state()
-                assert st0["mode"] == "OFFBOARD" and st0["v_ned_m_s"][0] > 0.8
-                n0 = st0["counters"]["setpoints"]
-                ctypes.PyDLL(None).usleep(1_500_000)  # COM_OF_LOSS_T (1 s) + 0.5 s with the GIL held
-                st = mock.state()
-                assert st["counters"]["setpoints"] - n0 <= 1, st["counters"]  # nobody re-sent the last command
-                assert st["mode"] == "HOLD", st  # MAVSDK's re-sending kept it in OFFBOARD, flying on at 1 m/s
-                assert st["p_ned_m"][0] - st0["p_ned_m"][0] < 1.4  # 1 s of the last setpoint, then braking
-                await asyncio.sleep(0.3)
-                assert not await link.set_velocity_ned((1.0, 0.0, 0.0))  # the link saw the failsafe: no re-entry
-            finally:
-                await link.close()
+        async with commanding_north() as (mock, link):
+            st0 = mock.state()
+            assert st0["mode"] == "OFFBOARD" and st0["v_ned_m_s"][0] > 0.8
+            n0 = st0["counters"]["setpoints"]
+            ctypes.PyDLL(None).usleep(1_500_000)  # COM_OF_LOSS_T (1 s) + 0.5 s with the GIL held
+            st = mock.state()
+            assert st["counters"]["setpoints"] - n0 <= 1, st["counters"]  # nobody re-sent the last command
+            assert st["mode"] == "HOLD", st  # MAVSDK's re-sending kept it in OFFBOARD, flying on at 1 m/s
+            assert st["p_ned_m"][0] - st0["p_ned_m"][0] < 1.4  # 1 s of the last setpoint, then braking
+            await asyncio.sleep(0.3)
+            assert not await link.set_velocity_ned((1.0, 0.0, 0.0))  # the link saw the failsafe: no re-entry
 
     run(body)
 

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Sequence
+from dataclasses import replace
 
 import numpy as np
 import pytest
@@ -17,6 +18,7 @@ from companion.core.types import PursuerState
 
 PARAMS = SafetyParams()  # fence N [-2.5, 2.5], E [-2.4, 2.4], altitude [0.3, 2.7]; 3 / 1.5 up / 1.0 down m/s
 CENTRE = np.array([0.0, 0.0, -1.5])
+NO_BLACKOUT = replace(PARAMS, blackout_s=0.0, blackout_overrun_m=10.0)  # the braking curve alone
 
 
 def state(
@@ -52,7 +54,8 @@ def test_a_sane_command_passes_unchanged() -> None:
 
 
 def test_speed_limits_keep_direction_and_respect_ned_signs() -> None:
-    sf = SafetyFilter(PARAMS, response_lag_s=0.01)  # negligible lag: test the limits alone, far from walls
+    # negligible lag and no blackout budget: the limits alone, far from walls
+    sf = SafetyFilter(NO_BLACKOUT, response_lag_s=0.01)
     out = sf.apply(10.0, np.array([3.0, 4.0, 0.0]), state(p=[0.0, 0.0, -1.5]))
     np.testing.assert_allclose(out.v_ned_m_s, [1.8, 2.4, 0.0])
     assert out.reasons == {SafetyReason.SPEED_LIMIT_H}
@@ -148,8 +151,17 @@ axis_cmd = st.sampled_from([-1.0, -0.5, 0.0, 0.5, 1.0, 2.0, -2.0])
 unit = st.floats(0.0, 1.0)
 
 
-def fly(sf: SafetyFilter, p0: np.ndarray, cmds: list[np.ndarray], seconds_each: float) -> float:
-    """Closed loop v' = (v_cmd - v) / tau with |a| <= A_MAX; returns the smallest distance to any wall (< 0: out)."""
+def fly(
+    sf: SafetyFilter,
+    p0: np.ndarray,
+    cmds: list[np.ndarray],
+    seconds_each: float,
+    blackout_at_s: float = math.inf,
+    blackout_s: float = 1.0,
+) -> float:
+    """Closed loop v' = (v_cmd - v) / tau with |a| <= A_MAX; returns the smallest distance to any wall (< 0: out).
+    From blackout_at_s the companion is gone: its last setpoint is flown for blackout_s (PX4's COM_OF_LOSS_T),
+    then the autopilot's failsafe brakes (a zero-velocity setpoint)."""
     p = p0.copy()
     v = np.zeros(3)
     worst = math.inf
@@ -159,8 +171,11 @@ def fly(sf: SafetyFilter, p0: np.ndarray, cmds: list[np.ndarray], seconds_each: 
     k = 0
     for cmd in cmds:
         for _ in range(steps_per_cmd):
-            if k % every == 0:
-                v_set = sf.apply(k * DT_S, cmd, state(p=p.copy(), v=v.copy(), t=k * DT_S)).v_ned_m_s
+            t = k * DT_S
+            if t >= blackout_at_s + blackout_s:
+                v_set = np.zeros(3)
+            elif k % every == 0 and t < blackout_at_s:
+                v_set = sf.apply(t, cmd, state(p=p.copy(), v=v.copy(), t=t)).v_ned_m_s
             a = (v_set - v) / TAU_S
             na = float(np.linalg.norm(a))
             if na > A_MAX:
@@ -207,8 +222,9 @@ def test_braking_curve_alone_fails_when_another_axis_takes_the_acceleration() ->
     starves the north brake of the shared (norm-limited) acceleration; without the excess term the vehicle leaves."""
     start = np.clip(LO + np.array([0.25, 0.25, 0.5]) * (HI - LO), LO + 1e-3, HI - 1e-3)
     cmds = [np.array(c) * V_FULL for c in ((-2.0, 2.0, 0.0), (2.0, -2.0, 2.0), (-2.0, -1.0, 2.0))]
-    assert fly(SafetyFilter(PARAMS, excess_gain=0.0), start, cmds, seconds_each=2.0) < -0.05
-    assert fly(SafetyFilter(PARAMS), start, cmds, seconds_each=2.0) >= 0.0
+    # (the blackout budget slows the approach enough to hide it: the curve is tested alone)
+    assert fly(SafetyFilter(NO_BLACKOUT, excess_gain=0.0), start, cmds, seconds_each=2.0) < -0.05
+    assert fly(SafetyFilter(NO_BLACKOUT), start, cmds, seconds_each=2.0) >= 0.0
 
 
 def test_conflicting_corrections_never_command_towards_a_wall_beyond_its_curve() -> None:
@@ -219,3 +235,34 @@ def test_conflicting_corrections_never_command_towards_a_wall_beyond_its_curve()
     out = SafetyFilter(PARAMS).apply(10.0, np.array([0.0, 0.0, -0.5]), state(p=[0.0, 0.0, top], v=[0.0, 0.0, 3.0]))
     assert out.v_ned_m_s[2] == 0.0
     assert SafetyReason.GEOFENCE_BRAKE in out.reasons
+
+
+@settings(max_examples=40, deadline=None)
+@given(
+    st.tuples(unit, unit, unit),
+    st.tuples(axis_cmd, axis_cmd, axis_cmd),
+    st.floats(0.0, 3.0),
+)
+@example(start=(0.5, 1.0, 0.5), cmd=(0.0, -2.0, 0.0), blackout_at=0.9)  # the soak's: full speed across the room
+def test_a_blackout_at_any_moment_ends_within_the_overrun(
+    start: tuple[float, float, float], cmd: tuple[float, float, float], blackout_at: float
+) -> None:
+    """Found by the soak: SIGSTOP or kill -9 of the service while it flew 2.6 m/s towards a wall 3 m away; PX4 flew
+    that setpoint on for COM_OF_LOSS_T and then braked, 12-32 mm past its own geofence, 0.3 m outside the
+    companion's. GIVEN the vehicle commanded at full speed anywhere in the fence, WHEN the companion stops at any
+    moment (its last setpoint flown for blackout_s, then the failsafe's brake), THEN it ends at most
+    blackout_overrun_m past the companion's fence."""
+    sf = SafetyFilter(PARAMS)
+    p0 = np.clip(LO + np.array(start) * (HI - LO), LO + 1e-3, HI - 1e-3)
+    worst = fly(sf, p0, [np.array(cmd) * V_FULL], seconds_each=3.0 + PARAMS.blackout_s + 2.0, blackout_at_s=blackout_at)
+    assert worst >= -PARAMS.blackout_overrun_m
+
+
+def test_without_the_blackout_term_the_same_blackout_goes_past_the_overrun() -> None:
+    """The blackout test can fail: the braking curve alone lets the vehicle reach 2.4 m/s crossing the room, and a
+    second of that carries it well past the overrun."""
+    p0 = np.array([0.0, HI[1] - 1e-3, -1.5])
+    cmds = [np.array([0.0, -2.0, 0.0]) * V_FULL]
+    blind = SafetyFilter(NO_BLACKOUT)
+    assert fly(blind, p0, cmds, seconds_each=6.0, blackout_at_s=0.9) < -PARAMS.blackout_overrun_m
+    assert fly(SafetyFilter(PARAMS), p0, cmds, seconds_each=6.0, blackout_at_s=0.9) >= -PARAMS.blackout_overrun_m

@@ -246,5 +246,10 @@ class SafetyParams:
     # deceleration counted on near a wall (below MPC_ACC_HOR, leaving room for wind)
     brake_accel_m_s2: float = Field(default=2.0, gt=0.0, le=20.0)
     wall_margin_m: float = Field(default=0.05, ge=0.0, le=10.0)  # distance kept from a wall
+    # If the companion stops (killed, frozen, starved), PX4 flies its last setpoint for COM_OF_LOSS_T before its
+    # failsafe brakes: the speed towards a wall is also kept low enough that such a blackout, then the brake, ends no
+    # more than blackout_overrun_m past this fence (keep the autopilot's geofence at least that far outside it).
+    blackout_s: float = Field(default=1.0, ge=0.0, le=10.0)  # PX4's COM_OF_LOSS_T default
+    blackout_overrun_m: float = Field(default=0.25, ge=0.0, le=10.0)
     return_speed_m_s: float = Field(default=0.3, gt=0.0, le=5.0)  # speed back inside when outside the fence
     stale_pursuer_s: float = Field(default=0.2, gt=0.0, le=10.0)  # pursuer telemetry older than this -> hold

@@ -13,6 +13,14 @@ smaller t_stop makes it ring through the wall. The square-root term keeps the br
 do where the linear term would ask for more; the margin absorbs the control period and the telemetry age. The
 pursuer's position is extrapolated with its velocity over the telemetry's age before the distances are taken.
 
+A blackout: if the companion stops (killed, frozen, starved of CPU), PX4 flies the last setpoint for COM_OF_LOSS_T
+(`blackout_s`) before its failsafe brakes. So the speed towards a wall is also at most the v_b for which that flight
+and the brake (the lag, then `brake_accel_m_s2`) end no more than `blackout_overrun_m` past the wall:
+
+    v_b (blackout_s + response_lag_s) + v_b^2 / (2 a_brake) = d' + blackout_overrun_m
+
+Near the wall the curve above is the tighter one; further out (about a metre and beyond, with the defaults) this is.
+
 The curve alone is not enough when the vehicle's acceleration is limited in norm (its tilt): reversing hard on one
 axis takes the acceleration another axis needs to brake, that axis falls behind its command and overshoots (12 cm
 through the wall in the closed-loop test). So a vehicle measured faster towards a wall than v_allow(d) is commanded
@@ -106,6 +114,8 @@ class SafetyFilter:
             raise ValueError(f"safety wall margin must be >= 0 m, got {wall_margin_m}")
         self._params = params
         self._t_stop_s = 4.0 * response_lag_s
+        self._t_blackout_s = params.blackout_s + response_lag_s  # flown at the last setpoint's speed, then braked
+        self._overrun = params.blackout_overrun_m
         self._a_brake = brake_accel_m_s2
         self._margin = wall_margin_m
         self._v_return = return_speed_m_s
@@ -123,7 +133,9 @@ class SafetyFilter:
     def v_allow_m_s(self, dist_m: float) -> float:
         """The largest speed towards a wall dist_m away from which the lagged vehicle still stops before it."""
         d = max(0.0, dist_m - self._margin)
-        return min(d / self._t_stop_s, math.sqrt(2.0 * self._a_brake * d))
+        a, t = self._a_brake, self._t_blackout_s
+        v_blackout = a * (math.sqrt(t * t + 2.0 * (d + self._overrun) / a) - t)  # the blackout's root (module doc)
+        return min(d / self._t_stop_s, math.sqrt(2.0 * a * d), v_blackout)
 
     def apply(self, t_s: float, v_cmd_ned_m_s: F64, pursuer: PursuerState | None) -> SafetyOutput:
         # Scalar floats throughout: this runs every control tick, thousands of times a second in the lockstep sim.

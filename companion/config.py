@@ -255,9 +255,7 @@ class FoxgloveConfig:
     # The live view: a Foxglove WebSocket server streaming the recording's channels. 0 = off.
     port: int = Field(default=0, ge=0, le=65535)
     # the address it binds; 0.0.0.0 exposes the camera to the whole network
-    host: Annotated[str, Field(pattern=r"^[A-Za-z0-9_.:-]{1,253}$"), Matches("a host name or IP address")] = (
-        "127.0.0.1"
-    )
+    host: Annotated[str, Field(pattern=r"^[A-Za-z0-9_.:-]{1,253}$"), Matches("a host name or IP address")] = "127.0.0.1"
 
 
 @dataclass(frozen=True, config=MODEL_CONFIG)
@@ -274,8 +272,6 @@ class SupervisorConfig:
     ready_timeout_s: float = Field(default=60.0, ge=1.0, le=3600.0)  # autopilot not ready this long -> failsafe
     # Before the first arm, check the autopilot's parameters (companion/preflight.py); failed -> never ready.
     preflight: bool = True
-    # the pre-flight check wants 0 < COM_OF_LOSS_T <= this
-    max_offboard_loss_s: float = Field(default=2.0, ge=0.1, le=10.0)
 
 
 @dataclass(frozen=True, config=MODEL_CONFIG)
@@ -404,6 +400,8 @@ DERIVED_KEYS: tuple[tuple[str, str, str], ...] = (
     ("tracker", "lead_jerk_m_s3", "shaper.j_max_m_s3"),
     ("tracker", "pursuer_a_max_m_s2", "shaper.a_max_m_s2"),
 )
+# Keys that were replaced: (section, key, the key that took its place).
+REPLACED_KEYS: tuple[tuple[str, str, str], ...] = (("supervisor", "max_offboard_loss_s", "safety.blackout_s"),)
 
 
 def parse_config(
@@ -422,11 +420,12 @@ def parse_config(
     for name in [k for k in merged if k not in _SECTIONS]:
         problem_lines.append(f"config: [{name}]: unknown section (known: {', '.join(_SECTIONS)})")
         del merged[name]
-    for section, key, source in DERIVED_KEYS:
-        table = merged.get(section)
-        if isinstance(table, dict) and key in table:
-            problem_lines.append(f"config: {section}.{key}: unknown key (derived from {source})")
-            del table[key]
+    for listed, why in ((DERIVED_KEYS, "derived from"), (REPLACED_KEYS, "replaced by")):
+        for section, key, source in listed:
+            table = merged.get(section)
+            if isinstance(table, dict) and key in table:
+                problem_lines.append(f"config: {section}.{key}: unknown key ({why} {source})")
+                del table[key]
     try:
         cfg = validate_document(CompanionConfig, merged)
     except ValidationError as e:

@@ -4,7 +4,8 @@ Pure: the service (and `svt-companion preflight`) read the parameters over the l
 companion's own limits; this module says, per parameter, ok or wrong and what it should be. Why each rule matters:
 
 - COM_OF_LOSS_T: when the companion stops sending (a crash, its own watchdog), PX4 waits this long before its
-  offboard-loss failsafe. Zero or long means the vehicle keeps flying the last setpoint.
+  offboard-loss failsafe. Zero or long means the vehicle keeps flying the last setpoint. The geofence brake budgets
+  for safety.blackout_s of that flight (companion/core/safety.py), so it must be no longer.
 - COM_OBL_RC_ACT: what that failsafe does. Hold (5) or Land (4) stop the vehicle by themselves. Position (0) and
   Altitude (1) hand it to the RC pilot's sticks, and without RC PX4 falls back to NAV_RCL_ACT (failsafe.cpp
   checkModeFallback): safe only if that is Hold (1) or Land (3). Manual (2) drifts, Return (3) climbs to
@@ -68,7 +69,7 @@ _GRAVITY_M_S2 = 9.80665
 class CompanionLimits:
     """What the companion itself will ask of the vehicle (from its config)."""
 
-    max_offboard_loss_s: float  # supervisor.max_offboard_loss_s
+    blackout_s: float  # safety.blackout_s: the offboard loss the fence brake budgets for
     low_battery_fraction: float  # supervisor.low_battery_fraction
     v_max_h_m_s: float  # safety.v_max_h_m_s
     v_max_up_m_s: float
@@ -78,7 +79,7 @@ class CompanionLimits:
 
 def limits_from_config(cfg: CompanionConfig) -> CompanionLimits:
     return CompanionLimits(
-        max_offboard_loss_s=cfg.supervisor.max_offboard_loss_s,
+        blackout_s=cfg.safety.blackout_s,
         low_battery_fraction=cfg.supervisor.low_battery_fraction,
         v_max_h_m_s=cfg.safety.v_max_h_m_s,
         v_max_up_m_s=cfg.safety.v_max_up_m_s,
@@ -121,8 +122,8 @@ def evaluate(params: Mapping[str, float], limits: CompanionLimits) -> list[Param
     loss = g("COM_OF_LOSS_T")
     add(
         "COM_OF_LOSS_T",
-        loss is not None and 0 < loss <= limits.max_offboard_loss_s,
-        f"> 0 and <= {_fmt(limits.max_offboard_loss_s)} s (supervisor.max_offboard_loss_s)",
+        loss is not None and 0 < loss <= limits.blackout_s,
+        f"> 0 and <= {_fmt(limits.blackout_s)} s (safety.blackout_s)",
     )
     obl, rcl = _int(g("COM_OBL_RC_ACT")), _int(g("NAV_RCL_ACT"))
     rcl_safe = rcl in (1, 3)

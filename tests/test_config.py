@@ -103,6 +103,7 @@ BAD = [
     ({"shaper": {"dt_s": 0.01}}, "shaper.dt_s", "unknown key"),  # derived from control.rate_hz
     ({"tracker": {"lead_jerk_m_s3": 15}}, "tracker.lead_jerk_m_s3", "derived from shaper.j_max_m_s3"),
     ({"tracker": {"pursuer_a_max_m_s2": 3}}, "tracker.pursuer_a_max_m_s2", "derived from shaper.a_max_m_s2"),
+    ({"supervisor": {"max_offboard_loss_s": 2}}, "supervisor.max_offboard_loss_s", "replaced by safety.blackout_s"),
     ({"shaper": {"j_max_m_s3": [1, 1, 0]}}, "shaper.j_max_m_s3", "[2]: must be > 0"),
     ({"safety": {"geofence": 1}}, "safety.geofence", "expected a table"),
     ({"safety": {"geofence": {"up_m": 1}}}, "safety.geofence.up_m", "unknown key"),

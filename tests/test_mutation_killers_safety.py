@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import math
 
 import numpy as np
@@ -12,6 +13,7 @@ from companion.core.safety import SafetyFilter, SafetyReason
 from companion.core.types import PursuerState
 
 PARAMS = SafetyParams()  # fence N [-2.5, 2.5], E [-2.4, 2.4], altitude [0.3, 2.7]; 3 / 1.5 up / 1.0 down m/s
+NO_BLACKOUT = dataclasses.replace(PARAMS, blackout_s=0.0, blackout_overrun_m=10.0)  # the braking curve alone
 
 
 def at(p: tuple[float, float, float], v: tuple[float, float, float] = (0.0, 0.0, 0.0), t: float = 1.0) -> PursuerState:
@@ -26,7 +28,7 @@ def test_a_command_exactly_at_a_speed_limit_passes_unchanged(cmd: tuple[float, f
     """GIVEN a command exactly at the horizontal (3 m/s), climb (1.5) or descent (1.0) limit, far from the walls
     WHEN the filter runs
     THEN it passes unchanged and no limit is reported."""
-    out = SafetyFilter(PARAMS, response_lag_s=0.01).apply(1.0, np.array(cmd), at(CENTRE))
+    out = SafetyFilter(NO_BLACKOUT, response_lag_s=0.01).apply(1.0, np.array(cmd), at(CENTRE))
     np.testing.assert_array_equal(out.v_ned_m_s, cmd)
     assert out.reasons == frozenset()
 
@@ -86,8 +88,11 @@ def test_the_keyword_settings_override_the_params() -> None:
     """GIVEN a filter built with a brake acceleration and a return speed of its own
     WHEN it computes the braking curve and the return
     THEN it uses them, not the SafetyParams defaults: sqrt(2 a d') where that is the smaller term."""
-    sf = SafetyFilter(PARAMS, brake_accel_m_s2=0.1, return_speed_m_s=0.2)
+    sf = SafetyFilter(NO_BLACKOUT, brake_accel_m_s2=0.1, return_speed_m_s=0.2)
     assert sf.v_allow_m_s(1.0) == pytest.approx(math.sqrt(2.0 * 0.1 * 0.95))
+    # and the blackout's brake too: v (1 s + 0.3 s) + v^2 / (2 a) = d' + 0.25
+    v = SafetyFilter(PARAMS, brake_accel_m_s2=0.1).v_allow_m_s(1.0)
+    assert v * 1.3 + v * v / 0.2 == pytest.approx(0.95 + 0.25)
     out = sf.apply(1.0, np.array([-1.0, 0.0, 0.0]), at((2.7, 0.0, -1.5)))
     assert out.v_ned_m_s[0] == pytest.approx(-0.2)
 

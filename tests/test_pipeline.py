@@ -3,6 +3,7 @@ disengaged tick flies nothing."""
 
 from __future__ import annotations
 
+import dataclasses
 import math
 
 import numpy as np
@@ -128,3 +129,29 @@ def test_the_tracker_counts_on_the_shaper_it_flies_through_even_after_a_set() ->
     assert (pl.tracker.p.lead_jerk_m_s3, pl.tracker.p.pursuer_a_max_m_s2) == (8.0, 1.5)
     pl.set_tracker_params(TrackerParams(offset_m=1.7, lead_jerk_m_s3=50.0, pursuer_a_max_m_s2=9.0))
     assert (pl.tracker.p.lead_jerk_m_s3, pl.tracker.p.pursuer_a_max_m_s2, pl.tracker.p.offset_m) == (8.0, 1.5, 1.7)
+
+
+def test_the_shaped_setpoint_never_outruns_the_braking_curve() -> None:
+    """Found by the soak's flight logs: the shaper runs after the safety filter and limits jerk, so while the
+    braking curve falls (the vehicle nearing a wall) the shaped setpoint lagged 0.1-0.15 m/s above it. GIVEN a
+    command of full speed north from the far side of the fence WHEN the lagged vehicle flies the pipeline's setpoints
+    THEN no setpoint is faster towards the north wall than the curve allows at the vehicle's distance from it."""
+    pl = tracking_pipeline()
+    real_update = pl.tracker.update
+
+    def full_north(t_s: float, p: PursuerState, est: object) -> object:
+        return dataclasses.replace(real_update(t_s, p, est), v_cmd_ned_m_s=np.array([3.0, 0.0, 0.0]))
+
+    pl.tracker.update = full_north  # type: ignore[method-assign]
+    north_wall = pl.params.safety.geofence.north_max_m
+    p, v = np.array([-2.4, 0.0, -1.5]), np.zeros(3)
+    dt, tau = 0.02, 0.3
+    worst = -math.inf
+    for k in range(300):
+        t = 1.0 + k * dt
+        out = pl.tick(t, PursuerState(t, p.copy(), v.copy(), 0.0, 0.0, 0.0), engaged=True)
+        worst = max(worst, out.setpoint_ned_m_s[0] - pl.safety.v_allow_m_s(north_wall - p[0]))
+        v = v + (out.setpoint_ned_m_s - v) * (dt / tau)
+        p = p + v * dt
+    assert p[0] > 1.5, "the vehicle never neared the wall"
+    assert worst <= 1e-9

@@ -3,7 +3,8 @@
     processed frame (capture time, pursuer pose at capture, detection or none)
         -> `Pipeline.frame`: marker -> NED with the pose at capture -> estimator update; tracker told of the frame
     control tick (time, pursuer state, engaged?)
-        -> `Pipeline.tick`: estimate at t -> tracker (mode machine, command) -> safety -> shaper -> setpoint,
+        -> `Pipeline.tick`: estimate at t -> tracker (mode machine, command) -> safety -> shaper -> setpoint (held to
+           the safety filter's braking curves once more, since the shaper lags),
            plus the tick's record (the flight-log row) and its events; it also publishes the prediction from which
            `Pipeline.roi` places the next frame's region of interest.
 
@@ -234,8 +235,16 @@ class Pipeline:
             if engaged:
                 safe = self.safety.apply(t_s, out.v_cmd_ned_m_s, pursuer)
                 reasons = safe.reasons
+                shaped = self.shaper.step(safe.v_ned_m_s)
+                held = safe.bound(shaped.v_ned_m_s)
+                if held is None:
+                    setpoint = shaped.v_ned_m_s
+                else:  # the shaper lagged behind a falling braking curve: the curve wins, the shaper goes on from it
+                    setpoint = held
+                    a = shaped.a_ned_m_s2
+                    self.shaper.reset(held, np.where(held == shaped.v_ned_m_s, a, 0.0))
+                    reasons |= {SafetyReason.GEOFENCE_BRAKE}
                 self.counters.safety_interventions += bool(reasons)
-                setpoint = self.shaper.step(safe.v_ned_m_s).v_ned_m_s
         lost_for = t_s - self._t_lost_s if mode is Mode.LOST else None
 
         rec = TickRecord(

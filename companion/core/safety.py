@@ -70,10 +70,24 @@ HOLD_REASONS = frozenset(
 )
 
 
+_FREE = (-math.inf, -math.inf, -math.inf), (math.inf, math.inf, math.inf)
+
+
 @dataclass(frozen=True, slots=True)
 class SafetyOutput:
     v_ned_m_s: F64
     reasons: frozenset[SafetyReason]  # empty when the command passed unchanged
+    # Per axis, the velocity range the walls allow this tick: the braking curves (or the way back in, outside).
+    lo_m_s: tuple[float, float, float] = _FREE[0]
+    hi_m_s: tuple[float, float, float] = _FREE[1]
+
+    def bound(self, v_ned_m_s: F64) -> F64 | None:
+        """`v_ned_m_s` clamped into the walls' range, or None if it is inside. The shaper runs after this filter
+        and may lag behind a falling curve (it limits jerk); its setpoint is held to the curve here."""
+        v = v_ned_m_s
+        if all(lo <= x <= hi for lo, x, hi in zip(self.lo_m_s, (v[0], v[1], v[2]), self.hi_m_s, strict=True)):
+            return None
+        return np.clip(v, self.lo_m_s, self.hi_m_s)
 
     @property
     def hold(self) -> bool:
@@ -165,6 +179,7 @@ class SafetyFilter:
 
         # Where the vehicle is now, not where telemetry last saw it.
         age = max(0.0, age_s)
+        curve_lo, curve_hi = [0.0, 0.0, 0.0], [0.0, 0.0, 0.0]
         for i in range(3):
             p_now = p[i] + vp[i] * age
             d_lo = p_now - self._lo_f[i]  # distance to the wall on the negative side of this axis
@@ -173,8 +188,10 @@ class SafetyFilter:
             if outside:
                 reasons.add(SafetyReason.OUTSIDE_GEOFENCE)
                 lo, hi = (0.0, self._v_return) if d_lo < 0.0 else (-self._v_return, 0.0)
+                curve_lo[i], curve_hi[i] = lo, hi
             else:
                 allow_lo, allow_hi = self.v_allow_m_s(d_lo), self.v_allow_m_s(d_hi)
+                curve_lo[i], curve_hi[i] = -allow_lo, allow_hi
                 # A vehicle already faster than the curve (it lagged, or its acceleration went to another axis) is
                 # commanded below the curve, so that this axis asks for more of the shared acceleration.
                 excess_hi = max(0.0, vp[i] - allow_hi)
@@ -187,7 +204,12 @@ class SafetyFilter:
                 v[i] = min(max(v[i], lo), hi)
                 if not outside:
                     reasons.add(SafetyReason.GEOFENCE_BRAKE)
-        return SafetyOutput(np.array(v, dtype=np.float64), frozenset(reasons))
+        return SafetyOutput(
+            np.array(v, dtype=np.float64),
+            frozenset(reasons),
+            (curve_lo[0], curve_lo[1], curve_lo[2]),
+            (curve_hi[0], curve_hi[1], curve_hi[2]),
+        )
 
     def clamp_point(self, p_ned_m: F64, margin_m: float | None = None) -> F64:
         """The point clamped into the fence shrunk by margin_m (default: the wall margin), e.g. for recovery

@@ -3,20 +3,28 @@ rejection's one-line message is pinned in full; and the edges of the checks wher
 
 from __future__ import annotations
 
+import asyncio
+import dataclasses
 import json
+import logging
 
 import pytest
 
+from companion import commands
 from companion.commands import (
     MAX_PAYLOAD_BYTES,
+    SETTABLE,
     Command,
+    CommandDesk,
     CommandError,
     CommandKind,
+    Settable,
     ack_json,
     apply_set,
     parse_command,
 )
 from companion.core.params import TargetModelParams, TrackerParams
+from companion.schemas import load_schema
 
 KEYS = "offset_m, vmax_axis_m_s, gain_1_s, feedforward, detection_timeout_s, search_timeout_s, t_recovery_s"
 ID_RULE = "id: expected a string, got"
@@ -141,3 +149,78 @@ def test_an_error_without_an_id_acks_with_a_null_id() -> None:
     assert err.value.command_id is None
     assert json.loads(ack_json(err.value.command_id, err.value.message))["id"] is None
     assert ack_json("a") == b'{"id":"a","ok":true,"error":null}'
+
+
+def test_the_settable_table_is_built_from_the_set_schema() -> None:
+    """GIVEN the `set` command's schema WHEN the table of settable keys is built THEN each key carries the schema's
+    bounds and description and the section whose parameters have that field, in the schema's order; SETTABLE is
+    that table. (The table is built at import, where mutation testing cannot reach it: this builds it again.)"""
+    props = load_schema("cmd")["$defs"]["SetParams"]["properties"]
+    tracker_fields = {f.name for f in dataclasses.fields(TrackerParams)}
+    built = commands._settable()
+    assert list(built) == list(props)
+    for key, spec in built.items():
+        section = "tracker" if key in tracker_fields else "target_model"
+        p = props[key]
+        assert spec == Settable(section, p["minimum"], p["maximum"], p["description"]), key
+    assert dict(SETTABLE) == built
+
+
+START = cmd(id="c1", command="start")
+
+
+def answer(desk: CommandDesk, payload: bytes = START, retained: bool = False) -> tuple[str | None, str | None]:
+    return asyncio.run(asyncio.wait_for(desk.answer(payload, retained), 5.0))
+
+
+def test_the_desk_acks_each_outcome_with_the_id_and_one_error_line(caplog: pytest.LogCaptureFixture) -> None:
+    """GIVEN the desk between the MQTT bridge and the service's handler
+    WHEN a command is malformed, retained, has no handler, or the handler accepts, refuses, hangs or fails
+    THEN the desk answers (id, None) for an accepted command and (id, the reason) otherwise, and never raises."""
+    seen: list[Command] = []
+
+    def accept(c: Command) -> None:
+        seen.append(c)
+
+    async def accept_later(c: Command) -> str | None:
+        await asyncio.sleep(0)
+        return None
+
+    def refuse(c: Command) -> str:
+        return "not while landing"
+
+    def reject(c: Command) -> None:
+        raise CommandError("rejected here", c.id)
+
+    async def hang(c: Command) -> None:
+        await asyncio.sleep(10.0)
+
+    def crash(c: Command) -> None:
+        raise RuntimeError("bug")
+
+    assert answer(CommandDesk(accept)) == ("c1", None)
+    assert seen == [Command("c1", CommandKind.START)]
+    assert answer(CommandDesk(accept_later)) == ("c1", None)
+    assert answer(CommandDesk(refuse)) == ("c1", "not while landing")
+    assert answer(CommandDesk(reject)) == ("c1", "rejected here")
+    assert answer(CommandDesk(hang, timeout_s=0.05)) == ("c1", "the vehicle did not answer within 0.05 s")
+    with caplog.at_level(logging.ERROR, logger="svt.commands"):
+        assert answer(CommandDesk(crash)) == ("c1", "internal error: RuntimeError")
+    assert "command handler failed" in caplog.text
+    assert answer(CommandDesk(None)) == ("c1", "this vehicle has no command handler")
+    seen.clear()
+    assert answer(CommandDesk(accept), retained=True) == (
+        "c1",
+        "retained commands are rejected; publish commands with retain = false",
+    )
+    assert answer(CommandDesk(accept), b"{") == (
+        None,
+        "not valid JSON: Expecting property name enclosed in double quotes: line 1 column 2 (char 1)",
+    )
+    disabled = CommandDesk(accept, enabled=False)
+    assert answer(disabled) == ("c1", "commands are disabled on this vehicle (mqtt.commands_enabled = false)")
+    only_stop = CommandDesk(accept, allowed=(CommandKind.STOP,))
+    assert answer(only_stop) == ("c1", "command 'start' is not allowed on this vehicle (mqtt.allowed_commands)")
+    assert seen == [], "a rejected command reached the handler"
+    assert json.loads(CommandDesk(accept).ack("c1", "why")) == {"id": "c1", "ok": False, "error": "why"}
+    assert CommandDesk(accept).ack("c1", None) == b'{"id":"c1","ok":true,"error":null}'

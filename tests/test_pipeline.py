@@ -155,3 +155,34 @@ def test_the_shaped_setpoint_never_outruns_the_braking_curve() -> None:
         p = p + v * dt
     assert p[0] > 1.5, "the vehicle never neared the wall"
     assert worst <= 1e-9
+
+
+def test_held_to_the_curve_the_shaper_still_brakes_at_its_own_rate() -> None:
+    """GIVEN the vehicle and the shaper at 1.5 m/s north, 1.9 m from the north wall (above the curve there)
+    WHEN the tracker commands a stop
+    THEN the setpoint comes down no slower than it does with no wall in reach: holding it to the curve keeps the
+    shaper's braking."""
+
+    def ticks_to_stop(fence: Geofence) -> int:
+        pl = tracking_pipeline(safety=SafetyParams(geofence=fence))
+        real_update = pl.tracker.update
+
+        def stop(t_s: float, p: PursuerState, est: object) -> object:
+            return dataclasses.replace(real_update(t_s, p, est), v_cmd_ned_m_s=np.zeros(3))
+
+        pl.tracker.update = stop  # type: ignore[method-assign]
+        pl.shaper.reset(np.array([1.5, 0.0, 0.0]))
+        p, v = np.array([0.6, 0.0, -1.5]), np.array([1.5, 0.0, 0.0])
+        for k in range(200):
+            t = 1.0 + k * 0.02
+            sp = pl.tick(t, PursuerState(t, p.copy(), v.copy(), 0.0, 0.0, 0.0), engaged=True).setpoint_ned_m_s
+            if sp[0] < 0.05:
+                return k
+            v = v + (sp - v) * (0.02 / 0.3)
+            p = p + v * 0.02
+        return 200
+
+    near = ticks_to_stop(Geofence())
+    free = ticks_to_stop(Geofence(-50.0, 50.0, -50.0, 50.0, 0.3, 2.7))
+    assert free < 50
+    assert near <= free

@@ -240,9 +240,12 @@ class Pipeline:
                 if held is None:
                     setpoint = shaped.v_ned_m_s
                 else:  # the shaper lagged behind a falling braking curve: the curve wins, the shaper goes on from it
-                    setpoint = held
+                    # keep the shaper's braking, drop only an acceleration that would push on past the curve
                     a = shaped.a_ned_m_s2
-                    self.shaper.reset(held, np.where(held == shaped.v_ned_m_s, a, 0.0))
+                    a = np.where(held < shaped.v_ned_m_s, np.minimum(a, 0.0), a)
+                    a = np.where(held > shaped.v_ned_m_s, np.maximum(a, 0.0), a)
+                    self.shaper.reset(held, a)
+                    setpoint = held
                     reasons |= {SafetyReason.GEOFENCE_BRAKE}
                 self.counters.safety_interventions += bool(reasons)
         lost_for = t_s - self._t_lost_s if mode is Mode.LOST else None

@@ -170,7 +170,7 @@ START = cmd(id="c1", command="start")
 
 
 def answer(desk: CommandDesk, payload: bytes = START, retained: bool = False) -> tuple[str | None, str | None]:
-    return asyncio.run(asyncio.wait_for(desk.answer(payload, retained), 5.0))
+    return asyncio.run(asyncio.wait_for(desk.answer(payload, retained), 1.0))  # the desk's own timeouts are shorter
 
 
 def test_the_desk_acks_each_outcome_with_the_id_and_one_error_line(caplog: pytest.LogCaptureFixture) -> None:
@@ -193,7 +193,7 @@ def test_the_desk_acks_each_outcome_with_the_id_and_one_error_line(caplog: pytes
         raise CommandError("rejected here", c.id)
 
     async def hang(c: Command) -> None:
-        await asyncio.sleep(10.0)
+        await asyncio.sleep(3.0)
 
     def crash(c: Command) -> None:
         raise RuntimeError("bug")
@@ -206,7 +206,8 @@ def test_the_desk_acks_each_outcome_with_the_id_and_one_error_line(caplog: pytes
     assert answer(CommandDesk(hang, timeout_s=0.05)) == ("c1", "the vehicle did not answer within 0.05 s")
     with caplog.at_level(logging.ERROR, logger="svt.commands"):
         assert answer(CommandDesk(crash)) == ("c1", "internal error: RuntimeError")
-    assert "command handler failed" in caplog.text
+    (failed,) = [r for r in caplog.records if r.name == "svt.commands"]
+    assert failed.getMessage() == f"command handler failed on {Command('c1', CommandKind.START)}"
     assert answer(CommandDesk(None)) == ("c1", "this vehicle has no command handler")
     seen.clear()
     assert answer(CommandDesk(accept), retained=True) == (
@@ -224,3 +225,15 @@ def test_the_desk_acks_each_outcome_with_the_id_and_one_error_line(caplog: pytes
     assert seen == [], "a rejected command reached the handler"
     assert json.loads(CommandDesk(accept).ack("c1", "why")) == {"id": "c1", "ok": False, "error": "why"}
     assert CommandDesk(accept).ack("c1", None) == b'{"id":"c1","ok":true,"error":null}'
+
+
+def test_an_unknown_field_is_reported_before_a_bad_command() -> None:
+    """GIVEN a command with both an unknown field and an unknown command name
+    WHEN it is validated
+    THEN the ack names the unknown field (the shape of the message first, then what it asks for), whatever the
+    order of the fields."""
+    for doc in ({"id": "a", "command": "fly", "x": 1}, {"x": 1, "id": "a", "command": "fly"}):
+        with pytest.raises(CommandError) as e:
+            parse_command(json.dumps(doc))
+        assert e.value.message == "x: unknown field (known: id, command, params)"
+        assert e.value.command_id == "a"

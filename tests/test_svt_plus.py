@@ -19,6 +19,7 @@ FENCE = Geofence()
 P_PURSUER = np.array([0.5, 0.0, -1.5])
 AT_REST = PursuerState(0.0, P_PURSUER, np.zeros(3), 0.0, 0.0, 0.0)
 PARAMS = TrackerParams(kind="svt-plus", vmax_axis_m_s=3.0)
+CALM = TargetModelParams(a_max_m_s2=(0.5, 0.5, 0.5))  # a target known to accelerate little: a narrow prediction
 
 
 def est(p, v=(0.0, 0.0, 0.0), a=(0.0, 0.0, 0.0), t: float = 0.0, sigma: float = 0.01) -> TargetEstimate:
@@ -27,9 +28,10 @@ def est(p, v=(0.0, 0.0, 0.0), a=(0.0, 0.0, 0.0), t: float = 0.0, sigma: float = 
 
 
 def decide(e: TargetEstimate, pursuer: PursuerState = AT_REST, **kw):
-    tm = kw.pop("target_model", TargetModelParams())
+    tm = kw.pop("target_model", CALM)
     fence = kw.pop("geofence", FENCE)
-    return decide_recovery(e, pursuer, PARAMS, tm, CAM, fence, 0.0, SvtPlusParams(), **kw)
+    plus = kw.pop("plus", SvtPlusParams())
+    return decide_recovery(e, pursuer, PARAMS, tm, CAM, fence, 0.0, plus, **kw)
 
 
 def test_a_target_leaving_sideways_is_followed_on_the_prediction():
@@ -39,6 +41,20 @@ def test_a_target_leaving_sideways_is_followed_on_the_prediction():
     assert math.isinf(d.t_hold_s)
     assert math.isfinite(d.t_predict_s) and d.t_predict_s < 1.5
     assert d.action is Action.PREDICT and not d.unrecoverable
+
+
+def test_a_return_by_itself_counts_only_once_the_predictions_spread_is_in_view():
+    """GIVEN the same exit by a target that may accelerate at 2 m/s^2 (its prediction spreads 1.15 t^2 / 2 per axis)
+    WHEN SVT+ decides
+    THEN following the prediction would bring its mean back into view, but never its one-sigma box within t_R: no
+    return by itself is counted, and it recovers; counting the mean alone (return_sigma 0) it would fly on."""
+    e = est([1.5, 0.8, -1.5], v=[0.0, 1.5, 0.0])
+    wide = TargetModelParams()
+    d = decide(e, target_model=wide)
+    assert math.isinf(d.t_predict_s) and math.isinf(d.t_hold_s)
+    assert d.action is Action.RECOVER
+    mean_only = decide(e, target_model=wide, plus=SvtPlusParams(return_sigma=0.0))
+    assert mean_only.action is Action.PREDICT and math.isfinite(mean_only.t_predict_s)
 
 
 def test_a_target_coming_back_by_itself_is_waited_for():
@@ -61,13 +77,17 @@ def test_after_a_failed_prediction_a_target_that_stays_away_is_recovered_from_a_
     assert d.plan.box.contains(np.array([1.5, 1.2, -1.5]))
 
 
-def test_with_nothing_predicted_to_work_it_holds_first():
+def test_with_nothing_predicted_to_work_it_recovers_at_once_and_says_so():
     # GIVEN a target leaving fast where no pose within reach sees the likely box (a fence 0.5 m wide)
     fence = Geofence(0.2, 0.7, -0.25, 0.25, 1.2, 1.8)
     d = decide(est([1.5, 1.5, -1.5], v=[0.0, 2.0, 0.0]), geofence=fence)
-    # THEN no option is predicted to recover it: hold, the Baseline's choice, and nothing unrecoverable is flown
+    # THEN no option is predicted to recover it: recover (SVT's choice: it sees more of where the target can be),
+    # reported as unrecoverable
     assert math.isinf(d.t_hold_s) and math.isinf(d.t_predict_s) and math.isinf(d.t_recover_s)
-    assert d.action is Action.HOLD and not d.unrecoverable
+    assert d.action is Action.RECOVER and d.unrecoverable
+    # and where recovering is not allowed (an ablation), it holds
+    held = decide(est([1.5, 1.5, -1.5], v=[0.0, 2.0, 0.0]), geofence=fence, allow=frozenset({Action.HOLD}))
+    assert held.action is Action.HOLD and not held.unrecoverable
 
 
 def test_an_unrecoverable_recovery_pose_is_reported_never_flown_silently():
@@ -86,10 +106,11 @@ def test_the_decision_is_never_predicted_worse_than_holding(seed: int):
     pursuer = PursuerState(0.0, P_PURSUER, rng.uniform(-1.0, 1.0, 3), 0.0, 0.0, 0.0)
     d = decide(est(p, v, a), pursuer)
     chosen = {Action.PREDICT: d.t_predict_s, Action.HOLD: d.t_hold_s, Action.RECOVER: d.t_recover_s}[d.action]
-    if math.isfinite(d.t_hold_s):
-        assert chosen <= d.t_hold_s
-    if d.action is not Action.HOLD:
+    assert chosen <= d.t_hold_s
+    if d.action is Action.PREDICT:
         assert chosen < d.t_hold_s  # only strictly better than holding
+    if d.action is Action.RECOVER:  # strictly better, or nothing at all brings it back within t_R
+        assert chosen < d.t_hold_s or (math.isinf(d.t_predict_s) and math.isinf(d.t_hold_s))
 
 
 def test_the_likely_box_is_smaller_than_the_worst_case_box_for_a_well_known_target():
@@ -106,8 +127,8 @@ def test_the_likely_box_is_smaller_than_the_worst_case_box_for_a_well_known_targ
 # --- the mode machine ---------------------------------------------------------------------------------------------
 
 
-def _tracker(fence: Geofence = FENCE) -> SvtPlusTracker:
-    return SvtPlusTracker(PARAMS, TargetModelParams(), CAM, fence)
+def _tracker(fence: Geofence = FENCE, plus: SvtPlusParams | None = None) -> SvtPlusTracker:
+    return SvtPlusTracker(PARAMS, CALM, CAM, fence, plus=plus)
 
 
 def _see(tr: SvtPlusTracker, t: float, e: TargetEstimate):
@@ -150,7 +171,10 @@ def test_a_prediction_that_does_not_come_true_is_not_trusted_again():
     assert Action.PREDICT not in tr._allow
 
 
-def test_a_hold_for_want_of_anything_better_ends_in_a_reported_recovery():
+def test_with_nothing_better_a_loss_ends_in_a_reported_recovery_at_once():
+    """GIVEN a target lost where no option is predicted to bring it back within t_R (a fence 0.5 m wide)
+    WHEN the loss is detected
+    THEN SVT+ flies to the recovery pose at once, inside the fence, and counts it as unrecoverable (not silent)."""
     fence = Geofence(0.2, 0.7, -0.25, 0.25, 1.2, 1.8)
     tr = _tracker(fence)
     _see(tr, 0.0, est([1.5, 0.0, -1.5]))
@@ -158,17 +182,14 @@ def test_a_hold_for_want_of_anything_better_ends_in_a_reported_recovery():
     for t in (0.02, 0.06):
         tr.notify_frame(t, False)
         out = tr.update(t, AT_REST, e)
-    assert out.mode is Mode.HOLD and np.all(out.v_cmd_ned_m_s == 0)
-    t = 0.06 + tr.tm.t_recovery_s + tr.plus.grace_s + 0.02
-    tr.notify_frame(t, False)
-    out = tr.update(t, AT_REST, est([1.5, 1.5, -1.5], v=[0.0, 2.0, 0.0], t=t))
     assert out.mode is Mode.RECOVERY and out.recovery is not None
     assert out.recovery.recoverable is False and tr.unrecoverable == 1  # reported, not silent
     assert fence.contains(out.recovery.pose_ned_m)
 
 
-def test_svt_plus_flies_the_lead_law_faster_along_the_axis():
-    tr = _tracker()
-    assert tr.p.law == "lead" and tr.p.vmax_axis_m_s >= SvtPlusParams().approach_v_max_m_s
+def test_svt_plus_flies_the_lead_law_and_keeps_its_approach_speed():
+    tr = _tracker(plus=SvtPlusParams(approach_v_max_m_s=2.5))
+    assert tr.p.law == "lead" and tr.p.vmax_axis_m_s == 3.0  # PARAMS' own is higher
     tr.set_params(replace(PARAMS, vmax_axis_m_s=1.0))  # a `set` command keeps the approach speed
-    assert tr.p.vmax_axis_m_s >= SvtPlusParams().approach_v_max_m_s
+    assert tr.p.vmax_axis_m_s == 2.5
+    assert _tracker().plus.approach_v_max_m_s == 1.0  # by default SVT's own vmax (docs/svt-plus.md)

@@ -14,17 +14,20 @@ the image (margin `image_margin_px`), over the horizon t_R:
   pursuer's shortest time to the pose (Definition 1 (2)); a pose that does not bring that whole box into view or
   cannot be reached within t_R is not counted as recovering (time infinite) and is reported (`unrecoverable`).
 
+A return by itself (HOLD, PREDICT) counts only once the predicted position's `return_sigma` box (its propagated
+standard deviation, per axis) is wholly in the image, not just its mean: the camera has just lost the target, so a
+mean at the image's edge is no promise.
+
 The rule: take the smallest predicted time; on ties prefer HOLD, then PREDICT. RECOVER and PREDICT are chosen only
-when strictly sooner than holding: never worse than holding on
-the prediction. When no option brings the target back within t_R, hold (the Baseline's choice) for t_R; if the
-target is still not back, recover to the likely box (SVT's behaviour: that sees more of where the target can be
-than staying does), and report the pose as unrecoverable when it is one (`RecoveryDecision.unrecoverable`, the
-record's `recoverable` field and the `unrecoverable_recoveries` counter): it is never flown silently.
-A PREDICT or HOLD that runs past its predicted time by `grace_s` (a HOLD for want of anything better: t_R) without
-a detection decides again on the newer prediction, without the option that failed and without PREDICT (a
-prediction that failed once is not trusted again in this loss), so a loss ends in RECOVERY / SEARCH / LOST as
-SVT's does. A detection returns to VISUAL as in SVT. The visual law's speed
-limit along the camera axis is raised to `approach_v_max_m_s`, so that the pursuer gets back to the offset.
+when strictly sooner than holding: never worse than holding on the prediction. When no option brings the target
+back within t_R, recover to the likely box at once (SVT's behaviour: that sees more of where the target can be than
+staying does), and report the pose as unrecoverable when it is one (`RecoveryDecision.unrecoverable`, the record's
+`recoverable` field and the `unrecoverable_recoveries` counter): it is never flown silently.
+A PREDICT or HOLD that runs past its predicted time by `grace_s` without a detection decides again on the newer
+prediction, without the option that failed and without PREDICT (a prediction that failed once is not trusted again
+in this loss), so a loss ends in RECOVERY / SEARCH / LOST as SVT's does. A detection returns to VISUAL as in SVT.
+The visual law's speed limit along the camera axis is at least `approach_v_max_m_s` (by default SVT's own 1 m/s:
+docs/svt-plus.md says why).
 
 Pure: time, pursuer state and the estimate are passed in.
 """
@@ -60,6 +63,9 @@ class Action(enum.Enum):
 @dataclass(frozen=True)
 class SvtPlusParams:
     likely_sigma: float = 2.0  # the likely reach set: the predicted path +- this many standard deviations
+    return_sigma: float = (
+        1.0  # a return by itself counts once the prediction +- this many standard deviations is in view
+    )
     maneuver_tau_s: float = 1.0  # the Singer model's acceleration correlation time (as the filter's)
     # The target's maximum acceleration as SVT+ models it (the filter's process noise, the loss test's and the reach
     # sets' bound): the reference trajectories reach 3.9-4.3 m/s^2 at x3, beyond the paper's bound of 2 m/s^2.
@@ -72,14 +78,16 @@ class SvtPlusParams:
     v_max_down_m_s: float = 1.0
     step_s: float = 0.05  # time step of the predictions
     grace_s: float = 0.3  # a PREDICT / HOLD this long past its predicted time without a detection decides again
-    # The visual law's speed limit along the camera axis (the paper's vmax), raised so that the approach back to the
-    # offset after a loss does not ratchet backwards; the safety filter's limits still apply.
-    approach_v_max_m_s: float = 3.0
+    # The visual law's least speed limit along the camera axis (the paper's vmax). Raised to 3 m/s, the approach back
+    # after a loss no longer ratchets backwards, but under the geofence's blackout budget it lost more than it gained
+    # (docs/svt-plus.md); the safety filter's limits apply either way.
+    approach_v_max_m_s: float = 1.0
 
     def __post_init__(self) -> None:
-        for name in ("likely_sigma", "maneuver_tau_s", "step_s", "grace_s", "approach_v_max_m_s", "target_a_max_m_s2"):
+        names = ("likely_sigma", "return_sigma", "maneuver_tau_s", "step_s", "grace_s", "approach_v_max_m_s")
+        for name in (*names, "target_a_max_m_s2"):
             v = getattr(self, name)
-            if not (math.isfinite(v) and v >= 0 and (v > 0 or name in ("likely_sigma", "grace_s"))):
+            if not (math.isfinite(v) and v >= 0 and (v > 0 or name in ("likely_sigma", "return_sigma", "grace_s"))):
                 raise ValueError(f"svt-plus {name} must be a number > 0, got {v}")
 
 
@@ -116,20 +124,43 @@ def _in_view(
     return x0 <= qx / qz <= x1 and y0 <= qy / qz <= y1
 
 
-def likely_box(est: TargetEstimate, target: TargetModelParams, tau_m: float, n_sigma: float, step_s: float) -> ReachBox:
-    """The hull of the predicted path over [0, t_R], widened by n_sigma of the position's propagated uncertainty
-    (the covariance at the estimate plus the Singer acceleration's spread, a_max / sqrt(3) per axis, integrated
-    twice), clipped to where the target can be."""
-    T = target.t_recovery_s
-    times = np.arange(0.0, T + 1e-9, step_s)
-    path = _target_path(est, tau_m, times)
+def _sigma(est: TargetEstimate, target: TargetModelParams, times: F64) -> F64:
+    """One standard deviation of the predicted position at `times` after the estimate, per axis: the covariance at
+    the estimate plus the Singer acceleration's spread, a_max / sqrt(3) per axis, integrated twice."""
     sig_p = np.sqrt(np.clip(np.diag(est.P)[:3], 0.0, None))
     sig_v = np.sqrt(np.clip(np.diag(est.P)[3:6], 0.0, None))
     sig_a = np.asarray(target.a_max_m_s2, dtype=float) / math.sqrt(3.0)
     if est.P_a is not None:
         sig_a = np.maximum(sig_a, np.sqrt(np.clip(np.diag(est.P_a), 0.0, None)))
     t = times[:, None]
-    spread = n_sigma * (sig_p + sig_v * t + 0.5 * sig_a * t * t)
+    return np.asarray(sig_p + sig_v * t + 0.5 * sig_a * t * t, dtype=np.float64)
+
+
+def _box_in_view(
+    camera: CameraModel,
+    bounds: tuple[float, float, float, float],
+    R_ned_body: F64,
+    centre: F64,
+    half: F64,
+    p_pursuer: Sequence[float],
+) -> bool:
+    """All eight corners of the box centre +- half are in the image (a box in front of the camera is in view if its
+    corners are: the view is convex)."""
+    return all(
+        _in_view(camera, bounds, R_ned_body, (centre + half * np.array(s)).tolist(), p_pursuer) for s in _CORNERS
+    )
+
+
+_CORNERS = [(sx, sy, sz) for sx in (-1.0, 1.0) for sy in (-1.0, 1.0) for sz in (-1.0, 1.0)]
+
+
+def likely_box(est: TargetEstimate, target: TargetModelParams, tau_m: float, n_sigma: float, step_s: float) -> ReachBox:
+    """The hull of the predicted path over [0, t_R], widened by n_sigma of the position's propagated uncertainty
+    (`_sigma`), clipped to where the target can be."""
+    T = target.t_recovery_s
+    times = np.arange(0.0, T + 1e-9, step_s)
+    path = _target_path(est, tau_m, times)
+    spread = n_sigma * _sigma(est, target, times)
     lo, hi = (path - spread).min(axis=0), (path + spread).max(axis=0)
     box = ReachBox(lo, hi, T)
     if target.arena is not None:
@@ -163,12 +194,13 @@ def decide_recovery(
     axis = [math.cos(yaw_rad), math.sin(yaw_rad), 0.0]
     lo_f = np.array(geofence.lo_ned_m) + FENCE_MARGIN_M
     hi_f = np.array(geofence.hi_ned_m) - FENCE_MARGIN_M
+    half = plus.return_sigma * _sigma(est, target, times)  # a return by itself: this box wholly in view
 
     # HOLD: the vehicle stops from its velocity (first-order loop: it travels v tau more)
     p_hold = floats3(np.clip(pursuer.p_ned_m + pursuer.v_ned_m_s * params.lead_tau_s, lo_f, hi_f))
     t_hold = math.inf
     for i in range(n):
-        if _in_view(camera, bounds, R_nb, path[i].tolist(), p_hold):
+        if _box_in_view(camera, bounds, R_nb, path[i], half[i], p_hold):
             t_hold = float(times[i])
             break
 
@@ -201,7 +233,7 @@ def decide_recovery(
         u[2] = min(max(u[2], -plus.v_max_up_m_s), plus.v_max_down_m_s)
         v = [v[j] + (u[j] - v[j]) * dt / tau for j in range(3)]
         p = [min(max(p[j] + v[j] * dt, float(lo_f[j])), float(hi_f[j])) for j in range(3)]
-        if _in_view(camera, bounds, R_nb, pt, p):
+        if _box_in_view(camera, bounds, R_nb, path[i], half[i], p):
             t_pred = ti
             break
 
@@ -230,8 +262,8 @@ def decide_recovery(
     if Action.RECOVER in allow:
         options.append((t_rec, 2, Action.RECOVER))
     finite = [o for o in options if math.isfinite(o[0])]
-    # nothing predicted to bring it back within t_R: hold (the Baseline's choice) while that is still allowed
-    fallback = Action.HOLD if Action.HOLD in allow else Action.RECOVER
+    # nothing predicted to bring it back within t_R: recover (SVT's choice), hold only if recovering is not allowed
+    fallback = Action.RECOVER if Action.RECOVER in allow else Action.HOLD
     action = min(finite)[2] if finite else fallback
     return RecoveryDecision(
         action=action,
@@ -322,7 +354,7 @@ class SvtPlusTracker(Tracker):
             return
         self._plan = None
         t_back = d.t_predict_s if d.action is Action.PREDICT else d.t_hold_s
-        if not math.isfinite(t_back):  # a hold for want of anything better lasts t_R
+        if not math.isfinite(t_back):  # a hold for want of anything better (RECOVER not allowed) lasts t_R
             t_back = self.tm.t_recovery_s
         self._deadline_s = t_s + t_back + self.plus.grace_s
         self._enter(Mode.PREDICT if d.action is Action.PREDICT else Mode.HOLD, t_s)

@@ -10,6 +10,7 @@ import numpy as np
 import pytest
 
 from companion.core.geometry import default_camera
+from companion.core.lead import ESTIMATE_LAG_S
 from companion.core.params import Geofence, TargetModelParams, TrackerParams
 from companion.core.svt_plus import Action, SvtPlusParams, SvtPlusTracker, decide_recovery, likely_box
 from companion.core.types import Mode, PursuerState, SwitchReason, TargetEstimate
@@ -63,6 +64,21 @@ def test_a_target_coming_back_by_itself_is_waited_for():
     # THEN it is back in view soonest if the pursuer stays: hold (the tie goes to holding)
     assert math.isfinite(d.t_hold_s) and d.t_hold_s <= d.t_predict_s
     assert d.action is Action.HOLD
+
+
+def test_holding_counts_on_the_brake_not_on_a_jump_to_the_stopping_point():
+    """GIVEN the target at rest 0.11 m right of the image's edge (1 m ahead) and the pursuer moving right at 1 m/s
+    WHEN SVT+ predicts a hold
+    THEN the target comes back only once the braking pursuer (a first-order loop, tau = 0.32 s: it goes
+    v tau (1 - e^(-t/tau))) has moved those 0.11 m, not at once; a pursuer at rest never sees it again."""
+    tau = PARAMS.lead_tau_s - ESTIMATE_LAG_S
+    edge = CAM.normalized_bounds(PARAMS.image_margin_px)[1]  # the right edge, at 1 m depth
+    gap = 0.80 - edge
+    moving = PursuerState(0.0, P_PURSUER, np.array([0.0, 1.0, 0.0]), 0.0, 0.0, 0.0)
+    d = decide(est([1.5, 0.80, -1.5]), moving)
+    assert math.isfinite(d.t_hold_s)
+    assert d.t_hold_s >= -tau * math.log(1.0 - gap / (1.0 * tau))  # 0.14 s
+    assert math.isinf(decide(est([1.5, 0.80, -1.5]), AT_REST).t_hold_s)
 
 
 def test_after_a_failed_prediction_a_target_that_stays_away_is_recovered_from_a_pose_that_sees_it():

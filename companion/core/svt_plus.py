@@ -7,7 +7,8 @@ the image (margin `image_margin_px`), over the horizon t_R:
 
 - PREDICT, fly on the prediction: the visual law keeps following the filter's prediction (its acceleration decaying
   as the Singer model says); the pursuer is modelled as the same first-order velocity loop the lead law assumes.
-- HOLD: stop where it is (the Baseline's choice); the target may come back by itself (a turn at the edge of view).
+- HOLD: stop (the Baseline's choice); the target may come back by itself (a turn at the edge of view). The pursuer
+  brakes as the same first-order loop.
 - RECOVER: fly to the pose from which the *likely* part of the reach set is in view: the predicted path over
   [0, t_R] widened by `likely_sigma` standard deviations of the propagated covariance, instead of the whole
   worst-case box (which in a room is wider than the room and puts every pose on the fence). Its time is the
@@ -196,19 +197,21 @@ def decide_recovery(
     hi_f = np.array(geofence.hi_ned_m) - FENCE_MARGIN_M
     half = plus.return_sigma * _sigma(est, target, times)  # a return by itself: this box wholly in view
 
-    # HOLD: the vehicle stops from its velocity (first-order loop: it travels v tau more)
-    p_hold = floats3(np.clip(pursuer.p_ned_m + pursuer.v_ned_m_s * params.lead_tau_s, lo_f, hi_f))
+    tau = max(params.lead_tau_s - ESTIMATE_LAG_S, dt)  # the vehicle's own velocity response
+    p0, v0 = np.asarray(pursuer.p_ned_m, dtype=float), np.asarray(pursuer.v_ned_m_s, dtype=float)
+
+    # HOLD: the vehicle brakes from its velocity as a first-order loop: at time t it has gone v tau (1 - e^(-t/tau))
     t_hold = math.inf
     for i in range(n):
-        if _box_in_view(camera, bounds, R_nb, path[i], half[i], p_hold):
+        p_hold = np.clip(p0 + v0 * tau * (1.0 - math.exp(-float(times[i]) / tau)), lo_f, hi_f)
+        if _box_in_view(camera, bounds, R_nb, path[i], half[i], floats3(p_hold)):
             t_hold = float(times[i])
             break
 
     # PREDICT: the visual law on the prediction, the pursuer as the lead law's first-order loop
     t_pred = math.inf
-    p = floats3(pursuer.p_ned_m)
-    v = floats3(pursuer.v_ned_m_s)
-    tau = max(params.lead_tau_s - ESTIMATE_LAG_S, dt)  # the vehicle's own response
+    p = floats3(p0)
+    v = floats3(v0)
     k, off, vmax = params.gain_1_s, params.offset_m, params.vmax_axis_m_s
     a_est = np.zeros(3) if est.a_ned_m_s2 is None else np.asarray(est.a_ned_m_s2, dtype=float)
     for i in range(n):

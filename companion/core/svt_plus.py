@@ -64,9 +64,7 @@ class Action(enum.Enum):
 @dataclass(frozen=True)
 class SvtPlusParams:
     likely_sigma: float = 2.0  # the likely reach set: the predicted path +- this many standard deviations
-    return_sigma: float = (
-        1.0  # a return by itself counts once the prediction +- this many standard deviations is in view
-    )
+    return_sigma: float = 1.0  # a return by itself counts once the prediction +- this many sigma is in view
     maneuver_tau_s: float = 1.0  # the Singer model's acceleration correlation time (as the filter's)
     # The target's maximum acceleration as SVT+ models it (the filter's process noise, the loss test's and the reach
     # sets' bound): the reference trajectories reach 3.9-4.3 m/s^2 at x3, beyond the paper's bound of 2 m/s^2.

@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from companion.core.params import Geofence, SafetyParams
-from companion.core.safety import SafetyFilter, SafetyReason
+from companion.core.safety import SafetyFilter, SafetyOutput, SafetyReason
 from companion.core.types import PursuerState
 
 PARAMS = SafetyParams()  # fence N [-2.5, 2.5], E [-2.4, 2.4], altitude [0.3, 2.7]; 3 / 1.5 up / 1.0 down m/s
@@ -163,3 +163,29 @@ def test_a_command_exactly_on_the_braking_curve_passes_unchanged(sign: float) ->
     out = sf.apply(1.0, np.array([v, 0.0, 0.0]), at((p, 0.0, -1.5)))
     assert out.v_ned_m_s[0] == v
     assert out.reasons == frozenset()
+
+
+def test_the_output_carries_each_walls_braking_curve_per_axis() -> None:
+    """GIVEN the pursuer at rest at a different distance from each of the six walls (N 3.5 / 1.5 m, E 1.9 / 2.9 m,
+    down 1.5 / 0.9 m), and then 0.1 m past the north wall
+    WHEN the filter runs
+    THEN the output's range on each axis is the braking curve of that axis's walls, and outside it is only the way
+    back in."""
+    sf = SafetyFilter(PARAMS)
+    out = sf.apply(1.0, np.zeros(3), at((1.0, -0.5, -1.2)))
+    assert out.hi_m_s == pytest.approx(tuple(sf.v_allow_m_s(d) for d in (1.5, 2.9, 0.9)), abs=1e-12)
+    assert out.lo_m_s == pytest.approx(tuple(-sf.v_allow_m_s(d) for d in (3.5, 1.9, 1.5)), abs=1e-12)
+    past = sf.apply(1.0, np.zeros(3), at((2.6, -0.5, -1.2)))
+    assert (past.lo_m_s[0], past.hi_m_s[0]) == (-PARAMS.return_speed_m_s, 0.0)
+
+
+def test_bound_clamps_each_axis_into_its_range_and_leaves_a_velocity_inside_alone() -> None:
+    """GIVEN an output with a different range on each axis
+    WHEN a velocity inside (also exactly on a limit), or out of range on one axis only, is bounded
+    THEN inside gives None (nothing to change), and out of range is clamped on that axis alone, from above or below."""
+    out = SafetyOutput(np.zeros(3), frozenset(), (-1.0, -2.0, -0.5), (1.5, 0.5, 0.25))
+    assert out.bound(np.array([-1.0, 0.5, 0.0])) is None  # exactly on two limits
+    assert out.bound(np.array([1.5, -2.0, 0.25])) is None
+    np.testing.assert_array_equal(out.bound(np.array([0.0, 0.9, 0.0])), [0.0, 0.5, 0.0])
+    np.testing.assert_array_equal(out.bound(np.array([0.0, -2.5, 0.0])), [0.0, -2.0, 0.0])
+    np.testing.assert_array_equal(out.bound(np.array([-3.0, 0.0, 0.0])), [-1.0, 0.0, 0.0])

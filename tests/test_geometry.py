@@ -8,7 +8,15 @@ from dataclasses import replace
 import numpy as np
 import pytest
 
-from companion.core.geometry import R_BODY_FROM_CAM_FORWARD, Pose, default_camera, floats3, rot_ned_from_body, rot_y
+from companion.core.geometry import (
+    R_BODY_FROM_CAM_FORWARD,
+    Pose,
+    default_camera,
+    floats3,
+    rot_ned_from_body,
+    rot_x,
+    rot_y,
+)
 
 TILTED = replace(
     default_camera(),
@@ -51,3 +59,46 @@ def test_floats3_takes_3_vectors_and_refuses_anything_else() -> None:
     assert floats3(np.array([[1.0], [2.0], [3.0]])) == [1.0, 2.0, 3.0]
     with pytest.raises(ValueError):
         floats3(np.zeros(4))
+
+
+# Points spread over the image and beyond its corners, in front of the camera (camera frame: z forward).
+_RAYS = np.array([[x, y, 1.0] for x in (-0.9, -0.4, 0.0, 0.3, 0.8) for y in (-0.7, -0.2, 0.0, 0.5)]) * 2.0
+
+
+@pytest.mark.parametrize(
+    "dist",
+    [(-0.28, 0.09, 0.001, -0.0007, -0.015), (0.12, -0.05, 0.0, 0.002, 0.01), (0.0, 0.0, 0.0005, 0.0, 0.0)],
+)
+def test_plumb_bob_projection_is_opencvs(dist: tuple[float, ...]) -> None:
+    """GIVEN a camera with radial and tangential (plumb_bob) distortion
+    WHEN points are projected
+    THEN the pixels are OpenCV's projectPoints' for the same K and coefficients."""
+    import cv2
+
+    cam = replace(default_camera(), dist=dist)
+    uv, front = cam.project_cam(_RAYS)
+    ref, _ = cv2.projectPoints(_RAYS, np.zeros(3), np.zeros(3), cam.K, np.asarray(dist))
+    assert front.all()
+    np.testing.assert_allclose(uv, ref.reshape(-1, 2), atol=1e-6)
+
+
+def test_fisheye_projection_is_opencvs() -> None:
+    """GIVEN a camera with the fisheye (equidistant) model
+    WHEN points are projected, the optical axis among them
+    THEN the pixels are OpenCV's fisheye.projectPoints' for the same K and k1..k4."""
+    import cv2
+
+    dist = (0.05, -0.01, 0.003, -0.0008)
+    cam = replace(default_camera(), dist=dist, distortion_model="fisheye")
+    uv, _ = cam.project_cam(_RAYS)
+    ref, _ = cv2.fisheye.projectPoints(_RAYS.reshape(-1, 1, 3), np.zeros(3), np.zeros(3), cam.K, np.asarray(dist))
+    np.testing.assert_allclose(uv, ref.reshape(-1, 2), atol=1e-6)
+
+
+def test_rot_x_is_a_right_handed_roll() -> None:
+    """GIVEN a roll of +30 deg WHEN body vectors are rotated THEN y turns towards +z (right-handed, as rot_y and
+    rot_z), and the roll alone is what rot_ned_from_body gives for roll only."""
+    a = math.radians(30.0)
+    np.testing.assert_allclose(rot_x(a) @ [0.0, 1.0, 0.0], [0.0, math.cos(a), math.sin(a)], atol=1e-12)
+    np.testing.assert_allclose(rot_x(a) @ [1.0, 0.0, 0.0], [1.0, 0.0, 0.0], atol=1e-12)
+    np.testing.assert_allclose(rot_ned_from_body(a, 0.0, 0.0), rot_x(a), atol=1e-12)

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+import re
 from dataclasses import replace
 
 import numpy as np
@@ -10,6 +11,7 @@ import pytest
 
 from companion.core.geometry import (
     R_BODY_FROM_CAM_FORWARD,
+    DistortionModel,
     Pose,
     default_camera,
     floats3,
@@ -102,3 +104,47 @@ def test_rot_x_is_a_right_handed_roll() -> None:
     np.testing.assert_allclose(rot_x(a) @ [0.0, 1.0, 0.0], [0.0, math.cos(a), math.sin(a)], atol=1e-12)
     np.testing.assert_allclose(rot_x(a) @ [1.0, 0.0, 0.0], [1.0, 0.0, 0.0], atol=1e-12)
     np.testing.assert_allclose(rot_ned_from_body(a, 0.0, 0.0), rot_x(a), atol=1e-12)
+
+
+def test_the_normalized_bounds_are_the_image_rectangle_shrunk_by_the_margin() -> None:
+    """GIVEN an off-centre principal point and a 20 px margin
+    WHEN the image rectangle is taken in normalized coordinates
+    THEN a ray through each bound lands exactly 20 px inside the matching edge."""
+    cam = replace(default_camera(), cx_px=300.0, cy_px=250.0)
+    x0, x1, y0, y1 = cam.normalized_bounds(20.0)
+    uv, _ = cam.project_cam(np.array([[x0, y0, 1.0], [x1, y1, 1.0]]))
+    np.testing.assert_allclose(uv, [[20.0, 20.0], [cam.width_px - 1 - 20.0, cam.height_px - 1 - 20.0]], atol=1e-9)
+
+
+def test_in_image_takes_the_margin_on_every_edge_inclusively() -> None:
+    """GIVEN a 10 px margin WHEN pixels exactly on it, and just beyond it, are tested on each of the four edges
+    THEN on it is in the image and beyond it is not."""
+    cam = default_camera()
+    w, h, m, e = cam.width_px - 1, cam.height_px - 1, 10.0, 1e-6
+    on = np.array([[m, 200.0], [w - m, 200.0], [300.0, m], [300.0, h - m]])
+    beyond = on + np.array([[-e, 0.0], [e, 0.0], [0.0, -e], [0.0, e]])
+    assert cam.in_image(on, m).tolist() == [True] * 4
+    assert cam.in_image(beyond, m).tolist() == [False] * 4
+
+
+@pytest.mark.parametrize(
+    ("kw", "message"),
+    [
+        ({"width_px": 0}, "camera resolution must be positive, got 0x480"),
+        ({"height_px": 0}, "camera resolution must be positive, got 640x0"),
+        ({"height_px": 1}, None),
+        ({"fx_px": 0.0}, "camera focal lengths must be positive"),
+        ({"fy_px": 0.0}, "camera focal lengths must be positive"),
+        ({"distortion_model": "fisheye"}, None),
+        ({"distortion_model": "rational"}, "unknown distortion model 'rational' (plumb_bob or fisheye)"),
+    ],
+)
+def test_a_camera_model_refuses_what_cannot_be_a_camera(kw: dict[str, object], message: str | None) -> None:
+    """GIVEN one intrinsic changed WHEN the camera model is made THEN a zero size or focal length, or an unknown
+    lens model, is refused with a message naming it; a 1 px high image and the fisheye model are accepted."""
+    if message is None:
+        cam = replace(default_camera(), **kw)  # type: ignore[arg-type]
+        assert isinstance(cam.distortion_model, DistortionModel)  # a name given as a string becomes the enum
+        return
+    with pytest.raises(ValueError, match=re.escape(message)):
+        replace(default_camera(), **kw)  # type: ignore[arg-type]

@@ -70,7 +70,8 @@ HOLD_REASONS = frozenset(
 )
 
 
-_FREE = (-math.inf, -math.inf, -math.inf), (math.inf, math.inf, math.inf)
+_NO_LOW: tuple[float, float, float] = (-math.inf, -math.inf, -math.inf)  # no wall known (a hold's output)
+_NO_HIGH: tuple[float, float, float] = (math.inf, math.inf, math.inf)
 
 
 @dataclass(frozen=True, slots=True)
@@ -78,8 +79,8 @@ class SafetyOutput:
     v_ned_m_s: F64
     reasons: frozenset[SafetyReason]  # empty when the command passed unchanged
     # Per axis, the velocity range the walls allow this tick: the braking curves (or the way back in, outside).
-    lo_m_s: tuple[float, float, float] = _FREE[0]
-    hi_m_s: tuple[float, float, float] = _FREE[1]
+    lo_m_s: tuple[float, float, float] = _NO_LOW
+    hi_m_s: tuple[float, float, float] = _NO_HIGH
 
     def bound(self, v_ned_m_s: F64) -> F64 | None:
         """`v_ned_m_s` clamped into the walls' range, or None if it is inside. The shaper runs after this filter

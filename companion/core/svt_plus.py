@@ -135,6 +135,9 @@ def _sigma(est: TargetEstimate, target: TargetModelParams, times: F64) -> F64:
     return np.asarray(sig_p + sig_v * t + 0.5 * sig_a * t * t, dtype=np.float64)
 
 
+_CORNERS = np.array([(sx, sy, sz) for sx in (-1.0, 1.0) for sy in (-1.0, 1.0) for sz in (-1.0, 1.0)])
+
+
 def _box_in_view(
     camera: CameraModel,
     bounds: tuple[float, float, float, float],
@@ -145,12 +148,7 @@ def _box_in_view(
 ) -> bool:
     """All eight corners of the box centre +- half are in the image (a box in front of the camera is in view if its
     corners are: the view is convex)."""
-    return all(
-        _in_view(camera, bounds, R_ned_body, (centre + half * np.array(s)).tolist(), p_pursuer) for s in _CORNERS
-    )
-
-
-_CORNERS = [(sx, sy, sz) for sx in (-1.0, 1.0) for sy in (-1.0, 1.0) for sz in (-1.0, 1.0)]
+    return all(_in_view(camera, bounds, R_ned_body, q.tolist(), p_pursuer) for q in centre + half * _CORNERS)
 
 
 def likely_box(est: TargetEstimate, target: TargetModelParams, tau_m: float, n_sigma: float, step_s: float) -> ReachBox:

@@ -190,7 +190,9 @@ def _human(s: dict[str, Any]) -> str:
     return (
         f"{s['scenario']} {s['tracker']} ({s['visual_law']} law) x{s['speed_scale']:g} seed {s['seed']} "
         f"({s['camera']} camera)\n"
-        f"  AE {f(s.get('ae_m'), '.3f')} m   FTV {100 * s['ftv']:.1f} %   tau_as {f(s.get('tau_as_s'), '.2f')} s   "
+        f"  AE {f(s.get('ae_m'), '.3f')} m (depth {f(s.get('ae_depth_m'), '.3f')}, "
+        f"across {f(s.get('ae_across_m'), '.3f')})"
+        f"   FTV {100 * s['ftv']:.1f} %   tau_as {f(s.get('tau_as_s'), '.2f')} s   "
         f"d_max {f(s.get('d_max_m'), '.2f')} m\n"
         f"  switches {s['switches']}   loss episodes {s['loss_episodes']}   geofence violations "
         f"{s['geofence_violations']}\n"

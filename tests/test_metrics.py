@@ -5,6 +5,7 @@ from __future__ import annotations
 import json
 import math
 from collections.abc import Callable, Sequence
+from dataclasses import replace
 
 import numpy as np
 import pytest
@@ -242,8 +243,32 @@ def test_vectorised_tracking_errors_equal_the_per_tick_definition() -> None:
     ticks[-1] = TickRecord(**{**{f: getattr(ticks[-1], f) for f in ticks[-1].__slots__}, "p_target_est_ned_m": NAN3})
     half = np.array([1.0, math.nan, -1.5])
     ticks.append(TickRecord(**{**{f: getattr(ticks[1], f) for f in ticks[1].__slots__}, "p_target_true_ned_m": half}))
-    got = _tracking_errors_m(ticks)
+    got = _tracking_errors_m(ticks)[0]
     want = np.array([tracking_error_m(tk) for tk in ticks])
     np.testing.assert_allclose(got, want, rtol=1e-12, equal_nan=True)
     assert math.isnan(got[6]) and math.isfinite(got[7])  # the estimate stands in for a partly NaN truth
-    assert _tracking_errors_m([]).shape == (0,)
+    assert all(x.shape == (0,) for x in _tracking_errors_m([]))
+
+
+def test_ae_splits_into_depth_along_the_offset_and_the_rest_across_it() -> None:
+    """GIVEN a pursuer 0.3 m too far back along its offset (north) and 0.4 m off to the side, half the time each,
+    with the offset turned east for the second flight
+    WHEN the metrics are computed
+    THEN the depth part is the mean error along the offset's direction, the across part the mean of the rest, and
+    each tick's error is their Pythagorean sum, whatever the offset's direction."""
+    for offset in (np.array([1.0, 0.0, 0.0]), np.array([0.0, 2.0, 0.0])):
+        u = offset / np.linalg.norm(offset)
+        side = np.cross(u, [0.0, 0.0, 1.0])
+        ticks = []
+        for i in range(10):
+            e = 0.3 * u if i < 5 else 0.4 * side
+            tk = tick(i * DT, Mode.VISUAL, offset=offset)
+            ticks.append(replace(tk, p_target_true_ned_m=tk.p_pursuer_ned_m + offset + e))
+        m = compute_metrics(ticks)
+        assert m.ae_depth_m == pytest.approx(0.15)
+        assert m.ae_across_m == pytest.approx(0.2)
+        assert m.ae_m == pytest.approx(0.35)
+    both = [tick(i * DT, Mode.VISUAL, err_m=0.4) for i in range(4)]
+    both = [replace(tk, p_target_true_ned_m=tk.p_target_true_ned_m + np.array([0.3, 0.0, 0.0])) for tk in both]
+    m = compute_metrics(both)
+    assert (m.ae_depth_m, m.ae_across_m, m.ae_m) == pytest.approx((0.3, 0.4, 0.5))

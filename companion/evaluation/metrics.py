@@ -49,6 +49,8 @@ class RunMetrics:
     duration_s: float
     n_ticks: int
     ae_m: float | None  # time mean of |e|, m
+    ae_depth_m: float | None  # time mean of |e| along the offset's direction (range kept wrong), m
+    ae_across_m: float | None  # ... across it (the target off the camera axis), m
     ftv: float | None  # fraction of frames with the target detected, 0..1
     frames: int
     frames_detected: int
@@ -91,17 +93,25 @@ def tracking_error_m(tick: TickRecord) -> float:
     return v if math.isfinite(v) else math.nan
 
 
-def _tracking_errors_m(ticks: Sequence[TickRecord]) -> F64:
-    """`tracking_error_m` of every tick, as one array operation (a per-tick loop costs milliseconds per run)."""
+def _tracking_errors_m(ticks: Sequence[TickRecord]) -> tuple[F64, F64, F64]:
+    """`tracking_error_m` of every tick, and its parts along the offset's direction (depth: the camera axis when the
+    pursuer faces the target) and across it, as array operations (a per-tick loop costs milliseconds per run)."""
 
     def stack(attr: str) -> F64:
         return np.array([getattr(tk, attr) for tk in ticks], dtype=np.float64).reshape(-1, 3)
 
     p_true, p_est = stack("p_target_true_ned_m"), stack("p_target_est_ned_m")
     p_t = np.where(np.all(np.isfinite(p_true), axis=1)[:, None], p_true, p_est)
-    v: F64 = np.linalg.norm(p_t - stack("p_pursuer_ned_m") - stack("offset_ned_m"), axis=1)
-    v[~np.isfinite(v)] = np.nan
-    return v
+    offset = stack("offset_ned_m")
+    e = p_t - stack("p_pursuer_ned_m") - offset
+    u = _units_or_north(offset)
+    along = np.sum(e * u, axis=1)
+    v: F64 = np.linalg.norm(e, axis=1)
+    across: F64 = np.linalg.norm(e - along[:, None] * u, axis=1)
+    depth: F64 = np.abs(along)
+    for x in (v, depth, across):
+        x[~np.isfinite(v)] = np.nan
+    return v, depth, across
 
 
 def fit_jump_envelope(v_prev: Sequence[float], v_next: Sequence[float]) -> tuple[float, float] | None:
@@ -128,13 +138,8 @@ def compute_metrics(ticks: Sequence[TickRecord], *, delta: float = 0.1, geofence
     t = np.array([tk.t_s for tk in ticks], dtype=np.float64)
     modes = [tk.mode for tk in ticks]
     w = _tick_weights(t)
-    v = _tracking_errors_m(ticks)
-
-    known = np.isfinite(v)
-    ae: float | None = None
-    if known.any():
-        wk = float(np.sum(w[known]))
-        ae = float(np.sum(w[known] * v[known]) / wk) if wk > 0 else float(np.mean(v[known]))
+    v, depth, across = _tracking_errors_m(ticks)
+    ae, ae_depth, ae_across = (_time_mean(w, x) for x in (v, depth, across))
     frames = sum(tk.frames for tk in ticks)
     frames_detected = sum(tk.frames_detected for tk in ticks)
     ftv = frames_detected / frames if frames > 0 else None
@@ -151,7 +156,7 @@ def compute_metrics(ticks: Sequence[TickRecord], *, delta: float = 0.1, geofence
     d_max = 0.0
     for start, end in episodes:
         stop = end if end is not None else _episode_stop(modes, start)
-        u = _unit_or_north(ticks[start].offset_ned_m)
+        u = _units_or_north(np.asarray(ticks[start].offset_ned_m, dtype=np.float64).reshape(1, 3))[0]
         x = np.array([float(np.dot(ticks[i].p_pursuer_ned_m, u)) for i in range(start, stop)])
         x = x[np.isfinite(x)]
         if x.size:
@@ -189,6 +194,8 @@ def compute_metrics(ticks: Sequence[TickRecord], *, delta: float = 0.1, geofence
         duration_s=float(t[-1] - t[0] + w[-1]) if n else 0.0,
         n_ticks=n,
         ae_m=ae,
+        ae_depth_m=ae_depth,
+        ae_across_m=ae_across,
         ftv=ftv,
         frames=frames,
         frames_detected=frames_detected,
@@ -245,12 +252,20 @@ def _episode_stop(modes: Sequence[Mode], start: int) -> int:
     return j
 
 
-def _unit_or_north(offset: F64) -> F64:
-    o = np.asarray(offset, dtype=np.float64)
-    norm = float(np.linalg.norm(o))
-    if not math.isfinite(norm) or norm < 1e-9:
-        return np.array([1.0, 0.0, 0.0])
-    return o / norm
+def _time_mean(w: F64, x: F64) -> float | None:
+    """The time mean of x over its known ticks (None: none known)."""
+    known = np.isfinite(x)
+    if not known.any():
+        return None
+    wk = float(np.sum(w[known]))
+    return float(np.sum(w[known] * x[known]) / wk) if wk > 0 else float(np.mean(x[known]))
+
+
+def _units_or_north(offset: F64) -> F64:
+    """Each row's unit vector; north where the offset is zero or unknown."""
+    norm = np.linalg.norm(offset, axis=1)
+    ok = (np.isfinite(norm) & (norm > 1e-9))[:, None]
+    return np.where(ok, offset / np.where(ok[:, 0], norm, 1.0)[:, None], np.array([1.0, 0.0, 0.0]))
 
 
 def _fit_lambda(t: F64, v: F64, visual: NDArray[np.bool_]) -> tuple[float | None, int]:

@@ -5,7 +5,7 @@ state and applies the returned `Demand` to the dynamics. Each rule names its PX4
 in short:
 
 - arming only when landed and disarmed; disarming only when landed; auto-disarm COM_DISARM_LAND after landing and
-  COM_DISARM_PRFLT after arming without taking off;
+  COM_DISARM_PRFLT after arming without taking off (0 or less: never);
 - takeoff (MAV_CMD_NAV_TAKEOFF) only when armed and landed: climb to MIS_TAKEOFF_ALT above home, then Hold; a
   requested altitude above the fence is flown until the fence stops it (navigator's takeoff does not check it);
 - OFFBOARD is accepted when the last valid setpoint is younger than COM_OF_LOSS_T (offboardCheck.cpp), else
@@ -559,11 +559,13 @@ class Autopilot:
             self._t_landed = t_s
 
         if self.armed and self.landed_state is LandedState.ON_GROUND:
+            # Commander.cpp handleAutoDisarm: a hysteresis (it switches once the time is reached) of COM_DISARM_LAND
+            # after landing, or of COM_DISARM_PRFLT after arming without a takeoff; a value <= 0 turns it off
             t_ref = self._t_landed if self._t_landed is not None else t_s
             if self._t_armed >= t_ref:  # armed after (or as) it last landed: preflight rule
-                if t_s - self._t_armed > pr.disarm_preflight_s:
+                if 0 < pr.disarm_preflight_s <= t_s - self._t_armed:
                     self._disarm("auto preflight disarming")
-            elif t_s - t_ref > pr.disarm_land_s:
+            elif 0 < pr.disarm_land_s <= t_s - t_ref:
                 self._disarm("landing")
 
         self._step_battery(t_s, dt)

@@ -680,7 +680,7 @@ def test_the_battery_drains_by_armed_time_whatever_the_step_rate() -> None:
     """GIVEN an armed vehicle with a 100 s endurance
     WHEN the rules step every 0.1 s for 10 s
     THEN 10 % of the charge is gone."""
-    ap = Autopilot(replace_params(battery_endurance_s=100.0))
+    ap = Autopilot(replace_params(battery_endurance_s=100.0, disarm_preflight_s=60.0))
     ap.step(0.0, GROUND)
     ap.arm(0.0, True)
     for k in range(1, 101):
@@ -715,3 +715,41 @@ def test_without_com_fail_act_t_the_battery_action_is_at_once() -> None:
     ap.step(t + 0.05, air())
     assert ap.mode is FlightMode.HOLD
     assert (3, "Failsafe: battery critical, land in 1 s") in ap.statustexts
+
+
+def test_auto_disarm_comes_once_its_time_is_reached() -> None:
+    """GIVEN a vehicle that landed at t_l (COM_DISARM_LAND 2 s), and one armed on the ground at t_a (COM_DISARM_PRFLT
+    10 s)
+    WHEN it is exactly t_l + 2 s, or t_a + 10 s
+    THEN it disarms: Commander.cpp handleAutoDisarm runs a hysteresis, which switches once now >= change + time
+    (lib/hysteresis/hysteresis.cpp)."""
+    ap, t = flying()
+    ap.land(t)
+    t_l = t + 1.0
+    ap.step(t_l, GROUND)
+    assert ap.landed_state is LandedState.ON_GROUND and ap.armed
+    ap.step(t_l + 2.0, GROUND)
+    assert not ap.armed
+    ap = Autopilot(HOLD_ON_LOSS)
+    ap.step(0.0, GROUND)
+    t_a = 0.25
+    ap.arm(t_a, True)
+    ap.step(t_a + 10.0, GROUND)
+    assert not ap.armed
+
+
+@pytest.mark.parametrize("off", [0.0, -1.0])
+def test_auto_disarm_of_zero_or_less_is_off(off: float) -> None:
+    """GIVEN COM_DISARM_LAND or COM_DISARM_PRFLT set to 0 or less
+    WHEN the vehicle has landed, or was armed on the ground and never took off, a minute ago
+    THEN it is still armed: Commander.cpp handleAutoDisarm only runs the rule for a value > 0."""
+    ap, t = flying(replace_params(disarm_land_s=off))
+    ap.land(t)
+    ap.step(t + 1.0, GROUND)
+    ap.step(t + 60.0, GROUND)
+    assert ap.landed_state is LandedState.ON_GROUND and ap.armed
+    ap = Autopilot(replace_params(disarm_preflight_s=off))
+    ap.step(0.0, GROUND)
+    ap.arm(0.0, True)
+    ap.step(60.0, GROUND)
+    assert ap.armed

@@ -79,8 +79,10 @@ _MAIN_SUB = {m: ((m.value >> 16) & 0xFF, (m.value >> 24) & 0xFF) for m in Flight
 
 
 def mode_from_main_sub(main_mode: int, sub_mode: int) -> FlightMode | None:
+    """Commander.cpp DO_SET_MODE: the main mode names the mode, whatever the sub mode, except AUTO (4), whose sub mode
+    names it (AUTO without one is Mission, which the mock does not have)."""
     for m, (main, sub) in _MAIN_SUB.items():
-        if main == main_mode and (sub == sub_mode or (main != 4 and sub_mode == 0)):
+        if main == main_mode and (main != 4 or sub == sub_mode):
             return m
     return None
 

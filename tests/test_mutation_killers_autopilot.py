@@ -753,3 +753,15 @@ def test_auto_disarm_of_zero_or_less_is_off(off: float) -> None:
     ap.arm(0.0, True)
     ap.step(60.0, GROUND)
     assert ap.armed
+
+
+def test_do_set_mode_ignores_the_sub_mode_except_for_auto() -> None:
+    """GIVEN DO_SET_MODE with a main mode other than AUTO and some sub mode (a ground station that fills it in)
+    WHEN it is decoded
+    THEN the main mode alone names the mode, as Commander.cpp's DO_SET_MODE does (PX4 commit 0066393); for AUTO the
+    sub mode names it, and one the mock has not (Mission, Follow) is no mode."""
+    assert mode_from_main_sub(3, 1) is FlightMode.POSCTL
+    assert mode_from_main_sub(6, 7) is FlightMode.OFFBOARD
+    assert mode_from_main_sub(1, 2) is FlightMode.MANUAL
+    assert mode_from_main_sub(4, 4) is None  # AUTO.MISSION
+    assert mode_from_main_sub(4, 8) is None  # AUTO.FOLLOW_TARGET

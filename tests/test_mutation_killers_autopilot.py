@@ -374,26 +374,26 @@ def test_a_local_position_setpoint_is_flown_with_its_yaw_and_yaw_rate() -> None:
 
 def test_a_body_position_setpoint_is_an_offset_rotated_by_the_heading() -> None:
     """GIVEN OFFBOARD, the vehicle at (0.5, -0.3, -1.5) heading 0.3 rad
-    WHEN a BODY_NED position (1, 0.5, -0.2) with yaw and yaw rate arrives
+    WHEN a BODY_NED position (2, 0.5, -0.2) with yaw and yaw rate arrives
     THEN the demand is that offset, rotated by the heading, from where the vehicle was; yaw and yaw rate kept."""
     ap, t = _in_offboard()
-    assert ap.setpoint(t, Setpoint(SetpointFrame.BODY_NED, (1.0, 0.5, -0.2), None, 0.25, 0.1)) is True
+    assert ap.setpoint(t, Setpoint(SetpointFrame.BODY_NED, (2.0, 0.5, -0.2), None, 0.25, 0.1)) is True
     d = ap.step(t + 0.01, air(1.6, 0.7, -0.1, 0.3))  # the vehicle moves on: the offset was taken on arrival
     c, s = math.cos(0.3), math.sin(0.3)
     assert d.kind is DemandKind.POSITION and d.yaw_rad == 0.25 and d.yaw_rate_rad_s == 0.1
-    np.testing.assert_allclose(d.vec, [0.5 + c * 1.0 - s * 0.5, -0.3 + s * 1.0 + c * 0.5, -1.5 - 0.2])
+    np.testing.assert_allclose(d.vec, [0.5 + c * 2.0 - s * 0.5, -0.3 + s * 2.0 + c * 0.5, -1.5 - 0.2])
 
 
 def test_velocity_setpoints_body_rotated_local_not_with_yaw_and_yaw_rate() -> None:
     """GIVEN OFFBOARD, the vehicle heading 0.3 rad
-    WHEN a BODY_NED velocity (1, 0.5, 0.2) and then a LOCAL_NED one arrive, with a yaw and a yaw rate
+    WHEN a BODY_NED velocity (2, 0.5, 0.2) and then a LOCAL_NED one arrive, with a yaw and a yaw rate
     THEN the body one is rotated by the heading (z kept), the local one is flown as given; yaw and rate passed on."""
     ap, t = _in_offboard()
-    ap.setpoint(t, Setpoint(SetpointFrame.BODY_NED, None, (1.0, 0.5, 0.2), 0.6, None))
+    ap.setpoint(t, Setpoint(SetpointFrame.BODY_NED, None, (2.0, 0.5, 0.2), 0.6, None))
     d = ap.step(t + 0.01, air(1.5, 0.5, -0.3, 0.3))
     c, s = math.cos(0.3), math.sin(0.3)
     assert d.kind is DemandKind.VELOCITY and d.yaw_rad == 0.6 and d.yaw_rate_rad_s is None
-    np.testing.assert_allclose(d.vec, [c * 1.0 - s * 0.5, s * 1.0 + c * 0.5, 0.2])
+    np.testing.assert_allclose(d.vec, [c * 2.0 - s * 0.5, s * 2.0 + c * 0.5, 0.2])
     ap.setpoint(t + 0.02, Setpoint(SetpointFrame.LOCAL_NED, None, (1.0, 0.5, 0.2), None, -0.2))
     d = ap.step(t + 0.03, air(1.5, 0.5, -0.3, 0.3))
     assert d.yaw_rad is None and d.yaw_rate_rad_s == -0.2
@@ -765,3 +765,35 @@ def test_do_set_mode_ignores_the_sub_mode_except_for_auto() -> None:
     assert mode_from_main_sub(1, 2) is FlightMode.MANUAL
     assert mode_from_main_sub(4, 4) is None  # AUTO.MISSION
     assert mode_from_main_sub(4, 8) is None  # AUTO.FOLLOW_TARGET
+
+
+def test_a_failsafe_delay_of_0_1_s_is_no_delay_and_the_delayed_action_comes_exactly_when_due() -> None:
+    """GIVEN COM_LOW_BAT_ACT 2 (Land)
+    WHEN COM_FAIL_ACT_T is 0.1 s THEN a critical battery lands at once (framework.cpp delays only for a value
+    > 0.1 s); WHEN it is 5 s THEN the landing starts at exactly 5 s after the warning (framework.cpp updateDelay
+    counts the delay down to 0 when the elapsed time reaches it)."""
+    ap, t = flying(replace_params(low_bat_action=2, failsafe_delay_s=0.1))
+    ap.set_battery(0.06)
+    ap.step(t + 0.1, air())
+    assert ap.mode is FlightMode.LAND
+    ap, t = flying(replace_params(low_bat_action=2, failsafe_delay_s=5.0))
+    ap.set_battery(0.06)
+    t_w = t + 0.1
+    ap.step(t_w, air())
+    assert ap.mode is FlightMode.HOLD
+    ap.step(t_w + 5.0, air())
+    assert ap.mode is FlightMode.LAND
+
+
+def test_a_vehicle_that_settled_on_the_floor_in_hold_keeps_the_point_where_it_landed() -> None:
+    """GIVEN a vehicle holding 3 cm above the floor, so that it lands in Hold
+    WHEN it is then pushed along the floor and lifted (no mode change)
+    THEN it holds the point where it landed, not where it was pushed to."""
+    ap, t = flying()
+    assert ap.reposition(t, np.array([0.5, 0.0, -0.03])) is CommandResult.ACCEPTED
+    ap.step(t + 1.0, air(0.03, 0.5))
+    assert ap.landed_state is LandedState.ON_GROUND and ap.mode is FlightMode.HOLD
+    ap.step(t + 1.1, air(0.0, 0.7))
+    d = ap.step(t + 1.2, air(0.2, 0.7))
+    assert ap.landed_state is LandedState.IN_AIR and d.kind is DemandKind.POSITION
+    np.testing.assert_allclose(d.vec, [0.5, 0.0, -0.03])

@@ -797,3 +797,19 @@ def test_a_vehicle_that_settled_on_the_floor_in_hold_keeps_the_point_where_it_la
     d = ap.step(t + 1.2, air(0.2, 0.7))
     assert ap.landed_state is LandedState.IN_AIR and d.kind is DemandKind.POSITION
     np.testing.assert_allclose(d.vec, [0.5, 0.0, -0.03])
+
+
+def test_an_auto_disarm_time_under_a_second_is_honoured() -> None:
+    """GIVEN COM_DISARM_LAND 0.5 s, and another vehicle with COM_DISARM_PRFLT 0.5 s
+    WHEN 0.6 s pass after the landing, or after the arming on the ground
+    THEN each has disarmed (any value > 0 turns the rule on)."""
+    ap, t = flying(replace_params(disarm_land_s=0.5))
+    ap.land(t)
+    ap.step(t + 1.0, GROUND)
+    ap.step(t + 1.6, GROUND)
+    assert not ap.armed
+    ap = Autopilot(replace_params(disarm_preflight_s=0.5))
+    ap.step(0.0, GROUND)
+    ap.arm(0.0, True)
+    ap.step(0.6, GROUND)
+    assert not ap.armed

@@ -4,11 +4,13 @@ GIVEN / WHEN / THEN tests that pin the behaviour each bug would break."""
 from __future__ import annotations
 
 import math
+from dataclasses import replace
 
 import numpy as np
 import pytest
 
 from companion.core.estimator import TargetEstimator, UpdateResult
+from companion.core.geometry import DistortionModel, Pose, default_camera, floats3
 from companion.core.params import EstimatorParams
 from companion.core.types import Detection, TargetObservation
 
@@ -221,3 +223,109 @@ def test_with_correlated_axes_the_gate_is_the_mahalanobis_distance_and_the_updat
         else:
             rejected += 1
     assert fused >= 10 and rejected >= 10
+
+
+# --- geometry: the reference camera and the defaults ---------------------------------------------------------------
+def test_the_reference_camera_is_640x480_with_a_70_degree_view_and_a_centred_principal_point() -> None:
+    """GIVEN no arguments WHEN the reference camera is made THEN it is 640 x 480 px, fx = fy = 320 / tan(35 deg)
+    (about 457 px, a 70 deg horizontal view) and the principal point is the image centre."""
+    cam = default_camera()
+    f = 320.0 / math.tan(math.radians(35.0))
+    assert (cam.width_px, cam.height_px) == (640, 480)
+    assert cam.fx_px == pytest.approx(f, rel=1e-12) and cam.fy_px == pytest.approx(f, rel=1e-12)
+    assert round(cam.fx_px) == 457
+    assert (cam.cx_px, cam.cy_px) == (320.0, 240.0)
+    assert cam.hfov_rad == pytest.approx(math.radians(70.0), rel=1e-12)
+
+
+def test_without_a_margin_the_bounds_and_the_edge_test_take_the_whole_image() -> None:
+    """GIVEN the reference camera WHEN the image rectangle and the edge test are used without a margin
+    THEN the rectangle runs from pixel 0 to the last pixel, and the four corner pixels are in the image."""
+    cam = default_camera()
+    assert cam.normalized_bounds() == cam.normalized_bounds(0.0)
+    x0, x1, y0, y1 = cam.normalized_bounds()
+    assert x0 == pytest.approx(-320.0 / cam.fx_px) and x1 == pytest.approx(319.0 / cam.fx_px)
+    assert y0 == pytest.approx(-240.0 / cam.fy_px) and y1 == pytest.approx(239.0 / cam.fy_px)
+    corners = np.array([[0.0, 0.0], [639.0, 0.0], [0.0, 479.0], [639.0, 479.0]])
+    assert cam.in_image(corners).tolist() == [True] * 4
+
+
+# --- geometry: what a 3-vector and a pose are made of ----------------------------------------------------------
+def test_floats3_gives_floats_for_an_integer_array() -> None:
+    """GIVEN a 3-vector as an integer array WHEN it is taken as three floats THEN they are floats (as for a list of
+    integers), not NumPy's integers turned into Python ints."""
+    v = floats3(np.array([1, 2, 3]))
+    assert v == [1.0, 2.0, 3.0] and all(type(x) is float for x in v)
+
+
+@pytest.mark.parametrize("v", [[1.0, 2.0], (1.0, 2.0, 3.0, 4.0), [1.0, 2.0, 3.0, 4.0]])
+def test_floats3_refuses_a_list_or_tuple_that_is_not_three_long(v: list[float] | tuple[float, ...]) -> None:
+    """GIVEN a list or tuple of two or four numbers WHEN it is taken as a 3-vector THEN it is refused (ValueError),
+    as an array of the wrong size is, rather than passed on with the wrong length."""
+    with pytest.raises(ValueError):
+        floats3(v)
+
+
+def test_a_pose_from_euler_angles_holds_its_position_as_float64() -> None:
+    """GIVEN a position as integers or as float32 WHEN a pose is made from Euler angles THEN its position is a
+    float64 array with the same values (the pose's type), so arithmetic on it keeps double precision."""
+    for p in ([1, 2, -3], np.array([1.5, 2.25, -3.0], dtype=np.float32)):
+        pose = Pose.from_euler(p, 0.0, 0.0, 0.0)  # type: ignore[arg-type]
+        assert pose.p_ned_m.dtype == np.float64
+        np.testing.assert_array_equal(pose.p_ned_m, np.asarray(p, dtype=np.float64))
+
+
+def test_float32_camera_points_project_in_double_precision() -> None:
+    """GIVEN camera-frame points as float32 (as OpenCV often hands them over) WHEN they are projected
+    THEN the pixels are float64 and the same as for the points' float64 copies, distorted or not."""
+    pts = np.array([[0.31, -0.17, 1.3], [-0.8, 0.45, 2.7], [0.0, 0.0, 0.9]], dtype=np.float32)
+    for cam in (default_camera(), replace(default_camera(), dist=(-0.28, 0.09, 0.001, -0.0007, -0.015))):
+        uv32, _ = cam.project_cam(pts)  # type: ignore[arg-type]  # float32 on purpose
+        uv64, _ = cam.project_cam(pts.astype(np.float64))
+        assert uv32.dtype == np.float64
+        np.testing.assert_array_equal(uv32, uv64)
+
+
+def test_only_points_more_than_a_micrometre_ahead_are_in_front() -> None:
+    """GIVEN points 1 um and 2 um ahead of the optical centre WHEN they are projected THEN only the second counts
+    as in front: at 1 um and less the pixel would be meaningless."""
+    _, front = default_camera().project_cam(np.array([[0.0, 0.0, 1e-6], [0.0, 0.0, 2e-6]]))
+    assert front.tolist() == [False, True]
+
+
+# --- geometry: the lens models at their edges -------------------------------------------------------------------
+@pytest.mark.parametrize(
+    ("model", "dist"),
+    [(DistortionModel.PLUMB_BOB, (-0.28, 0.09, 0.001, -0.0007)), (DistortionModel.FISHEYE, (0.05, -0.01))],
+)
+def test_a_lens_given_fewer_coefficients_projects_as_opencv_with_those(
+    model: DistortionModel, dist: tuple[float, ...]
+) -> None:
+    """GIVEN a plumb_bob lens with four coefficients (no k3) or a fisheye lens with two (no k3, k4)
+    WHEN points over the image are projected
+    THEN the pixels are OpenCV's for the same coefficients: the missing ones are zero."""
+    import cv2
+
+    cam = replace(default_camera(), dist=dist, distortion_model=model)
+    pts = np.array([[x, y, 1.0] for x in (-0.7, -0.2, 0.4, 0.75) for y in (-0.5, 0.1, 0.55)]) * 1.5
+    uv, _ = cam.project_cam(pts)
+    if model is DistortionModel.FISHEYE:
+        d4 = np.asarray(dist + (0.0,) * (4 - len(dist)))
+        ref, _ = cv2.fisheye.projectPoints(pts.reshape(-1, 1, 3), np.zeros(3), np.zeros(3), cam.K, d4)
+    else:
+        ref, _ = cv2.projectPoints(pts, np.zeros(3), np.zeros(3), cam.K, np.asarray(dist))
+    np.testing.assert_allclose(uv, ref.reshape(-1, 2), atol=1e-6)
+
+
+def test_a_fisheye_lens_projects_points_next_to_the_axis_as_opencv() -> None:
+    """GIVEN a fisheye lens WHEN points 1e-13 to 1e-9 off the optical axis (normalised) are projected, and one on it
+    THEN their offsets from the principal point are OpenCV's fisheye.projectPoints' (which leaves rays that close
+    to the axis undistorted): tiny, but never zero or doubled."""
+    import cv2
+
+    cam = replace(default_camera(), dist=(0.05, -0.01, 0.003, -0.0008), distortion_model=DistortionModel.FISHEYE)
+    pts = np.array([[1e-13, 0.0, 1.0], [1e-12, 0.0, 1.0], [0.0, 1e-12, 1.0], [1e-9, -1e-9, 1.0], [0.0, 0.0, 1.0]])
+    uv, _ = cam.project_cam(pts)
+    ref, _ = cv2.fisheye.projectPoints(pts.reshape(-1, 1, 3), np.zeros(3), np.zeros(3), cam.K, cam.dist_coeffs)
+    c = np.array([cam.cx_px, cam.cy_px])
+    np.testing.assert_allclose((uv - c) / cam.fx_px, (ref.reshape(-1, 2) - c) / cam.fx_px, rtol=1e-3, atol=1e-16)

@@ -329,3 +329,11 @@ def test_a_fisheye_lens_projects_points_next_to_the_axis_as_opencv() -> None:
     ref, _ = cv2.fisheye.projectPoints(pts.reshape(-1, 1, 3), np.zeros(3), np.zeros(3), cam.K, cam.dist_coeffs)
     c = np.array([cam.cx_px, cam.cy_px])
     np.testing.assert_allclose((uv - c) / cam.fx_px, (ref.reshape(-1, 2) - c) / cam.fx_px, rtol=1e-3, atol=1e-16)
+
+
+@pytest.mark.parametrize("kw", [{"width_px": 1}, {"fx_px": 1.0}, {"fy_px": 1.0}, {"fx_px": 0.5, "fy_px": 0.5}])
+def test_a_camera_model_takes_any_positive_size_and_focal_length(kw: dict[str, float]) -> None:
+    """GIVEN a 1 px wide image, or a focal length of 1 px or less (but above zero) WHEN the camera model is made
+    THEN it is accepted: the checks refuse only what is zero or negative."""
+    cam = replace(default_camera(), **kw)  # type: ignore[arg-type]
+    assert all(getattr(cam, k) == v for k, v in kw.items())

@@ -3,7 +3,8 @@ the per-module score and the survivors to results/mutation.md.
 
 Usage: python tools/mutation.py [--jobs N] [--report-only] [MODULE.py ...]   (default: every module in
 [tool.mutmut] only_mutate of pyproject.toml). Survivors named (back-quoted) in the "Equivalent mutants" section of
-docs/testing.md are left out of the score, and counted as such.
+docs/testing.md are left out of the score, and counted as such; "suspicious" mutants named in its "Suspicious
+mutants" section (each checked by hand to fail a test) count as killed.
 """
 
 from __future__ import annotations
@@ -74,10 +75,14 @@ def main(argv: list[str] | None = None) -> int:
             times[m] = (dt.datetime.now() - t0).total_seconds()
     doc = (ROOT / "docs/testing.md").read_text(encoding="utf-8")
     equivalent = set(EQUIV.findall(doc.partition("\n## Equivalent mutants")[2]))
+    # mutmut's "suspicious": its test runner raised instead of returning an exit code; those checked by hand to fail
+    # a test under plain pytest are listed, and count as caught
+    checked = set(EQUIV.findall(doc.partition("\n## Suspicious mutants")[2].partition("\n## ")[0]))
     status = results()
     rows, survivors = [], []
     for m in mods:
         mine = {k: v for k, v in status.items() if k.startswith(dotted(m) + ".")}
+        mine = {k: ("killed" if v == "suspicious" and k in checked else v) for k, v in mine.items()}
         c = Counter(mine.values())
         eq = sum(1 for k, v in mine.items() if v not in (*DETECTED, "not checked") and k in equivalent)
         det = sum(c[s] for s in DETECTED)

@@ -5,7 +5,8 @@ from __future__ import annotations
 import math
 
 import numpy as np
-from hypothesis import given, settings
+import pytest
+from hypothesis import example, given, settings
 from hypothesis import strategies as st
 
 from companion.core.params import ShaperParams
@@ -45,6 +46,16 @@ def check_limits(vs: np.ndarray, accs: np.ndarray) -> None:
 
 @settings(max_examples=60, deadline=None)
 @given(st.lists(st.tuples(vec, st.integers(1, 60)), min_size=1, max_size=8))
+# Found by hypothesis: Ruckig's time synchronisation failed on the 165th tick ("error in step 2 in dof: 1 for t sync");
+# the shaper plans that tick again unsynchronised instead of falling back.
+@example(
+    [
+        ((4.90625, -1.8117196202934247, -4.256037080110918), 59),
+        ((0.25, -3.7852033207966334, 0.0), 45),
+        ((0.0, -1.2063595573657526, 0.7749682309563539), 20),
+        ((0.25, -3.7852033207966334, 0.0), 41),
+    ]
+)
 def test_limits_hold_for_random_retargeting(segments: list[tuple[tuple[float, float, float], int]]) -> None:
     """GIVEN any sequence of finite targets, each held for 1-60 ticks (a mode switch is a new target)
     THEN |a| <= a_max, |jerk| <= j_max and the velocity setpoint never jumps; Ruckig never needed a fallback."""
@@ -181,3 +192,48 @@ def test_the_fallback_brakes_to_zero_in_jerk_limited_time() -> None:
             t_min = 2.0 * math.sqrt(abs(v0[i]) / J_MAX[i])
         assert first * PARAMS.dt_s <= t_min + 2 * PARAMS.dt_s, (i, first, t_min)
         assert np.max(np.abs(x[first:])) <= 0.05
+
+
+@pytest.mark.parametrize("failure", ["raise", "error"])
+def test_a_failed_synchronisation_is_planned_again_unsynchronised(failure: str) -> None:
+    """GIVEN a Ruckig whose time-synchronised plan fails on one tick (raising, or returning an error)
+    WHEN the shaper steps
+    THEN that tick is Ruckig's unsynchronised plan, not the shaper's own fallback, and the next tick is synchronised
+    again."""
+    from ruckig import Result, Synchronization
+
+    shaper = VelocityShaper(PARAMS)
+    real = shaper._otg
+    seen: list[Synchronization] = []
+
+    class Flaky:
+        def update(self, inp, out):  # type: ignore[no-untyped-def]
+            seen.append(inp.synchronization)
+            if inp.synchronization == Synchronization.Time and len(seen) == 1:
+                if failure == "raise":
+                    raise RuntimeError("[ruckig] error in step 2 in dof: 1 for t sync")
+                return Result.ErrorSynchronizationCalculation
+            return real.update(inp, out)
+
+    shaper._otg = Flaky()  # type: ignore[assignment]
+    first = shaper.step(np.array([1.0, -1.0, 0.5]))
+    second = shaper.step(np.array([1.0, -1.0, 0.5]))
+    assert not first.fallback and not second.fallback and shaper.fallbacks == 0
+    assert seen == [Synchronization.Time, Synchronization.No, Synchronization.Time]
+    assert np.allclose(first.a_ned_m_s2, [15.0 * 0.02, -15.0 * 0.02, 10.0 * 0.02])  # jerk-limited first tick
+
+
+def test_the_own_fallback_comes_only_when_the_unsynchronised_plan_fails_too() -> None:
+    """GIVEN a Ruckig that fails every plan, synchronised or not
+    WHEN the shaper steps
+    THEN it takes its own limited step and counts it."""
+    from ruckig import Result
+
+    shaper = VelocityShaper(PARAMS)
+
+    class Broken:
+        def update(self, inp, out):  # type: ignore[no-untyped-def]
+            return Result.ErrorSynchronizationCalculation
+
+    shaper._otg = Broken()  # type: ignore[assignment]
+    assert shaper.step(np.array([1.0, 0.0, 0.0])).fallback and shaper.fallbacks == 1

@@ -4,9 +4,11 @@ Each `step` re-plans from the last commanded velocity and acceleration to the ne
 control period, so a mode switch in the tracker changes only the target and never makes the setpoint jump (the state
 hand-over of PX4's `FlightTask.activate(last_setpoint)` and Ruckig's `pass_to_input`).
 
-Ruckig raises on invalid or numerically hopeless input (NaN, enormous targets). That never escapes `step`: the shaper
-then takes one jerk- and acceleration-limited step of its own towards the target (towards zero for a non-finite
-target), counts it in `fallbacks`, and tells the caller through `ShaperOutput.fallback`.
+Ruckig raises on invalid or numerically hopeless input (NaN, enormous targets), and its time synchronisation can fail
+on near-degenerate input; a tick whose synchronised plan fails is planned again unsynchronised. A failure of that
+never escapes `step` either: the shaper then takes one jerk- and acceleration-limited step of its own towards the
+target (towards zero for a non-finite target), counts it in `fallbacks`, and tells the caller through
+`ShaperOutput.fallback`.
 """
 
 from __future__ import annotations
@@ -16,7 +18,7 @@ from dataclasses import dataclass
 
 import numpy as np
 from numpy.typing import NDArray
-from ruckig import ControlInterface, InputParameter, OutputParameter, Result, Ruckig
+from ruckig import ControlInterface, InputParameter, OutputParameter, Result, Ruckig, Synchronization
 
 from companion.core.params import ShaperParams
 
@@ -94,7 +96,7 @@ class VelocityShaper:
             inp.current_acceleration = self._a.tolist()
         inp.current_position = _ZERO3  # position is not shaped; keep it from growing without bound
         inp.target_velocity = target
-        if self._otg.update(inp, out) not in _OK:
+        if not self._update():
             self._synced = False
             return False
         v = out.new_velocity
@@ -107,6 +109,22 @@ class VelocityShaper:
         self._v = np.array(v, dtype=np.float64)
         self._a = np.array(a, dtype=np.float64)
         return True
+
+    def _update(self) -> bool:
+        """Ruckig's step, time-synchronised (the axes reach the target velocity together). Its synchronisation can fail
+        numerically on near-degenerate input (Ruckig issues #24, #60, #108: "error in step 2 ... for t sync"); the
+        tick is then planned again with the axes unsynchronised, still jerk-limited, before the own fallback."""
+        inp, out = self._inp, self._out
+        try:
+            if self._otg.update(inp, out) in _OK:
+                return True
+        except Exception:  # RuckigError, ValueError
+            pass
+        inp.synchronization = Synchronization.No
+        try:
+            return bool(self._otg.update(inp, out) in _OK)
+        finally:
+            inp.synchronization = Synchronization.Time
 
     def _fallback_step(self, target: F64) -> tuple[F64, F64]:
         """One step per axis of a jerk- and acceleration-limited approach to the target velocity.

@@ -1,0 +1,200 @@
+"""Planted bugs in the tracker's mode machine and in the reach / recovery planning that the older tests let through
+(docs/testing.md "Mutation testing"): GIVEN / WHEN / THEN tests that pin the behaviour each bug would break."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from companion.core.geometry import default_camera
+from companion.core.params import Geofence, TargetModelParams, TrackerParams
+from companion.core.reach import reach_box
+from companion.core.tracker import Tracker, TrackerOutput
+from companion.core.types import Mode, PursuerState, SwitchReason, TargetEstimate
+
+PURSUER = PursuerState(0.0, np.array([0.5, 0.0, -1.5]), np.zeros(3), 0.0, 0.0, 0.0)
+AHEAD = np.array([1.5, 0.0, -1.5])  # 1 m straight ahead of PURSUER: at the wanted offset
+AT_ORIGIN = PursuerState(0.0, np.zeros(3), np.zeros(3), 0.0, 0.0, 0.0)  # camera frame = (east, down, north)
+MARKER_M = 0.16
+
+
+def tracker(tm: TargetModelParams | None = None, **kw: float) -> Tracker:
+    return Tracker(TrackerParams(**kw), tm or TargetModelParams(), default_camera(), Geofence(), marker_size_m=MARKER_M)
+
+
+def estimate(
+    t: float, p: np.ndarray, v: np.ndarray | None = None, t_upd: float | None = None, P: np.ndarray | None = None
+) -> TargetEstimate:
+    cov = np.eye(6) * 1e-4 if P is None else P
+    return TargetEstimate(t, p, np.zeros(3) if v is None else v, cov, t if t_upd is None else t_upd)
+
+
+def lose_sideways(tr: Tracker, est_at_loss: TargetEstimate) -> TrackerOutput:
+    """Detected at t = 0, then predicted out of view and undetected at t = 0.1: a TARGET_LEFT_VIEW."""
+    tr.notify_frame(0.0, True)
+    tr.update(0.0, PURSUER, estimate(0.0, AHEAD))
+    tr.notify_frame(0.1, False)
+    out = tr.update(0.1, PURSUER, est_at_loss)
+    assert out.switch is SwitchReason.TARGET_LEFT_VIEW
+    return out
+
+
+RIGHT = np.array([0.0, 1.5, 0.0])  # from AHEAD: 56 deg to the right of the camera axis, out of view
+
+
+# --- set_params: new parameters take effect, a new target model only when given ---------------------------------
+def test_new_tracker_params_move_the_image_margin() -> None:
+    """GIVEN a target predicted 30 px inside the image's right edge, in view with the 4 px default margin
+    WHEN the parameters are replaced by ones with a 100 px margin
+    THEN the next tick predicts it out of view: the margin in force is the new one."""
+    cam = default_camera()
+    x1 = cam.normalized_bounds(30.0)[1]
+    target = PURSUER.p_ned_m + np.array([1.0, x1, 0.0])  # 1 m ahead, 30 px from the right edge
+    tr = tracker()
+    tr.notify_frame(0.0, True)
+    assert tr.update(0.0, PURSUER, estimate(0.0, target)).predicted_in_view is True
+    tr.set_params(TrackerParams(image_margin_px=100.0))
+    tr.notify_frame(0.01, True)
+    assert tr.update(0.01, PURSUER, estimate(0.01, target)).predicted_in_view is False
+
+
+def test_a_new_target_model_is_used_only_when_one_is_given() -> None:
+    """GIVEN a tracker with the default t_R of 1.5 s
+    WHEN set_params is given a target model with t_R = 0.5 s, and later new tracker params alone
+    THEN the recovery after a loss plans over 0.5 s both times: params alone keep the target model in force."""
+    tr = tracker()
+    tr.set_params(TrackerParams(), TargetModelParams(t_recovery_s=0.5))
+    tr.set_params(TrackerParams(loss_confirm_s=0.04))
+    out = lose_sideways(tr, estimate(0.1, AHEAD + RIGHT, t_upd=0.0))
+    assert out.mode is Mode.RECOVERY and out.recovery is not None and out.recovery.box.horizon_s == 0.5
+
+
+# --- the recovery's reach box: the estimate at the loss, widened by its uncertainty, clipped to where targets go ---
+SIG_P, SIG_V = 0.1, 0.2  # standard deviations of the estimate at the loss
+P_LOSS = np.diag([SIG_P**2] * 3 + [SIG_V**2] * 3)
+
+
+def widening_m(tm: TargetModelParams, horizon_s: float) -> float:
+    """How far the reach box reaches past the position of a target estimated at rest (module doc of reach.py)."""
+    n = tm.sigma_widen
+    return n * SIG_P + n * SIG_V * horizon_s + 0.5 * tm.a_max_m_s2[0] * horizon_s**2
+
+
+def test_the_recovery_box_is_the_reach_of_the_estimate_widened_by_its_uncertainty() -> None:
+    """GIVEN an estimate at the loss with position and velocity standard deviations of 0.1 m and 0.2 m/s, t_R 0.5 s
+    WHEN the target leaves the view and the recovery is planned
+    THEN the box reaches n_sigma (2) deviations of each, plus a_max t_R^2 / 2, past the position on every side."""
+    tm = TargetModelParams(t_recovery_s=0.5)
+    p = AHEAD + RIGHT
+    out = lose_sideways(tracker(tm), estimate(0.1, p, t_upd=0.0, P=P_LOSS))
+    assert out.recovery is not None
+    w = widening_m(tm, 0.5)
+    np.testing.assert_allclose(out.recovery.box.lo_ned_m, p - w, atol=1e-12)
+    np.testing.assert_allclose(out.recovery.box.hi_ned_m, p + w, atol=1e-12)
+
+
+@pytest.mark.parametrize("arena", ["room", None])
+def test_the_recovery_box_is_clipped_to_the_arena_or_outdoors_to_the_ground(arena: str | None) -> None:
+    """GIVEN a target lost 0.3 m above the ground near the room's north-east corner, t_R 1.5 s
+    WHEN the recovery is planned
+    THEN its box ends at the room's walls and floor (the target cannot pass them); with no arena (outdoors) only
+    the ground bounds it."""
+    tm = TargetModelParams() if arena == "room" else TargetModelParams(arena=None)
+    p = np.array([1.5, 1.5, -0.3])
+    out = lose_sideways(tracker(tm), estimate(0.1, p, t_upd=0.0, P=P_LOSS))
+    assert out.recovery is not None
+    w = widening_m(tm, 1.5)
+    want_hi = [2.8, 2.7, 0.0] if arena == "room" else [p[0] + w, p[1] + w, 0.0]
+    np.testing.assert_allclose(out.recovery.box.hi_ned_m, want_hi, atol=1e-12)
+    np.testing.assert_allclose(out.recovery.box.lo_ned_m[:2], p[:2] - w, atol=1e-12)
+
+
+def test_a_variance_rounded_below_zero_still_gives_a_finite_recovery() -> None:
+    """GIVEN an estimate whose covariance has a variance of -1e-12 (a filter's rounding)
+    WHEN the target is lost and the recovery planned
+    THEN the plan is finite and the box that of a zero deviation there: no NaN reaches the pose."""
+    P = P_LOSS.copy()
+    P[0, 0] = -1e-12
+    out = lose_sideways(tracker(), estimate(0.1, AHEAD + RIGHT, t_upd=0.0, P=P))
+    assert out.mode is Mode.RECOVERY and out.recovery is not None
+    assert np.all(np.isfinite(out.recovery.pose_ned_m)) and np.all(np.isfinite(out.v_cmd_ned_m_s))
+    assert np.all(np.isfinite(out.recovery.box.lo_ned_m)) and np.all(np.isfinite(out.recovery.box.hi_ned_m))
+
+
+# --- the visibility criterion: does everywhere the target can have gone since its last detection fit the image? --
+def fits(tr: Tracker, p: np.ndarray, *, t: float = 0.0, t_upd: float = 0.0, v=None, P=None) -> bool:
+    """The tracker's reach-in-view check for an estimate at p (seen from a level camera at the origin, facing north:
+    camera x, y, z = east, down, north)."""
+    return tr._reach_in_view(t, estimate(t, p, v=v, t_upd=t_upd, P=np.zeros((6, 6)) if P is None else P), AT_ORIGIN)
+
+
+def test_the_reach_grows_with_the_time_since_the_last_update_not_since_time_zero() -> None:
+    """GIVEN a target at rest 1 m straight ahead, last updated at t = 100 s
+    WHEN the reach is checked 0.1 s later, and 3 s later
+    THEN after 0.1 s it fits the image (it cannot have gone far), after 3 s it does not (a_max t^2 / 2 = 9 m)."""
+    tr = tracker()
+    assert fits(tr, np.array([1.0, 0.0, 0.0]), t=100.1, t_upd=100.0)
+    assert not fits(tr, np.array([1.0, 0.0, 0.0]), t=103.0, t_upd=100.0)
+
+
+def test_a_variance_rounded_below_zero_does_not_make_the_reach_leave_the_image() -> None:
+    """GIVEN a target 1 m ahead with a variance of -1e-12 (rounding), WHEN the reach is checked right after its update,
+    THEN it fits: the variance counts as zero, not as NaN (which would fail every comparison)."""
+    P = np.zeros((6, 6))
+    P[1, 1] = -1e-12
+    assert fits(tracker(), np.array([1.0, 0.0, 0.0]), P=P)
+
+
+def test_velocity_uncertainty_alone_can_take_the_reach_out_of_the_image() -> None:
+    """GIVEN a target 1 m ahead, known in position, last updated 0.1 s ago
+    WHEN its velocity is well known, or uncertain by 3 m/s (n_sigma 2: 0.6 m in 0.1 s)
+    THEN the reach fits in the first case and not in the second."""
+    tr = tracker()
+    p = np.array([1.0, 0.0, 0.0])
+    assert fits(tr, p, t=0.1)
+    assert not fits(tr, p, t=0.1, P=np.diag([0.0, 0.0, 0.0, 9.0, 9.0, 9.0]))
+
+
+def test_a_reach_that_extends_behind_the_camera_is_not_in_view() -> None:
+    """GIVEN a target 1 m ahead whose range is uncertain by 1 m (n_sigma 2: from 1 m behind to 3 m ahead), right on
+    the camera axis, WHEN the reach is checked, THEN it is not in view: part of it is behind the camera."""
+    assert not fits(tracker(), np.array([1.0, 0.0, 0.0]), P=np.diag([1.0, 0, 0, 0, 0, 0]))
+
+
+EDGES = [(0, -1), (0, 1), (1, -1), (1, 1)]  # (camera axis x / y, low / high edge)
+EDGE_IDS = ["left", "right", "top", "bottom"]
+
+
+def at_image_point(axis: int, coord: float, depth_m: float) -> np.ndarray:
+    """The NED point at depth_m ahead of the origin camera whose normalised image coordinate on axis is coord."""
+    q = np.array([0.0, 0.0, depth_m])
+    q[axis] = coord * depth_m
+    return np.array([q[2], q[0], q[1]])
+
+
+@pytest.mark.parametrize(("axis", "side"), EDGES, ids=EDGE_IDS)
+def test_the_whole_marker_must_fit_inside_each_edge_of_the_image(axis: int, side: int) -> None:
+    """GIVEN a 0.16 m marker 2 m ahead (half size 0.04 in normalised image coordinates), known exactly, near one edge
+    WHEN its centre is 0.06 inside that edge, or 0.02 inside it (the marker straddles the edge)
+    THEN the first fits the image and the second does not, whichever edge it is."""
+    tr = tracker()
+    edge = default_camera().normalized_bounds(TrackerParams().image_margin_px)[2 * axis + (side > 0)]
+    assert fits(tr, at_image_point(axis, edge - side * 0.06, 2.0))
+    assert not fits(tr, at_image_point(axis, edge - side * 0.02, 2.0))
+
+
+@pytest.mark.parametrize(("axis", "side"), EDGES, ids=EDGE_IDS)
+def test_a_marker_touching_an_edge_of_the_image_margin_is_in_view(axis: int, side: int) -> None:
+    """GIVEN a marker 1 m ahead, known exactly, whose edge lies exactly on an edge of the margin-shrunk image
+    WHEN the reach is checked, THEN it is in view: the margin is inclusive, as in the per-tick view check."""
+    edge = default_camera().normalized_bounds(TrackerParams().image_margin_px)[2 * axis + (side > 0)]
+    half = 0.5 * MARKER_M / 1.0
+    c = edge - side * half
+    for _ in range(4):  # the float nearest the exact touch: step by one ulp until it lands on the edge
+        if c + side * half == edge:
+            break
+        c = math.nextafter(c, math.inf if c + side * half < edge else -math.inf)
+    assert c + side * half == edge
+    assert fits(tracker(), at_image_point(axis, c, 1.0))

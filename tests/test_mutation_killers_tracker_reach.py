@@ -111,6 +111,18 @@ def test_the_recovery_box_is_clipped_to_the_arena_or_outdoors_to_the_ground(aren
     np.testing.assert_allclose(out.recovery.box.lo_ned_m[:2], p[:2] - w, atol=1e-12)
 
 
+def test_the_recovery_box_stops_at_the_rooms_low_walls_and_ceiling() -> None:
+    """GIVEN a target lost 2.7 m up near the room's south-west corner, t_R 1.5 s
+    WHEN the recovery is planned
+    THEN its box ends at the south and west walls and at the 3 m ceiling."""
+    p = np.array([-1.5, -1.5, -2.7])
+    out = lose_sideways(tracker(), estimate(0.1, p, t_upd=0.0, P=P_LOSS))
+    assert out.recovery is not None
+    np.testing.assert_allclose(out.recovery.box.lo_ned_m, [-2.8, -2.7, -3.0], atol=1e-12)
+    w = widening_m(TargetModelParams(), 1.5)
+    np.testing.assert_allclose(out.recovery.box.hi_ned_m[:2], p[:2] + w, atol=1e-12)
+
+
 def test_a_variance_rounded_below_zero_still_gives_a_finite_recovery() -> None:
     """GIVEN an estimate whose covariance has a variance of -1e-12 (a filter's rounding)
     WHEN the target is lost and the recovery planned

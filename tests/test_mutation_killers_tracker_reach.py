@@ -210,3 +210,168 @@ def test_a_marker_touching_an_edge_of_the_image_margin_is_in_view(axis: int, sid
         c = math.nextafter(c, math.inf if c + side * half < edge else -math.inf)
     assert c + side * half == edge
     assert fits(tracker(), at_image_point(axis, c, 1.0))
+
+
+# --- the mode machine: what counts as a detection, a reacquisition, a stall and a confirmed loss ------------------
+def test_an_estimate_without_any_detection_keeps_the_tracker_idle() -> None:
+    """GIVEN a fresh tracker that has processed only frames without a detection
+    WHEN it gets a finite estimate (a filter predicting from nothing)
+    THEN it stays IDLE, commands nothing and predicts nothing: tracking starts at a first detection."""
+    tr = tracker()
+    tr.notify_frame(0.0, False)
+    out = tr.update(0.0, PURSUER, estimate(0.0, AHEAD))
+    assert out.mode is Mode.IDLE and out.switch is None and out.predicted_in_view is None
+    np.testing.assert_array_equal(out.v_cmd_ned_m_s, 0.0)
+    assert tr.recoveries == 0
+
+
+def test_the_tracker_counts_its_recoveries() -> None:
+    """GIVEN a fresh tracker, WHEN it loses the target once, THEN it has counted one recovery (none before)."""
+    tr = tracker()
+    assert tr.recoveries == 0
+    lose_sideways(tr, estimate(0.1, AHEAD + RIGHT, t_upd=0.0))
+    assert tr.recoveries == 1
+
+
+def test_a_frame_with_the_newest_capture_time_still_counts() -> None:
+    """GIVEN an undetected frame captured at t = 0.2 in RECOVERY
+    WHEN a detection with the same capture time is reported (the same instant, another report of it)
+    THEN it counts as the newest frame and the target is reacquired; an older one would not count."""
+    tr = tracker()
+    lose_sideways(tr, estimate(0.1, AHEAD + RIGHT, t_upd=0.0))
+    tr.notify_frame(0.2, False)
+    tr.notify_frame(0.2, True)
+    out = tr.update(0.2, PURSUER, estimate(0.2, AHEAD))
+    assert out.mode is Mode.VISUAL and out.switch is SwitchReason.REACQUIRED
+
+
+def test_a_detection_followed_by_a_newer_undetected_frame_does_not_reacquire() -> None:
+    """GIVEN a recovery under way
+    WHEN a frame detects the target and a newer frame, before the next tick, does not
+    THEN the tracker stays in RECOVERY: the newest frame says the target is not in view (again)."""
+    tr = tracker()
+    lose_sideways(tr, estimate(0.1, AHEAD + RIGHT, t_upd=0.0))
+    tr.notify_frame(0.12, True)
+    tr.notify_frame(0.13, False)
+    out = tr.update(0.14, PURSUER, estimate(0.14, AHEAD, t_upd=0.12))
+    assert out.mode is Mode.RECOVERY and out.switch is None
+
+
+def test_a_detection_captured_at_the_instant_of_the_loss_reacquires() -> None:
+    """GIVEN the target lost at the tick of t = 0.1
+    WHEN a frame captured at t = 0.1 turns out to hold a detection (processed after that tick)
+    THEN the next tick reacquires: the detection is not older than the loss."""
+    tr = tracker()
+    lose_sideways(tr, estimate(0.1, AHEAD + RIGHT, t_upd=0.0))
+    tr.notify_frame(0.1, True)
+    out = tr.update(0.11, PURSUER, estimate(0.11, AHEAD, t_upd=0.1))
+    assert out.mode is Mode.VISUAL and out.switch is SwitchReason.REACQUIRED
+
+
+def test_the_last_detection_before_a_camera_stall_does_not_reacquire() -> None:
+    """GIVEN a camera that stopped after its last detection at t = 0, so that the tracker lost the target at 0.35 s
+    WHEN later ticks come with a valid estimate and still no frame
+    THEN the tracker stays in RECOVERY: the detection it lost the target after does not bring it back."""
+    tr = tracker(detection_timeout_s=0.3, frame_timeout_s=0.25)
+    tr.notify_frame(0.0, True)
+    tr.update(0.0, PURSUER, estimate(0.0, AHEAD))
+    out = tr.update(0.35, PURSUER, estimate(0.35, AHEAD, t_upd=0.0))
+    assert out.mode is Mode.RECOVERY and out.switch is SwitchReason.DETECTION_TIMEOUT
+    for t in (0.4, 0.6, 1.0):
+        out = tr.update(t, PURSUER, estimate(t, AHEAD, t_upd=0.0))
+        assert out.mode is Mode.RECOVERY and out.switch is None
+
+
+def test_outside_visual_mode_nothing_is_predicted_in_view() -> None:
+    """GIVEN a tracker recovering, WHEN it ticks, THEN its output predicts nothing (None), neither in nor out."""
+    tr = tracker()
+    lose_sideways(tr, estimate(0.1, AHEAD + RIGHT, t_upd=0.0))
+    assert tr.update(0.12, PURSUER, estimate(0.12, AHEAD + RIGHT, t_upd=0.0)).predicted_in_view is None
+
+
+def test_after_an_invalid_estimate_the_next_detection_reacquires() -> None:
+    """GIVEN a tracker that went LOST on a NaN estimate at t = 0.01
+    WHEN the target is detected again with a valid estimate
+    THEN it is reacquired."""
+    tr = tracker()
+    tr.notify_frame(0.0, True)
+    tr.update(0.0, PURSUER, estimate(0.0, AHEAD))
+    tr.notify_frame(0.01, True)
+    assert tr.update(0.01, PURSUER, estimate(0.01, np.array([math.nan, 0.0, -1.5]))).mode is Mode.LOST
+    tr.notify_frame(0.02, True)
+    out = tr.update(0.02, PURSUER, estimate(0.02, AHEAD))
+    assert out.mode is Mode.VISUAL and out.switch is SwitchReason.REACQUIRED
+
+
+T0 = 100.0  # clock values far from zero: a sum of two times instead of a difference shows
+
+
+def test_a_pause_between_frames_counts_as_undetected_only_past_the_frame_timeout() -> None:
+    """GIVEN a detection at T0, then no frame at all, frame timeout 0.25 s, detection timeout 0.15 s
+    WHEN ticks come 0.2 s and exactly 0.25 s later, and then 0.3 s later
+    THEN the first two stay VISUAL (the camera may just be slow: the frame timeout is not passed), the last is a
+    DETECTION_TIMEOUT (the 0.3 s since the detection count as undetected)."""
+    tr = tracker(detection_timeout_s=0.15, frame_timeout_s=0.25)
+    tr.notify_frame(T0, True)
+    tr.update(T0, PURSUER, estimate(T0, AHEAD))
+    for dt in (0.2, 0.25):
+        out = tr.update(T0 + dt, PURSUER, estimate(T0 + dt, AHEAD, t_upd=T0))
+        assert out.mode is Mode.VISUAL and out.switch is None
+    out = tr.update(T0 + 0.3, PURSUER, estimate(T0 + 0.3, AHEAD, t_upd=T0))
+    assert out.mode is Mode.RECOVERY and out.switch is SwitchReason.DETECTION_TIMEOUT
+
+
+def test_a_stall_counts_the_time_since_the_last_detection() -> None:
+    """GIVEN a detection at T0, then no frame, frame timeout 0.1 s, detection timeout 0.3 s
+    WHEN a tick comes 0.2 s later (a stall, within the detection timeout) and one 0.31 s later
+    THEN the first coasts in VISUAL and the second is a DETECTION_TIMEOUT."""
+    tr = tracker(detection_timeout_s=0.3, frame_timeout_s=0.1)
+    tr.notify_frame(T0, True)
+    tr.update(T0, PURSUER, estimate(T0, AHEAD))
+    out = tr.update(T0 + 0.2, PURSUER, estimate(T0 + 0.2, AHEAD, t_upd=T0))
+    assert out.mode is Mode.VISUAL and out.switch is None
+    out = tr.update(T0 + 0.31, PURSUER, estimate(T0 + 0.31, AHEAD, t_upd=T0))
+    assert out.mode is Mode.RECOVERY and out.switch is SwitchReason.DETECTION_TIMEOUT
+
+
+WIDE = np.eye(6) * 1.0  # 1 m, 1 m/s standard deviations: the target may be anywhere
+
+
+@pytest.mark.parametrize(
+    ("p", "P", "reason"),
+    [(AHEAD + RIGHT, None, SwitchReason.TARGET_LEFT_VIEW), (AHEAD, WIDE, SwitchReason.REACH_LEFT_VIEW)],
+    ids=["left-view", "reach-left-view"],
+)
+def test_a_loss_is_confirmed_after_exactly_loss_confirm_s(p: np.ndarray, P: np.ndarray | None, reason) -> None:
+    """GIVEN loss_confirm_s = 0.25 and a target predicted out of view (or whose reach no longer fits the image)
+    WHEN the undetected time reaches exactly 0.25 s (a frame at 0.25 s after the detection at 0)
+    THEN the loss is confirmed at that frame; the recovery times out into SEARCH only once more than
+    1.5 t_R = 2.25 s have passed since it (not at 2.25 s exactly), and the search into LOST only after more than
+    search_timeout_s = 6 s."""
+    tr = tracker(loss_confirm_s=0.25)
+    tr.notify_frame(0.0, True)
+    tr.update(0.0, PURSUER, estimate(0.0, AHEAD))
+    tr.notify_frame(0.25, False)
+    out = tr.update(0.25, PURSUER, estimate(0.25, p, t_upd=0.0, P=P))
+    assert out.mode is Mode.RECOVERY and out.switch is reason
+    expect_modes(tr, [(2.4, Mode.RECOVERY), (2.5, Mode.RECOVERY), (2.75, Mode.SEARCH), (8.75, Mode.SEARCH)])
+    out = tr.update(8.76, PURSUER, None)
+    assert out.mode is Mode.LOST and out.switch is SwitchReason.SEARCH_TIMEOUT and out.recovery is None
+
+
+def expect_modes(tr: Tracker, ticks: list[tuple[float, Mode]]) -> None:
+    for t, mode in ticks:
+        assert tr.update(t, PURSUER, None).mode is mode, t
+
+
+def test_no_detection_for_exactly_the_detection_timeout_is_a_loss() -> None:
+    """GIVEN detection timeout 0.5 s and a target at rest straight ahead, known well enough to stay in view
+    WHEN the undetected time reaches exactly 0.5 s
+    THEN it is a DETECTION_TIMEOUT at that tick, and the recovery lasts 1.5 t_R from it."""
+    tr = tracker(detection_timeout_s=0.5)
+    tr.notify_frame(0.0, True)
+    tr.update(0.0, PURSUER, estimate(0.0, AHEAD))
+    tr.notify_frame(0.5, False)
+    out = tr.update(0.5, PURSUER, estimate(0.5, AHEAD, t_upd=0.0))
+    assert out.mode is Mode.RECOVERY and out.switch is SwitchReason.DETECTION_TIMEOUT
+    expect_modes(tr, [(2.74, Mode.RECOVERY), (2.76, Mode.SEARCH)])

@@ -225,12 +225,21 @@ def test_an_estimate_without_any_detection_keeps_the_tracker_idle() -> None:
     assert tr.recoveries == 0
 
 
-def test_the_tracker_counts_its_recoveries() -> None:
-    """GIVEN a fresh tracker, WHEN it loses the target once, THEN it has counted one recovery (none before)."""
+def test_the_tracker_counts_its_recoveries_and_drops_the_plan_on_reacquiring() -> None:
+    """GIVEN a fresh tracker
+    WHEN it loses the target, reacquires it, and loses it again
+    THEN it has counted one recovery after the first loss and two after the second (none before); and while it
+    tracks in between, its output carries no recovery plan."""
     tr = tracker()
     assert tr.recoveries == 0
     lose_sideways(tr, estimate(0.1, AHEAD + RIGHT, t_upd=0.0))
     assert tr.recoveries == 1
+    tr.notify_frame(0.2, True)
+    out = tr.update(0.2, PURSUER, estimate(0.2, AHEAD))
+    assert out.mode is Mode.VISUAL and out.recovery is None
+    tr.notify_frame(0.3, False)
+    assert tr.update(0.3, PURSUER, estimate(0.3, AHEAD + RIGHT, t_upd=0.2)).mode is Mode.RECOVERY
+    assert tr.recoveries == 2
 
 
 def test_a_frame_with_the_newest_capture_time_still_counts() -> None:
@@ -347,14 +356,19 @@ def test_a_loss_is_confirmed_after_exactly_loss_confirm_s(p: np.ndarray, P: np.n
     WHEN the undetected time reaches exactly 0.25 s (a frame at 0.25 s after the detection at 0)
     THEN the loss is confirmed at that frame; the recovery times out into SEARCH only once more than
     1.5 t_R = 2.25 s have passed since it (not at 2.25 s exactly), and the search into LOST only after more than
-    search_timeout_s = 6 s."""
-    tr = tracker(loss_confirm_s=0.25)
+    search_timeout_s = 6 s; the search's box grows with the time since the loss, t_R + 2.5 s at 2.75 s, up to
+    search_horizon_max_s (5 s)."""
+    tr = tracker(loss_confirm_s=0.25, search_horizon_max_s=5.0)
     tr.notify_frame(0.0, True)
     tr.update(0.0, PURSUER, estimate(0.0, AHEAD))
     tr.notify_frame(0.25, False)
     out = tr.update(0.25, PURSUER, estimate(0.25, p, t_upd=0.0, P=P))
     assert out.mode is Mode.RECOVERY and out.switch is reason
-    expect_modes(tr, [(2.4, Mode.RECOVERY), (2.5, Mode.RECOVERY), (2.75, Mode.SEARCH), (8.75, Mode.SEARCH)])
+    expect_modes(tr, [(2.4, Mode.RECOVERY), (2.5, Mode.RECOVERY)])
+    out = tr.update(2.75, PURSUER, None)
+    assert out.mode is Mode.SEARCH and out.recovery is not None and out.recovery.box.horizon_s == 1.5 + 2.5
+    out = tr.update(8.75, PURSUER, None)
+    assert out.mode is Mode.SEARCH and out.recovery is not None and out.recovery.box.horizon_s == 5.0
     out = tr.update(8.76, PURSUER, None)
     assert out.mode is Mode.LOST and out.switch is SwitchReason.SEARCH_TIMEOUT and out.recovery is None
 

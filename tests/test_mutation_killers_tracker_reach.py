@@ -389,3 +389,77 @@ def test_no_detection_for_exactly_the_detection_timeout_is_a_loss() -> None:
     out = tr.update(0.5, PURSUER, estimate(0.5, AHEAD, t_upd=0.0))
     assert out.mode is Mode.RECOVERY and out.switch is SwitchReason.DETECTION_TIMEOUT
     expect_modes(tr, [(2.74, Mode.RECOVERY), (2.76, Mode.SEARCH)])
+
+
+# --- the per-tick view check of the prediction -------------------------------------------------------------------
+def predicted_in_view(p: np.ndarray) -> bool:
+    """The VISUAL tick's in-view prediction for a target estimated at p, from the level camera at the origin."""
+    tr = tracker()
+    tr.notify_frame(0.0, True)
+    out = tr.update(0.0, AT_ORIGIN, estimate(0.0, p))
+    assert out.predicted_in_view is not None
+    return out.predicted_in_view
+
+
+@pytest.mark.parametrize(("axis", "side"), EDGES, ids=EDGE_IDS)
+def test_a_prediction_exactly_on_an_edge_of_the_margin_is_in_view(axis: int, side: int) -> None:
+    """GIVEN a target predicted 1 m ahead exactly on an edge of the margin-shrunk image, WHEN the VISUAL tick checks
+    the view, THEN it is in view (the edges are inclusive); one step of 0.01 beyond it is not."""
+    edge = default_camera().normalized_bounds(TrackerParams().image_margin_px)[2 * axis + (side > 0)]
+    assert predicted_in_view(at_image_point(axis, edge, 1.0))
+    assert not predicted_in_view(at_image_point(axis, edge + side * 0.01, 1.0))
+
+
+def test_a_target_at_the_lens_is_not_in_view() -> None:
+    """GIVEN a target predicted on the camera axis 1 micrometre in front of the lens (or at it)
+    WHEN the VISUAL tick checks the view, THEN it is not in view: nothing that close is imaged."""
+    assert not predicted_in_view(np.array([1e-6, 0.0, 0.0]))
+    assert not predicted_in_view(np.zeros(3))
+    assert predicted_in_view(np.array([0.5, 0.0, 0.0]))
+
+
+# --- the visual law's feed-forward: the paper's velocity, or the lead law's velocity and acceleration ------------
+@pytest.mark.parametrize("law", ["paper", "lead"])
+def test_the_visual_law_feeds_forward_the_acceleration_only_when_it_leads(law: str) -> None:
+    """GIVEN a target at the wanted offset, moving at (0, 0.5, 0) m/s and accelerating at (0, 2, -1) m/s^2
+    WHEN the visual command is computed with the paper's law, or with the lead law (tau 0.65 s, jerk 20 m/s^3)
+    THEN the paper's law feeds forward the velocity alone, the lead law v + tau a + a |a| / (2 j) (lead.py)."""
+    tr = tracker(visual_law=law)
+    v_t, a_t = np.array([0.0, 0.5, 0.0]), np.array([0.0, 2.0, -1.0])
+    est = TargetEstimate(0.0, AHEAD, v_t, np.eye(6) * 1e-4, 0.0, a_ned_m_s2=a_t, P_a=np.eye(3) * 1e-4)
+    tr.notify_frame(0.0, True)
+    v = tr.update(0.0, PURSUER, est).v_cmd_ned_m_s
+    want = v_t if law == "paper" else v_t + 0.65 * a_t + a_t * np.abs(a_t) / (2 * 20.0)
+    np.testing.assert_allclose(v, want, atol=1e-12)
+
+
+# --- the recovery's flight to its pose ---------------------------------------------------------------------------
+@pytest.mark.parametrize(
+    ("dist_m", "speed_m_s"),
+    [
+        (10.0, 3.0),  # far: the pursuer's speed limit
+        (1.0, math.sqrt(3.0 * 1.0)),  # braking distance: sqrt(2 (a/2) d), a = 3 m/s^2
+        (0.1, 2 * 1.5 * 0.1),  # close: the position gain, 2 k d
+        (1e-6, 2 * 1.5 * 1e-6),  # a micrometre away: still approached
+    ],
+)
+def test_the_recovery_flies_straight_at_its_pose_slowing_to_stop_there(dist_m: float, speed_m_s: float) -> None:
+    """GIVEN a pursuer away from the origin and a recovery pose dist_m from it along a slanted direction
+    WHEN the command towards the pose is computed
+    THEN it points straight at the pose, at the least of the speed limit (3 m/s), sqrt(2 (a/2) d) and 2 k d."""
+    tr = tracker()
+    u = np.array([2.0, -1.0, 2.0]) / 3.0
+    p0 = np.array([1.0, 0.5, -1.5])
+    pursuer = PursuerState(0.0, p0, np.zeros(3), 0.0, 0.0, 0.0)
+    v = tr._goto_command(pursuer, p0 + dist_m * u)
+    np.testing.assert_allclose(v, speed_m_s * u, rtol=1e-6)
+
+
+def test_at_its_pose_the_recovery_holds() -> None:
+    """GIVEN a pursuer at the recovery pose, or less than a micrometre from it, WHEN the command is computed, THEN it
+    is zero; exactly a micrometre away it is not (the pose is still approached, at 2 k d)."""
+    tr = tracker()
+    pursuer = PursuerState(0.0, np.array([1.0, 0.5, -1.5]), np.zeros(3), 0.0, 0.0, 0.0)
+    np.testing.assert_array_equal(tr._goto_command(pursuer, pursuer.p_ned_m), 0.0)
+    np.testing.assert_array_equal(tr._goto_command(pursuer, pursuer.p_ned_m + np.array([5e-7, 0.0, 0.0])), 0.0)
+    np.testing.assert_allclose(tr._goto_command(AT_ORIGIN, np.array([1e-6, 0.0, 0.0])), [3e-6, 0.0, 0.0], rtol=1e-9)

@@ -463,3 +463,31 @@ def test_at_its_pose_the_recovery_holds() -> None:
     np.testing.assert_array_equal(tr._goto_command(pursuer, pursuer.p_ned_m), 0.0)
     np.testing.assert_array_equal(tr._goto_command(pursuer, pursuer.p_ned_m + np.array([5e-7, 0.0, 0.0])), 0.0)
     np.testing.assert_allclose(tr._goto_command(AT_ORIGIN, np.array([1e-6, 0.0, 0.0])), [3e-6, 0.0, 0.0], rtol=1e-9)
+
+
+# --- capture times that differ by clock rounding (within a nanosecond) are one instant ----------------------------
+def test_a_detection_a_nanosecond_before_the_newest_frame_counts_as_new() -> None:
+    """GIVEN a recovery under way
+    WHEN a detection is captured 1 ns before an undetected frame (one instant, up to the clock's rounding)
+    THEN the detection counts as the newest frame's, and the target is reacquired."""
+    tr = tracker()
+    lose_sideways(tr, estimate(0.1, AHEAD + RIGHT, t_upd=0.0))
+    t_frame = 0.2
+    tr.notify_frame(t_frame - 1e-9, True)
+    tr.notify_frame(t_frame, False)
+    out = tr.update(t_frame, PURSUER, estimate(t_frame, AHEAD))
+    assert out.mode is Mode.VISUAL and out.switch is SwitchReason.REACQUIRED
+
+
+def test_a_detection_a_nanosecond_before_the_loss_reacquires() -> None:
+    """GIVEN a camera that stalled after a detection at 0, so that the tracker lost the target at the 0.35 s tick
+    WHEN a frame arrives, captured 1 ns before that tick (the same instant, up to rounding), with a detection
+    THEN the next tick reacquires: it is not older than the loss."""
+    tr = tracker(detection_timeout_s=0.3, frame_timeout_s=0.25)
+    tr.notify_frame(0.0, True)
+    tr.update(0.0, PURSUER, estimate(0.0, AHEAD))
+    t_loss = 0.35
+    assert tr.update(t_loss, PURSUER, estimate(t_loss, AHEAD, t_upd=0.0)).mode is Mode.RECOVERY
+    tr.notify_frame(t_loss - 1e-9, True)
+    out = tr.update(0.36, PURSUER, estimate(0.36, AHEAD))
+    assert out.mode is Mode.VISUAL and out.switch is SwitchReason.REACQUIRED

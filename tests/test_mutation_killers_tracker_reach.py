@@ -491,3 +491,42 @@ def test_a_detection_a_nanosecond_before_the_loss_reacquires() -> None:
     tr.notify_frame(t_loss - 1e-9, True)
     out = tr.update(0.36, PURSUER, estimate(0.36, AHEAD))
     assert out.mode is Mode.VISUAL and out.switch is SwitchReason.REACQUIRED
+
+
+# --- the reach box itself ----------------------------------------------------------------------------------------
+BOX_LO, BOX_HI = np.array([1.0, -0.5, -2.0]), np.array([2.0, 0.5, -1.0])
+
+
+def test_a_box_has_every_combination_of_its_bounds_as_corners() -> None:
+    """GIVEN a box, WHEN its corners are listed, THEN they are the 8 distinct points whose every coordinate is the
+    box's low or high bound on that axis."""
+    from itertools import product
+
+    from companion.core.reach import ReachBox
+
+    corners = ReachBox(BOX_LO, BOX_HI, 1.0).corners()
+    want = set(product([1.0, 2.0], [-0.5, 0.5], [-2.0, -1.0]))
+    assert corners.shape == (8, 3) and {tuple(c) for c in corners.tolist()} == want
+
+
+@pytest.mark.parametrize(
+    ("p", "inside"),
+    [
+        ([1.5, 0.0, -1.5], True),  # the centre
+        ([1.0, -0.5, -2.0], True),  # the low corner
+        ([2.0, 0.5, -1.0], True),  # the high corner
+        ([2.0 + 5e-10, 0.0, -1.5], True),  # beyond a face by less than the 1e-9 m tolerance
+        ([2.0 + 1e-6, 0.0, -1.5], False),  # beyond the north face
+        ([1.0 - 1e-6, 0.0, -1.5], False),  # beyond the south face
+        ([1.5, 0.5 + 1e-6, -1.5], False),  # beyond the east face only
+        ([1.5, 0.0, -2.0 - 1e-6], False),  # above the box only
+        ([3, 0, -1], False),  # integers, outside
+        ([1, 0, -2], True),  # integers, on the faces
+    ],
+)
+def test_a_box_contains_its_points_and_its_faces_only(p: list[float], inside: bool) -> None:
+    """GIVEN a box, WHEN a point inside, on a face (within 1e-9 m) or just outside on one axis is tested,
+    THEN only the first two are contained."""
+    from companion.core.reach import ReachBox
+
+    assert ReachBox(BOX_LO, BOX_HI, 1.0).contains(p) is inside

@@ -516,6 +516,8 @@ def test_a_box_has_every_combination_of_its_bounds_as_corners() -> None:
         ([1.0, -0.5, -2.0], True),  # the low corner
         ([2.0, 0.5, -1.0], True),  # the high corner
         ([2.0 + 5e-10, 0.0, -1.5], True),  # beyond a face by less than the 1e-9 m tolerance
+        (list(BOX_LO - 1e-9), True),  # beyond the low corner by the tolerance exactly
+        (list(BOX_HI + 1e-9), True),  # beyond the high corner by the tolerance exactly
         ([2.0 + 1e-6, 0.0, -1.5], False),  # beyond the north face
         ([1.0 - 1e-6, 0.0, -1.5], False),  # beyond the south face
         ([1.5, 0.5 + 1e-6, -1.5], False),  # beyond the east face only

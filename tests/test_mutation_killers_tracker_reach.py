@@ -10,7 +10,7 @@ import pytest
 
 from companion.core.geometry import default_camera
 from companion.core.params import Geofence, TargetModelParams, TrackerParams
-from companion.core.reach import reach_box
+from companion.core.reach import min_time_to_reach_s, reach_box
 from companion.core.tracker import Tracker, TrackerOutput
 from companion.core.types import Mode, PursuerState, SwitchReason, TargetEstimate
 
@@ -532,3 +532,45 @@ def test_a_box_contains_its_points_and_its_faces_only(p: list[float], inside: bo
     from companion.core.reach import ReachBox
 
     assert ReachBox(BOX_LO, BOX_HI, 1.0).contains(p) is inside
+
+
+@pytest.mark.parametrize("horizon", [-1.0, math.inf, math.nan])
+def test_a_negative_or_non_finite_horizon_is_refused_by_name(horizon: float) -> None:
+    """GIVEN a reach horizon below zero, infinite or NaN, WHEN a reach box is asked for, THEN a ValueError says what
+    is wrong and with which value (no box that would silently hold everything, or nothing)."""
+    with pytest.raises(ValueError, match=rf"^reach horizon must be >= 0 s, got {horizon}$"):
+        reach_box(np.zeros(3), np.zeros(3), (1.0, 1.0, 1.0), horizon)
+
+
+def test_a_zero_horizon_is_the_point_itself() -> None:
+    """GIVEN a horizon of zero, WHEN the box is asked for, THEN it is the start position alone."""
+    box = reach_box(np.array([1.0, 2.0, -1.0]), np.array([3.0, 0.0, 0.0]), (2.0, 2.0, 2.0), 0.0)
+    np.testing.assert_array_equal(box.lo_ned_m, [1.0, 2.0, -1.0])
+    np.testing.assert_array_equal(box.hi_ned_m, [1.0, 2.0, -1.0])
+
+
+# --- the pursuer's shortest time to a pose along one axis (Definition 1) ------------------------------------------
+@pytest.mark.parametrize(
+    ("d_m", "v0_m_s", "expected_s"),
+    [
+        # towards the goal too fast to stop in time: stop (2/3 s), then come back the 4/6 - 0.5 m overshot
+        (0.5, 2.0, 2 / 3 + 2 * math.sqrt((4 / 6 - 0.5) / 3)),
+        # at the goal, moving: stop, and come back the 4/6 m
+        (0.0, 2.0, 2 / 3 + 2 * math.sqrt((4 / 6) / 3)),
+        # faster than the pursuer may fly: counted from its speed limit, 3 m/s, already cruising
+        (10.0, 5.0, 3 / 3 + (10.0 - 1.5) / 3),
+        (10.0, -5.0, 6 / 3 + 3 / 3 + (10.0 - 1.5) / 3),
+        # from 1 m/s towards: ramp up to 3 m/s (4/3 m), cruise, brake (1.5 m)
+        (10.0, 1.0, 2 / 3 + 3 / 3 + (10.0 - 4 / 3 - 1.5) / 3),
+        # short: accelerate from 1 m/s to the peak sqrt(a d + v0^2 / 2), brake from it
+        (1.0, 1.0, (2 * math.sqrt(3.5) - 1) / 3),
+        # behind, moving away from it: the same as ahead, moving away
+        (-1.0, 1.0, (2 * math.sqrt(3.5) + 1) / 3),
+        (-1.0, -2.0, (2 * math.sqrt(5.0) - 2) / 3),
+    ],
+)
+def test_the_shortest_time_to_a_pose_from_a_moving_start(d_m: float, v0_m_s: float, expected_s: float) -> None:
+    """GIVEN a distance along an axis and a start speed, v_max = a_max = 3
+    WHEN the shortest time to arrive there at rest is computed
+    THEN it is the bang-bang (or bang-cruise-bang) profile's, overshoot and speed limit included."""
+    assert min_time_to_reach_s(d_m, v0_m_s, 3.0, 3.0) == pytest.approx(expected_s, rel=1e-12)

@@ -574,3 +574,75 @@ def test_the_shortest_time_to_a_pose_from_a_moving_start(d_m: float, v0_m_s: flo
     WHEN the shortest time to arrive there at rest is computed
     THEN it is the bang-bang (or bang-cruise-bang) profile's, overshoot and speed limit included."""
     assert min_time_to_reach_s(d_m, v0_m_s, 3.0, 3.0) == pytest.approx(expected_s, rel=1e-12)
+
+
+# --- the recovery pose and its recoverability check --------------------------------------------------------------
+NO_FENCE = Geofence(-1e3, 1e3, -1e3, 1e3, -1e3, 1e3)
+POINT = np.array([1.5, 0.0, -1.5])  # a target known exactly: its reach box is this point
+
+
+def plan(box, p_pursuer, v_pursuer=None, fence=NO_FENCE, fence_margin_m=0.0, t_r=1.5, v_max=3.0, a_max=2.0):
+    from companion.core.reach import plan_recovery
+
+    v = np.zeros(3) if v_pursuer is None else np.asarray(v_pursuer, dtype=float)
+    return plan_recovery(
+        box, default_camera(), 0.0, fence, np.asarray(p_pursuer, dtype=float), v, t_recovery_s=t_r, margin_px=10,
+        fence_margin_m=fence_margin_m, v_max_m_s=v_max, a_max_m_s2=a_max,
+    )  # fmt: skip
+
+
+def pixel_of(p_ned: np.ndarray, pose_ned: np.ndarray) -> np.ndarray:
+    from companion.core.geometry import Pose, rot_z
+
+    uv, front = default_camera().project_ned(np.atleast_2d(p_ned), Pose(pose_ned, rot_z(0.0)))
+    assert front.all()
+    return uv[0]
+
+
+@pytest.mark.parametrize(
+    ("p_pursuer", "pixel"),
+    [
+        ([0.0, 0.0, -1.5], [320.0, 240.0]),  # straight behind: no need to move sideways
+        ([0.0, 1.0, -1.5], [10.0, 240.0]),  # 1 m to the east: moves west only until the point is at the margin
+        ([0.0, -1.0, -1.5], [629.0, 240.0]),  # to the west: the point ends at the right margin (639 - 10)
+        ([0.0, 0.0, -3.0], [320.0, 469.0]),  # above: the point ends at the bottom margin (479 - 10)
+    ],
+)
+def test_a_point_target_is_viewed_from_the_nearest_standoff_moving_as_little_as_possible(p_pursuer, pixel) -> None:
+    """GIVEN a target known exactly (a point reach box) 1.5 m north, and the pursuer somewhere behind it
+    WHEN the recovery pose is planned (camera facing north, 10 px margin)
+    THEN the pose is 0.3 m short of the point (the nearest a corner may be), and sideways it moves only as far as
+    brings the point inside the margin: the point is seen at the image centre or on the margin's edge."""
+    box = reach_box(POINT, np.zeros(3), (0.0, 0.0, 0.0), 0.0)
+    p = plan(box, p_pursuer)
+    assert p.pose_ned_m[0] == pytest.approx(POINT[0] - 0.3, abs=1e-12)
+    np.testing.assert_allclose(pixel_of(POINT, p.pose_ned_m), pixel, atol=1e-6)
+    assert p.corners_in_view == 8 and not p.clamped and p.shortfall_m == 0.0
+
+
+def test_the_time_to_reach_is_the_slowest_axis_from_the_pursuers_own_velocity() -> None:
+    """GIVEN a pursuer 2 m behind and 1 m west of where it should be, flying at 1 m/s east, v_max 3 m/s, a_max 2
+    WHEN the recovery is planned
+    THEN its time to reach the pose is the largest of the per-axis shortest times from that velocity (north here),
+    and it is recoverable when that time is within t_R (exactly at it too), not when t_R is shorter."""
+    box = reach_box(POINT, np.zeros(3), (0.0, 0.0, 0.0), 0.0)
+    p_pursuer, v_pursuer = np.array([-0.8, -1.0, -1.5]), np.array([0.0, 1.0, 0.0])
+    first = plan(box, p_pursuer, v_pursuer)
+    dp = first.pose_ned_m - p_pursuer
+    per_axis = [min_time_to_reach_s(float(dp[i]), float(v_pursuer[i]), 3.0, 2.0) for i in range(3)]
+    assert per_axis[0] > per_axis[1] > per_axis[2] == 0.0
+    assert first.time_to_reach_s == per_axis[0]
+    assert plan(box, p_pursuer, v_pursuer, t_r=per_axis[0]).recoverable
+    assert not plan(box, p_pursuer, v_pursuer, t_r=per_axis[0] * 0.999).recoverable
+
+
+def test_a_pose_clamped_by_a_few_centimetres_says_so() -> None:
+    """GIVEN a point target at north 1.45 m, viewed from 0.3 m short of it (north 1.15 m), and a fence whose south
+    wall is at 1.0 m with a 0.2 m margin (the pose may not go below north 1.2 m)
+    WHEN the recovery is planned, THEN the pose stops at wall + margin and reports the 0.05 m shortfall."""
+    fence = Geofence(1.0, 2.8, -2.7, 2.7, 0.0, 3.0)
+    box = reach_box(POINT - np.array([0.05, 0.0, 0.0]), np.zeros(3), (0.0, 0.0, 0.0), 0.0)
+    p = plan(box, [1.5, 0.0, -1.5], fence=fence, fence_margin_m=0.2)
+    assert p.pose_ned_m[0] == pytest.approx(1.2) and p.unclamped_pose_ned_m[0] == pytest.approx(1.15)
+    assert p.clamped and p.shortfall_m == pytest.approx(0.05)
+    assert p.corners_in_view == 8  # 0.25 m from the point: still in view

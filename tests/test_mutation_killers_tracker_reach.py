@@ -557,6 +557,10 @@ def test_a_zero_horizon_is_the_point_itself() -> None:
         (0.5, 2.0, 2 / 3 + 2 * math.sqrt((4 / 6 - 0.5) / 3)),
         # at the goal, moving: stop, and come back the 4/6 m
         (0.0, 2.0, 2 / 3 + 2 * math.sqrt((4 / 6) / 3)),
+        # slowly past it: 0.8 m/s stops in 0.64/6 m, beyond the 0.05 m left
+        (0.05, 0.8, 0.8 / 3 + 2 * math.sqrt((0.64 / 6 - 0.05) / 3)),
+        # from rest, a short way: accelerate half-way, brake half-way
+        (0.1, 0.0, 2 * math.sqrt(0.1 / 3)),
         # faster than the pursuer may fly: counted from its speed limit, 3 m/s, already cruising
         (10.0, 5.0, 3 / 3 + (10.0 - 1.5) / 3),
         (10.0, -5.0, 6 / 3 + 3 / 3 + (10.0 - 1.5) / 3),

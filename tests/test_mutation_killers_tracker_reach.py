@@ -650,3 +650,23 @@ def test_a_pose_clamped_by_a_few_centimetres_says_so() -> None:
     assert p.pose_ned_m[0] == pytest.approx(1.2) and p.unclamped_pose_ned_m[0] == pytest.approx(1.15)
     assert p.clamped and p.shortfall_m == pytest.approx(0.05)
     assert p.corners_in_view == 8  # 0.25 m from the point: still in view
+
+
+@pytest.mark.parametrize(
+    ("p0", "v0", "a_max", "horizon_s", "p_pursuer"),
+    [
+        ([0.25, -1.34, -2.04], [2.82, 0.1, -2.3], [1.9, 2.3, 1.8], 1.8, [-2.8, 0.2, -0.2]),  # fills it vertically
+        ([-1.31, -1.71, 0.84], [1.83, 2.78, -2.1], [1.4, 2.7, 1.3], 1.2, [-2.9, 1.0, 2.5]),  # fills it sideways
+    ],
+)
+def test_a_box_that_fills_the_image_on_one_axis_is_seen_whole(p0, v0, a_max, horizon_s, p_pursuer) -> None:
+    """GIVEN a reach box whose stand-off is set by one image axis, so that on that axis a single camera position
+    sees it all (a range that rounding can leave empty by a hair)
+    WHEN the recovery pose is planned, THEN every corner of the box is in the image from it."""
+    box = reach_box(np.array(p0), np.array(v0), np.array(a_max), horizon_s)
+    p = plan(box, p_pursuer, v_max=3.0, a_max=3.0)
+    from companion.core.geometry import Pose, rot_z
+
+    uv, front = default_camera().project_ned(box.corners(), Pose(p.pose_ned_m, rot_z(0.0)))
+    assert front.all() and default_camera().in_image(uv, margin_px=10 - 1e-6).all(), uv
+    assert p.corners_in_view == 8

@@ -670,3 +670,16 @@ def test_a_box_that_fills_the_image_on_one_axis_is_seen_whole(p0, v0, a_max, hor
     uv, front = default_camera().project_ned(box.corners(), Pose(p.pose_ned_m, rot_z(0.0)))
     assert front.all() and default_camera().in_image(uv, margin_px=10 - 1e-6).all(), uv
     assert p.corners_in_view == 8
+
+
+def test_a_pose_beyond_a_high_wall_stops_at_its_margin() -> None:
+    """GIVEN a point target 2.6 m east, the default fence (east wall at 2.4 m) with a 0.2 m margin, the pursuer at
+    east 0 (the pose would move east only until the point is at the image's left margin, about 2.4 m)
+    WHEN the recovery is planned, THEN the pose stops at east 2.2 m and says it is clamped, by the difference."""
+    target = np.array([1.5, 2.6, -1.5])
+    box = reach_box(target, np.zeros(3), (0.0, 0.0, 0.0), 0.0)
+    p = plan(box, [0.0, 0.0, -1.5], fence=Geofence(), fence_margin_m=0.2)
+    want_east = 2.6 - 0.3 * default_camera().normalized_bounds(10)[1]
+    assert p.unclamped_pose_ned_m[1] == pytest.approx(want_east)
+    assert p.pose_ned_m[1] == pytest.approx(2.2) and p.clamped
+    assert p.shortfall_m == pytest.approx(want_east - 2.2)

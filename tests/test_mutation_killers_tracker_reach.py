@@ -683,3 +683,13 @@ def test_a_pose_beyond_a_high_wall_stops_at_its_margin() -> None:
     assert p.unclamped_pose_ned_m[1] == pytest.approx(want_east)
     assert p.pose_ned_m[1] == pytest.approx(2.2) and p.clamped
     assert p.shortfall_m == pytest.approx(want_east - 2.2)
+
+
+def test_a_pose_short_of_the_fence_by_a_nanometre_is_not_clamped() -> None:
+    """GIVEN a point target 0.3 m north of the origin, viewed from the origin, and a fence whose south wall is 1e-9 m
+    north of the origin (a rounding's worth)
+    WHEN the recovery is planned, THEN the pose is reported as not clamped: a shortfall within 1e-9 m is none."""
+    box = reach_box(np.array([0.3, 0.0, -1.5]), np.zeros(3), (0.0, 0.0, 0.0), 0.0)
+    assert plan(box, [-0.5, 0.0, -1.5]).pose_ned_m[0] == 0.0
+    p = plan(box, [-0.5, 0.0, -1.5], fence=Geofence(1e-9, 1e3, -1e3, 1e3, -1e3, 1e3))
+    assert p.pose_ned_m[0] == 1e-9 and p.shortfall_m == 1e-9 and not p.clamped

@@ -549,6 +549,18 @@ def test_a_zero_horizon_is_the_point_itself() -> None:
     np.testing.assert_array_equal(box.hi_ned_m, [1.0, 2.0, -1.0])
 
 
+def test_deviations_widen_the_box_only_by_the_number_of_them_asked_for() -> None:
+    """GIVEN position and velocity deviations, WHEN a reach box is asked for without n_sigma, THEN it is the box
+    without them (n_sigma defaults to 0); with n_sigma = 1 it grows by one of each."""
+    p0, v0, a = np.zeros(3), np.zeros(3), (1.0, 1.0, 1.0)
+    plain = reach_box(p0, v0, a, 1.0)
+    given = reach_box(p0, v0, a, 1.0, sigma_p_m=np.full(3, 0.1), sigma_v_m_s=np.full(3, 0.2))
+    one = reach_box(p0, v0, a, 1.0, sigma_p_m=np.full(3, 0.1), sigma_v_m_s=np.full(3, 0.2), n_sigma=1.0)
+    np.testing.assert_array_equal(given.hi_ned_m, plain.hi_ned_m)
+    np.testing.assert_array_equal(given.lo_ned_m, plain.lo_ned_m)
+    np.testing.assert_allclose(one.hi_ned_m - plain.hi_ned_m, 0.1 + 0.2 * 1.0)
+
+
 # --- the pursuer's shortest time to a pose along one axis (Definition 1) ------------------------------------------
 @pytest.mark.parametrize(
     ("d_m", "v0_m_s", "expected_s"),

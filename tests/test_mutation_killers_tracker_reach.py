@@ -669,6 +669,7 @@ def test_a_pose_clamped_by_a_few_centimetres_says_so() -> None:
     [
         ([0.25, -1.34, -2.04], [2.82, 0.1, -2.3], [1.9, 2.3, 1.8], 1.8, [-2.8, 0.2, -0.2]),  # fills it vertically
         ([-1.31, -1.71, 0.84], [1.83, 2.78, -2.1], [1.4, 2.7, 1.3], 1.2, [-2.9, 1.0, 2.5]),  # fills it sideways
+        ([1.5, 0.3, -1.5], [0.0, 0.8, 0.0], [0.5, 0.5, 0.5], 1.0, [0.5, 0.0, -1.5]),  # sideways, north of the origin
     ],
 )
 def test_a_box_that_fills_the_image_on_one_axis_is_seen_whole(p0, v0, a_max, horizon_s, p_pursuer) -> None:

@@ -561,6 +561,18 @@ def test_deviations_widen_the_box_only_by_the_number_of_them_asked_for() -> None
     np.testing.assert_allclose(one.hi_ned_m - plain.hi_ned_m, 0.1 + 0.2 * 1.0)
 
 
+@pytest.mark.parametrize("sign", [1.0, -1.0])
+def test_a_fast_uncertain_target_may_still_be_where_it_was_seen(sign: float) -> None:
+    """GIVEN a target at the origin moving at 2 m/s (north, or south), known to 0.1 m, n_sigma 2, a_max 1, T = 1 s
+    WHEN its reach box is computed
+    THEN behind it the box reaches back to where it was minus its position uncertainty (0.2 m: at t = 0 it is
+    there), and ahead to 2 m + 0.5 m + 0.2 m."""
+    box = reach_box(np.zeros(3), np.array([sign * 2.0, 0.0, 0.0]), (1.0, 1.0, 1.0), 1.0,
+                    sigma_p_m=np.full(3, 0.1), sigma_v_m_s=np.zeros(3), n_sigma=2.0)  # fmt: skip
+    behind, ahead = (box.lo_ned_m[0], box.hi_ned_m[0]) if sign > 0 else (-box.hi_ned_m[0], -box.lo_ned_m[0])
+    assert behind == pytest.approx(-0.2) and ahead == pytest.approx(2.7)
+
+
 # --- the pursuer's shortest time to a pose along one axis (Definition 1) ------------------------------------------
 @pytest.mark.parametrize(
     ("d_m", "v0_m_s", "expected_s"),

@@ -239,3 +239,45 @@ def test_a_trigger_without_a_detail_records_the_default_reason() -> None:
     sv.handle(1.0, T.PILOT_TOOK_OVER)
     sv.handle(2.0, T.LANDED)
     assert [tr.detail for tr in sv.history] == ["vehicle already in the air", "pilot took over", ""]
+
+
+def test_the_history_records_the_wait_for_the_autopilot_its_preflight_and_a_low_battery() -> None:
+    """GIVEN a supervisor waiting for its autopilot
+    WHEN the wait times out with no detail, then the autopilot turns up (or its pre-flight check fails), or the battery
+    runs low in flight
+    THEN each transition is recorded with its time, trigger and detail: the time-out as "autopilot not ready", the
+    return to the wait as "autopilot ready after all" under the trigger that ended it, the pre-flight failure and the
+    landing with the detail they were given."""
+    sv = Supervisor()
+    sv.handle(1.5, T.READY_TIMEOUT)
+    assert sv.history == [Transition(1.5, S.WAITING_FOR_AUTOPILOT, S.FAILSAFE, T.READY_TIMEOUT, "autopilot not ready")]
+    sv.handle(2.5, T.AUTOPILOT_CONNECTED, "heartbeat")
+    assert sv.history[1:] == [
+        Transition(2.5, S.FAILSAFE, S.WAITING_FOR_AUTOPILOT, T.AUTOPILOT_CONNECTED, "autopilot ready after all"),
+        Transition(2.5, S.WAITING_FOR_AUTOPILOT, S.READY, T.AUTOPILOT_CONNECTED, "heartbeat"),
+    ]
+
+    sv = Supervisor()
+    sv.handle(1.0, T.READY_TIMEOUT, "no telemetry")
+    sv.handle(4.0, T.PREFLIGHT_FAILED, "COM_OBL_RC_ACT = 0")
+    assert sv.history == [
+        Transition(1.0, S.WAITING_FOR_AUTOPILOT, S.FAILSAFE, T.READY_TIMEOUT, "no telemetry"),
+        Transition(4.0, S.FAILSAFE, S.WAITING_FOR_AUTOPILOT, T.PREFLIGHT_FAILED, "autopilot ready after all"),
+        Transition(4.0, S.WAITING_FOR_AUTOPILOT, S.PREFLIGHT_FAILED, T.PREFLIGHT_FAILED, "COM_OBL_RC_ACT = 0"),
+    ]
+
+    sv = Supervisor(low_battery_fraction=0.95)
+    run(
+        sv,
+        [
+            (T.AUTOPILOT_CONNECTED, "", [], S.READY, (T.AUTOPILOT_CONNECTED, "")),
+            (T.CMD_START, "c1", [A.ARM], S.ARMING, (T.CMD_START, "c1")),
+            (T.ARMED, "", [A.TAKEOFF], S.TAKING_OFF, (T.ARMED, "")),
+            (T.AIRBORNE, "", [A.START_OFFBOARD], S.TAKING_OFF, None),
+            (T.OFFBOARD_STARTED, "", [], S.TRACKING, (T.OFFBOARD_STARTED, "")),
+        ],
+    )
+    why = sv.low_battery(0.9)
+    assert why == "battery 90 % below 95 %"
+    assert sv.handle(7.0, T.LOW_BATTERY, why) == [A.LAND]
+    assert sv.history[-1] == Transition(7.0, S.TRACKING, S.LANDING, T.LOW_BATTERY, why)

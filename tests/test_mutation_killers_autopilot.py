@@ -699,22 +699,23 @@ def test_a_battery_warning_is_said_once_and_with_the_charge_left() -> None:
     assert list(ap.statustexts) == [(4, "Battery low: 80% remaining")]
 
 
-def test_without_com_fail_act_t_the_battery_action_is_at_once() -> None:
+@pytest.mark.parametrize(
+    ("delay_s", "mode", "text"),
+    [
+        (0.0, FlightMode.LAND, "Failsafe activated: battery critical, landing"),
+        (1.0, FlightMode.HOLD, "Failsafe: battery critical, land in 1 s"),
+    ],
+)
+def test_without_com_fail_act_t_the_battery_action_is_at_once(delay_s: float, mode: FlightMode, text: str) -> None:
     """GIVEN COM_LOW_BAT_ACT 2 (Land) and COM_FAIL_ACT_T 0
     WHEN the battery turns critical in OFFBOARD
     THEN the vehicle lands at once, saying why; with COM_FAIL_ACT_T 1 s it holds first."""
-    ap, t = flying(replace_params(low_bat_action=2, failsafe_delay_s=0.0))
+    ap, t = flying(replace_params(low_bat_action=2, failsafe_delay_s=delay_s))
     t = offboard(ap, t)
     ap.set_battery(0.06)
     ap.step(t + 0.05, air())
-    assert ap.mode is FlightMode.LAND
-    assert (3, "Failsafe activated: battery critical, landing") in ap.statustexts
-    ap, t = flying(replace_params(low_bat_action=2, failsafe_delay_s=1.0))
-    t = offboard(ap, t)
-    ap.set_battery(0.06)
-    ap.step(t + 0.05, air())
-    assert ap.mode is FlightMode.HOLD
-    assert (3, "Failsafe: battery critical, land in 1 s") in ap.statustexts
+    assert ap.mode is mode
+    assert (3, text) in ap.statustexts
 
 
 def test_auto_disarm_comes_once_its_time_is_reached() -> None:

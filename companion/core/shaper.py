@@ -122,7 +122,7 @@ class VelocityShaper:
             pass
         inp.synchronization = Synchronization.No
         try:
-            return bool(self._otg.update(inp, out) in _OK)
+            return self._otg.update(inp, out) in _OK
         finally:
             inp.synchronization = Synchronization.Time
 

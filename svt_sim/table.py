@@ -10,6 +10,7 @@ from __future__ import annotations
 import argparse
 import json
 import math
+import multiprocessing
 import os
 import platform
 import sys
@@ -170,7 +171,10 @@ def _machine() -> str:
 
 
 def _run_local(jobs: list[Job], n_workers: int) -> Iterator[dict[str, Any]]:
-    with ProcessPoolExecutor(max_workers=n_workers) as pool:
+    # Spawned, not forked: a fork of a process with threads (a test runner's, Dask's) can leave a worker waiting
+    # forever on a lock that was held at the fork (seen: both workers of a table stuck on a futex)
+    ctx = multiprocessing.get_context("spawn")
+    with ProcessPoolExecutor(max_workers=n_workers, mp_context=ctx) as pool:
         futs = [pool.submit(_run_one, j) for j in jobs]
         for fut in as_completed(futs):
             yield fut.result()

@@ -592,6 +592,10 @@ def test_a_stalled_broker_never_stalls_the_caller_and_the_bridge_recovers(broker
                 assert not bridge.stats().connected  # timeouts / keepalive noticed the stall
             finally:
                 broker.resume()
+            # the status seen below may be the retained one from before the stall: wait for the reconnect itself
+            t0 = time.monotonic()
+            while bridge.stats().connects < 2 and time.monotonic() - t0 < 20:
+                await asyncio.sleep(0.05)
             async with ground(broker) as (_, inbox):
                 await inbox.wait_for(lambda: bool(inbox.on("test/v1/status")), timeout_s=20)
             stop.set()

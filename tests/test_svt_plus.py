@@ -12,7 +12,9 @@ import pytest
 from companion.core.geometry import default_camera
 from companion.core.lead import ESTIMATE_LAG_S
 from companion.core.params import Geofence, TargetModelParams, TrackerParams
+from companion.core.reach import plan_recovery
 from companion.core.svt_plus import Action, SvtPlusParams, SvtPlusTracker, decide_recovery, likely_box
+from companion.core.tracker import FENCE_MARGIN_M, Tracker
 from companion.core.types import Mode, PursuerState, SwitchReason, TargetEstimate
 
 CAM = default_camera()
@@ -201,6 +203,42 @@ def test_with_nothing_better_a_loss_ends_in_a_reported_recovery_at_once():
     assert out.mode is Mode.RECOVERY and out.recovery is not None
     assert out.recovery.recoverable is False and tr.unrecoverable == 1  # reported, not silent
     assert fence.contains(out.recovery.pose_ned_m)
+
+
+def test_with_nothing_predicted_to_work_it_flies_svts_own_recovery_pose():
+    """GIVEN a target lost climbing out of the bottom of the view, sideways, where no option is predicted to bring it
+    back within t_R (the reference target model: the likely box is the room's, clamped at the fence)
+    WHEN SVT+ and SVT (the same parameters and loss) each decide
+    THEN SVT+ flies SVT's own pose, not the likely box's (which is the room's and says nothing of where the target
+    went), and reports it unrecoverable."""
+    tm = TargetModelParams()
+    e = est([1.5, 0.3, -0.9], v=[0.0, 0.5, 1.2], t=0.06)
+    poses = []
+    for tr in (SvtPlusTracker(PARAMS, tm, CAM, FENCE), Tracker(replace(PARAMS, kind="svt"), tm, CAM, FENCE)):
+        tr.notify_frame(0.0, True)
+        tr.update(0.0, AT_REST, est([1.5, 0.0, -1.5]))
+        for t in (0.02, 0.06):
+            tr.notify_frame(t, False)
+            out = tr.update(t, AT_REST, e)
+        assert out.mode is Mode.RECOVERY and out.recovery is not None
+        poses.append(out.recovery.pose_ned_m)
+    np.testing.assert_allclose(poses[0], poses[1])
+    d = decide(e, target_model=tm)
+    assert math.isinf(d.t_hold_s) and math.isinf(d.t_predict_s) and math.isinf(d.t_recover_s) and d.unrecoverable
+    likely = plan_recovery(
+        likely_box(e, tm, SvtPlusParams().maneuver_tau_s, SvtPlusParams().likely_sigma, SvtPlusParams().step_s),
+        CAM,
+        0.0,
+        FENCE,
+        P_PURSUER,
+        np.zeros(3),
+        t_recovery_s=tm.t_recovery_s,
+        margin_px=PARAMS.recovery_margin_px,
+        fence_margin_m=FENCE_MARGIN_M,
+        v_max_m_s=PARAMS.pursuer_v_max_m_s,
+        a_max_m_s2=PARAMS.pursuer_a_max_m_s2,
+    )
+    assert np.linalg.norm(likely.pose_ned_m - poses[0]) > 0.1  # the two poses differ here: the test can tell them
 
 
 def test_svt_plus_flies_the_lead_law_and_keeps_its_approach_speed():

@@ -47,7 +47,7 @@ from .geometry import CameraModel, Pose, floats3, rot_z
 from .lead import ESTIMATE_LAG_S, feedforward_velocity
 from .params import Geofence, TargetModelParams, TrackerParams, VisualLaw
 from .reach import ReachBox, RecoveryPlan, plan_recovery
-from .tracker import FENCE_MARGIN_M, Tracker, TrackerOutput
+from .tracker import FENCE_MARGIN_M, Tracker, TrackerOutput, svt_recovery_plan
 from .types import Mode, PursuerState, SwitchReason, TargetEstimate
 
 __all__ = ["Action", "RecoveryDecision", "SvtPlusParams", "SvtPlusTracker", "decide_recovery"]
@@ -96,7 +96,7 @@ class RecoveryDecision:
     t_predict_s: float  # predicted time until back in view: flying on the prediction (inf: not within t_R)
     t_hold_s: float  # ... holding
     t_recover_s: float  # ... recovering (inf unless the pose brings the likely box into view within t_R)
-    plan: RecoveryPlan  # the recovery pose for the likely box (flown only for RECOVER)
+    plan: RecoveryPlan  # the recovery pose flown for RECOVER: the likely box's, or SVT's when that one cannot recover
     unrecoverable: bool  # RECOVER chosen with a pose that cannot recover the target within t_R
 
 
@@ -261,9 +261,16 @@ def decide_recovery(
     if Action.RECOVER in allow:
         options.append((t_rec, 2, Action.RECOVER))
     finite = [o for o in options if math.isfinite(o[0])]
-    # nothing predicted to bring it back within t_R: recover (SVT's choice), hold only if recovering is not allowed
-    fallback = Action.RECOVER if Action.RECOVER in allow else Action.HOLD
-    action = min(finite)[2] if finite else fallback
+    if finite:
+        action = min(finite)[2]
+    elif Action.RECOVER in allow:
+        # Nothing is predicted to bring it back within t_R: recover as SVT does, to SVT's own pose. The likely box
+        # could not be brought into view, and at these spreads it is the room's, not the estimate's: its pose says
+        # nothing of where the target went. SVT's reach box is centred on the estimate's path.
+        action = Action.RECOVER
+        plan = svt_recovery_plan(est, T, pursuer, params, target, camera, geofence, yaw_rad)
+    else:  # recovering not allowed (an ablation): hold
+        action = Action.HOLD
     return RecoveryDecision(
         action=action,
         t_predict_s=t_pred,

@@ -34,7 +34,7 @@ from .params import Geofence, TargetModelParams, TrackerKind, TrackerParams, Vis
 from .reach import RecoveryPlan, plan_recovery, reach_box
 from .types import Mode, PursuerState, SwitchReason, TargetEstimate
 
-__all__ = ["Tracker", "TrackerOutput"]
+__all__ = ["Tracker", "TrackerOutput", "svt_recovery_plan"]
 
 F64 = NDArray[np.float64]
 _ZERO = np.zeros(3)
@@ -48,6 +48,47 @@ class TrackerOutput:
     switch: SwitchReason | None  # set on the tick the mode changed
     recovery: RecoveryPlan | None  # the plan being flown (RECOVERY / SEARCH)
     predicted_in_view: bool | None
+
+
+def svt_recovery_plan(
+    est: TargetEstimate,
+    horizon_s: float,
+    pursuer: PursuerState,
+    params: TrackerParams,
+    target_model: TargetModelParams,
+    camera: CameraModel,
+    geofence: Geofence,
+    yaw_rad: float,
+) -> RecoveryPlan:
+    """SVT's recovery pose: the one from which the whole reach box of the estimate over `horizon_s` (the target
+    model's a_max, widened by the estimate's uncertainty) is in view, kept inside the fence (Definition 1)."""
+    sig = np.sqrt(np.clip(np.diag(est.P), 0.0, None))
+    box = reach_box(
+        est.p_ned_m,
+        est.v_ned_m_s,
+        target_model.a_max_m_s2,
+        horizon_s,
+        sigma_p_m=sig[:3],
+        sigma_v_m_s=sig[3:],
+        n_sigma=target_model.sigma_widen,
+    )
+    if target_model.arena is not None:
+        box = box.clipped(np.array(target_model.arena.lo_ned_m), np.array(target_model.arena.hi_ned_m))
+    else:
+        box = box.clipped(np.full(3, -np.inf), np.array([np.inf, np.inf, 0.0]))
+    return plan_recovery(
+        box,
+        camera,
+        yaw_rad,
+        geofence,
+        pursuer.p_ned_m,
+        pursuer.v_ned_m_s,
+        t_recovery_s=target_model.t_recovery_s,
+        margin_px=params.recovery_margin_px,
+        fence_margin_m=FENCE_MARGIN_M,
+        v_max_m_s=params.pursuer_v_max_m_s,
+        a_max_m_s2=params.pursuer_a_max_m_s2,
+    )
 
 
 class Tracker:
@@ -174,33 +215,7 @@ class Tracker:
         self._enter(Mode.RECOVERY, t_s)
 
     def _make_plan(self, est: TargetEstimate, horizon_s: float, pursuer: PursuerState) -> RecoveryPlan:
-        sig = np.sqrt(np.clip(np.diag(est.P), 0.0, None))
-        box = reach_box(
-            est.p_ned_m,
-            est.v_ned_m_s,
-            self.tm.a_max_m_s2,
-            horizon_s,
-            sigma_p_m=sig[:3],
-            sigma_v_m_s=sig[3:],
-            n_sigma=self.tm.sigma_widen,
-        )
-        if self.tm.arena is not None:
-            box = box.clipped(np.array(self.tm.arena.lo_ned_m), np.array(self.tm.arena.hi_ned_m))
-        else:
-            box = box.clipped(np.full(3, -np.inf), np.array([np.inf, np.inf, 0.0]))
-        return plan_recovery(
-            box,
-            self.camera,
-            self.yaw_rad,
-            self.geofence,
-            pursuer.p_ned_m,
-            pursuer.v_ned_m_s,
-            t_recovery_s=self.tm.t_recovery_s,
-            margin_px=self.p.recovery_margin_px,
-            fence_margin_m=FENCE_MARGIN_M,
-            v_max_m_s=self.p.pursuer_v_max_m_s,
-            a_max_m_s2=self.p.pursuer_a_max_m_s2,
-        )
+        return svt_recovery_plan(est, horizon_s, pursuer, self.p, self.tm, self.camera, self.geofence, self.yaw_rad)
 
     def _predicted_in_view(self, est: TargetEstimate, pursuer: PursuerState) -> bool:
         pose = Pose(pursuer.p_ned_m, rot_ned_from_body(pursuer.roll_rad, pursuer.pitch_rad, pursuer.yaw_rad))

@@ -21,9 +21,10 @@ mean at the image's edge is no promise.
 
 The rule: take the smallest predicted time; on ties prefer HOLD, then PREDICT. RECOVER and PREDICT are chosen only
 when strictly sooner than holding: never worse than holding on the prediction. When no option brings the target
-back within t_R, recover to the likely box at once (SVT's behaviour: that sees more of where the target can be than
-staying does), and report the pose as unrecoverable when it is one (`RecoveryDecision.unrecoverable`, the record's
-`recoverable` field and the `unrecoverable_recoveries` counter): it is never flown silently.
+back within t_R, recover at once to SVT's own pose (`svt_recovery_plan`: the likely box is then the room's, and its
+pose says nothing of where the target went), and report the pose as unrecoverable when it is one
+(`RecoveryDecision.unrecoverable`, the record's `recoverable` field and the `unrecoverable_recoveries` counter): it
+is never flown silently. Where SVT+ predicts nothing sooner, it does what SVT does.
 A PREDICT or HOLD that runs past its predicted time by `grace_s` without a detection decides again on the newer
 prediction, without the option that failed and without PREDICT (a prediction that failed once is not trusted again
 in this loss), so a loss ends in RECOVERY / SEARCH / LOST as SVT's does. A detection returns to VISUAL as in SVT.
@@ -46,8 +47,8 @@ from numpy.typing import NDArray
 from .geometry import CameraModel, Pose, floats3, rot_z
 from .lead import ESTIMATE_LAG_S, feedforward_velocity
 from .params import Geofence, TargetModelParams, TrackerParams, VisualLaw
-from .reach import ReachBox, RecoveryPlan, plan_recovery
-from .tracker import FENCE_MARGIN_M, Tracker, TrackerOutput, svt_recovery_plan
+from .reach import ReachBox, RecoveryPlan
+from .tracker import FENCE_MARGIN_M, Tracker, TrackerOutput, plan_for_box, svt_recovery_plan, within_arena
 from .types import Mode, PursuerState, SwitchReason, TargetEstimate
 
 __all__ = ["Action", "RecoveryDecision", "SvtPlusParams", "SvtPlusTracker", "decide_recovery"]
@@ -159,10 +160,7 @@ def likely_box(est: TargetEstimate, target: TargetModelParams, tau_m: float, n_s
     path = _target_path(est, tau_m, times)
     spread = n_sigma * _sigma(est, target, times)
     lo, hi = (path - spread).min(axis=0), (path + spread).max(axis=0)
-    box = ReachBox(lo, hi, T)
-    if target.arena is not None:
-        return box.clipped(np.array(target.arena.lo_ned_m), np.array(target.arena.hi_ned_m))
-    return box.clipped(np.full(3, -np.inf), np.array([np.inf, np.inf, 0.0]))
+    return within_arena(ReachBox(lo, hi, T), target)
 
 
 def decide_recovery(
@@ -238,19 +236,7 @@ def decide_recovery(
 
     # RECOVER: to the pose that sees the likely box
     box = likely_box(est, target, plus.maneuver_tau_s, plus.likely_sigma, dt)
-    plan = plan_recovery(
-        box,
-        camera,
-        yaw_rad,
-        geofence,
-        pursuer.p_ned_m,
-        pursuer.v_ned_m_s,
-        t_recovery_s=T,
-        margin_px=params.recovery_margin_px,
-        fence_margin_m=FENCE_MARGIN_M,
-        v_max_m_s=params.pursuer_v_max_m_s,
-        a_max_m_s2=params.pursuer_a_max_m_s2,
-    )
+    plan = plan_for_box(box, pursuer, params, target, camera, geofence, yaw_rad)
     t_rec = plan.time_to_reach_s if plan.recoverable else math.inf
 
     options = []

@@ -31,10 +31,10 @@ from numpy.typing import NDArray
 from .geometry import CameraModel, Pose, rot_ned_from_body
 from .lead import feedforward_velocity
 from .params import Geofence, TargetModelParams, TrackerKind, TrackerParams, VisualLaw
-from .reach import RecoveryPlan, plan_recovery, reach_box
+from .reach import ReachBox, RecoveryPlan, plan_recovery, reach_box
 from .types import Mode, PursuerState, SwitchReason, TargetEstimate
 
-__all__ = ["Tracker", "TrackerOutput", "svt_recovery_plan"]
+__all__ = ["Tracker", "TrackerOutput", "plan_for_box", "svt_recovery_plan", "within_arena"]
 
 F64 = NDArray[np.float64]
 _ZERO = np.zeros(3)
@@ -72,10 +72,26 @@ def svt_recovery_plan(
         sigma_v_m_s=sig[3:],
         n_sigma=target_model.sigma_widen,
     )
+    return plan_for_box(within_arena(box, target_model), pursuer, params, target_model, camera, geofence, yaw_rad)
+
+
+def within_arena(box: ReachBox, target_model: TargetModelParams) -> ReachBox:
+    """The box clipped to where the target can be: its arena, or above the ground where it has none."""
     if target_model.arena is not None:
-        box = box.clipped(np.array(target_model.arena.lo_ned_m), np.array(target_model.arena.hi_ned_m))
-    else:
-        box = box.clipped(np.full(3, -np.inf), np.array([np.inf, np.inf, 0.0]))
+        return box.clipped(np.array(target_model.arena.lo_ned_m), np.array(target_model.arena.hi_ned_m))
+    return box.clipped(np.full(3, -np.inf), np.array([np.inf, np.inf, 0.0]))
+
+
+def plan_for_box(
+    box: ReachBox,
+    pursuer: PursuerState,
+    params: TrackerParams,
+    target_model: TargetModelParams,
+    camera: CameraModel,
+    geofence: Geofence,
+    yaw_rad: float,
+) -> RecoveryPlan:
+    """The recovery pose that sees `box`, with the tracker's margins and the pursuer's limits (reach.plan_recovery)."""
     return plan_recovery(
         box,
         camera,

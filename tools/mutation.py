@@ -50,6 +50,11 @@ def results() -> dict[str, str]:
     return status
 
 
+def _named_in(doc: str, section: str) -> set[str]:
+    """The mutant names back-quoted in one `## section` of docs/testing.md (up to the next `## ` heading)."""
+    return set(EQUIV.findall(doc.partition(f"\n## {section}")[2].partition("\n## ")[0]))
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("modules", nargs="*", help="source files, e.g. companion/core/safety.py")
@@ -74,10 +79,10 @@ def main(argv: list[str] | None = None) -> int:
                 return 1
             times[m] = (dt.datetime.now() - t0).total_seconds()
     doc = (ROOT / "docs/testing.md").read_text(encoding="utf-8")
-    equivalent = set(EQUIV.findall(doc.partition("\n## Equivalent mutants")[2]))
+    equivalent = _named_in(doc, "Equivalent mutants")
     # mutmut's "suspicious": its test runner raised instead of returning an exit code; those checked by hand to fail
     # a test under plain pytest are listed, and count as caught
-    checked = set(EQUIV.findall(doc.partition("\n## Suspicious mutants")[2].partition("\n## ")[0]))
+    checked = _named_in(doc, "Suspicious mutants")
     status = results()
     rows, survivors = [], []
     for m in mods:

@@ -1,4 +1,5 @@
-"""`svt-sim`: closed-loop flights in the lockstep simulator (`run`) and the paper's tables (`table`)."""
+"""`svt-sim`: closed-loop flights in the lockstep simulator (`run`), two trackers on the same seeds (`compare`) and
+the paper's tables (`table`)."""
 
 from __future__ import annotations
 
@@ -19,7 +20,7 @@ from svt_world.scenarios import SCENARIOS
 
 from .lockstep import SimConfig, run_flight
 
-__all__ = ["build_config", "main"]
+__all__ = ["UsageError", "add_flight_args", "build_config", "check_target_csv", "main"]
 
 
 class UsageError(Exception):
@@ -37,16 +38,19 @@ def _positive(name: str, v: float) -> float:
     return v
 
 
-def add_flight_args(p: argparse.ArgumentParser) -> None:
+def add_flight_args(p: argparse.ArgumentParser, *, one_arm: bool = True) -> None:
+    """The flight's arguments; `one_arm`: also the tracker, its law and the seed (`compare` takes several)."""
     p.add_argument("--scenario", default="ellip", help=f"reference trajectory: {', '.join(SCENARIOS)}")
     p.add_argument("--offset", type=float, default=1.0, help="tracking offset along the camera axis, m")
     p.add_argument("--target-csv", type=Path, help="replay a trajectory: header t_s,north_m,east_m,down_m")
-    p.add_argument("--tracker", default=TrackerKind.SVT.value, help=" or ".join(k.value for k in TrackerKind))
-    p.add_argument(
-        "--visual-law",
-        default=None,
-        help=" or ".join(v.value for v in VisualLaw) + " (default: lead for svt-plus, else paper; docs/svt-plus.md)",
-    )
+    if one_arm:
+        p.add_argument("--tracker", default=TrackerKind.SVT.value, help=" or ".join(k.value for k in TrackerKind))
+        p.add_argument(
+            "--visual-law",
+            default=None,
+            help=" or ".join(v.value for v in VisualLaw)
+            + " (default: lead for svt-plus, else paper; docs/svt-plus.md)",
+        )
     p.add_argument(
         "--vmax",
         type=float,
@@ -57,7 +61,8 @@ def add_flight_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--camera", default=CameraMode.RENDERED.value, help=" or ".join(m.value for m in CameraMode))
     p.add_argument("--fps", type=float, default=CameraSimParams().fps)
     p.add_argument("--duration", type=float, default=60.0, help="simulated seconds")
-    p.add_argument("--seed", type=int, default=0)
+    if one_arm:
+        p.add_argument("--seed", type=int, default=0)
     p.add_argument("--speed-scale", type=float, default=1.0, help="play the target's trajectory X times faster")
     p.add_argument("--latency-s", type=float, default=CameraSimParams().latency_s, help="exposure -> estimate, s")
     p.add_argument(
@@ -128,15 +133,20 @@ def build_config(a: argparse.Namespace) -> SimConfig:
         raise UsageError(one_line(e)) from None
 
 
-def _cmd_run(a: argparse.Namespace) -> int:
-    cfg = build_config(a)
-    if a.target_csv is not None:  # validate the file before flying
+def check_target_csv(a: argparse.Namespace) -> None:
+    """Read the replayed trajectory once before flying, so that a bad file is one line, not a worker's traceback."""
+    if a.target_csv is not None:
         from svt_world.scenarios import CsvTrajectory
 
         try:
             CsvTrajectory.load(a.target_csv)
         except ValueError as e:
             raise UsageError(str(e)) from None
+
+
+def _cmd_run(a: argparse.Namespace) -> int:
+    cfg = build_config(a)
+    check_target_csv(a)
     recorder = _recorder(a, cfg) if a.mcap else None
     try:
         res = run_flight(cfg, recorder)
@@ -229,10 +239,25 @@ def main(argv: list[str] | None = None) -> int:
         choices=[m.name.lower() for m in FullFrameSearch],
         help="when the ROI misses: budgeted (default, as the service), full, coarse, coarse_then_full",
     )
+    compare = sub.add_parser("compare", help="two trackers flown on the same seeds: the paired difference")
+    add_flight_args(compare, one_arm=False)
+    compare.add_argument(
+        "--arms",
+        required=True,
+        help="two arms, TRACKER[:LAW],TRACKER[:LAW] (e.g. svt-plus,svt:lead); the difference is the first's less "
+        "the second's",
+    )
+    compare.add_argument("--seeds", type=int, default=4, help="seeds 0..N-1 (default 4, as svt-sim table)")
+    compare.add_argument("--jobs", type=int, default=0, help="worker processes (default: all cores)")
+    compare.add_argument("--json", action="store_true", help="print one JSON object")
     try:
         a = parser.parse_args(argv)
         if a.cmd == "run":
             return _cmd_run(a)
+        if a.cmd == "compare":
+            from .compare import run_compare
+
+            return run_compare(a)
         if a.cmd == "table":
             from .table import run_tables
 

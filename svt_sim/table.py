@@ -15,11 +15,11 @@ import os
 import platform
 import sys
 import time
-from collections.abc import Iterable, Iterator
+from collections.abc import Callable, Iterable, Iterator
 from concurrent.futures import ProcessPoolExecutor, as_completed
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import Any, TypeVar
 
 import numpy as np
 from tqdm import tqdm
@@ -31,7 +31,10 @@ from svt_world.camera import CameraMode
 from .lockstep import SimConfig, run_flight
 from .machine import cpu_name
 
-__all__ = ["Cell", "run_tables"]
+__all__ = ["Cell", "run_spawned", "run_tables"]
+
+T = TypeVar("T")
+R = TypeVar("R")
 
 # Paper, Table I (hardware, vmax 1 m/s, 4 runs): AE SVT, AE base, FTV SVT, FTV base. For comparison only.
 PAPER_T1 = {
@@ -170,12 +173,13 @@ def _machine() -> str:
     return f"{cpu_name()}, {os.cpu_count()} cores, Python {py}, {system}"
 
 
-def _run_local(jobs: list[Job], n_workers: int) -> Iterator[dict[str, Any]]:
+def run_spawned(fn: Callable[[T], R], jobs: Iterable[T], n_workers: int) -> Iterator[R]:
+    """fn over jobs in `n_workers` local processes, results in completion order (`svt-sim table` and `compare`)."""
     # Spawned, not forked: a fork of a process with threads (a test runner's, Dask's) can leave a worker waiting
     # forever on a lock that was held at the fork (seen: both workers of a table stuck on a futex)
     ctx = multiprocessing.get_context("spawn")
     with ProcessPoolExecutor(max_workers=n_workers, mp_context=ctx) as pool:
-        futs = [pool.submit(_run_one, j) for j in jobs]
+        futs = [pool.submit(fn, j) for j in jobs]
         for fut in as_completed(futs):
             yield fut.result()
 
@@ -225,7 +229,7 @@ def run_tables(a: argparse.Namespace) -> int:
     scheduler = getattr(a, "scheduler", None)
     results: dict[Cell, list[dict[str, Any]]] = {c: [] for c in cells}
     t0 = time.monotonic()
-    stream = _run_dask(jobs, scheduler) if scheduler else _run_local(jobs, n_workers)
+    stream = _run_dask(jobs, scheduler) if scheduler else run_spawned(_run_one, jobs, n_workers)
     try:
         for r in tqdm(stream, total=len(jobs), unit="run", file=sys.stderr):
             results[Cell(**r["cell"])].append(r)

@@ -405,7 +405,7 @@ class Service:
             if policy is not None:
                 self._trigger(*policy)
             try:
-                sending = self.link.set_velocity_ned(out.setpoint_ned_m_s, self._yaw_rad)
+                sending = self.link.set_velocity_ned(out.setpoint_ned_m_s, out.yaw_rad)
                 sent = await asyncio.wait_for(sending, SETPOINT_TIMEOUT_S)
             except (LinkError, TimeoutError) as e:
                 sent = False

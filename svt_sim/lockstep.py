@@ -330,7 +330,7 @@ def run_flight(cfg: SimConfig, recorder: Recorder | None = None) -> FlightResult
         # control tick
         p_true = p_t_frame if t_p_frame == t else traj.position(t)  # ticks fall on every other frame
         out = stepper.tick(t, st, p_true)
-        pursuer.command_velocity(t, out.setpoint_ned_m_s, yaw)
+        pursuer.command_velocity(t, out.setpoint_ned_m_s, out.yaw_rad)
         if recorder is not None:
             for ev in out.events:
                 recorder.on_event(ev)

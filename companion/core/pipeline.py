@@ -32,7 +32,7 @@ from .geometry import CameraModel, Pose
 from .observer import ROI_SIGMAS, Roi, observation, roi_from_prediction
 from .params import EstimatorParams, MarkerParams, SafetyParams, ShaperParams, TargetModelParams, TrackerParams
 from .reach import RecoveryPlan
-from .safety import SafetyFilter, SafetyReason
+from .safety import HOLD_REASONS, SafetyFilter, SafetyReason
 from .shaper import VelocityShaper
 from .svt_plus import SvtPlusParams
 from .tracker import Tracker
@@ -85,6 +85,7 @@ class TickOutput:
     outside_geofence: bool  # the pursuer's reported position is outside the geofence
     safety_reasons: frozenset[SafetyReason]  # what the safety filter changed or why it held (engaged ticks)
     recovery: RecoveryPlan | None  # the recovery plan being flown (RECOVERY / SEARCH)
+    yaw_rad: float  # the heading to command: the engaged one unless the tracker turns the camera (SVT+)
 
 
 @dataclass
@@ -221,6 +222,7 @@ class Pipeline:
         switch = None
         recovery = None
         setpoint = np.zeros(3)
+        yaw = self.tracker.yaw_rad
         reasons: frozenset[SafetyReason] = frozenset()
         outside = False
         if pursuer is not None:
@@ -248,6 +250,9 @@ class Pipeline:
                     setpoint = held
                     reasons |= {SafetyReason.GEOFENCE_BRAKE}
                 self.counters.safety_interventions += bool(reasons)
+                # the tracker's heading unless the safety filter holds (bad input: nothing to turn towards)
+                if out.yaw_rad is not None and math.isfinite(out.yaw_rad) and not reasons & HOLD_REASONS:
+                    yaw = out.yaw_rad
         lost_for = t_s - self._t_lost_s if mode is Mode.LOST else None
 
         rec = TickRecord(
@@ -274,7 +279,7 @@ class Pipeline:
             reach_hi_ned_m=recovery.box.hi_ned_m if recovery is not None else None,
         )
         self._frames_since = self._fused_since = 0
-        return TickOutput(setpoint, rec, tuple(events), lost_for, outside, reasons, recovery)
+        return TickOutput(setpoint, rec, tuple(events), lost_for, outside, reasons, recovery, yaw)
 
     def _switch_event(self, t_s: float, mode: Mode, switch: SwitchReason, recovery: RecoveryPlan | None) -> Event:
         extra: dict[str, float | bool | int] = {}

@@ -51,7 +51,7 @@ from .reach import ReachBox, RecoveryPlan
 from .tracker import FENCE_MARGIN_M, Tracker, TrackerOutput, plan_for_box, svt_recovery_plan, within_arena
 from .types import Mode, PursuerState, SwitchReason, TargetEstimate
 
-__all__ = ["Action", "RecoveryDecision", "SvtPlusParams", "SvtPlusTracker", "decide_recovery"]
+__all__ = ["Action", "RecoveryDecision", "SvtPlusParams", "SvtPlusTracker", "decide_recovery", "heading_towards"]
 
 F64 = NDArray[np.float64]
 
@@ -82,6 +82,10 @@ class SvtPlusParams:
     # after a loss no longer ratchets backwards, but under the geofence's blackout budget it lost more than it gained
     # (docs/svt-plus.md); the safety filter's limits apply either way.
     approach_v_max_m_s: float = 1.0
+    # The camera turns towards the target's estimate by up to this much either side of the engaged heading in VISUAL,
+    # PREDICT and HOLD, and back to the engaged heading in RECOVERY / SEARCH / LOST, whose poses are planned for it
+    # (docs/svt-plus.md, "Yaw towards the target"). 0: the heading is held, as SVT holds it.
+    yaw_max_deg: float = 30.0
 
     def __post_init__(self) -> None:
         names = ("likely_sigma", "return_sigma", "maneuver_tau_s", "step_s", "grace_s", "approach_v_max_m_s")
@@ -89,6 +93,8 @@ class SvtPlusParams:
             v = getattr(self, name)
             if not (math.isfinite(v) and v >= 0 and (v > 0 or name in ("likely_sigma", "return_sigma", "grace_s"))):
                 raise ValueError(f"svt-plus {name} must be a number > 0, got {v}")
+        if not (math.isfinite(self.yaw_max_deg) and 0.0 <= self.yaw_max_deg <= 90.0):
+            raise ValueError(f"svt-plus yaw_max_deg must be a number from 0 to 90, got {self.yaw_max_deg}")
 
 
 @dataclass(frozen=True)
@@ -161,6 +167,16 @@ def likely_box(est: TargetEstimate, target: TargetModelParams, tau_m: float, n_s
     spread = n_sigma * _sigma(est, target, times)
     lo, hi = (path - spread).min(axis=0), (path + spread).max(axis=0)
     return within_arena(ReachBox(lo, hi, T), target)
+
+
+def heading_towards(p_from: F64, p_to: F64, engaged_yaw_rad: float, max_rad: float) -> float:
+    """The heading that points the camera at `p_to` from `p_from`, kept within +-max_rad of the engaged heading; the
+    engaged heading itself when the two are (horizontally) on top of each other, where a bearing means nothing."""
+    dn, de = float(p_to[0] - p_from[0]), float(p_to[1] - p_from[1])
+    if math.hypot(dn, de) < 0.1 or max_rad <= 0.0:
+        return engaged_yaw_rad
+    off = (math.atan2(de, dn) - engaged_yaw_rad + math.pi) % (2.0 * math.pi) - math.pi
+    return engaged_yaw_rad + min(max(off, -max_rad), max_rad)
 
 
 def decide_recovery(
@@ -299,6 +315,13 @@ class SvtPlusTracker(Tracker):
         super().set_params(self._raised(params), target_model)
 
     def update(self, t_s: float, pursuer: PursuerState, estimate: TargetEstimate | None) -> TrackerOutput:
+        out = self._update(t_s, pursuer, estimate)
+        if estimate is None or not estimate.is_finite() or self.mode not in (Mode.VISUAL, Mode.PREDICT, Mode.HOLD):
+            return out  # the engaged heading: recovery poses are planned for it
+        yaw = heading_towards(pursuer.p_ned_m, estimate.p_ned_m, self.yaw_rad, math.radians(self.plus.yaw_max_deg))
+        return replace(out, yaw_rad=yaw)
+
+    def _update(self, t_s: float, pursuer: PursuerState, estimate: TargetEstimate | None) -> TrackerOutput:
         out = super().update(t_s, pursuer, estimate)
         if self.mode not in (Mode.PREDICT, Mode.HOLD):
             return out

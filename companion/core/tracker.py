@@ -48,6 +48,7 @@ class TrackerOutput:
     switch: SwitchReason | None  # set on the tick the mode changed
     recovery: RecoveryPlan | None  # the plan being flown (RECOVERY / SEARCH)
     predicted_in_view: bool | None
+    yaw_rad: float | None = None  # the heading to command; None: the engaged one (SVT and the Baseline hold it)
 
 
 def svt_recovery_plan(

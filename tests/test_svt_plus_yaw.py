@@ -1,0 +1,135 @@
+"""SVT+ turns the camera towards the target (companion/core/svt_plus.py `heading_towards`): within +-yaw_max_deg of
+the engaged heading in VISUAL, PREDICT and HOLD; the engaged heading in RECOVERY, under a safety hold, and always
+for the paper's SVT and Baseline."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+from scene import CAM, MARKER, looking_north
+
+from companion.core.params import Geofence, TargetModelParams, TrackerParams
+from companion.core.pipeline import FrameInput, Pipeline, PipelineParams
+from companion.core.svt_plus import SvtPlusParams, SvtPlusTracker, heading_towards
+from companion.core.tracker import Tracker
+from companion.core.types import Detection, Mode, PursuerState, TargetEstimate
+from svt_sim.lockstep import SimConfig, run_flight
+
+P0 = np.array([0.5, 0.0, -1.5])
+AT_REST = PursuerState(0.0, P0, np.zeros(3), 0.0, 0.0, 0.0)
+R30 = math.radians(30.0)
+
+
+def est(p, v=(0.0, 0.0, 0.0), t: float = 0.0) -> TargetEstimate:
+    return TargetEstimate(t, np.array(p, float), np.array(v, float), np.eye(6) * 1e-4, t, np.zeros(3), np.eye(3) * 1e-4)
+
+
+@pytest.mark.parametrize(
+    ("to", "engaged", "want_deg"),
+    [
+        ((1.0, 0.0), 0.0, 0.0),  # straight ahead
+        ((1.0, 0.5), 0.0, math.degrees(math.atan2(0.5, 1.0))),  # 26.6 deg right, inside the limit
+        ((1.0, 2.0), 0.0, 30.0),  # 63 deg right: clamped
+        ((1.0, -2.0), 0.0, -30.0),  # and left
+        ((-1.0, 0.1), math.pi, 180.0 - math.degrees(math.atan2(0.1, 1.0))),  # across +-180: the short way round
+        ((-1.0, -0.1), math.pi, 180.0 + math.degrees(math.atan2(0.1, 1.0))),
+        ((0.05, 0.05), 0.3, math.degrees(0.3)),  # on top of each other: no bearing, the engaged heading
+    ],
+)
+def test_heading_towards_points_at_the_target_within_the_limit(to, engaged, want_deg):
+    yaw = heading_towards(np.zeros(3), np.array([*to, 0.0]), engaged, R30)
+    assert math.degrees(yaw) == pytest.approx(want_deg, abs=1e-9)
+    assert heading_towards(np.zeros(3), np.array([*to, 0.0]), engaged, 0.0) == engaged  # 0: the heading is held
+
+
+@pytest.mark.parametrize("bad", [-1.0, 91.0, math.nan, math.inf])
+def test_a_yaw_limit_outside_0_to_90_degrees_is_refused(bad):
+    with pytest.raises(ValueError, match="yaw_max_deg"):
+        SvtPlusParams(yaw_max_deg=bad)
+
+
+def test_svt_plus_turns_towards_a_target_off_the_axis_and_the_paper_trackers_do_not():
+    """GIVEN a target seen 1 m ahead and 0.5 m right WHEN SVT+, SVT and the Baseline update THEN SVT+ commands the
+    heading that centres it (26.6 deg), SVT and the Baseline the engaged one (None)."""
+    e = est([1.5, 0.5, -1.5])
+    plus = SvtPlusTracker(TrackerParams(kind="svt-plus"), TargetModelParams(), CAM, _fence())
+    out = _see(plus, e)
+    assert out.mode is Mode.VISUAL and out.yaw_rad == pytest.approx(math.atan2(0.5, 1.0))
+    for kind in ("svt", "baseline"):
+        assert _see(Tracker(TrackerParams(kind=kind), TargetModelParams(), CAM, _fence()), e).yaw_rad is None
+    held = SvtPlusParams(yaw_max_deg=0.0)
+    off = SvtPlusTracker(TrackerParams(kind="svt-plus"), TargetModelParams(), CAM, _fence(), plus=held)
+    assert _see(off, e).yaw_rad == 0.0  # yaw_max_deg 0: the engaged heading
+
+
+def test_in_recovery_svt_plus_turns_back_to_the_engaged_heading():
+    """GIVEN SVT+ that recovers from a loss (its pose is planned for the engaged heading) WHEN it updates THEN it
+    commands the engaged heading, though the estimate lies off the axis."""
+    tr = SvtPlusTracker(TrackerParams(kind="svt-plus"), TargetModelParams(), CAM, _fence(), yaw_rad=0.2)
+    _see(tr, est([1.5, 0.0, -1.5]))
+    e = est([1.5, 1.5, -1.5], v=[0.0, 2.0, 0.0], t=0.06)  # far off to the right, running on: nothing comes back
+    for t in (0.02, 0.06):
+        tr.notify_frame(t, False)
+        out = tr.update(t, AT_REST, e)
+    assert out.mode is Mode.RECOVERY and out.yaw_rad is None
+
+
+def _fence() -> Geofence:
+    return Geofence()
+
+
+def _see(tr: Tracker, e: TargetEstimate):
+    tr.notify_frame(e.t_s, True)
+    return tr.update(e.t_s, AT_REST, e)
+
+
+# --- the pipeline: what is commanded -----------------------------------------------------------------------------
+
+
+def _pipeline_tracking(p_target: np.ndarray) -> Pipeline:
+    pl = Pipeline(PipelineParams(tracker=TrackerParams(kind="svt-plus")), CAM)
+    p_pursuer = (0.0, 0.0, -1.5)
+    for k in range(50):
+        t = k * 0.01
+        p_cam = CAM.ned_to_cam(p_target, looking_north(p_pursuer))
+        pl.frame(FrameInput(t, looking_north(p_pursuer), Detection(MARKER.marker_id, np.zeros((4, 2)), p_cam, 0.1)))
+        if k % 2 == 0:
+            pl.tick(t, PursuerState(t, np.array(p_pursuer), np.zeros(3), 0.0, 0.0, 0.0), engaged=True)
+    return pl
+
+
+def test_the_pipeline_commands_the_trackers_heading_unless_the_safety_filter_holds():
+    """GIVEN SVT+ tracking a target 0.4 m right of the axis WHEN the pipeline ticks THEN it commands SVT+'s heading;
+    with a NaN pursuer state (the safety filter holds) the engaged heading; disengaged, the engaged heading."""
+    pl = _pipeline_tracking(np.array([1.5, 0.4, -1.5]))
+    t = 0.5
+    ok = pl.tick(t, PursuerState(t, np.array([0.0, 0.0, -1.5]), np.zeros(3), 0.0, 0.0, 0.0), engaged=True)
+    assert ok.record.mode is Mode.VISUAL and ok.yaw_rad == pytest.approx(math.atan2(0.4, 1.5), abs=0.02)
+    bad = PursuerState(t + 0.02, np.array([math.nan, 0.0, -1.5]), np.zeros(3), 0.0, 0.0, 0.0)
+    held = pl.tick(t + 0.02, bad, engaged=True)
+    assert held.safety_reasons and held.yaw_rad == 0.0
+    later = PursuerState(t + 0.04, np.array([0.0, 0.0, -1.5]), np.zeros(3), 0.0, 0.0, 0.0)
+    assert pl.tick(t + 0.04, later, engaged=False).yaw_rad == 0.0
+
+
+# --- closed loop --------------------------------------------------------------------------------------------------
+
+
+def test_in_flight_svt_plus_turns_within_its_limit_and_svt_holds_its_heading():
+    """GIVEN a stressed flight (SLem-1.0 x3, geometric camera) WHEN SVT+ and SVT fly it THEN SVT+'s vehicle turns
+    (beyond 10 deg) and never beyond +-30 deg of the engaged heading; SVT's keeps its heading."""
+    yaws = {}
+    for kind in ("svt-plus", "svt"):
+        cfg = SimConfig(
+            scenario="slem",
+            speed_scale=3.0,
+            tracker=TrackerParams(kind=kind, visual_law="lead"),
+            camera_mode="geometric",
+            duration_s=10.0,
+        )
+        yaws[kind] = np.array([tk.rpy_pursuer_rad[2] for tk in run_flight(cfg).ticks if tk.rpy_pursuer_rad is not None])
+    assert np.max(np.abs(yaws["svt-plus"])) > math.radians(10.0)
+    assert np.max(np.abs(yaws["svt-plus"])) <= R30 + 1e-9
+    assert np.all(yaws["svt"] == 0.0)

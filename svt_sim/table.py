@@ -26,6 +26,7 @@ from tqdm import tqdm
 
 from companion.core.observer import FullFrameSearch
 from companion.core.params import TargetModelParams, TrackerKind, TrackerParams, VisualLaw
+from companion.core.svt_plus import SvtPlusParams
 from svt_world.camera import CameraMode
 
 from .lockstep import SimConfig, run_flight
@@ -72,7 +73,15 @@ T3_ROWS = (("ellip", 1.5, 1.0, 3.0), ("ellip", 1.0, 0.5, 2.0), ("ellip", 1.0, 1.
 # on one of SVT+'s mechanisms alone: its loss decision on the paper's law, and the envelope (SVT with the shaper at
 # the former fixed 3 m/s^2 and 15 m/s^3, which the envelope replaced).
 ARMS = (("baseline", "paper"), ("baseline", "lead"), ("svt", "paper"), ("svt", "lead"), ("svt-plus", "lead"))
-ABLATION_ARMS = (("svt-plus", "paper"), ("svt", "paper-fixed-shaper"))
+# Ablation arms beside the table's: "paper-fixed-shaper" flies the paper's law with the former fixed shaper limits
+# instead of the envelope; "-no-yaw" is SVT+ holding its heading (SvtPlusParams.yaw_max_deg = 0)
+ABLATION_ARMS = (
+    ("svt-plus", "paper-no-yaw"),
+    ("svt-plus", "paper"),
+    ("svt", "paper-fixed-shaper"),
+    ("svt-plus", "lead-no-yaw"),
+)
+NO_YAW = "-no-yaw"
 ARM_SPEEDS = (1.0, 2.0, 3.0)
 ABLATION_SPEEDS = (3.0,)
 FIXED_SHAPER = ((3.0, 3.0, 3.0), (15.0, 15.0, 15.0))
@@ -106,6 +115,8 @@ def _run_one(job: Job) -> dict[str, Any]:
     cv2.setNumThreads(1)  # one core per worker process
     cell, seed, camera, duration, use_roi, full_frame = job
     fixed = cell.law == "paper-fixed-shaper"
+    no_yaw = cell.law.endswith(NO_YAW)
+    law = VisualLaw.PAPER if fixed else VisualLaw(cell.law.removesuffix(NO_YAW))
     cfg = SimConfig(
         scenario=cell.scenario,
         offset_m=cell.offset_m,
@@ -114,8 +125,9 @@ def _run_one(job: Job) -> dict[str, Any]:
             kind=TrackerKind(cell.tracker),
             offset_m=cell.offset_m,
             vmax_axis_m_s=cell.vmax_m_s,
-            visual_law=VisualLaw.PAPER if fixed else VisualLaw(cell.law),
+            visual_law=law,
         ),
+        svt_plus=SvtPlusParams(yaw_max_deg=0.0) if no_yaw else SvtPlusParams(),
         shaper_a_max_m_s2=FIXED_SHAPER[0] if fixed else None,
         shaper_j_max_m_s3=FIXED_SHAPER[1] if fixed else None,
         target_model=TargetModelParams(t_recovery_s=cell.t_recovery_s),
@@ -418,12 +430,15 @@ def _arms_section(results: dict[Cell, list[dict[str, Any]]]) -> list[str]:
     out.append("")
     abl = [(s, o, x) for s, o in SCEN for x in ABLATION_SPEEDS]
     if any(_get(results, Cell(s, o, tr, speed_scale=x, law=law)) for s, o, x in abl for tr, law in ABLATION_ARMS):
-        arms = (("svt", "paper"), *ABLATION_ARMS, ("svt", "lead"), ("svt-plus", "lead"))
+        paper = [a for a in ABLATION_ARMS if not a[1].startswith("lead")]
+        lead = [a for a in ABLATION_ARMS if a[1].startswith("lead")]
+        arms = (("svt", "paper"), *paper, ("svt", "lead"), *lead, ("svt-plus", "lead"))
         out += [
             "### Ablation: each of SVT+'s mechanisms alone (AE / FTV)",
             "",
-            "svt (paper): the reference; svt-plus (paper): the loss decision alone; svt (paper-fixed-shaper): without "
-            "the envelope (the shaper at 3 m/s^2, 15 m/s^3); svt (lead): the lead law alone; svt-plus (lead): all.",
+            "svt (paper): the reference; svt-plus (paper-no-yaw): the loss decision alone; svt-plus (paper): the "
+            "decision and yaw; svt (paper-fixed-shaper): without the envelope (the shaper at 3 m/s^2, 15 m/s^3); svt "
+            "(lead): the lead law alone; svt-plus (lead-no-yaw): all but yaw; svt-plus (lead): all.",
             "",
             "| scenario | speed | " + " | ".join(f"{tr} ({law})" for tr, law in arms) + " |",
             "|---|---|" + "---|" * len(arms),

@@ -26,7 +26,6 @@ from tqdm import tqdm
 
 from companion.core.observer import FullFrameSearch
 from companion.core.params import TargetModelParams, TrackerKind, TrackerParams, VisualLaw
-from companion.core.svt_plus import SvtPlusParams
 from svt_world.camera import CameraMode
 
 from .lockstep import SimConfig, run_flight
@@ -74,7 +73,7 @@ T3_ROWS = (("ellip", 1.5, 1.0, 3.0), ("ellip", 1.0, 0.5, 2.0), ("ellip", 1.0, 1.
 # the former fixed 3 m/s^2 and 15 m/s^3, which the envelope replaced).
 ARMS = (("baseline", "paper"), ("baseline", "lead"), ("svt", "paper"), ("svt", "lead"), ("svt-plus", "lead"))
 # Ablation arms beside the table's: "paper-fixed-shaper" flies the paper's law with the former fixed shaper limits
-# instead of the envelope; "-no-yaw" is SVT+ holding its heading (SvtPlusParams.yaw_max_deg = 0)
+# instead of the envelope; "-no-yaw" is SVT+ holding its heading (tracker.yaw_max_deg = 0)
 ABLATION_ARMS = (
     ("svt-plus", "paper-no-yaw"),
     ("svt-plus", "paper"),
@@ -126,8 +125,8 @@ def _run_one(job: Job) -> dict[str, Any]:
             offset_m=cell.offset_m,
             vmax_axis_m_s=cell.vmax_m_s,
             visual_law=law,
+            **({"yaw_max_deg": 0.0} if no_yaw else {}),
         ),
-        svt_plus=SvtPlusParams(yaw_max_deg=0.0) if no_yaw else SvtPlusParams(),
         shaper_a_max_m_s2=FIXED_SHAPER[0] if fixed else None,
         shaper_j_max_m_s3=FIXED_SHAPER[1] if fixed else None,
         target_model=TargetModelParams(t_recovery_s=cell.t_recovery_s),

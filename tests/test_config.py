@@ -78,6 +78,8 @@ BAD = [
     ({"tracker": {"offset_m": float("nan")}}, "tracker.offset_m", "finite"),
     ({"tracker": {"offset_m": float("inf")}}, "tracker.offset_m", "finite"),
     ({"tracker": {"kind": "pid"}}, "tracker.kind", "one of svt, baseline"),
+    ({"tracker": {"yaw_max_deg": 91}}, "tracker.yaw_max_deg", "must be >= 0 and <= 90"),
+    ({"tracker": {"yaw_max_deg": -5}}, "tracker.yaw_max_deg", "must be >= 0 and <= 90"),
     ({"vehicle": {"id": "a/b"}}, "vehicle.id", "letters, digits"),
     ({"vehicle": {"id": "#"}}, "vehicle.id", "letters, digits"),
     ({"vehicle": {"id": ""}}, "vehicle.id", "letters, digits"),

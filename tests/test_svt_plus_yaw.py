@@ -1,6 +1,6 @@
-"""SVT+ turns the camera towards the target (companion/core/svt_plus.py `heading_towards`): within +-yaw_max_deg of
-the engaged heading in VISUAL, PREDICT and HOLD; the engaged heading in RECOVERY, under a safety hold, and always
-for the paper's SVT and Baseline."""
+"""SVT+ turns the camera towards the target (companion/core/svt_plus.py `heading_towards`): within
++-tracker.yaw_max_deg of the engaged heading in VISUAL, PREDICT and HOLD; the engaged heading in RECOVERY, under a
+safety hold, and always for the paper's SVT and Baseline."""
 
 from __future__ import annotations
 
@@ -12,7 +12,7 @@ from scene import CAM, MARKER, looking_north
 
 from companion.core.params import Geofence, TargetModelParams, TrackerParams
 from companion.core.pipeline import FrameInput, Pipeline, PipelineParams
-from companion.core.svt_plus import SvtPlusParams, SvtPlusTracker, heading_towards
+from companion.core.svt_plus import SvtPlusTracker, heading_towards
 from companion.core.tracker import Tracker
 from companion.core.types import Detection, Mode, PursuerState, TargetEstimate
 from svt_sim.lockstep import SimConfig, run_flight
@@ -47,7 +47,7 @@ def test_heading_towards_points_at_the_target_within_the_limit(to, engaged, want
 @pytest.mark.parametrize("bad", [-1.0, 91.0, math.nan, math.inf])
 def test_a_yaw_limit_outside_0_to_90_degrees_is_refused(bad):
     with pytest.raises(ValueError, match="yaw_max_deg"):
-        SvtPlusParams(yaw_max_deg=bad)
+        TrackerParams(kind="svt-plus", yaw_max_deg=bad)
 
 
 def test_svt_plus_turns_towards_a_target_off_the_axis_and_the_paper_trackers_do_not():
@@ -59,8 +59,8 @@ def test_svt_plus_turns_towards_a_target_off_the_axis_and_the_paper_trackers_do_
     assert out.mode is Mode.VISUAL and out.yaw_rad == pytest.approx(math.atan2(0.5, 1.0))
     for kind in ("svt", "baseline"):
         assert _see(Tracker(TrackerParams(kind=kind), TargetModelParams(), CAM, _fence()), e).yaw_rad is None
-    held = SvtPlusParams(yaw_max_deg=0.0)
-    off = SvtPlusTracker(TrackerParams(kind="svt-plus"), TargetModelParams(), CAM, _fence(), plus=held)
+    held = TrackerParams(kind="svt-plus", yaw_max_deg=0.0)
+    off = SvtPlusTracker(held, TargetModelParams(), CAM, _fence())
     assert _see(off, e).yaw_rad == 0.0  # yaw_max_deg 0: the engaged heading
 
 

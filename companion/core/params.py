@@ -201,6 +201,9 @@ class TrackerParams:
     search_horizon_max_s: float = Field(default=4.0, gt=0.0, le=60.0)  # the search's reach box stops growing here
     pursuer_v_max_m_s: float = Field(default=3.0, gt=0.0, le=30.0)  # used by the recoverability check (Definition 1)
     pursuer_a_max_m_s2: float = Field(default=3.0, gt=0.0, le=30.0)
+    # SVT+ only: the camera turns towards the target by up to this much either side of the engaged heading
+    # (docs/svt-plus.md section 3a); 0 holds the heading. SVT and the Baseline always hold it, as the paper's do.
+    yaw_max_deg: float = Field(default=30.0, ge=0.0, le=90.0)
 
     @field_validator("visual_law", mode="before")
     @classmethod

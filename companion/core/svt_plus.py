@@ -82,10 +82,6 @@ class SvtPlusParams:
     # after a loss no longer ratchets backwards, but under the geofence's blackout budget it lost more than it gained
     # (docs/svt-plus.md); the safety filter's limits apply either way.
     approach_v_max_m_s: float = 1.0
-    # The camera turns towards the target's estimate by up to this much either side of the engaged heading in VISUAL,
-    # PREDICT and HOLD, and back to the engaged heading in RECOVERY / SEARCH / LOST, whose poses are planned for it
-    # (docs/svt-plus.md, "Yaw towards the target"). 0: the heading is held, as SVT holds it.
-    yaw_max_deg: float = 30.0
 
     def __post_init__(self) -> None:
         names = ("likely_sigma", "return_sigma", "maneuver_tau_s", "step_s", "grace_s", "approach_v_max_m_s")
@@ -93,8 +89,6 @@ class SvtPlusParams:
             v = getattr(self, name)
             if not (math.isfinite(v) and v >= 0 and (v > 0 or name in ("likely_sigma", "return_sigma", "grace_s"))):
                 raise ValueError(f"svt-plus {name} must be a number > 0, got {v}")
-        if not (math.isfinite(self.yaw_max_deg) and 0.0 <= self.yaw_max_deg <= 90.0):
-            raise ValueError(f"svt-plus yaw_max_deg must be a number from 0 to 90, got {self.yaw_max_deg}")
 
 
 @dataclass(frozen=True)
@@ -318,7 +312,9 @@ class SvtPlusTracker(Tracker):
         out = self._update(t_s, pursuer, estimate)
         if estimate is None or not estimate.is_finite() or self.mode not in (Mode.VISUAL, Mode.PREDICT, Mode.HOLD):
             return out  # the engaged heading: recovery poses are planned for it
-        yaw = heading_towards(pursuer.p_ned_m, estimate.p_ned_m, self.yaw_rad, math.radians(self.plus.yaw_max_deg))
+        # The camera turns towards the target (tracker.yaw_max_deg) in VISUAL, PREDICT and HOLD; RECOVERY, SEARCH
+        # and LOST keep the engaged heading, for which the recovery poses are planned
+        yaw = heading_towards(pursuer.p_ned_m, estimate.p_ned_m, self.yaw_rad, math.radians(self.p.yaw_max_deg))
         return replace(out, yaw_rad=yaw)
 
     def _update(self, t_s: float, pursuer: PursuerState, estimate: TargetEstimate | None) -> TrackerOutput:

@@ -1,9 +1,10 @@
-"""`make demo`: the main job. A 60 s Ellip-1.0 flight of the full stack in real time -- the mock autopilot with its
+"""`make demo`: the main job. A 60 s SLem-1.0 flight of the full stack in real time -- the mock autopilot with its
 world and rendered camera, the companion service against it over MAVLink, and a local Mosquitto if one is installed
--- with SVT+ and the target played 2.5x faster, so that it is lost and recovered; then the same trajectory in the
-lockstep simulator with SVT+, the paper's SVT and the Baseline, the metrics side by side, and the plot.
+-- with SVT+ and the target played 2.5x faster, so that it is lost and recovered (SVT+, turning its camera, no
+longer loses the Ellip-1.0 target at 2.5x); then the same trajectory in the lockstep simulator with SVT+, the paper's
+SVT and the Baseline, the metrics side by side, and the plot.
 
-    python -m svt_sim.demo [--duration 60] [--scenario ellip] [--offset 1.0] [--tracker svt-plus] [--speed-scale 2.5]
+    python -m svt_sim.demo [--duration 60] [--scenario slem] [--offset 1.0] [--tracker svt-plus] [--speed-scale 2.5]
                            [--json] [--mcap]
 
 With --json it prints one JSON object instead of the table: `fullstack` and `lockstep` (the lockstep flight with
@@ -45,7 +46,7 @@ def _f(v: Any, fmt: str) -> str:
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(prog="svt-demo", description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
     p.add_argument("--duration", type=float, default=60.0)
-    p.add_argument("--scenario", default="ellip", choices=SCENARIOS)
+    p.add_argument("--scenario", default="slem", choices=SCENARIOS)
     p.add_argument("--offset", type=float, default=1.0)
     p.add_argument("--tracker", default=TrackerKind.SVT_PLUS.value, choices=[k.value for k in TrackerKind])
     p.add_argument("--speed-scale", type=float, default=2.5)

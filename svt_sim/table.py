@@ -69,11 +69,10 @@ T3_ROWS = (("ellip", 1.5, 1.0, 3.0), ("ellip", 1.0, 0.5, 2.0), ("ellip", 1.0, 1.
 
 
 # The arms of the SVT+ comparison (docs/svt-plus.md): (tracker, visual law); and the ablation arms, each switching
-# on one of SVT+'s mechanisms alone: its loss decision on the paper's law, and the envelope (SVT with the shaper at
-# the former fixed 3 m/s^2 and 15 m/s^3, which the envelope replaced).
+# one of SVT+'s mechanisms on or off: "paper-no-yaw" is its loss decision alone, "paper" the decision and yaw on the
+# paper's law, "paper-fixed-shaper" SVT without the envelope (the shaper at the former fixed 3 m/s^2 and 15 m/s^3),
+# "lead-no-yaw" SVT+ with everything but yaw ("-no-yaw": tracker.yaw_max_deg = 0, the heading held).
 ARMS = (("baseline", "paper"), ("baseline", "lead"), ("svt", "paper"), ("svt", "lead"), ("svt-plus", "lead"))
-# Ablation arms beside the table's: "paper-fixed-shaper" flies the paper's law with the former fixed shaper limits
-# instead of the envelope; "-no-yaw" is SVT+ holding its heading (tracker.yaw_max_deg = 0)
 ABLATION_ARMS = (
     ("svt-plus", "paper-no-yaw"),
     ("svt-plus", "paper"),

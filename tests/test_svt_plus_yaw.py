@@ -20,6 +20,7 @@ from svt_sim.lockstep import SimConfig, run_flight
 P0 = np.array([0.5, 0.0, -1.5])
 AT_REST = PursuerState(0.0, P0, np.zeros(3), 0.0, 0.0, 0.0)
 R30 = math.radians(30.0)
+FENCE = Geofence()
 
 
 def est(p, v=(0.0, 0.0, 0.0), t: float = 0.0) -> TargetEstimate:
@@ -54,30 +55,26 @@ def test_svt_plus_turns_towards_a_target_off_the_axis_and_the_paper_trackers_do_
     """GIVEN a target seen 1 m ahead and 0.5 m right WHEN SVT+, SVT and the Baseline update THEN SVT+ commands the
     heading that centres it (26.6 deg), SVT and the Baseline the engaged one (None)."""
     e = est([1.5, 0.5, -1.5])
-    plus = SvtPlusTracker(TrackerParams(kind="svt-plus"), TargetModelParams(), CAM, _fence())
+    plus = SvtPlusTracker(TrackerParams(kind="svt-plus"), TargetModelParams(), CAM, FENCE)
     out = _see(plus, e)
     assert out.mode is Mode.VISUAL and out.yaw_rad == pytest.approx(math.atan2(0.5, 1.0))
     for kind in ("svt", "baseline"):
-        assert _see(Tracker(TrackerParams(kind=kind), TargetModelParams(), CAM, _fence()), e).yaw_rad is None
+        assert _see(Tracker(TrackerParams(kind=kind), TargetModelParams(), CAM, FENCE), e).yaw_rad is None
     held = TrackerParams(kind="svt-plus", yaw_max_deg=0.0)
-    off = SvtPlusTracker(held, TargetModelParams(), CAM, _fence())
+    off = SvtPlusTracker(held, TargetModelParams(), CAM, FENCE)
     assert _see(off, e).yaw_rad == 0.0  # yaw_max_deg 0: the engaged heading
 
 
 def test_in_recovery_svt_plus_turns_back_to_the_engaged_heading():
     """GIVEN SVT+ that recovers from a loss (its pose is planned for the engaged heading) WHEN it updates THEN it
     commands the engaged heading, though the estimate lies off the axis."""
-    tr = SvtPlusTracker(TrackerParams(kind="svt-plus"), TargetModelParams(), CAM, _fence(), yaw_rad=0.2)
+    tr = SvtPlusTracker(TrackerParams(kind="svt-plus"), TargetModelParams(), CAM, FENCE, yaw_rad=0.2)
     _see(tr, est([1.5, 0.0, -1.5]))
     e = est([1.5, 1.5, -1.5], v=[0.0, 2.0, 0.0], t=0.06)  # far off to the right, running on: nothing comes back
     for t in (0.02, 0.06):
         tr.notify_frame(t, False)
         out = tr.update(t, AT_REST, e)
     assert out.mode is Mode.RECOVERY and out.yaw_rad is None
-
-
-def _fence() -> Geofence:
-    return Geofence()
 
 
 def _see(tr: Tracker, e: TargetEstimate):

@@ -32,7 +32,7 @@ from .geometry import CameraModel, Pose
 from .observer import ROI_SIGMAS, Roi, observation, roi_from_prediction
 from .params import EstimatorParams, MarkerParams, SafetyParams, ShaperParams, TargetModelParams, TrackerParams
 from .reach import RecoveryPlan
-from .safety import HOLD_REASONS, SafetyFilter, SafetyReason
+from .safety import SafetyFilter, SafetyReason
 from .shaper import VelocityShaper
 from .svt_plus import SvtPlusParams
 from .tracker import Tracker
@@ -251,7 +251,7 @@ class Pipeline:
                     reasons |= {SafetyReason.GEOFENCE_BRAKE}
                 self.counters.safety_interventions += bool(reasons)
                 # the tracker's heading unless the safety filter holds (bad input: nothing to turn towards)
-                if out.yaw_rad is not None and math.isfinite(out.yaw_rad) and not reasons & HOLD_REASONS:
+                if out.yaw_rad is not None and math.isfinite(out.yaw_rad) and not safe.hold:
                     yaw = out.yaw_rad
         lost_for = t_s - self._t_lost_s if mode is Mode.LOST else None
 

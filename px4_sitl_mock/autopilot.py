@@ -185,6 +185,8 @@ class AutopilotParams:
     thr_min: float = 0.12  # MPC_THR_MIN (PX4: mc_pos_control/multicopter_position_control_params.c; 0.05 is its @min)
     thr_max: float = 1.0  # MPC_THR_MAX
     thr_hover: float = 0.5  # MPC_THR_HOVER
+    yaw_p_1_s: float = 2.8  # MC_YAW_P (mc_att_control_params.c)
+    yaw_rate_max_deg_s: float = 200.0  # MC_YAWRATE_MAX
     # the mock's own
     battery_endurance_s: float = 900.0  # full to empty in this much armed time
     takeoff_reached_m: float = 0.15  # takeoff done when this close to the takeoff altitude
@@ -202,6 +204,8 @@ class AutopilotParams:
             "xy_vel_max_m_s",
             "z_vel_max_up_m_s",
             "z_vel_max_dn_m_s",
+            "yaw_p_1_s",
+            "yaw_rate_max_deg_s",
         ):
             v = getattr(self, name)
             if not (math.isfinite(v) and v > 0):
@@ -248,6 +252,8 @@ PX4_PARAMS: tuple[Px4Param, ...] = (
     Px4Param("MPC_THR_MIN", "thr_min", False),
     Px4Param("MPC_THR_MAX", "thr_max", False),
     Px4Param("MPC_THR_HOVER", "thr_hover", False),
+    Px4Param("MC_YAW_P", "yaw_p_1_s", False),
+    Px4Param("MC_YAWRATE_MAX", "yaw_rate_max_deg_s", False),
     Px4Param("SYS_AUTOSTART", None, True, 4001.0),  # read-only: a generic quadrotor x
 )
 PX4_PARAM_BY_NAME = {p.name: p for p in PX4_PARAMS}

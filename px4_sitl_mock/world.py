@@ -133,10 +133,16 @@ class WorldSnapshot:
 def _envelope(pursuer: PursuerParams, ap: AutopilotParams) -> PursuerParams:
     """The dynamics inside PX4's envelope: MPC_TILTMAX_AIR bounds the horizontal acceleration to g tan(tilt)
     (PositionControl.cpp limits the thrust vector's tilt), and position moves (hold, takeoff) fly no faster than
-    MPC_XY_VEL_MAX / MPC_Z_VEL_MAX_UP / _DN."""
+    MPC_XY_VEL_MAX / MPC_Z_VEL_MAX_UP / _DN; the heading turns as MC_YAW_P and MC_YAWRATE_MAX say."""
     a_tilt = GRAVITY_M_S2 * math.tan(math.radians(ap.tilt_max_air_deg))
     v_pos = min(pursuer.pos_v_max_m_s, ap.xy_vel_max_m_s, ap.z_vel_max_up_m_s, ap.z_vel_max_dn_m_s)
-    return replace(pursuer, a_max_h_m_s2=min(pursuer.a_max_h_m_s2, a_tilt), pos_v_max_m_s=v_pos)
+    return replace(
+        pursuer,
+        a_max_h_m_s2=min(pursuer.a_max_h_m_s2, a_tilt),
+        pos_v_max_m_s=v_pos,
+        yaw_p_1_s=ap.yaw_p_1_s,
+        yaw_rate_max_rad_s=math.radians(ap.yaw_rate_max_deg_s),
+    )
 
 
 class World:
@@ -199,19 +205,21 @@ class World:
                 sim.command_velocity(sim.t_s, np.array([0.0, 0.0, 20.0]), sim.yaw)
                 sim.advance(t)
                 return
+            yaw_ff = 0.0
             if demand.yaw_rate_rad_s is not None:
                 if not self._yaw_rate_mode:
                     self._yaw_ref = sim.yaw
                 self._yaw_rate_mode = True
                 self._yaw_ref += demand.yaw_rate_rad_s * dt
+                yaw_ff = demand.yaw_rate_rad_s  # PX4 feeds a yaw-rate setpoint forward
             else:
                 self._yaw_rate_mode = False
                 if demand.yaw_rad is not None:
                     self._yaw_ref = demand.yaw_rad
             if demand.kind is DemandKind.POSITION:
-                sim.command_position(sim.t_s, demand.vec, self._yaw_ref)
+                sim.command_position(sim.t_s, demand.vec, self._yaw_ref, yaw_ff)
             else:
-                sim.command_velocity(sim.t_s, demand.vec, self._yaw_ref)
+                sim.command_velocity(sim.t_s, demand.vec, self._yaw_ref, yaw_ff)
             sim.advance(t, on_ground=self.ap.landed_state is LandedState.ON_GROUND)
 
     # --- inputs (from the MAVLink loop) ------------------------------------------------------------------------

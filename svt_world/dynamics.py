@@ -51,13 +51,19 @@ class PursuerParams:
     v_max_h_m_s: float = 12.0
     v_max_up_m_s: float = 3.0
     v_max_down_m_s: float = 1.5
-    yaw_rate_max_rad_s: float = math.radians(60.0)
+    # PX4's heading loop (v1.15 mc_att_control/AttitudeControl/AttitudeControl.cpp, AttitudeControl::update): a yaw
+    # rate of MC_YAW_P times the heading error plus the setpoint's yaw-rate feed-forward, capped at MC_YAWRATE_MAX
+    # (mc_att_control_params.c: 2.8 1/s and 200 deg/s). Offboard setpoints reach it unsmoothed: no flight task runs
+    # in offboard since PX4 PR 16739 (v1.12).
+    yaw_p_1_s: float = 2.8
+    yaw_rate_max_rad_s: float = math.radians(200.0)
     pos_gain_1_s: float = 1.0  # position hold / goto loop (PX4 MPC_XY_P ~ 0.95)
     pos_v_max_m_s: float = 1.0  # speed of position-controlled moves (hold, takeoff climb)
     max_step_s: float = 0.005  # integration sub-step
 
     def __post_init__(self) -> None:
-        for name in ("tau_v_s", "tau_att_s", "a_max_h_m_s2", "a_max_up_m_s2", "a_max_down_m_s2", "max_step_s"):
+        names = ("tau_v_s", "tau_att_s", "a_max_h_m_s2", "a_max_up_m_s2", "a_max_down_m_s2", "max_step_s")
+        for name in (*names, "yaw_p_1_s", "yaw_rate_max_rad_s"):
             v = getattr(self, name)
             if not (math.isfinite(v) and v > 0):
                 raise ValueError(f"pursuer {name} must be > 0, got {v}")
@@ -86,13 +92,16 @@ class PursuerSim:
         self.a = np.zeros(3)
         self.yaw = float(yaw_rad)
         self._yaw_target = float(yaw_rad)
+        self._yaw_rate_ff = 0.0  # the setpoint's yaw-rate feed-forward, rad/s
         # (t_effective, kind, vector as floats), in the order the setpoints take effect
         self._queue: deque[tuple[float, SetpointKind, tuple[float, float, float]]] = deque()
         self._active: tuple[SetpointKind, tuple[float, float, float]] = (SetpointKind.VELOCITY, (0.0, 0.0, 0.0))
         self._k_full = 1.0 - math.exp(-params.max_step_s / params.tau_att_s)  # attitude lag over a full sub-step
 
     # --- inputs ------------------------------------------------------------------------------------------------
-    def command_velocity(self, t_s: float, v_ned_m_s: F64, yaw_rad: float | None = None) -> None:
+    def command_velocity(
+        self, t_s: float, v_ned_m_s: F64, yaw_rad: float | None = None, yaw_rate_ff_rad_s: float = 0.0
+    ) -> None:
         x, y, z = np.asarray(v_ned_m_s, dtype=float).reshape(3).tolist()
         if not (math.isfinite(x) and math.isfinite(y) and math.isfinite(z)):
             return  # PX4 ignores non-finite setpoints
@@ -104,14 +113,18 @@ class PursuerSim:
         self._queue.append((t_s + self.params.cmd_delay_s, SetpointKind.VELOCITY, (x, y, z)))
         if yaw_rad is not None and math.isfinite(yaw_rad):
             self._yaw_target = float(yaw_rad)
+        self._yaw_rate_ff = float(yaw_rate_ff_rad_s) if math.isfinite(yaw_rate_ff_rad_s) else 0.0
 
-    def command_position(self, t_s: float, p_ned_m: F64, yaw_rad: float | None = None) -> None:
+    def command_position(
+        self, t_s: float, p_ned_m: F64, yaw_rad: float | None = None, yaw_rate_ff_rad_s: float = 0.0
+    ) -> None:
         x, y, z = np.asarray(p_ned_m, dtype=float).reshape(3).tolist()
         if not (math.isfinite(x) and math.isfinite(y) and math.isfinite(z)):
             return
         self._queue.append((t_s + self.params.cmd_delay_s, SetpointKind.POSITION, (x, y, z)))
         if yaw_rad is not None and math.isfinite(yaw_rad):
             self._yaw_target = float(yaw_rad)
+        self._yaw_rate_ff = float(yaw_rate_ff_rad_s) if math.isfinite(yaw_rate_ff_rad_s) else 0.0
 
     def freeze(self, t_s: float | None = None) -> None:
         """Zero velocity and acceleration now (landed / disarmed); with `t_s`, the clock moves on to it while the
@@ -141,6 +154,7 @@ class PursuerSim:
         vx, vy, vz = self.v.tolist()
         ax, ay, az = self.a.tolist()
         yaw = self.yaw
+        yaw_ff, yaw_rate_max = self._yaw_rate_ff, pr.yaw_rate_max_rad_s
         ah_max, up_max, down_max = pr.a_max_h_m_s2, pr.a_max_up_m_s2, pr.a_max_down_m_s2
         inv_tau = 1.0 / pr.tau_v_s
         k_full = self._k_full
@@ -179,10 +193,10 @@ class PursuerSim:
             hdt2 = 0.5 * dt * dt
             px, py, pz = px + vx * dt + ax * hdt2, py + vy * dt + ay * hdt2, pz + vz * dt + az * hdt2
             vx, vy, vz = vx + ax * dt, vy + ay * dt, vz + az * dt
-            if yaw != self._yaw_target:
+            if yaw != self._yaw_target or yaw_ff:
                 dyaw = (self._yaw_target - yaw + math.pi) % (2 * math.pi) - math.pi
-                step = pr.yaw_rate_max_rad_s * dt
-                yaw += max(-step, min(step, dyaw))
+                rate = yaw_ff + pr.yaw_p_1_s * dyaw
+                yaw += max(-yaw_rate_max, min(yaw_rate_max, rate)) * dt
             t += dt
         floor = self.floor_down_m
         if floor is not None and pz > floor:

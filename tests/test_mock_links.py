@@ -223,6 +223,12 @@ def test_parameters_are_read_by_name_and_a_second_client_can_set_them() -> None:
             gcs.mav.param_set_send(1, 1, b"MPC_XY_VEL_MAX", 0.8, mav.MAV_PARAM_TYPE_REAL32)
             gcs.collect(0.3)
             assert mock.control("param MPC_XY_VEL_MAX")["MPC_XY_VEL_MAX"] == pytest.approx(0.8)
+            # the heading loop's gain and rate cap (PX4's mc_att_control defaults), which the dynamics obey
+            heading = await link.get_params(["MC_YAW_P", "MC_YAWRATE_MAX"], timeout_s=15.0)
+            assert heading == pytest.approx({"MC_YAW_P": 2.8, "MC_YAWRATE_MAX": 200.0})
+            gcs.mav.param_set_send(1, 1, b"MC_YAWRATE_MAX", 45.0, mav.MAV_PARAM_TYPE_REAL32)
+            gcs.collect(0.3)
+            assert mock.control("param MC_YAWRATE_MAX")["MC_YAWRATE_MAX"] == pytest.approx(45.0)
         finally:
             gcs.close()
             await link.close()

@@ -21,7 +21,8 @@ CAM = default_camera()
 FENCE = Geofence()
 P_PURSUER = np.array([0.5, 0.0, -1.5])
 AT_REST = PursuerState(0.0, P_PURSUER, np.zeros(3), 0.0, 0.0, 0.0)
-PARAMS = TrackerParams(kind="svt-plus", vmax_axis_m_s=3.0)
+# The heading held (yaw_max_deg 0): these cases are the decision's rules; the camera it turns is test_svt_plus_yaw.py's
+PARAMS = TrackerParams(kind="svt-plus", vmax_axis_m_s=3.0, yaw_max_deg=0.0)
 CALM = TargetModelParams(a_max_m_s2=(0.5, 0.5, 0.5))  # a target known to accelerate little: a narrow prediction
 
 

@@ -12,7 +12,7 @@ from scene import CAM, MARKER, looking_north
 
 from companion.core.params import Geofence, TargetModelParams, TrackerParams
 from companion.core.pipeline import FrameInput, Pipeline, PipelineParams
-from companion.core.svt_plus import SvtPlusTracker, heading_towards
+from companion.core.svt_plus import SvtPlusParams, SvtPlusTracker, decide_recovery, heading_towards
 from companion.core.tracker import Tracker
 from companion.core.types import Detection, Mode, PursuerState, TargetEstimate
 from svt_sim.lockstep import SimConfig, run_flight
@@ -70,7 +70,7 @@ def test_in_recovery_svt_plus_turns_back_to_the_engaged_heading():
     commands the engaged heading, though the estimate lies off the axis."""
     tr = SvtPlusTracker(TrackerParams(kind="svt-plus"), TargetModelParams(), CAM, FENCE, yaw_rad=0.2)
     _see(tr, est([1.5, 0.0, -1.5]))
-    e = est([1.5, 1.5, -1.5], v=[0.0, 2.0, 0.0], t=0.06)  # far off to the right, running on: nothing comes back
+    e = est([0.9, 1.5, -1.5], v=[0.0, 3.0, 0.0], t=0.06)  # near, far off to the right, running on: none comes back
     for t in (0.02, 0.06):
         tr.notify_frame(t, False)
         out = tr.update(t, AT_REST, e)
@@ -130,3 +130,32 @@ def test_in_flight_svt_plus_turns_within_its_limit_and_svt_holds_its_heading():
     assert np.max(np.abs(yaws["svt-plus"])) > math.radians(10.0)
     assert np.max(np.abs(yaws["svt-plus"])) <= R30 + 1e-9
     assert np.all(yaws["svt"] == 0.0)
+
+
+def _hold_time(yaw_max_deg: float, pursuer: PursuerState = AT_REST, **plus: float) -> float:
+    """t_hold of the decision at a loss of a target at rest 38.7 deg right of the engaged camera axis (its image
+    ends at 34.6 deg): a held camera never sees it again, a camera turned by 4-5 deg does."""
+    params = TrackerParams(kind="svt-plus", yaw_max_deg=yaw_max_deg)
+    tm = TargetModelParams(a_max_m_s2=(0.5, 0.5, 0.5))  # a narrow prediction: the target stays where it is
+    d = decide_recovery(est([1.5, 0.8, -1.5]), pursuer, params, tm, CAM, FENCE, 0.0, SvtPlusParams(**plus))
+    return d.t_hold_s
+
+
+def test_the_hold_model_counts_the_camera_turning_towards_the_prediction():
+    """GIVEN a target at rest just outside the engaged camera's view, sideways
+    WHEN SVT+ predicts a hold
+    THEN with the heading held it never sees it again within t_R; turning (within 30 deg), it does, as soon as PX4's
+    heading loop (MC_YAW_P, from the heading flown now) has turned the camera the 4-5 deg that are missing, and
+    later with a slower heading loop."""
+    assert math.isinf(_hold_time(0.0))
+    t = _hold_time(30.0)
+    assert 0.0 < t <= 0.15  # 30 (1 - e^(-2.8 t)) >= ~4.7 deg at t >= 0.06 s, on a 0.05 s grid
+    slow = _hold_time(30.0, yaw_p_1_s=1.0)
+    assert t < slow < math.inf
+
+
+def test_the_hold_model_starts_from_the_heading_flown_at_the_loss():
+    """GIVEN the same loss by a pursuer whose camera is already turned 20 deg towards the target
+    THEN the hold sees it at the first step of the prediction."""
+    turned = PursuerState(0.0, P0, np.zeros(3), 0.0, 0.0, math.radians(20.0))
+    assert _hold_time(30.0, turned) == pytest.approx(0.05)

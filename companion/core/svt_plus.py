@@ -9,6 +9,8 @@ the image (margin `image_margin_px`), over the horizon t_R:
   as the Singer model says); the pursuer is modelled as the same first-order velocity loop the lead law assumes.
 - HOLD: stop (the Baseline's choice); the target may come back by itself (a turn at the edge of view). The pursuer
   brakes as the same first-order loop.
+In both, the camera turns towards the prediction as SVT+ turns it (within tracker.yaw_max_deg of the engaged
+heading), from the heading flown at the loss at the rate PX4's heading loop turns (`yaw_p_1_s`, MC_YAW_P).
 - RECOVER: fly to the pose from which the *likely* part of the reach set is in view: the predicted path over
   [0, t_R] widened by `likely_sigma` standard deviations of the propagated covariance, instead of the whole
   worst-case box (which in a room is wider than the room and puts every pose on the fence). Its time is the
@@ -77,6 +79,8 @@ class SvtPlusParams:
     v_max_up_m_s: float = 1.5
     v_max_down_m_s: float = 1.0
     step_s: float = 0.05  # time step of the predictions
+    # The heading loop's gain the HOLD / PREDICT models turn the camera with (PX4's MC_YAW_P default; section 3a)
+    yaw_p_1_s: float = 2.8
     grace_s: float = 0.3  # a PREDICT / HOLD this long past its predicted time without a detection decides again
     # The visual law's least speed limit along the camera axis (the paper's vmax). Raised to 3 m/s, the approach back
     # after a loss no longer ratchets backwards, but under the geofence's blackout budget it lost more than it gained
@@ -84,7 +88,15 @@ class SvtPlusParams:
     approach_v_max_m_s: float = 1.0
 
     def __post_init__(self) -> None:
-        names = ("likely_sigma", "return_sigma", "maneuver_tau_s", "step_s", "grace_s", "approach_v_max_m_s")
+        names = (
+            "likely_sigma",
+            "return_sigma",
+            "maneuver_tau_s",
+            "step_s",
+            "grace_s",
+            "approach_v_max_m_s",
+            "yaw_p_1_s",
+        )
         for name in (*names, "target_a_max_m_s2"):
             v = getattr(self, name)
             if not (math.isfinite(v) and v >= 0 and (v > 0 or name in ("likely_sigma", "return_sigma", "grace_s"))):
@@ -195,7 +207,6 @@ def decide_recovery(
     if target.arena is not None:
         path = np.clip(path, np.array(target.arena.lo_ned_m), np.array(target.arena.hi_ned_m))
     bounds = camera.normalized_bounds(params.image_margin_px)
-    R_nb = rot_z(yaw_rad)  # level at hover, yaw held
     axis = [math.cos(yaw_rad), math.sin(yaw_rad), 0.0]
     lo_f = np.array(geofence.lo_ned_m) + FENCE_MARGIN_M
     hi_f = np.array(geofence.hi_ned_m) - FENCE_MARGIN_M
@@ -203,12 +214,23 @@ def decide_recovery(
 
     tau = max(params.lead_tau_s - ESTIMATE_LAG_S, dt)  # the vehicle's own velocity response
     p0, v0 = np.asarray(pursuer.p_ned_m, dtype=float), np.asarray(pursuer.v_ned_m_s, dtype=float)
+    yaw_max = math.radians(params.yaw_max_deg)
+
+    def body(p_from: Sequence[float] | F64, p_to: F64, t_s: float) -> F64:
+        """The level body attitude t_s into a HOLD or PREDICT: SVT+ points the camera at the prediction (within
+        yaw_max of the engaged heading), and the heading gets there as PX4's heading loop does, from the heading
+        flown now. Held at the engaged heading when SVT+ does not turn (yaw_max 0)."""
+        if yaw_max <= 0.0:
+            return rot_z(yaw_rad)
+        cmd = heading_towards(np.asarray(p_from, dtype=float), p_to, yaw_rad, yaw_max)
+        err = (pursuer.yaw_rad - cmd + math.pi) % (2.0 * math.pi) - math.pi
+        return rot_z(cmd + err * math.exp(-plus.yaw_p_1_s * t_s))
 
     # HOLD: the vehicle brakes from its velocity as a first-order loop: at time t it has gone v tau (1 - e^(-t/tau))
     t_hold = math.inf
     for i in range(n):
         p_hold = np.clip(p0 + v0 * tau * (1.0 - math.exp(-float(times[i]) / tau)), lo_f, hi_f)
-        if _box_in_view(camera, bounds, R_nb, path[i], half[i], floats3(p_hold)):
+        if _box_in_view(camera, bounds, body(p_hold, path[i], float(times[i])), path[i], half[i], floats3(p_hold)):
             t_hold = float(times[i])
             break
 
@@ -240,7 +262,7 @@ def decide_recovery(
         u[2] = min(max(u[2], -plus.v_max_up_m_s), plus.v_max_down_m_s)
         v = [v[j] + (u[j] - v[j]) * dt / tau for j in range(3)]
         p = [min(max(p[j] + v[j] * dt, float(lo_f[j])), float(hi_f[j])) for j in range(3)]
-        if _box_in_view(camera, bounds, R_nb, path[i], half[i], p):
+        if _box_in_view(camera, bounds, body(p, path[i], ti), path[i], half[i], p):
             t_pred = ti
             break
 

@@ -23,7 +23,7 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import NDArray
 
-from companion.core.geometry import Pose, rot_ned_from_body
+from companion.core.geometry import Pose, rot_ned_from_body, wrap_angle
 from companion.core.types import PursuerState
 
 __all__ = ["GRAVITY_M_S2", "PursuerParams", "PursuerSim", "SetpointKind"]
@@ -111,9 +111,7 @@ class PursuerSim:
             x, y = x * pr.v_max_h_m_s / h, y * pr.v_max_h_m_s / h
         z = min(max(z, -pr.v_max_up_m_s), pr.v_max_down_m_s)
         self._queue.append((t_s + self.params.cmd_delay_s, SetpointKind.VELOCITY, (x, y, z)))
-        if yaw_rad is not None and math.isfinite(yaw_rad):
-            self._yaw_target = float(yaw_rad)
-        self._yaw_rate_ff = float(yaw_rate_ff_rad_s) if math.isfinite(yaw_rate_ff_rad_s) else 0.0
+        self._set_heading(yaw_rad, yaw_rate_ff_rad_s)
 
     def command_position(
         self, t_s: float, p_ned_m: F64, yaw_rad: float | None = None, yaw_rate_ff_rad_s: float = 0.0
@@ -122,6 +120,10 @@ class PursuerSim:
         if not (math.isfinite(x) and math.isfinite(y) and math.isfinite(z)):
             return
         self._queue.append((t_s + self.params.cmd_delay_s, SetpointKind.POSITION, (x, y, z)))
+        self._set_heading(yaw_rad, yaw_rate_ff_rad_s)
+
+    def _set_heading(self, yaw_rad: float | None, yaw_rate_ff_rad_s: float) -> None:
+        """The heading setpoint (kept when None or NaN) and its yaw-rate feed-forward (0 when not finite)."""
         if yaw_rad is not None and math.isfinite(yaw_rad):
             self._yaw_target = float(yaw_rad)
         self._yaw_rate_ff = float(yaw_rate_ff_rad_s) if math.isfinite(yaw_rate_ff_rad_s) else 0.0
@@ -194,7 +196,7 @@ class PursuerSim:
             px, py, pz = px + vx * dt + ax * hdt2, py + vy * dt + ay * hdt2, pz + vz * dt + az * hdt2
             vx, vy, vz = vx + ax * dt, vy + ay * dt, vz + az * dt
             if yaw != self._yaw_target or yaw_ff:
-                dyaw = (self._yaw_target - yaw + math.pi) % (2 * math.pi) - math.pi
+                dyaw = wrap_angle(self._yaw_target - yaw)
                 rate = yaw_ff + pr.yaw_p_1_s * dyaw
                 yaw += max(-yaw_rate_max, min(yaw_rate_max, rate)) * dt
             t += dt

@@ -19,6 +19,7 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import NDArray
 
+from companion.core.geometry import wrap_angle
 from companion.core.types import PursuerState
 
 __all__ = ["PoseBuffer", "PoseBufferParams"]
@@ -36,10 +37,6 @@ class PoseBufferParams:
             raise ValueError(f"pose buffer history must be >= 2 samples, got {self.history}")
         if not (math.isfinite(self.tolerance_s) and self.tolerance_s >= 0):
             raise ValueError(f"pose buffer tolerance must be >= 0 s, got {self.tolerance_s}")
-
-
-def _wrap(a: float) -> float:
-    return (a + math.pi) % (2 * math.pi) - math.pi
 
 
 class _Series:
@@ -143,7 +140,7 @@ class PoseBuffer:
             return r, p, y
         i, j, f = b
         a0, a1 = s.x[i], s.x[j]
-        r, p, y = (_wrap(u + f * _wrap(v - u)) for u, v in zip(a0, a1, strict=True))
+        r, p, y = (wrap_angle(u + f * wrap_angle(v - u)) for u, v in zip(a0, a1, strict=True))
         return r, p, y
 
     def __len__(self) -> int:

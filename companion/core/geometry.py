@@ -31,6 +31,7 @@ __all__ = [
     "rot_x",
     "rot_y",
     "rot_z",
+    "wrap_angle",
 ]
 
 F64 = NDArray[np.float64]
@@ -57,6 +58,11 @@ def rot_x(a: float) -> F64:
 def rot_y(a: float) -> F64:
     c, s = math.cos(a), math.sin(a)
     return np.array([[c, 0.0, s], [0.0, 1.0, 0.0], [-s, 0.0, c]])
+
+
+def wrap_angle(a: float) -> float:
+    """The angle a in [-pi, pi): the short way round for a difference of headings."""
+    return (a + math.pi) % (2.0 * math.pi) - math.pi
 
 
 def rot_z(a: float) -> F64:

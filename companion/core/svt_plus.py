@@ -8,9 +8,9 @@ the image (margin `image_margin_px`), over the horizon t_R:
 - PREDICT, fly on the prediction: the visual law keeps following the filter's prediction (its acceleration decaying
   as the Singer model says); the pursuer is modelled as the same first-order velocity loop the lead law assumes.
 - HOLD: stop (the Baseline's choice); the target may come back by itself (a turn at the edge of view). The pursuer
-  brakes as the same first-order loop.
-In both, the camera turns towards the prediction as SVT+ turns it (within tracker.yaw_max_deg of the engaged
-heading), from the heading flown at the loss at the rate PX4's heading loop turns (`yaw_p_1_s`, MC_YAW_P).
+  brakes as the same first-order loop. In PREDICT and HOLD the camera turns towards the prediction as SVT+ turns it
+  (within tracker.yaw_max_deg of the engaged heading), from the heading flown at the loss, at the rate of PX4's
+  heading loop (`yaw_p_1_s`, MC_YAW_P).
 - RECOVER: fly to the pose from which the *likely* part of the reach set is in view: the predicted path over
   [0, t_R] widened by `likely_sigma` standard deviations of the propagated covariance, instead of the whole
   worst-case box (which in a room is wider than the room and puts every pose on the fence). Its time is the
@@ -46,7 +46,7 @@ from dataclasses import dataclass, replace
 import numpy as np
 from numpy.typing import NDArray
 
-from .geometry import CameraModel, Pose, floats3, rot_z
+from .geometry import CameraModel, Pose, floats3, rot_z, wrap_angle
 from .lead import ESTIMATE_LAG_S, feedforward_velocity
 from .params import Geofence, TargetModelParams, TrackerParams, VisualLaw
 from .reach import ReachBox, RecoveryPlan
@@ -181,7 +181,7 @@ def heading_towards(p_from: F64, p_to: F64, engaged_yaw_rad: float, max_rad: flo
     dn, de = float(p_to[0] - p_from[0]), float(p_to[1] - p_from[1])
     if math.hypot(dn, de) < 0.1 or max_rad <= 0.0:
         return engaged_yaw_rad
-    off = (math.atan2(de, dn) - engaged_yaw_rad + math.pi) % (2.0 * math.pi) - math.pi
+    off = wrap_angle(math.atan2(de, dn) - engaged_yaw_rad)
     return engaged_yaw_rad + min(max(off, -max_rad), max_rad)
 
 
@@ -223,7 +223,7 @@ def decide_recovery(
         if yaw_max <= 0.0:
             return rot_z(yaw_rad)
         cmd = heading_towards(np.asarray(p_from, dtype=float), p_to, yaw_rad, yaw_max)
-        err = (pursuer.yaw_rad - cmd + math.pi) % (2.0 * math.pi) - math.pi
+        err = wrap_angle(pursuer.yaw_rad - cmd)
         return rot_z(cmd + err * math.exp(-plus.yaw_p_1_s * t_s))
 
     # HOLD: the vehicle brakes from its velocity as a first-order loop: at time t it has gone v tau (1 - e^(-t/tau))

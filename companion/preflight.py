@@ -56,6 +56,8 @@ PREFLIGHT_PARAMS: tuple[str, ...] = (
     "MPC_THR_MIN",
     "MPC_THR_HOVER",
     "MPC_THR_MAX",
+    "MC_YAW_P",
+    "MC_YAWRATE_MAX",
 )
 
 _OBL = {0: "Position", 1: "Altitude", 2: "Manual", 3: "Return", 4: "Land", 5: "Hold", 6: "Terminate", 7: "Disarm"}
@@ -179,6 +181,10 @@ def evaluate(params: Mapping[str, float], limits: CompanionLimits) -> list[Param
     thr_ok = lo is not None and hover is not None and hi is not None and 0 <= lo < hover < hi <= 1
     for name in ("MPC_THR_MIN", "MPC_THR_HOVER", "MPC_THR_MAX"):
         add(name, thr_ok, "0 <= MPC_THR_MIN < MPC_THR_HOVER < MPC_THR_MAX <= 1")
+    # The heading loop: SVT+ models its turning camera with it (companion/core/envelope.py)
+    for name, unit in (("MC_YAW_P", "1/s"), ("MC_YAWRATE_MAX", "deg/s")):
+        v = g(name)
+        add(name, v is not None and math.isfinite(v) and v > 0, f"> 0 {unit} (SVT+'s camera turns as it says)")
     return out
 
 

@@ -487,7 +487,7 @@ class Service:
             self._event(EventKind.FAILSAFE, f"{why}; not flying on guessed limits", cause="envelope")
             return why
         flown = within_envelope(self.pipeline.params.shaper, self.pipeline.params.safety, env)
-        self.pipeline.set_limits(flown.shaper, flown.safety)
+        self.pipeline.set_limits(flown.shaper, flown.safety, env)
         data: dict[str, Any] = {"from_vehicle": ",".join(x.key for x in flown.lowered)}
         data |= {f"shaper_a_max_{ax}_m_s2": round(a, 4) for ax, a in zip("ned", flown.shaper.a_max_m_s2, strict=True)}
         sf = flown.safety
@@ -496,6 +496,8 @@ class Service:
             "v_max_up_m_s": sf.v_max_up_m_s,
             "v_max_down_m_s": sf.v_max_down_m_s,
             "brake_accel_m_s2": round(sf.brake_accel_m_s2, 4),
+            "yaw_p_1_s": round(env.yaw_p_1_s, 4),
+            "yaw_rate_max_deg_s": round(math.degrees(env.yaw_rate_max_rad_s), 2),
         }
         self._event(EventKind.INFO, flown.describe(), cause="envelope", **data)
         return None

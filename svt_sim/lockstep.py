@@ -31,7 +31,7 @@ from companion.core.params import (
     TargetModelParams,
     TrackerParams,
 )
-from companion.core.pipeline import FrameInput, Pipeline, PipelineParams, TickOutput
+from companion.core.pipeline import FrameInput, Pipeline, PipelineParams, TickOutput, heading_loop_of
 from companion.core.svt_plus import SvtPlusParams
 from companion.core.types import Mode, PursuerState, TickRecord
 from companion.evaluation.metrics import compute_metrics
@@ -207,9 +207,9 @@ def shaper_limits(cfg: SimConfig) -> tuple[tuple[float, float, float], tuple[flo
 
 
 def pipeline_params(cfg: SimConfig) -> PipelineParams:
-    """The pipeline the simulated vehicle flies: the shaper's limits from the envelope, the lead horizon from the
-    simulated vehicle's response (lead.py); the lead law's jerk and the recoverability check's acceleration the
-    pipeline takes from the shaper (`with_shaper_limits`), as on the drone."""
+    """The pipeline the simulated vehicle flies: the shaper's limits and SVT+'s heading loop from the envelope, the
+    lead horizon from the simulated vehicle's response (lead.py); the lead law's jerk and the recoverability check's
+    acceleration the pipeline takes from the shaper (`with_shaper_limits`), as on the drone."""
     a_shaper, j_shaper = shaper_limits(cfg)
     pr = cfg.pursuer
     tracker = replace(
@@ -224,12 +224,12 @@ def pipeline_params(cfg: SimConfig) -> PipelineParams:
         safety=cfg.safety,
         shaper=ShaperParams(1.0 / cfg.control_rate_hz, a_shaper, j_shaper),
         marker=cfg.marker,
-        svt_plus=cfg.svt_plus,
+        svt_plus=heading_loop_of(cfg.svt_plus, cfg.envelope),
     )
 
 
 def vehicle_params(cfg: SimConfig) -> PursuerParams:
-    """The simulated vehicle, obeying the envelope."""
+    """The simulated vehicle, obeying the envelope (its heading loop too)."""
     env = cfg.envelope
     return replace(
         cfg.pursuer,
@@ -239,6 +239,8 @@ def vehicle_params(cfg: SimConfig) -> PursuerParams:
         v_max_h_m_s=env.v_max_h_m_s,
         v_max_up_m_s=env.v_max_up_m_s,
         v_max_down_m_s=env.v_max_down_m_s,
+        yaw_p_1_s=env.yaw_p_1_s,
+        yaw_rate_max_rad_s=env.yaw_rate_max_rad_s,
     )
 
 

@@ -23,6 +23,7 @@ def test_px4_defaults_give_the_tilt_limited_envelope():
     ax, ay, az = env.shaper_a_max_m_s2
     assert math.hypot(ax, ay) == pytest.approx(env.a_max_h_m_s2)  # any horizontal direction stays inside
     assert az == pytest.approx(min(env.a_max_up_m_s2, env.a_max_down_m_s2))
+    assert env.yaw_p_1_s == 2.8 and env.yaw_rate_max_rad_s == pytest.approx(math.radians(200.0))
 
 
 @pytest.mark.parametrize(
@@ -35,6 +36,8 @@ def test_px4_defaults_give_the_tilt_limited_envelope():
         ("MPC_XY_VEL_MAX", 5.0, "v_max_h_m_s"),
         ("MPC_Z_VEL_MAX_UP", 1.0, "v_max_up_m_s"),
         ("MPC_Z_VEL_MAX_DN", 0.7, "v_max_down_m_s"),
+        ("MC_YAW_P", 1.5, "yaw_p_1_s"),
+        ("MC_YAWRATE_MAX", 60.0, "yaw_rate_max_rad_s"),
     ],
 )
 def test_changing_a_parameter_changes_the_limit(name: str, value: float, field: str):
@@ -58,6 +61,10 @@ def test_bad_parameters_are_named():
         envelope_from_params({"MPC_THR_MIN": 0.9, "MPC_THR_MAX": 0.5})
     with pytest.raises(ValueError, match="MPC_XY_VEL_MAX"):
         envelope_from_params({"MPC_XY_VEL_MAX": 0.0})
+    with pytest.raises(ValueError, match=r"MC_YAW_P must be > 0 1/s"):
+        envelope_from_params({"MC_YAW_P": 0.0})
+    with pytest.raises(ValueError, match=r"MC_YAWRATE_MAX must be > 0 deg/s"):
+        envelope_from_params({"MC_YAWRATE_MAX": -5.0})
     assert set(PX4_DEFAULTS) >= {"MPC_XY_VEL_MAX", "MPC_TILTMAX_AIR", "MPC_THR_HOVER"}
 
 
@@ -88,3 +95,17 @@ def test_the_simulators_shaper_follows_the_envelope():
     a_low = _peak_command_accel(replace(base, envelope=low))
     assert a_low <= low.shaper_a_max_m_s2[1] + 1e-6
     assert a_low < a_default
+
+
+def test_the_simulator_flies_the_envelopes_heading_loop_and_svt_plus_models_it():
+    # GIVEN an envelope with a slow heading loop, THEN the lockstep vehicle turns and SVT+'s decision models the
+    # camera turning with that loop, not PX4's defaults
+    from dataclasses import replace
+
+    from svt_sim.lockstep import pipeline_params, vehicle_params
+
+    slow = envelope_from_params({"MC_YAW_P": 1.5, "MC_YAWRATE_MAX": 60.0})
+    cfg = replace(SimConfig(camera_mode="geometric"), envelope=slow)
+    veh, plus = vehicle_params(cfg), pipeline_params(cfg).svt_plus
+    assert veh.yaw_p_1_s == plus.yaw_p_1_s == 1.5
+    assert veh.yaw_rate_max_rad_s == plus.yaw_rate_max_rad_s == pytest.approx(math.radians(60.0))

@@ -101,3 +101,22 @@ def test_the_mock_turns_as_its_mc_yaw_p_and_mc_yawrate_max_parameters_say() -> N
     assert slow.sim.params.yaw_p_1_s == 1.0
     assert math.degrees(_offboard_turn(default, math.radians(90.0), 0.1)) == pytest.approx(20.0, abs=0.5)
     assert math.degrees(_offboard_turn(slow, math.radians(90.0), 0.1)) == pytest.approx(3.0, abs=0.2)
+
+
+@pytest.mark.parametrize(
+    ("step_deg", "p_1_s", "cap_deg_s"), [(10.0, 2.8, 200.0), (90.0, 2.8, 200.0), (30.0, 1.5, 20.0)]
+)
+def test_svt_plus_models_the_heading_as_the_simulated_vehicle_turns_it(
+    step_deg: float, p_1_s: float, cap_deg_s: float
+) -> None:
+    """GIVEN heading steps below and beyond the rate cap WHEN SVT+'s camera model (`heading_error_after`, a closed
+    form) and the simulated vehicle (PX4's loop, stepped) turn THEN they agree within 0.3 deg at every 0.1 s."""
+    from companion.core.svt_plus import heading_error_after
+
+    cap = math.radians(cap_deg_s)
+    sim = PursuerSim(PursuerParams(yaw_p_1_s=p_1_s, yaw_rate_max_rad_s=cap), np.zeros(3))
+    step = math.radians(step_deg)
+    for k in range(1, 16):
+        _turn(sim, step, 0.1)
+        model = step - heading_error_after(step, 0.1 * k, p_1_s, cap)
+        assert math.degrees(abs(sim.yaw - model)) < 0.3, k

@@ -10,6 +10,7 @@ import numpy as np
 import pytest
 from scene import CAM, MARKER, looking_north
 
+from companion.core.envelope import envelope_from_params
 from companion.core.params import Geofence, TargetModelParams, TrackerParams
 from companion.core.pipeline import FrameInput, Pipeline, PipelineParams
 from companion.core.svt_plus import SvtPlusParams, SvtPlusTracker, decide_recovery, heading_towards
@@ -152,6 +153,27 @@ def test_the_hold_model_counts_the_camera_turning_towards_the_prediction():
     assert 0.0 < t <= 0.15  # 30 (1 - e^(-2.8 t)) >= ~4.7 deg at t >= 0.06 s, on a 0.05 s grid
     slow = _hold_time(30.0, yaw_p_1_s=1.0)
     assert t < slow < math.inf
+
+
+def test_the_hold_model_turns_no_faster_than_the_vehicles_yaw_rate_cap():
+    """GIVEN the same loss WHEN the vehicle caps its yaw rate at 20 deg/s (MC_YAWRATE_MAX) THEN the hold sees the
+    target only once the capped turn has covered the 5-6 deg then missing (~0.3 s, the predicted box widening), not
+    after 0.1 s as at PX4's default cap (200 deg/s, never reached by a 30 deg turn at MC_YAW_P 2.8)."""
+    assert _hold_time(30.0) <= 0.15
+    assert 0.25 <= _hold_time(30.0, yaw_rate_max_rad_s=math.radians(20.0)) <= 0.35
+
+
+def test_the_pipeline_gives_svt_plus_the_vehicles_heading_loop():
+    """GIVEN a pipeline flying SVT+ WHEN the service sets the limits read from a vehicle with a slow heading loop
+    THEN SVT+'s decision models that loop, and a later change of limits without an envelope keeps it."""
+    pl = Pipeline(PipelineParams(tracker=TrackerParams(kind="svt-plus")), CAM)
+    slow = envelope_from_params({"MC_YAW_P": 1.5, "MC_YAWRATE_MAX": 60.0})
+    pl.set_limits(pl.params.shaper, pl.params.safety, slow)
+    assert isinstance(pl.tracker, SvtPlusTracker)
+    assert pl.tracker.plus.yaw_p_1_s == 1.5
+    assert pl.tracker.plus.yaw_rate_max_rad_s == pytest.approx(math.radians(60.0))
+    pl.set_limits(pl.params.shaper, pl.params.safety)
+    assert isinstance(pl.tracker, SvtPlusTracker) and pl.tracker.plus.yaw_p_1_s == 1.5
 
 
 def test_the_hold_model_starts_from_the_heading_flown_at_the_loss():

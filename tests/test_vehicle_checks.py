@@ -127,16 +127,17 @@ def test_the_install_guides_parameters_pass_and_it_flies(tmp_path: Path) -> None
 
 def test_a_lowered_envelope_is_the_one_the_service_flies(tmp_path: Path) -> None:
     """GIVEN a vehicle whose tilt limit (5 deg: 0.61 m/s^2 per horizontal axis) and horizontal speed limit (2 m/s) are
-    below the config's shaper and safety limits, WHEN the service connects and flies, THEN it says the vehicle set
-    them and its shaped commands never accelerate beyond the vehicle's limit, though they reach it."""
-    lowered = ("MPC_TILTMAX_AIR=5", "MPC_XY_VEL_MAX=2")
+    below the config's shaper and safety limits, and whose heading loop is slower than PX4's default, WHEN the service
+    connects and flies, THEN it says the vehicle set them, models the vehicle's heading loop, and its shaped commands
+    never accelerate beyond the vehicle's limit, though they reach it."""
+    lowered = ("MPC_TILTMAX_AIR=5", "MPC_XY_VEL_MAX=2", "MC_YAW_P=1.5", "MC_YAWRATE_MAX=60")
     with fly(tmp_path, until_offboard_s=90.0, px4_params=(*INSTALL_PX4_PARAMS, *lowered)) as f:
         assert f.listener is not None
         time.sleep(4.0)  # the approach from the takeoff point to the standoff ramps at the limit
         (env,) = [e for e in f.listener.of("event") if e["data"].get("cause") == "envelope"]
         ap = AutopilotParams()  # the mock's defaults, but for the two lowered
         vehicle = {n: param_value(ap, PX4_PARAM_BY_NAME[n]) for n in ENVELOPE_PARAMS}
-        vehicle |= {"MPC_TILTMAX_AIR": 5.0, "MPC_XY_VEL_MAX": 2.0}
+        vehicle |= {"MPC_TILTMAX_AIR": 5.0, "MPC_XY_VEL_MAX": 2.0, "MC_YAW_P": 1.5, "MC_YAWRATE_MAX": 60.0}
         cfg = load_config(SIM_CONFIG, check_files_exist=False)
         want = within_envelope(cfg.shaper, cfg.safety, envelope_read(vehicle))
         assert env["kind"] == "info" and "MPC_TILTMAX_AIR" in env["message"] and "MPC_XY_VEL_MAX" in env["message"]
@@ -144,6 +145,8 @@ def test_a_lowered_envelope_is_the_one_the_service_flies(tmp_path: Path) -> None
         a_want = want.shaper.a_max_m_s2
         assert [env["data"][f"shaper_a_max_{ax}_m_s2"] for ax in "ned"] == pytest.approx(a_want, abs=1e-4)
         assert a_want[0] < 0.62 and env["data"]["v_max_h_m_s"] == 2.0
+        # the heading loop SVT+'s camera model turns with is the vehicle's, read with the envelope
+        assert env["data"]["yaw_p_1_s"] == 1.5 and env["data"]["yaw_rate_max_deg_s"] == 60.0
         assert f.mock.state()["mode"] == "OFFBOARD"
     ticks = read_flight_log(f.flight_log()).ticks
     dt = 1.0 / cfg.control.rate_hz

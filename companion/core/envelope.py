@@ -11,6 +11,10 @@ src/modules/mc_pos_control/MulticopterPositionControl.cpp `Run()` and PositionCo
   saturated to [MPC_THR_MIN, MPC_THR_MAX]; the horizontal thrust is then limited to sqrt(MPC_THR_MAX^2 - T_z^2).
   So, level flight (T_z = hover): a_h <= g min(tan(tilt_max), sqrt(thr_max^2 - hover^2) / hover); climbing:
   a_up <= g (thr_max / hover - 1); descending: a_down <= g (1 - thr_min / hover).
+- heading: PX4's attitude controller turns the heading at MC_YAW_P times the heading error (plus the setpoint's
+  yaw-rate feed-forward), capped at MC_YAWRATE_MAX (v1.15 src/modules/mc_att_control/AttitudeControl/
+  AttitudeControl.cpp `AttitudeControl::update`, mc_att_control_params.c). An offboard heading reaches it
+  unsmoothed (no flight task runs in offboard since PX4 PR 16739). SVT+ models its turning camera with these two.
 - MPC_ACC_HOR, MPC_ACC_UP_MAX, MPC_ACC_DOWN_MAX and MPC_JERK_* shape only PX4's own flight tasks and goto setpoints;
   an offboard velocity setpoint bypasses them, so they are not part of this envelope.
 
@@ -56,6 +60,9 @@ PX4_DEFAULTS: Mapping[str, float] = {
     "MPC_THR_MIN": 0.12,  # normalised
     "MPC_THR_MAX": 1.0,
     "MPC_THR_HOVER": 0.5,
+    # src/modules/mc_att_control/mc_att_control_params.c (v1.15)
+    "MC_YAW_P": 2.8,  # 1/s
+    "MC_YAWRATE_MAX": 200.0,  # deg/s
 }
 ENVELOPE_PARAMS = tuple(PX4_DEFAULTS)
 
@@ -70,6 +77,8 @@ class VehicleEnvelope:
     a_max_h_m_s2: float  # horizontal norm
     a_max_up_m_s2: float
     a_max_down_m_s2: float
+    yaw_p_1_s: float  # the heading loop: rate = yaw_p x heading error, capped at yaw_rate_max
+    yaw_rate_max_rad_s: float
     j_max_m_s3: float = JERK_MAX_M_S3
 
     def __post_init__(self) -> None:
@@ -111,9 +120,15 @@ def envelope_from_params(params: Mapping[str, float] | None = None) -> VehicleEn
     for k in ENVELOPE_PARAMS:
         if not math.isfinite(p[k]):
             raise ValueError(f"PX4 parameter {k} must be finite, got {p[k]}")
-    for k in ("MPC_XY_VEL_MAX", "MPC_Z_VEL_MAX_UP", "MPC_Z_VEL_MAX_DN"):
+    for k, unit in (
+        ("MPC_XY_VEL_MAX", "m/s"),
+        ("MPC_Z_VEL_MAX_UP", "m/s"),
+        ("MPC_Z_VEL_MAX_DN", "m/s"),
+        ("MC_YAW_P", "1/s"),
+        ("MC_YAWRATE_MAX", "deg/s"),
+    ):
         if p[k] <= 0:
-            raise ValueError(f"PX4 parameter {k} must be > 0 m/s, got {p[k]}")
+            raise ValueError(f"PX4 parameter {k} must be > 0 {unit}, got {p[k]}")
     tilt = math.radians(p["MPC_TILTMAX_AIR"])
     thr_min, thr_max, hover = p["MPC_THR_MIN"], p["MPC_THR_MAX"], p["MPC_THR_HOVER"]
     if not (0.0 < tilt < math.pi / 2):
@@ -134,6 +149,8 @@ def envelope_from_params(params: Mapping[str, float] | None = None) -> VehicleEn
         a_max_h_m_s2=min(a_tilt, a_thrust_h) if a_thrust_h > 0 else a_tilt * 1e-3,
         a_max_up_m_s2=max(g * (thr_max / hover - 1.0), 1e-3),
         a_max_down_m_s2=max(g * (1.0 - thr_min / hover), 1e-3),
+        yaw_p_1_s=p["MC_YAW_P"],
+        yaw_rate_max_rad_s=math.radians(p["MC_YAWRATE_MAX"]),
     )
 
 

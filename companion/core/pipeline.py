@@ -26,6 +26,7 @@ from dataclasses import dataclass, field, replace
 import numpy as np
 from numpy.typing import NDArray
 
+from .envelope import VehicleEnvelope
 from .estimator import UpdateResult
 from .events import Event, EventKind
 from .geometry import CameraModel, Pose
@@ -104,6 +105,11 @@ def with_shaper_limits(tracker: TrackerParams, shaper: ShaperParams) -> TrackerP
     return replace(tracker, lead_jerk_m_s3=min(shaper.j_max_m_s3), pursuer_a_max_m_s2=min(shaper.a_max_m_s2))
 
 
+def heading_loop_of(plus: SvtPlusParams, envelope: VehicleEnvelope) -> SvtPlusParams:
+    """SVT+'s camera model turning as the vehicle's heading loop does (MC_YAW_P, MC_YAWRATE_MAX)."""
+    return replace(plus, yaw_p_1_s=envelope.yaw_p_1_s, yaw_rate_max_rad_s=envelope.yaw_rate_max_rad_s)
+
+
 class Pipeline:
     def __init__(self, params: PipelineParams, camera: CameraModel, *, yaw_rad: float = 0.0) -> None:
         self.camera = camera
@@ -133,11 +139,15 @@ class Pipeline:
         self.safety = SafetyFilter(safety)
         self.shaper = VelocityShaper(shaper)
 
-    def set_limits(self, shaper: ShaperParams, safety: SafetyParams) -> None:
-        """Fly other shaper and safety limits (the service: the vehicle's envelope, read once connected). The
-        tracker keeps its parameters (a `set` command's too) and counts on the new shaper; it, the safety filter and
-        the shaper start over, as `engage` does: call it before engaging. The target estimate is kept."""
-        self._set_limits(replace(self.params, tracker=self.tracker.p, target_model=self.tracker.tm), shaper, safety)
+    def set_limits(self, shaper: ShaperParams, safety: SafetyParams, envelope: VehicleEnvelope | None = None) -> None:
+        """Fly other shaper and safety limits (the service: the vehicle's envelope, read once connected); SVT+'s
+        camera model turns as `envelope`'s heading loop does (None: as before). The tracker keeps its parameters (a
+        `set` command's too) and counts on the new shaper; it, the safety filter and the shaper start over, as
+        `engage` does: call it before engaging. The target estimate is kept."""
+        params = replace(self.params, tracker=self.tracker.p, target_model=self.tracker.tm)
+        if envelope is not None:
+            params = replace(params, svt_plus=heading_loop_of(params.svt_plus, envelope))
+        self._set_limits(params, shaper, safety)
         self.tracker = self._make_tracker(self.params.tracker, self.params.target_model, self.tracker.yaw_rad)
 
     def _make_tracker(self, tracker: TrackerParams, target_model: TargetModelParams, yaw_rad: float) -> Tracker:

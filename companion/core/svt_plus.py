@@ -10,7 +10,8 @@ the image (margin `image_margin_px`), over the horizon t_R:
 - HOLD: stop (the Baseline's choice); the target may come back by itself (a turn at the edge of view). The pursuer
   brakes as the same first-order loop. In PREDICT and HOLD the camera turns towards the prediction as SVT+ turns it
   (within tracker.yaw_max_deg of the engaged heading), from the heading flown at the loss, at the rate of PX4's
-  heading loop (`yaw_p_1_s`, MC_YAW_P).
+  heading loop (`yaw_p_1_s`, MC_YAW_P, capped at `yaw_rate_max_rad_s`, MC_YAWRATE_MAX: the vehicle's own, read
+  with its envelope).
 - RECOVER: fly to the pose from which the *likely* part of the reach set is in view: the predicted path over
   [0, t_R] widened by `likely_sigma` standard deviations of the propagated covariance, instead of the whole
   worst-case box (which in a room is wider than the room and puts every pose on the fence). Its time is the
@@ -53,7 +54,15 @@ from .reach import ReachBox, RecoveryPlan
 from .tracker import FENCE_MARGIN_M, Tracker, TrackerOutput, plan_for_box, svt_recovery_plan, within_arena
 from .types import Mode, PursuerState, SwitchReason, TargetEstimate
 
-__all__ = ["Action", "RecoveryDecision", "SvtPlusParams", "SvtPlusTracker", "decide_recovery", "heading_towards"]
+__all__ = [
+    "Action",
+    "RecoveryDecision",
+    "SvtPlusParams",
+    "SvtPlusTracker",
+    "decide_recovery",
+    "heading_error_after",
+    "heading_towards",
+]
 
 F64 = NDArray[np.float64]
 
@@ -79,8 +88,10 @@ class SvtPlusParams:
     v_max_up_m_s: float = 1.5
     v_max_down_m_s: float = 1.0
     step_s: float = 0.05  # time step of the predictions
-    # The heading loop's gain the HOLD / PREDICT models turn the camera with (PX4's MC_YAW_P default; section 3a)
+    # The heading loop the HOLD / PREDICT models turn the camera with: the vehicle's MC_YAW_P and MC_YAWRATE_MAX (the
+    # pipeline sets them from the envelope; PX4's defaults until then; docs/svt-plus.md section 3a)
     yaw_p_1_s: float = 2.8
+    yaw_rate_max_rad_s: float = math.radians(200.0)
     grace_s: float = 0.3  # a PREDICT / HOLD this long past its predicted time without a detection decides again
     # The visual law's least speed limit along the camera axis (the paper's vmax). Raised to 3 m/s, the approach back
     # after a loss no longer ratchets backwards, but under the geofence's blackout budget it lost more than it gained
@@ -96,6 +107,7 @@ class SvtPlusParams:
             "grace_s",
             "approach_v_max_m_s",
             "yaw_p_1_s",
+            "yaw_rate_max_rad_s",
         )
         for name in (*names, "target_a_max_m_s2"):
             v = getattr(self, name)
@@ -185,6 +197,17 @@ def heading_towards(p_from: F64, p_to: F64, engaged_yaw_rad: float, max_rad: flo
     return engaged_yaw_rad + min(max(off, -max_rad), max_rad)
 
 
+def heading_error_after(err0_rad: float, t_s: float, p_1_s: float, rate_max_rad_s: float) -> float:
+    """The heading error t_s after a heading step of err0 under PX4's heading loop: the rate p x error, capped at
+    rate_max (a linear turn at the cap until the error is rate_max / p, then exponential)."""
+    e = abs(err0_rad)
+    knee = rate_max_rad_s / p_1_s
+    t_cap = max(0.0, (e - knee) / rate_max_rad_s)
+    if t_s <= t_cap:
+        return math.copysign(e - rate_max_rad_s * t_s, err0_rad)
+    return math.copysign(min(e, knee) * math.exp(-p_1_s * (t_s - t_cap)), err0_rad)
+
+
 def decide_recovery(
     est: TargetEstimate,
     pursuer: PursuerState,
@@ -218,13 +241,13 @@ def decide_recovery(
 
     def body(p_from: Sequence[float] | F64, p_to: F64, t_s: float) -> F64:
         """The level body attitude t_s into a HOLD or PREDICT: SVT+ points the camera at the prediction (within
-        yaw_max of the engaged heading), and the heading gets there as PX4's heading loop does, from the heading
-        flown now. Held at the engaged heading when SVT+ does not turn (yaw_max 0)."""
+        yaw_max of the engaged heading), and the heading gets there as the vehicle's heading loop does, from the
+        heading flown now. Held at the engaged heading when SVT+ does not turn (yaw_max 0)."""
         if yaw_max <= 0.0:
             return rot_z(yaw_rad)
         cmd = heading_towards(np.asarray(p_from, dtype=float), p_to, yaw_rad, yaw_max)
         err = wrap_angle(pursuer.yaw_rad - cmd)
-        return rot_z(cmd + err * math.exp(-plus.yaw_p_1_s * t_s))
+        return rot_z(cmd + heading_error_after(err, t_s, plus.yaw_p_1_s, plus.yaw_rate_max_rad_s))
 
     # HOLD: the vehicle brakes from its velocity as a first-order loop: at time t it has gone v tau (1 - e^(-t/tau))
     t_hold = math.inf

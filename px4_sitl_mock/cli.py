@@ -121,6 +121,12 @@ def build_parser() -> argparse.ArgumentParser:
     f = p.add_argument_group("fault injection (also at runtime on the control port)")
     f.add_argument("--packet-loss", type=float, default=0.0, help="drop this fraction of datagrams, both directions")
     f.add_argument("--link-latency-s", type=float, default=0.0, help="delay every datagram this long, each direction")
+    f.add_argument(
+        "--link-jitter-s",
+        type=float,
+        default=0.0,
+        help="delay every datagram a further 0..this long (uniform, in order), each direction",
+    )
     f.add_argument("--withhold-acks", action="store_true", help="execute commands but never send COMMAND_ACK")
     return p
 
@@ -135,6 +141,8 @@ def _build(args: argparse.Namespace) -> tuple[World, CameraServer | None, MockAu
         raise _UsageError(f"--packet-loss must be within [0, 1], got {args.packet_loss}")
     if not (math.isfinite(args.link_latency_s) and 0 <= args.link_latency_s <= 5):
         raise _UsageError(f"--link-latency-s must be within [0, 5], got {args.link_latency_s}")
+    if not (math.isfinite(args.link_jitter_s) and 0 <= args.link_jitter_s <= 1):
+        raise _UsageError(f"--link-jitter-s must be within [0, 1], got {args.link_jitter_s}")
     fence_ne: tuple[float, float, float, float] | None = None
     fence_alt: float | None = None
     if args.geofence.strip().lower() != "none":
@@ -199,7 +207,7 @@ def _build(args: argparse.Namespace) -> tuple[World, CameraServer | None, MockAu
             target=tgt,
             serial_fd=serial_fd,
             serial_path=serial_path,
-            faults=Faults(args.packet_loss, args.link_latency_s, args.withhold_acks),
+            faults=Faults(args.packet_loss, args.link_latency_s, args.withhold_acks, args.link_jitter_s),
             rng=np.random.default_rng(args.seed + 1),
             home_lat_lon_alt=(lat, lon, alt),
         )

@@ -102,9 +102,17 @@ class Faults:
     loss: float = 0.0  # probability of dropping each datagram, both directions
     latency_s: float = 0.0  # added delay, each direction
     withhold_acks: bool = False  # commands are executed but their COMMAND_ACK is never sent
+    # a further delay drawn uniformly from [0, jitter_s] per datagram, each direction, in order (a queue: none
+    # overtakes another), as a busy link or a loaded companion delays telemetry by varying amounts
+    jitter_s: float = 0.0
 
     def to_json(self) -> dict[str, object]:
-        return {"loss": self.loss, "latency_s": self.latency_s, "withhold_acks": self.withhold_acks}
+        return {
+            "loss": self.loss,
+            "latency_s": self.latency_s,
+            "withhold_acks": self.withhold_acks,
+            "jitter_s": self.jitter_s,
+        }
 
 
 class _Sink:
@@ -279,6 +287,7 @@ class MockAutopilot:
         self._serial_dec = self._new_decoder()
         # (due, tie, link, data) for added latency; link 0 = UDP, 1 = serial
         self._out_q: list[tuple[float, int, int, bytes]] = []
+        self._due_out = self._due_in = 0.0  # the newest delayed datagram's due time, each way (none overtakes it)
         self._in_q: list[tuple[float, int, bytes, tuple[str, int]]] = []
         self._tie = 0
         self._next_send: dict[int, float] = {}
@@ -304,6 +313,10 @@ class MockAutopilot:
         return d
 
     # --- transport ---------------------------------------------------------------------------------------------
+    def _delay(self) -> float:
+        f = self.faults
+        return f.latency_s + (f.jitter_s * float(self.rng.random()) if f.jitter_s > 0 else 0.0)
+
     def _drop(self) -> bool:
         return self.faults.loss > 0 and float(self.rng.random()) < self.faults.loss
 
@@ -315,9 +328,10 @@ class MockAutopilot:
         self.sent[msg.get_type()] += 1
         for data in self._sink.out:
             for i, link in enumerate(self._links()):
-                if self.faults.latency_s > 0:
+                if self.faults.latency_s > 0 or self.faults.jitter_s > 0:
                     self._tie += 1
-                    heapq.heappush(self._out_q, (now + self.faults.latency_s, self._tie, i, data))
+                    self._due_out = max(self._due_out, now + self._delay())
+                    heapq.heappush(self._out_q, (self._due_out, self._tie, i, data))
                 else:
                     link.send(data, self._drop)
         self._sink.out.clear()
@@ -332,9 +346,10 @@ class MockAutopilot:
                 return
             if self._drop():
                 continue
-            if self.faults.latency_s > 0:
+            if self.faults.latency_s > 0 or self.faults.jitter_s > 0:
                 self._tie += 1
-                heapq.heappush(self._in_q, (now + self.faults.latency_s, self._tie, data, addr))
+                self._due_in = max(self._due_in, now + self._delay())
+                heapq.heappush(self._in_q, (self._due_in, self._tie, data, addr))
             else:
                 self._handle_datagram(data, addr, now)
 
@@ -705,6 +720,12 @@ class MockAutopilot:
                 if not (math.isfinite(v) and 0.0 <= v <= 5.0):
                     raise ValueError("latency must be within [0, 5] s")
                 self.faults.latency_s = v
+                return {"ok": True}
+            if cmd == "jitter" and len(args) == 1:
+                v = float(args[0])
+                if not (math.isfinite(v) and 0.0 <= v <= 1.0):
+                    raise ValueError("jitter must be within [0, 1] s")
+                self.faults.jitter_s = v
                 return {"ok": True}
             if cmd == "acks" and args and args[0] in ("withhold", "send"):
                 self.faults.withhold_acks = args[0] == "withhold"

@@ -661,3 +661,36 @@ def test_a_mode_change_that_crosses_our_offboard_command_is_given_back() -> None
                 await link.close()
 
     run(body)
+
+
+def test_the_pose_is_stamped_when_the_autopilot_sampled_it_not_when_it_arrived() -> None:
+    """GIVEN telemetry delayed by a further 0-40 ms at random per datagram (the mock's jitter fault: a busy link or
+    companion) WHEN the vehicle turns at a steady 90 deg/s THEN the heading the pose buffer gives for a time lies on
+    the turn's straight line within 3 ms of it: the samples carry the autopilot's time (ATTITUDE's time_boot_ms),
+    mapped onto the monotonic clock. (Measured: 0.2-0.3 ms; stamped on arrival, as the link did before, 7.8 ms.)"""
+    rate = math.radians(90.0)
+
+    async def body() -> None:
+        with start_mock("--no-camera", "--geofence", "none", "--link-jitter-s", "0.04") as mock:
+            link = await flying_link(mock)
+            try:
+                await link.start_offboard()
+                t_next = time.monotonic()
+                t_end = t_next + 2.5
+                while time.monotonic() < t_end:
+                    assert await link.set_velocity_body((0.0, 0.0, 0.0), rate)
+                    t_next += 1.0 / RATE_HZ
+                    await asyncio.sleep(max(0.0, t_next - time.monotonic()))
+                # the last second of the turn, well inside the buffered span, every 5 ms
+                ts = np.arange(t_end - 1.3, t_end - 0.3, 0.005)
+                poses = [link.pose_buffer.pose_at(float(t)) for t in ts]
+                assert all(p is not None for p in poses)
+                yaw = np.unwrap([p.yaw_rad for p in poses if p is not None])
+                slope, icpt = np.polyfit(ts, yaw, 1)
+                resid_ms = 1e3 * np.std(yaw - (slope * ts + icpt)) / rate
+                assert slope == pytest.approx(rate, rel=0.03)
+                assert resid_ms < 3.0, resid_ms
+            finally:
+                await link.close()
+
+    run(body)

@@ -60,7 +60,8 @@ def test_frozen_vehicle_keeps_reporting_the_same_state_then_moves_again() -> Non
 
 def test_lossy_slow_link_still_arms_and_takes_off() -> None:
     async def body() -> None:
-        with start_mock("--no-camera", "--packet-loss", "0.2", "--link-latency-s", "0.1") as mock:
+        faults = ("--packet-loss", "0.2", "--link-latency-s", "0.1", "--link-jitter-s", "0.05")
+        with start_mock("--no-camera", *faults) as mock:
             link = MavsdkLink(LinkParams(url=mock.mavsdk_url))
             try:
                 await link.connect()
@@ -71,6 +72,7 @@ def test_lossy_slow_link_still_arms_and_takes_off() -> None:
                     "loss": 0.2,
                     "latency_s": 0.1,
                     "withhold_acks": False,
+                    "jitter_s": 0.05,
                 }
                 assert st["counters"]["received"] > 0
             finally:
@@ -81,7 +83,7 @@ def test_lossy_slow_link_still_arms_and_takes_off() -> None:
 
 def test_control_port_rejects_bad_commands() -> None:
     with start_mock("--no-camera") as mock:
-        for bad in ("loss 7", "latency x", "fly away", "camera maybe"):
+        for bad in ("loss 7", "latency x", "jitter 2", "fly away", "camera maybe"):
             with pytest.raises(RuntimeError, match="refused"):
                 mock.control(bad)
         assert mock.state()["faults"]["loss"] == 0.0

@@ -124,6 +124,7 @@ def test_malformed_packet_storm_then_it_still_answers_and_flies() -> None:
         (["--offset", "-1"], "--offset"),
         (["--speed", "0"], "--speed"),
         (["--packet-loss", "2"], "--packet-loss"),
+        (["--link-jitter-s", "nan"], "--link-jitter-s"),
         (["--geofence=1,2,3"], "geofence"),
         (["--target-csv", "/nonexistent/t.csv"], "cannot read"),
         (["--scenario", "zigzag"], "scenario"),

@@ -1,4 +1,5 @@
-"""The pose buffer: interpolation between telemetry samples, angle wrap, bounds and bad samples."""
+"""The pose buffer: interpolation between telemetry samples, angle wrap, bounds and bad samples; and the mapping of
+the autopilot's timestamps onto the companion's clock (`RemoteClock`)."""
 
 from __future__ import annotations
 
@@ -7,7 +8,7 @@ import math
 import numpy as np
 import pytest
 
-from companion.adapters.pose_buffer import PoseBuffer, PoseBufferParams
+from companion.adapters.pose_buffer import PoseBuffer, PoseBufferParams, RemoteClock
 from companion.core.types import PursuerState
 
 
@@ -81,3 +82,61 @@ def test_bad_params_rejected() -> None:
         PoseBufferParams(history=1)
     with pytest.raises(ValueError, match="tolerance"):
         PoseBufferParams(tolerance_s=-1.0)
+
+
+# --- RemoteClock -------------------------------------------------------------------------------------------------
+
+BOOT_AT = 1000.0  # the companion's monotonic time at the autopilot's boot
+
+
+def _stream(clock: RemoteClock, remote: np.ndarray, delay: np.ndarray) -> np.ndarray:
+    """Samples taken at `remote` (autopilot time) arriving `delay` later: their mapped times less the true ones."""
+    return np.array([clock.to_local(BOOT_AT + r + d, r) - (BOOT_AT + r) for r, d in zip(remote, delay, strict=True)])
+
+
+def test_the_varying_part_of_the_transit_time_is_removed() -> None:
+    """GIVEN 50 Hz samples that wait 0.5 ms plus a random 0-30 ms in transit WHEN mapped THEN after the first 0.5 s
+    each lies within 0.5-1.5 ms of when it was taken (the least transit time stays; one-way stamps cannot see it),
+    where its arrival is up to 30 ms late; and no mapped time is later than its arrival."""
+    rng = np.random.default_rng(3)
+    remote = 5.0 + 0.02 * np.arange(300)
+    delay = 0.0005 + 0.03 * rng.random(300)
+    err = _stream(RemoteClock(), remote, delay)
+    assert np.all(err <= delay + 1e-12)
+    assert np.all(err[25:] >= 0.0005 - 1e-12) and np.max(err[25:]) < 0.0015
+    assert np.mean(delay) > 0.01  # what stamping on arrival would have been off by
+
+
+def test_a_reboot_of_the_autopilot_starts_the_mapping_over() -> None:
+    """GIVEN a synced clock WHEN the autopilot reboots (its time starts again from 0.1 s, 60 s later) THEN the next
+    samples map to their true times again, not 60 s off."""
+    clock = RemoteClock()
+    remote = 30.0 + 0.02 * np.arange(100)
+    _stream(clock, remote, np.full(100, 0.002))
+    t_reboot = 30.0 + 2.0 + 60.0  # the companion's clock went on; the autopilot's restarts
+    after = [clock.to_local(BOOT_AT + t_reboot + r + 0.002, r) - (BOOT_AT + t_reboot + r) for r in (0.1, 0.12, 0.14)]
+    assert clock.resets == 1
+    assert max(abs(e - 0.002) for e in after) < 1e-9
+
+
+def test_the_offset_follows_a_drifting_autopilot_clock() -> None:
+    """GIVEN an autopilot clock 100 ppm fast (1 ms in 10 s) WHEN mapped over 60 s THEN the error stays within 1 ms of
+    the least transit time (the 2 s window's drift, 0.2 ms, plus the window's least random delay), where an offset
+    fixed at the start would be 6 ms off by the end."""
+    remote = 0.02 * np.arange(3000)
+    local_true = remote / (1.0 + 1e-4)
+    clock = RemoteClock()
+    rng = np.random.default_rng(5)
+    errs = [
+        clock.to_local(BOOT_AT + t + 0.001 + 0.01 * rng.random(), r) - (BOOT_AT + t)
+        for r, t in zip(remote, local_true, strict=True)
+    ]
+    assert max(abs(e - 0.001) for e in errs[100:]) < 0.001
+
+
+def test_a_sample_without_an_autopilot_time_keeps_its_arrival() -> None:
+    clock = RemoteClock()
+    assert clock.to_local(12.5, 0.0) == 12.5  # MAVSDK gives 0 when it has no time
+    assert clock.to_local(12.6, math.nan) == 12.6
+    with pytest.raises(ValueError, match="window"):
+        RemoteClock(window_s=0.0)

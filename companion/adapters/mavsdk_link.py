@@ -5,8 +5,9 @@ What it does, and why it is built this way (../shared/reference/mavsdk-v4.md):
   every call that waits for an ACK, and `destroy()` hangs while such a call is still waiting. Callbacks resolve
   asyncio futures through `call_soon_threadsafe`; every wait has a timeout; pending callbacks are drained before
   MAVSDK is destroyed, and `destroy()` itself runs in a thread with a timeout.
-- Telemetry callbacks (C threads) stamp each sample with CLOCK_MONOTONIC on arrival and feed the pose buffer and the
-  status snapshot under a lock, independent of the event loop.
+- Telemetry callbacks (C threads) feed the pose buffer and the status snapshot under a lock, independent of the event
+  loop. Pose samples are stamped with the autopilot's sampling time mapped onto CLOCK_MONOTONIC (`RemoteClock`),
+  the link's liveness with CLOCK_MONOTONIC on arrival.
 - The hot setpoint call goes through a dedicated one-thread executor, never the default one.
 - Offboard: setpoints are streamed briefly before `start` (PX4's offboardCheck.cpp needs only one younger than
   COM_OF_LOSS_T; a short stream survives a lost datagram and older firmware); the vehicle's flight mode (not
@@ -59,7 +60,7 @@ from mavsdk.plugins.telemetry import LandedState as _MavLandedState
 from mavsdk.plugins.telemetry import Telemetry
 from numpy.typing import NDArray
 
-from companion.adapters.pose_buffer import PoseBuffer, PoseBufferParams
+from companion.adapters.pose_buffer import PoseBuffer, PoseBufferParams, RemoteClock
 from companion.core.types import PursuerState
 
 __all__ = [
@@ -346,28 +347,44 @@ class MavsdkLink:
         self._direct = MavlinkDirect(system)
         self._target_sysid = int(system.get_system_id())
         self._param = Param(system)
-        self._subscribe(system, self._telemetry)
+        self._subscribe(system, self._telemetry, self._direct)
         self._connected = True
         self._watchdog = threading.Thread(target=self._watchdog_loop, name="link-watchdog", daemon=True)
         self._watchdog.start()
         self._event(LinkEventKind.CONNECTED, p.url)
 
-    def _subscribe(self, system: Any, tel: Telemetry) -> None:
-        """Telemetry callbacks run on MAVSDK's threads: stamp, store, never raise."""
+    def _subscribe(self, system: Any, tel: Telemetry, direct: MavlinkDirect) -> None:
+        """Telemetry callbacks run on MAVSDK's threads: stamp, store, never raise. The pose is stamped with the time
+        the autopilot sampled it (its time_boot_ms, `RemoteClock`), not with its arrival: the link's and MAVSDK's
+        threads delay samples by a few varying milliseconds, and a turning camera's frames must be paired with the
+        attitude they were taken at. MAVSDK's PositionVelocityNed drops LOCAL_POSITION_NED's time_boot_ms, so that
+        message is read raw; its EulerAngle keeps ATTITUDE's (timestamp_us)."""
+        clock_pv, clock_att = RemoteClock(), RemoteClock()
+        sysid = self._target_sysid
 
-        def pos_vel(pv: Any, _: Any = None) -> None:
-            t = time.monotonic()
-            p = np.array([pv.position.north_m, pv.position.east_m, pv.position.down_m], dtype=float)
-            v = np.array([pv.velocity.north_m_s, pv.velocity.east_m_s, pv.velocity.down_m_s], dtype=float)
+        def pos_vel(msg: Any, _: Any = None) -> None:
+            t_arrival = time.monotonic()
+            try:
+                if int(msg.system_id) != sysid:
+                    return
+                f = json.loads(msg.fields_json)
+                p = np.array([f["x"], f["y"], f["z"]], dtype=float)
+                v = np.array([f["vx"], f["vy"], f["vz"]], dtype=float)
+                t_remote = float(f["time_boot_ms"]) * 1e-3
+            except (KeyError, TypeError, ValueError):
+                return
             with self._lock:
-                self.pose_buffer.add_position_velocity(t, p, v)
-                self._t_telemetry = t
+                self.pose_buffer.add_position_velocity(clock_pv.to_local(t_arrival, t_remote), p, v)
+                self._t_telemetry = t_arrival
 
         def attitude(e: Any, _: Any = None) -> None:
-            t = time.monotonic()
+            t_arrival = time.monotonic()
             with self._lock:
                 self.pose_buffer.add_attitude(
-                    t, math.radians(e.roll_deg), math.radians(e.pitch_deg), math.radians(e.yaw_deg)
+                    clock_att.to_local(t_arrival, float(e.timestamp_us) * 1e-6),
+                    math.radians(e.roll_deg),
+                    math.radians(e.pitch_deg),
+                    math.radians(e.yaw_deg),
                 )
                 if math.isfinite(e.yaw_deg):
                     self._yaw_deg = float(e.yaw_deg)
@@ -422,7 +439,7 @@ class MavsdkLink:
             if was != bool(c):
                 self._event(LinkEventKind.CONNECTED if c else LinkEventKind.DISCONNECTED)
 
-        tel.subscribe_position_velocity_ned(pos_vel)
+        direct.subscribe_message("LOCAL_POSITION_NED", pos_vel)
         tel.subscribe_attitude_euler(attitude)
         tel.subscribe_armed(armed)
         tel.subscribe_landed_state(landed)

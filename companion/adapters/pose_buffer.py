@@ -1,10 +1,11 @@
 """The pursuer's recent telemetry, answering "where was the pursuer at time t" for a frame's capture time.
 
-Position/velocity and attitude arrive as separate telemetry streams with their own timestamps (monotonic seconds,
-stamped on arrival by the link). Each stream is kept in a bounded history and interpolated on its own: linear for
-position and velocity, along the shorter arc for the Euler angles. A query slightly after the newest sample
-(within `tolerance_s`) extrapolates position with the newest velocity and holds the attitude; further outside the
-buffered span the answer is None: no pose is better than a made-up one.
+Position/velocity and attitude arrive as separate telemetry streams with their own timestamps: monotonic seconds, the
+time the autopilot sampled them (its MAVLink `time_boot_ms`, mapped onto the companion's clock by `RemoteClock`)
+rather than the time they happened to arrive. Each stream is kept in a bounded history and interpolated on its
+own: linear for position and velocity, along the shorter arc for the Euler angles. A query slightly after the
+newest sample (within `tolerance_s`) extrapolates position with the newest velocity and holds the attitude; further
+outside the buffered span the answer is None: no pose is better than a made-up one.
 
 Pure: no clock, no I/O; not thread-safe by itself (the link guards it with a lock).
 """
@@ -22,7 +23,7 @@ from numpy.typing import NDArray
 from companion.core.geometry import wrap_angle
 from companion.core.types import PursuerState
 
-__all__ = ["PoseBuffer", "PoseBufferParams"]
+__all__ = ["PoseBuffer", "PoseBufferParams", "RemoteClock"]
 
 F64 = NDArray[np.float64]
 
@@ -37,6 +38,46 @@ class PoseBufferParams:
             raise ValueError(f"pose buffer history must be >= 2 samples, got {self.history}")
         if not (math.isfinite(self.tolerance_s) and self.tolerance_s >= 0):
             raise ValueError(f"pose buffer tolerance must be >= 0 s, got {self.tolerance_s}")
+
+
+class RemoteClock:
+    """Maps the autopilot's timestamps (seconds of its boot clock) onto the companion's monotonic clock.
+
+    A sample's arrival is its sampling time plus the time it spent in transit: on the autopilot's MAVLink queue, the
+    wire, MAVSDK's threads and the wait for Python's interpreter lock, a few milliseconds that vary from sample to
+    sample. The offset between the two clocks is taken as the smallest (arrival - remote) over the last `window_s`:
+    the sample that waited least. What stays is the least transit time, which one-way timestamps cannot see (below a
+    millisecond on a serial link or the loopback); the varying part, which stamping on arrival pairs frames with,
+    is gone. A remote clock that goes back (the autopilot rebooted) or a sample more than `reset_s` later than the
+    offset predicts (the clocks jumped apart) starts the estimate over. One clock per telemetry stream: each stream's
+    stamps increase, two streams' need not interleave in order.
+
+    Pure: the arrival time is passed in."""
+
+    def __init__(self, window_s: float = 2.0, reset_s: float = 1.0) -> None:
+        if not (math.isfinite(window_s) and window_s > 0 and math.isfinite(reset_s) and reset_s > 0):
+            raise ValueError(f"remote clock window and reset must be > 0 s, got {window_s}, {reset_s}")
+        self.window_s = window_s
+        self.reset_s = reset_s
+        self._win: deque[tuple[float, float]] = deque()  # (remote time, offset), offsets increasing: a sliding min
+        self.resets = 0
+
+    def to_local(self, t_arrival_s: float, t_remote_s: float) -> float:
+        """The monotonic time at which a sample stamped `t_remote_s` by the autopilot was taken; never later than its
+        arrival. A missing remote stamp (0, negative or not finite) gives the arrival time."""
+        if not (math.isfinite(t_remote_s) and t_remote_s > 0 and math.isfinite(t_arrival_s)):
+            return t_arrival_s
+        off = t_arrival_s - t_remote_s
+        w = self._win
+        if w and (t_remote_s < w[-1][0] - self.reset_s or off - w[0][1] > self.reset_s):
+            w.clear()
+            self.resets += 1
+        while w and w[-1][1] >= off:
+            w.pop()
+        w.append((t_remote_s, off))
+        while w[0][0] < t_remote_s - self.window_s:
+            w.popleft()
+        return min(t_arrival_s, t_remote_s + w[0][1])
 
 
 class _Series:

@@ -44,6 +44,7 @@ def test_yaw_interpolates_along_the_short_arc_across_pi() -> None:
 
 
 def test_outside_the_span_beyond_tolerance_is_none_and_within_extrapolates() -> None:
+    """A frame is often taken after the newest telemetry sample: within the tolerance the pose goes on from it."""
     buf = _filled()
     t_last = 100.0 + 49 * 0.02
     assert buf.pose_at(99.9) is None
@@ -51,6 +52,9 @@ def test_outside_the_span_beyond_tolerance_is_none_and_within_extrapolates() -> 
     s = buf.pose_at(t_last + 0.003 + 0.04)
     assert s is not None
     np.testing.assert_allclose(s.p_ned_m, np.array([1.0, -0.5, 0.2]) * (t_last + 0.043 - 100.0), atol=1e-9)
+    # the attitude goes on at the last two samples' rate (1 rad/s), not held at the newest
+    assert s.yaw_rad == pytest.approx(t_last + 0.043 - 0.003 - 100.0, abs=1e-9)
+    assert (s.roll_rad, s.pitch_rad) == pytest.approx((0.01, -0.02), abs=1e-12)
     assert buf.pose_at(math.nan) is None
 
 

@@ -58,6 +58,19 @@ def test_outside_the_span_beyond_tolerance_is_none_and_within_extrapolates() -> 
     assert buf.pose_at(math.nan) is None
 
 
+def test_the_attitude_rate_is_taken_over_more_than_two_close_samples() -> None:
+    """GIVEN a steady 1 rad/s turn sampled at 50 Hz whose newest two samples are 1 ms apart, the newer 0.5 mrad off
+    (a burst, whole-millisecond stamps) WHEN a frame 20 ms later asks THEN its yaw is within 1 mrad of the turn, not
+    the 0.5 rad/s-off rate the two close samples alone would give."""
+    buf = PoseBuffer(PoseBufferParams(tolerance_s=0.05))
+    ts = [*(0.02 * k for k in range(10)), 0.181]
+    for t in ts:
+        buf.add_position_velocity(t, np.zeros(3), np.zeros(3))
+        buf.add_attitude(t, 0.0, 0.0, t + (0.0005 if t == 0.181 else 0.0))
+    s = buf.pose_at(0.201)
+    assert s is not None and s.yaw_rad == pytest.approx(0.201, abs=0.001)
+
+
 def test_history_is_bounded() -> None:
     buf = _filled(n=200)
     assert len(buf) == 64

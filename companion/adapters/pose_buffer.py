@@ -4,8 +4,8 @@ Position/velocity and attitude arrive as separate telemetry streams with their o
 time the autopilot sampled them (its MAVLink `time_boot_ms`, mapped onto the companion's clock by `RemoteClock`)
 rather than the time they happened to arrive. Each stream is kept in a bounded history and interpolated on its
 own: linear for position and velocity, along the shorter arc for the Euler angles. A query slightly after the
-newest sample (within `tolerance_s`) extrapolates position with the newest velocity and the attitude at the rate of
-the last two samples (before the oldest, it holds the oldest); further outside the buffered span the answer is None:
+newest sample (within `tolerance_s`) extrapolates position with the newest velocity and the attitude at its rate over
+the last samples (before the oldest, it holds the oldest); further outside the buffered span the answer is None:
 no pose is better than a made-up one.
 
 Pure: no clock, no I/O; not thread-safe by itself (the link guards it with a lock).
@@ -27,6 +27,7 @@ from companion.core.types import PursuerState
 __all__ = ["PoseBuffer", "PoseBufferParams", "RemoteClock"]
 
 F64 = NDArray[np.float64]
+RATE_BASELINE_S = 0.015  # the attitude's rate, for a query after the newest sample, is taken over at least this
 
 
 @dataclass(frozen=True)
@@ -178,12 +179,14 @@ class PoseBuffer:
             return None
         b = s.bracket(t_s)
         if b is None and t_s > s.t[-1] and len(s.t) >= 2:
-            # after the newest sample: on at the rate of the last two (a frame is often taken after the newest
-            # attitude sample; held, a turning camera's attitude would be that much behind)
-            dt = s.t[-1] - s.t[-2]
-            r, p, y = (
-                wrap_angle(v + wrap_angle(v - u) * (t_s - s.t[-1]) / dt) for u, v in zip(s.x[-2], s.x[-1], strict=True)
-            )
+            # after the newest sample: on at the recent rate (a frame is often taken after the newest attitude
+            # sample; held, a turning camera's attitude would be that much behind). The rate is taken over at least
+            # RATE_BASELINE_S, so that samples close together (whole-millisecond stamps, a burst) do not amplify noise.
+            k = len(s.t) - 2
+            while k > 0 and s.t[-1] - s.t[k] < RATE_BASELINE_S:
+                k -= 1
+            f = (t_s - s.t[-1]) / (s.t[-1] - s.t[k])
+            r, p, y = (wrap_angle(v + wrap_angle(v - u) * f) for u, v in zip(s.x[k], s.x[-1], strict=True))
             return r, p, y
         if b is None:
             r, p, y = s.x[0] if t_s < s.t[0] else s.x[-1]

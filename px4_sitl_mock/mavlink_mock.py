@@ -79,13 +79,15 @@ _IGN_VEL = 0b111 << 3
 _IGN_YAW = 1 << 10
 _IGN_YAW_RATE = 1 << 11
 
-# default stream rates (Hz), by message id; SET_MESSAGE_INTERVAL changes them
+# default stream rates (Hz), by message id; SET_MESSAGE_INTERVAL changes them. The pose streams at the rates of PX4's
+# onboard MAVLink mode, the one a companion's link runs in (src/modules/mavlink/mavlink_main.cpp,
+# `configure_stream_local` under MAVLINK_MODE_ONBOARD: ATTITUDE 100 Hz, LOCAL_POSITION_NED 30 Hz)
 _DEFAULT_RATES_HZ = {
     mav.MAVLINK_MSG_ID_HEARTBEAT: 5.0,  # PX4 sends 1 Hz; faster makes mode changes visible sooner
     mav.MAVLINK_MSG_ID_SYS_STATUS: 2.0,
     mav.MAVLINK_MSG_ID_EXTENDED_SYS_STATE: 5.0,
-    mav.MAVLINK_MSG_ID_ATTITUDE: 50.0,
-    mav.MAVLINK_MSG_ID_LOCAL_POSITION_NED: 50.0,
+    mav.MAVLINK_MSG_ID_ATTITUDE: 100.0,
+    mav.MAVLINK_MSG_ID_LOCAL_POSITION_NED: 30.0,
     mav.MAVLINK_MSG_ID_GLOBAL_POSITION_INT: 10.0,
     mav.MAVLINK_MSG_ID_HOME_POSITION: 0.5,
     mav.MAVLINK_MSG_ID_BATTERY_STATUS: 1.0,

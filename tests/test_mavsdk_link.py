@@ -290,7 +290,9 @@ def test_mode_change_from_a_second_client_ends_offboard_and_the_link_stops_comma
                 seen = _latest_by_type(gcs.recv(0.1) + [m for _ in range(15) for m in gcs.recv(0.1)])
                 hb = seen["HEARTBEAT"]
                 assert hb.custom_mode == 6 << 16 and hb.base_mode & mav.MAV_MODE_FLAG_SAFETY_ARMED
-                assert seen["SYS_STATUS"].battery_remaining == round(100 * mock.state()["battery"])
+                # in percent; the 2 Hz message may be up to 0.5 s older than the state, and the battery drains
+                pct_now = round(100 * mock.state()["battery"])
+                assert pct_now <= seen["SYS_STATUS"].battery_remaining <= pct_now + 1
                 assert 0 < seen["BATTERY_STATUS"].battery_remaining <= 100
                 assert seen["LOCAL_POSITION_NED"].z == pytest.approx(mock.state()["p_ned_m"][2], abs=0.05)
                 assert "GLOBAL_POSITION_INT" in seen

@@ -32,7 +32,7 @@ RATE_BASELINE_S = 0.015  # the attitude's rate, for a query after the newest sam
 
 @dataclass(frozen=True)
 class PoseBufferParams:
-    history: int = 512  # samples kept per stream (10 s of 50 Hz telemetry)
+    history: int = 512  # samples kept per stream (5 s of PX4's 100 Hz ATTITUDE, 17 s of 30 Hz LOCAL_POSITION_NED)
     tolerance_s: float = 0.1  # how far outside the buffered span a query may still be answered
 
     def __post_init__(self) -> None:

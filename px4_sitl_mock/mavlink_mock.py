@@ -117,6 +117,10 @@ class Faults:
         }
 
 
+# the control port's link faults: command -> (Faults field, largest value, unit)
+_LINK_FAULTS = {"loss": ("loss", 1.0, ""), "latency": ("latency_s", 5.0, " s"), "jitter": ("jitter_s", 1.0, " s")}
+
+
 class _Sink:
     """pymavlink writes encoded messages here; the loop sends them."""
 
@@ -711,23 +715,12 @@ class MockAutopilot:
                 else:
                     self.camera.corrupt = args[0] == "corrupt"
                 return {"ok": True}
-            if cmd == "loss" and len(args) == 1:
+            if cmd in _LINK_FAULTS and len(args) == 1:
+                field, hi, unit = _LINK_FAULTS[cmd]
                 v = float(args[0])
-                if not 0.0 <= v <= 1.0:
-                    raise ValueError("loss must be within [0, 1]")
-                self.faults.loss = v
-                return {"ok": True}
-            if cmd == "latency" and len(args) == 1:
-                v = float(args[0])
-                if not (math.isfinite(v) and 0.0 <= v <= 5.0):
-                    raise ValueError("latency must be within [0, 5] s")
-                self.faults.latency_s = v
-                return {"ok": True}
-            if cmd == "jitter" and len(args) == 1:
-                v = float(args[0])
-                if not (math.isfinite(v) and 0.0 <= v <= 1.0):
-                    raise ValueError("jitter must be within [0, 1] s")
-                self.faults.jitter_s = v
+                if not (math.isfinite(v) and 0.0 <= v <= hi):
+                    raise ValueError(f"{cmd} must be within [0, {hi:g}]{unit}")
+                setattr(self.faults, field, v)
                 return {"ok": True}
             if cmd == "acks" and args and args[0] in ("withhold", "send"):
                 self.faults.withhold_acks = args[0] == "withhold"

@@ -9,6 +9,7 @@ import math
 import numpy as np
 import pytest
 
+from companion.core.svt_plus import heading_error_after
 from px4_sitl_mock.autopilot import CommandResult, FlightMode, Setpoint, SetpointFrame
 from px4_sitl_mock.world import World, WorldParams
 from svt_world.dynamics import PursuerParams, PursuerSim
@@ -111,8 +112,6 @@ def test_svt_plus_models_the_heading_as_the_simulated_vehicle_turns_it(
 ) -> None:
     """GIVEN heading steps below and beyond the rate cap WHEN SVT+'s camera model (`heading_error_after`, a closed
     form) and the simulated vehicle (PX4's loop, stepped) turn THEN they agree within 0.3 deg at every 0.1 s."""
-    from companion.core.svt_plus import heading_error_after
-
     cap = math.radians(cap_deg_s)
     sim = PursuerSim(PursuerParams(yaw_p_1_s=p_1_s, yaw_rate_max_rad_s=cap), np.zeros(3))
     step = math.radians(step_deg)

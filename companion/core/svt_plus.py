@@ -47,6 +47,7 @@ from dataclasses import dataclass, replace
 import numpy as np
 from numpy.typing import NDArray
 
+from .envelope import PX4_DEFAULTS
 from .geometry import CameraModel, Pose, floats3, rot_z, wrap_angle
 from .lead import ESTIMATE_LAG_S, feedforward_velocity
 from .params import Geofence, TargetModelParams, TrackerParams, VisualLaw
@@ -90,8 +91,8 @@ class SvtPlusParams:
     step_s: float = 0.05  # time step of the predictions
     # The heading loop the HOLD / PREDICT models turn the camera with: the vehicle's MC_YAW_P and MC_YAWRATE_MAX (the
     # pipeline sets them from the envelope; PX4's defaults until then; docs/svt-plus.md section 3a)
-    yaw_p_1_s: float = 2.8
-    yaw_rate_max_rad_s: float = math.radians(200.0)
+    yaw_p_1_s: float = PX4_DEFAULTS["MC_YAW_P"]
+    yaw_rate_max_rad_s: float = math.radians(PX4_DEFAULTS["MC_YAWRATE_MAX"])
     grace_s: float = 0.3  # a PREDICT / HOLD this long past its predicted time without a detection decides again
     # The visual law's least speed limit along the camera axis (the paper's vmax). Raised to 3 m/s, the approach back
     # after a loss no longer ratchets backwards, but under the geofence's blackout budget it lost more than it gained

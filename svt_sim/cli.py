@@ -58,6 +58,13 @@ def add_flight_args(p: argparse.ArgumentParser, *, one_arm: bool = True) -> None
         help="speed limit along the camera axis in visual mode, m/s",
     )
     p.add_argument("--t-recovery", type=float, default=TargetModelParams().t_recovery_s, help="t_R, s")
+    p.add_argument(
+        "--yaw-max-deg",
+        type=float,
+        default=TrackerParams().yaw_max_deg,
+        help="svt-plus turns the camera this far from the engaged heading at most, deg (0 holds it; "
+        "tracker.yaw_max_deg)",
+    )
     p.add_argument("--camera", default=CameraMode.RENDERED.value, help=" or ".join(m.value for m in CameraMode))
     p.add_argument("--fps", type=float, default=CameraSimParams().fps)
     p.add_argument("--duration", type=float, default=60.0, help="simulated seconds")
@@ -118,6 +125,7 @@ def build_config(a: argparse.Namespace) -> SimConfig:
                 offset_m=a.offset,
                 vmax_axis_m_s=a.vmax,
                 visual_law=None if a.visual_law is None else VisualLaw(a.visual_law),
+                yaw_max_deg=a.yaw_max_deg,
             ),
             target_model=TargetModelParams(t_recovery_s=a.t_recovery),
             safety=SafetyParams(geofence=fence),

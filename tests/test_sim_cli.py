@@ -43,6 +43,9 @@ def write_csv(path: Path, text: str) -> Path:
         (["run", "--offset"], "expected one argument"),
         (["bogus"], "invalid choice"),
         (["run", "--target-csv", "/nonexistent.csv"], "no such file"),
+        (["run", "--yaw-max-deg", "120"], "yaw_max_deg"),
+        (["run", "--yaw-max-deg", "-1"], "yaw_max_deg"),
+        (["run", "--yaw-max-deg", "nan"], "yaw_max_deg"),
     ],
 )
 def test_bad_input_is_one_line_and_exit_2(args, needle, capsys):
@@ -110,6 +113,28 @@ def test_csv_replay_starts_behind_the_target(tmp_path, capsys):
     d = json.loads(out)
     assert d["ftv"] > 0.9  # a slow target straight ahead stays in view
     assert log.exists()
+
+
+def _yaw_column(log: Path) -> np.ndarray:
+    rows = log.read_text().splitlines()
+    col = rows[0].split(",").index("yaw_pursuer_rad")
+    return np.array([float(r.split(",")[col]) for r in rows[1:]])
+
+
+def test_yaw_max_deg_bounds_how_far_svt_plus_turns_the_camera(tmp_path, capsys):
+    # GIVEN SVT+ on a target that leaves sideways (Ellip-1.0 x3, where it turns the camera the most)
+    args = ["run", "--tracker", "svt-plus", "--camera", "geometric", "--speed-scale", "3", "--duration", "6"]
+    turns = {}
+    for deg in ("0", "10", "30"):
+        log = tmp_path / f"yaw{deg}.csv"
+        # WHEN it flies with the camera's turn limited to deg
+        assert run_cli([*args, "--yaw-max-deg", deg, "--log", str(log)], capsys)[0] == 0
+        turns[deg] = float(np.max(np.abs(_yaw_column(log))))
+    # THEN the heading stays within the limit (and the vehicle's heading loop does not overshoot it), and it turns
+    # further when allowed to
+    assert turns["0"] < 1e-6
+    assert 0.5 * np.radians(10) < turns["10"] <= np.radians(10) + 1e-3
+    assert np.radians(10) + 0.05 < turns["30"] <= np.radians(30) + 1e-3
 
 
 def test_a_seeded_run_is_reproducible(capsys):

@@ -108,6 +108,11 @@ class Faults:
     # overtakes another), as a busy link or a loaded companion delays telemetry by varying amounts
     jitter_s: float = 0.0
 
+    @property
+    def delays(self) -> bool:
+        """Datagrams are queued, not sent at once (a latency or jitter is set)."""
+        return self.latency_s > 0 or self.jitter_s > 0
+
     def to_json(self) -> dict[str, object]:
         return {
             "loss": self.loss,
@@ -334,7 +339,7 @@ class MockAutopilot:
         self.sent[msg.get_type()] += 1
         for data in self._sink.out:
             for i, link in enumerate(self._links()):
-                if self.faults.latency_s > 0 or self.faults.jitter_s > 0:
+                if self.faults.delays:
                     self._tie += 1
                     self._due_out = max(self._due_out, now + self._delay())
                     heapq.heappush(self._out_q, (self._due_out, self._tie, i, data))
@@ -352,7 +357,7 @@ class MockAutopilot:
                 return
             if self._drop():
                 continue
-            if self.faults.latency_s > 0 or self.faults.jitter_s > 0:
+            if self.faults.delays:
                 self._tie += 1
                 self._due_in = max(self._due_in, now + self._delay())
                 heapq.heappush(self._in_q, (self._due_in, self._tie, data, addr))

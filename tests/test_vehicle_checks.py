@@ -135,7 +135,7 @@ def test_a_lowered_envelope_is_the_one_the_service_flies(tmp_path: Path) -> None
         assert f.listener is not None
         time.sleep(4.0)  # the approach from the takeoff point to the standoff ramps at the limit
         (env,) = [e for e in f.listener.of("event") if e["data"].get("cause") == "envelope"]
-        ap = AutopilotParams()  # the mock's defaults, but for the two lowered
+        ap = AutopilotParams()  # the mock's defaults, but for the four set above
         vehicle = {n: param_value(ap, PX4_PARAM_BY_NAME[n]) for n in ENVELOPE_PARAMS}
         vehicle |= {"MPC_TILTMAX_AIR": 5.0, "MPC_XY_VEL_MAX": 2.0, "MC_YAW_P": 1.5, "MC_YAWRATE_MAX": 60.0}
         cfg = load_config(SIM_CONFIG, check_files_exist=False)

@@ -266,3 +266,66 @@ def test_without_the_blackout_term_the_same_blackout_goes_past_the_overrun() -> 
     blind = SafetyFilter(NO_BLACKOUT)
     assert fly(blind, p0, cmds, seconds_each=6.0, blackout_at_s=0.9) < -PARAMS.blackout_overrun_m
     assert fly(SafetyFilter(PARAMS), p0, cmds, seconds_each=6.0, blackout_at_s=0.9) >= -PARAMS.blackout_overrun_m
+
+
+def _within_limits(v: np.ndarray, prm: SafetyParams) -> bool:
+    tol = 1e-9
+    return (
+        math.hypot(v[0], v[1]) <= prm.v_max_h_m_s + tol and -prm.v_max_up_m_s - tol <= v[2] <= prm.v_max_down_m_s + tol
+    )
+
+
+def test_a_corner_at_speed_is_braked_within_the_speed_limits() -> None:
+    """GIVEN a vehicle 0.4 m from the north-east top corner flying into it at 3 m/s and climbing at 1.5 m/s
+    WHEN it keeps commanding that
+    THEN every axis is told to reverse (each wall's brake), yet the setpoint keeps the speed limits: before, the two
+    horizontal reversals added up to 3.47 m/s and the ceiling's asked for a 1.34 m/s descent (limit 1.0)."""
+    g = PARAMS.geofence
+    p = [g.hi_ned_m[0] - 0.4, g.hi_ned_m[1] - 0.4, -(g.alt_max_m - 0.4)]
+    v = [2.1, 2.1, -1.5]
+    out = SafetyFilter(PARAMS).apply(10.0, np.array(v), state(p=p, v=v))
+    assert out.v_ned_m_s[0] < -1.5 and out.v_ned_m_s[1] < -1.5 and out.v_ned_m_s[2] > 0.5  # braking on every axis
+    assert math.hypot(out.v_ned_m_s[0], out.v_ned_m_s[1]) == pytest.approx(PARAMS.v_max_h_m_s)
+    assert out.v_ned_m_s[2] == pytest.approx(PARAMS.v_max_down_m_s)
+    assert {SafetyReason.GEOFENCE_BRAKE, SafetyReason.SPEED_LIMIT_H, SafetyReason.SPEED_LIMIT_V} <= out.reasons
+
+
+def test_the_axis_braking_for_a_wall_keeps_its_share_of_the_speed_limit() -> None:
+    """GIVEN a corridor 40 m long (east) and 5 m wide (north), a vehicle 0.4 m from its north wall flying into it
+    at 2.1 m/s
+    WHEN the tracker asks for 2 m/s north and 3 m/s east (east nowhere near a wall)
+    THEN north keeps the whole reversal the wall asks for, and east gets only what is left of the 3 m/s."""
+    corridor = replace(PARAMS, geofence=Geofence(-2.5, 2.5, -20.0, 20.0, 0.3, 2.7))
+    p, v = [2.5 - 0.4, 0.0, -1.5], [2.1, 0.0, 0.0]
+    sf = SafetyFilter(corridor)
+    out = sf.apply(10.0, np.array([2.0, 3.0, 0.0]), state(p=p, v=v))
+    north = sf.apply(10.0, np.array([2.0, 0.0, 0.0]), state(p=p, v=v)).v_ned_m_s[0]  # the wall's reversal alone
+    assert north < -2.0
+    assert out.v_ned_m_s[0] == pytest.approx(north)
+    assert out.v_ned_m_s[1] == pytest.approx(math.sqrt(corridor.v_max_h_m_s**2 - north**2))
+    assert SafetyReason.SPEED_LIMIT_H in out.reasons
+
+
+@settings(max_examples=200, deadline=None)
+@given(
+    st.tuples(unit, unit, unit),
+    st.tuples(*[st.floats(-4.5, 4.5)] * 3),
+    st.tuples(*[st.floats(-6.0, 6.0)] * 3),
+    st.floats(0.0, 0.2),
+)
+def test_no_setpoint_leaves_the_speed_limits(
+    start: tuple[float, float, float],
+    v: tuple[float, float, float],
+    cmd: tuple[float, float, float],
+    age_s: float,
+) -> None:
+    """GIVEN any position in the fence (or up to 0.3 m outside it), any velocity up to 1.5x the limits (a vehicle the
+    wind or a lag carried faster), any command and any telemetry age within the stale limit, THEN the filter's
+    output keeps the horizontal and vertical speed limits, and so does any shaped setpoint held by `bound`."""
+    lo, hi = np.array(PARAMS.geofence.lo_ned_m) - 0.3, np.array(PARAMS.geofence.hi_ned_m) + 0.3
+    p = lo + np.array(start) * (hi - lo)
+    out = SafetyFilter(PARAMS).apply(10.0 + age_s, np.array(cmd), state(p=p, v=v, t=10.0))
+    assert _within_limits(out.v_ned_m_s, PARAMS)
+    shaped = np.array(cmd) * 1.3  # a shaper that overshoots
+    held = out.bound(shaped)
+    assert _within_limits(shaped if held is None else held, PARAMS)

@@ -29,6 +29,12 @@ share of the acceleration until it is back on the curve.
 
 Outside the fence, on each axis where the vehicle is out, only a small velocity back towards the inside is allowed
 (`return_speed_m_s`). `clamp_point` keeps recovery poses inside the fence shrunk by a margin.
+
+The speed limits hold for what leaves the filter, walls included: in a corner at speed both axes are told to reverse
+(up to the far walls' curves), which together can exceed v_max_h, and a vehicle climbing into the ceiling is told to
+descend faster than v_max_down. So the limits are applied again after the walls. Every axis' wall range contains
+zero, so moving an axis towards zero keeps it inside; the horizontal axes that brake for a wall keep their share
+first, and only what is left goes to the other one. The same limits bound the shaped setpoint (`SafetyOutput.bound`).
 """
 
 from __future__ import annotations
@@ -81,14 +87,21 @@ class SafetyOutput:
     # Per axis, the velocity range the walls allow this tick: the braking curves (or the way back in, outside).
     lo_m_s: tuple[float, float, float] = _NO_LOW
     hi_m_s: tuple[float, float, float] = _NO_HIGH
+    # The speed limits (horizontal, up, down) every setpoint keeps
+    limits_m_s: tuple[float, float, float] = (math.inf, math.inf, math.inf)
 
     def bound(self, v_ned_m_s: F64) -> F64 | None:
-        """`v_ned_m_s` clamped into the walls' range, or None if it is inside. The shaper runs after this filter
-        and may lag behind a falling curve (it limits jerk); its setpoint is held to the curve here."""
-        v = v_ned_m_s
-        if all(lo <= x <= hi for lo, x, hi in zip(self.lo_m_s, (v[0], v[1], v[2]), self.hi_m_s, strict=True)):
+        """`v_ned_m_s` clamped into the walls' range and the speed limits, or None if it is inside both. The shaper
+        runs after this filter and may lag behind a falling curve (it limits jerk) or overshoot a limit on its way;
+        its setpoint is held to them here."""
+        v = floats3(v_ned_m_s)
+        inside = all(lo <= x <= hi for lo, x, hi in zip(self.lo_m_s, v, self.hi_m_s, strict=True))
+        h_max, up, down = self.limits_m_s
+        if inside and math.hypot(v[0], v[1]) <= h_max and -up <= v[2] <= down:
             return None
-        return np.clip(v, self.lo_m_s, self.hi_m_s)
+        v = [min(max(x, lo), hi) for lo, x, hi in zip(self.lo_m_s, v, self.hi_m_s, strict=True)]
+        _limit_speed(v, (False, False), h_max, up, down)
+        return np.array(v, dtype=np.float64)
 
     @property
     def hold(self) -> bool:
@@ -181,6 +194,7 @@ class SafetyFilter:
         # Where the vehicle is now, not where telemetry last saw it.
         age = max(0.0, age_s)
         curve_lo, curve_hi = [0.0, 0.0, 0.0], [0.0, 0.0, 0.0]
+        braking = [False, False, False]
         for i in range(3):
             p_now = p[i] + vp[i] * age
             d_lo = p_now - self._lo_f[i]  # distance to the wall on the negative side of this axis
@@ -203,13 +217,21 @@ class SafetyFilter:
                     lo = hi = min(max(0.5 * (lo + hi), -allow_lo), allow_hi)
             if v[i] < lo or v[i] > hi:
                 v[i] = min(max(v[i], lo), hi)
+                braking[i] = True
                 if not outside:
                     reasons.add(SafetyReason.GEOFENCE_BRAKE)
+        # The walls' corrections can add up past the speed limits (module doc): the limits have the last word.
+        h_cap, z_cap = _limit_speed(v, (braking[0], braking[1]), prm.v_max_h_m_s, prm.v_max_up_m_s, prm.v_max_down_m_s)
+        if h_cap:
+            reasons.add(SafetyReason.SPEED_LIMIT_H)
+        if z_cap:
+            reasons.add(SafetyReason.SPEED_LIMIT_V)
         return SafetyOutput(
             np.array(v, dtype=np.float64),
             frozenset(reasons),
             (curve_lo[0], curve_lo[1], curve_lo[2]),
             (curve_hi[0], curve_hi[1], curve_hi[2]),
+            (prm.v_max_h_m_s, prm.v_max_up_m_s, prm.v_max_down_m_s),
         )
 
     def clamp_point(self, p_ned_m: F64, margin_m: float | None = None) -> F64:
@@ -224,6 +246,26 @@ class SafetyFilter:
 
     def contains(self, p_ned_m: F64, tol_m: float = 0.0) -> bool:
         return self._params.geofence.contains(p_ned_m, tol_m)
+
+
+def _limit_speed(v: list[float], keep: tuple[bool, bool], h_max: float, up: float, down: float) -> tuple[bool, bool]:
+    """Bring v (in place) within the horizontal limit and [-up, down], each axis only towards zero. The horizontal
+    axes in `keep` (those braking for a wall) keep their share first; the others get what is left of h_max.
+    Returns whether the horizontal and the vertical speed were limited."""
+    h = math.hypot(v[0], v[1])
+    h_cap = h > h_max
+    if h_cap:
+        kept = math.hypot(*(v[i] for i in (0, 1) if keep[i])) if any(keep) else 0.0
+        k_kept = min(1.0, h_max / kept) if kept > 0.0 else 1.0
+        rest = math.hypot(*(v[i] for i in (0, 1) if not keep[i])) if not all(keep) else 0.0
+        room = math.sqrt(max(0.0, h_max * h_max - (kept * k_kept) ** 2))
+        k_rest = min(1.0, room / rest) if rest > 0.0 else 1.0
+        for i in (0, 1):
+            v[i] *= k_kept if keep[i] else k_rest
+    z_cap = v[2] < -up or v[2] > down
+    if z_cap:
+        v[2] = min(max(v[2], -up), down)
+    return h_cap, z_cap
 
 
 def _hold(reason: SafetyReason) -> SafetyOutput:

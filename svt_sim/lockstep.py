@@ -209,7 +209,8 @@ def shaper_limits(cfg: SimConfig) -> tuple[tuple[float, float, float], tuple[flo
 def pipeline_params(cfg: SimConfig) -> PipelineParams:
     """The pipeline the simulated vehicle flies: the shaper's limits and SVT+'s heading loop from the envelope, the
     lead horizon from the simulated vehicle's response (lead.py); the lead law's jerk and the recoverability check's
-    acceleration the pipeline takes from the shaper (`with_shaper_limits`), as on the drone."""
+    acceleration the pipeline takes from the shaper, its speed from the safety filter (`with_flight_limits`), as on
+    the drone."""
     a_shaper, j_shaper = shaper_limits(cfg)
     pr = cfg.pursuer
     tracker = replace(

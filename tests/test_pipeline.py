@@ -131,6 +131,38 @@ def test_the_tracker_counts_on_the_shaper_it_flies_through_even_after_a_set() ->
     assert (pl.tracker.p.lead_jerk_m_s3, pl.tracker.p.pursuer_a_max_m_s2, pl.tracker.p.offset_m) == (8.0, 1.5, 1.7)
 
 
+def test_the_recoverability_check_counts_on_no_more_speed_than_the_safety_filter_allows() -> None:
+    """GIVEN a safety filter limited to 1.5 m/s horizontally, the tracker's own figure 3 m/s
+    WHEN the pipeline is built, WHEN a `set` asks for 5 m/s, and WHEN lower limits are flown (the vehicle's envelope,
+    which only ever lowers the configured ones)
+    THEN the recoverability check (and the flight to a recovery pose) counts on the safety filter's limit: a pose
+    to the side takes as long as the double integrator at 1.2 m/s needs, not 3."""
+    from companion.core.reach import ReachBox, min_time_to_reach_s
+    from companion.core.tracker import plan_for_box
+
+    slow = SafetyParams(v_max_h_m_s=1.5)
+    pl = Pipeline(PipelineParams(safety=slow, tracker=TrackerParams(pursuer_v_max_m_s=3.0)), CAM)
+    assert pl.tracker.p.pursuer_v_max_m_s == 1.5
+    pl.set_tracker_params(TrackerParams(pursuer_v_max_m_s=5.0))
+    assert pl.tracker.p.pursuer_v_max_m_s == 1.5
+    slower = SafetyParams(v_max_h_m_s=1.2)
+    pl.set_limits(pl.params.shaper, slower)
+    assert pl.tracker.p.pursuer_v_max_m_s == 1.2
+    # a box 2 m east of the pursuer's view: the pose is straight east of it, at the same depth
+    box = ReachBox(np.array([1.4, 1.9, -1.6]), np.array([1.6, 2.1, -1.4]), 1.5)
+    p = pl.tracker.p
+    plan = plan_for_box(box, pursuer(0.0), p, pl.tracker.tm, CAM, pl.params.safety.geofence, 0.0)
+    d_east = float(plan.pose_ned_m[1] - P_PURSUER[1])
+    assert d_east > 1.0
+    a = p.pursuer_a_max_m_s2
+    assert plan.time_to_reach_s == max(
+        min_time_to_reach_s(float(plan.pose_ned_m[i] - P_PURSUER[i]), 0.0, 1.2, a) for i in range(3)
+    )
+    assert plan.time_to_reach_s > max(
+        min_time_to_reach_s(float(plan.pose_ned_m[i] - P_PURSUER[i]), 0.0, 3.0, a) for i in range(3)
+    )
+
+
 def test_the_shaped_setpoint_never_outruns_the_braking_curve() -> None:
     """Found by the soak's flight logs: the shaper runs after the safety filter and limits jerk, so while the
     braking curve falls (the vehicle nearing a wall) the shaped setpoint lagged 0.1-0.15 m/s above it. GIVEN a

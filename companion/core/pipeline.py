@@ -99,10 +99,16 @@ class PipelineCounters:
     safety_interventions: int = 0
 
 
-def with_shaper_limits(tracker: TrackerParams, shaper: ShaperParams) -> TrackerParams:
-    """The tracker counting on the shaper it flies through: the lead law's ramp lag from the shaper's jerk limit, the
-    recoverability check's acceleration from its acceleration limit (so no caller can set them apart)."""
-    return replace(tracker, lead_jerk_m_s3=min(shaper.j_max_m_s3), pursuer_a_max_m_s2=min(shaper.a_max_m_s2))
+def with_flight_limits(tracker: TrackerParams, shaper: ShaperParams, safety: SafetyParams) -> TrackerParams:
+    """The tracker counting on the shaper and the safety filter it flies through: the lead law's ramp lag from the
+    shaper's jerk limit, the recoverability check's acceleration from its acceleration limit, and its speed (and the
+    recovery flight's) at most the safety filter's horizontal limit (so no caller can set them apart)."""
+    return replace(
+        tracker,
+        lead_jerk_m_s3=min(shaper.j_max_m_s3),
+        pursuer_a_max_m_s2=min(shaper.a_max_m_s2),
+        pursuer_v_max_m_s=min(tracker.pursuer_v_max_m_s, safety.v_max_h_m_s),
+    )
 
 
 def heading_loop_of(plus: SvtPlusParams, envelope: VehicleEnvelope) -> SvtPlusParams:
@@ -128,7 +134,9 @@ class Pipeline:
         self.t_newest_fused_s = -math.inf  # capture time of the newest fused detection
 
     def _set_limits(self, params: PipelineParams, shaper: ShaperParams, safety: SafetyParams) -> None:
-        self.params = replace(params, shaper=shaper, safety=safety, tracker=with_shaper_limits(params.tracker, shaper))
+        self.params = replace(
+            params, shaper=shaper, safety=safety, tracker=with_flight_limits(params.tracker, shaper, safety)
+        )
         # SVT+ predicts the pursuer under the safety filter's speed limits
         self._plus = replace(
             params.svt_plus,
@@ -174,7 +182,7 @@ class Pipeline:
         self.shaper.reset(np.zeros(3), np.zeros(3))
 
     def set_tracker_params(self, tracker: TrackerParams, target_model: TargetModelParams | None = None) -> None:
-        self.tracker.set_params(with_shaper_limits(tracker, self.params.shaper), target_model)
+        self.tracker.set_params(with_flight_limits(tracker, self.params.shaper, self.params.safety), target_model)
 
     # --- frames ----------------------------------------------------------------------------------------------------
     def roi(self, t_capture_s: float, pose: Pose) -> Roi | None:

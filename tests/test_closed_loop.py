@@ -37,6 +37,11 @@ def test_svt_beats_the_baseline_in_ftv_at_three_times_the_speed(seed):
     assert Mode.HOLD in {t.mode for t in base.ticks} and Mode.RECOVERY not in {t.mode for t in base.ticks}
     for r in (svt, base):
         assert r.metrics["geofence_violations"] == 0
+        # every setpoint flown keeps the safety filter's speed limits, recoveries towards the fence included
+        lim = r.config.safety
+        v = np.array([t.v_cmd_ned_m_s for t in r.ticks])
+        assert np.hypot(v[:, 0], v[:, 1]).max() <= lim.v_max_h_m_s + 1e-9
+        assert -lim.v_max_up_m_s - 1e-9 <= v[:, 2].min() and v[:, 2].max() <= lim.v_max_down_m_s + 1e-9
 
 
 def test_svt_and_the_baseline_tie_at_the_papers_speed():

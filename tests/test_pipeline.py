@@ -12,6 +12,8 @@ from scene import CAM, MARKER, looking_north
 from companion.core.events import EventKind
 from companion.core.params import Geofence, SafetyParams, ShaperParams, TrackerParams
 from companion.core.pipeline import FrameInput, Pipeline, PipelineParams
+from companion.core.reach import ReachBox, min_time_to_reach_s
+from companion.core.tracker import plan_for_box
 from companion.core.types import Detection, Mode, PursuerState
 
 P_PURSUER = (0.0, 0.0, -1.5)
@@ -137,9 +139,6 @@ def test_the_recoverability_check_counts_on_no_more_speed_than_the_safety_filter
     which only ever lowers the configured ones)
     THEN the recoverability check (and the flight to a recovery pose) counts on the safety filter's limit: a pose
     to the side takes as long as the double integrator at 1.2 m/s needs, not 3."""
-    from companion.core.reach import ReachBox, min_time_to_reach_s
-    from companion.core.tracker import plan_for_box
-
     slow = SafetyParams(v_max_h_m_s=1.5)
     pl = Pipeline(PipelineParams(safety=slow, tracker=TrackerParams(pursuer_v_max_m_s=3.0)), CAM)
     assert pl.tracker.p.pursuer_v_max_m_s == 1.5

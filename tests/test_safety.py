@@ -319,8 +319,8 @@ def test_no_setpoint_leaves_the_speed_limits(
     cmd: tuple[float, float, float],
     age_s: float,
 ) -> None:
-    """GIVEN any position in the fence (or up to 0.3 m outside it), any velocity up to 1.5x the limits (a vehicle the
-    wind or a lag carried faster), any command and any telemetry age within the stale limit, THEN the filter's
+    """GIVEN any position in the fence (or up to 0.3 m outside it), any velocity up to 4.5 m/s per axis (a vehicle the
+    wind or a lag carried past the limits), any command and any telemetry age within the stale limit, THEN the filter's
     output keeps the horizontal and vertical speed limits, and so does any shaped setpoint held by `bound`."""
     lo, hi = np.array(PARAMS.geofence.lo_ned_m) - 0.3, np.array(PARAMS.geofence.hi_ned_m) + 0.3
     p = lo + np.array(start) * (hi - lo)

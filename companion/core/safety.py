@@ -100,7 +100,7 @@ class SafetyOutput:
         if inside and math.hypot(v[0], v[1]) <= h_max and -up <= v[2] <= down:
             return None
         v = [min(max(x, lo), hi) for lo, x, hi in zip(self.lo_m_s, v, self.hi_m_s, strict=True)]
-        _limit_speed(v, (False, False), h_max, up, down)
+        _limit_speed(v, (False, False), self.limits_m_s)
         return np.array(v, dtype=np.float64)
 
     @property
@@ -179,17 +179,9 @@ class SafetyFilter:
         if not math.isfinite(age_s) or age_s > self._params.stale_pursuer_s:
             return _hold(SafetyReason.STALE_PURSUER_STATE)
 
-        reasons: set[SafetyReason] = set()
         prm = self._params
-        h = math.hypot(v[0], v[1])
-        if h > prm.v_max_h_m_s:
-            k = prm.v_max_h_m_s / h
-            v[0] *= k
-            v[1] *= k
-            reasons.add(SafetyReason.SPEED_LIMIT_H)
-        if v[2] < -prm.v_max_up_m_s or v[2] > prm.v_max_down_m_s:
-            v[2] = min(max(v[2], -prm.v_max_up_m_s), prm.v_max_down_m_s)
-            reasons.add(SafetyReason.SPEED_LIMIT_V)
+        limits = (prm.v_max_h_m_s, prm.v_max_up_m_s, prm.v_max_down_m_s)
+        reasons = _limit_speed(v, (False, False), limits)  # the command within the limits, its direction kept
 
         # Where the vehicle is now, not where telemetry last saw it.
         age = max(0.0, age_s)
@@ -221,17 +213,13 @@ class SafetyFilter:
                 if not outside:
                     reasons.add(SafetyReason.GEOFENCE_BRAKE)
         # The walls' corrections can add up past the speed limits (module doc): the limits have the last word.
-        h_cap, z_cap = _limit_speed(v, (braking[0], braking[1]), prm.v_max_h_m_s, prm.v_max_up_m_s, prm.v_max_down_m_s)
-        if h_cap:
-            reasons.add(SafetyReason.SPEED_LIMIT_H)
-        if z_cap:
-            reasons.add(SafetyReason.SPEED_LIMIT_V)
+        reasons |= _limit_speed(v, (braking[0], braking[1]), limits)
         return SafetyOutput(
             np.array(v, dtype=np.float64),
             frozenset(reasons),
             (curve_lo[0], curve_lo[1], curve_lo[2]),
             (curve_hi[0], curve_hi[1], curve_hi[2]),
-            (prm.v_max_h_m_s, prm.v_max_up_m_s, prm.v_max_down_m_s),
+            limits,
         )
 
     def clamp_point(self, p_ned_m: F64, margin_m: float | None = None) -> F64:
@@ -248,24 +236,25 @@ class SafetyFilter:
         return self._params.geofence.contains(p_ned_m, tol_m)
 
 
-def _limit_speed(v: list[float], keep: tuple[bool, bool], h_max: float, up: float, down: float) -> tuple[bool, bool]:
-    """Bring v (in place) within the horizontal limit and [-up, down], each axis only towards zero. The horizontal
-    axes in `keep` (those braking for a wall) keep their share first; the others get what is left of h_max.
-    Returns whether the horizontal and the vertical speed were limited."""
-    h = math.hypot(v[0], v[1])
-    h_cap = h > h_max
-    if h_cap:
-        kept = math.hypot(*(v[i] for i in (0, 1) if keep[i])) if any(keep) else 0.0
+def _limit_speed(v: list[float], keep: tuple[bool, bool], limits: tuple[float, float, float]) -> set[SafetyReason]:
+    """Bring v (in place) within the limits (horizontal, up, down), each axis only towards zero. The horizontal axes
+    in `keep` (those braking for a wall) keep their share first; the others get what is left of the horizontal
+    limit (with none kept, the horizontal direction is kept). Returns the reasons for what was limited."""
+    h_max, up, down = limits
+    reasons: set[SafetyReason] = set()
+    if math.hypot(v[0], v[1]) > h_max:
+        kept = math.hypot(*(v[i] for i in (0, 1) if keep[i]))
         k_kept = min(1.0, h_max / kept) if kept > 0.0 else 1.0
-        rest = math.hypot(*(v[i] for i in (0, 1) if not keep[i])) if not all(keep) else 0.0
+        rest = math.hypot(*(v[i] for i in (0, 1) if not keep[i]))
         room = math.sqrt(max(0.0, h_max * h_max - (kept * k_kept) ** 2))
         k_rest = min(1.0, room / rest) if rest > 0.0 else 1.0
         for i in (0, 1):
             v[i] *= k_kept if keep[i] else k_rest
-    z_cap = v[2] < -up or v[2] > down
-    if z_cap:
+        reasons.add(SafetyReason.SPEED_LIMIT_H)
+    if v[2] < -up or v[2] > down:
         v[2] = min(max(v[2], -up), down)
-    return h_cap, z_cap
+        reasons.add(SafetyReason.SPEED_LIMIT_V)
+    return reasons
 
 
 def _hold(reason: SafetyReason) -> SafetyOutput:

@@ -117,6 +117,12 @@ def build_parser() -> argparse.ArgumentParser:
         metavar="NAME=VALUE",
         help=f"set a PX4 parameter at boot (repeatable): {', '.join(sorted(PX4_PARAM_BY_NAME))}",
     )
+    a.add_argument(
+        "--heartbeat-hz",
+        type=float,
+        default=1.0,
+        help="HEARTBEAT rate, which carries the flight mode (PX4 sends a constant 1 Hz)",
+    )
     a.add_argument("--home", metavar="LAT,LON,ALT", default="47.397742,8.545594,488.0", help="home position")
     f = p.add_argument_group("fault injection (also at runtime on the control port)")
     f.add_argument("--packet-loss", type=float, default=0.0, help="drop this fraction of datagrams, both directions")
@@ -137,6 +143,8 @@ def _build(args: argparse.Namespace) -> tuple[World, CameraServer | None, MockAu
     _positive("--camera-fps", args.camera_fps)
     if not (math.isfinite(args.speed) and 0 < args.speed <= 20):
         raise _UsageError(f"--speed must be within (0, 20], got {args.speed}")
+    if not (math.isfinite(args.heartbeat_hz) and 0.2 <= args.heartbeat_hz <= 50):
+        raise _UsageError(f"--heartbeat-hz must be within [0.2, 50], got {args.heartbeat_hz}")
     if not 0.0 <= args.packet_loss <= 1.0:
         raise _UsageError(f"--packet-loss must be within [0, 1], got {args.packet_loss}")
     if not (math.isfinite(args.link_latency_s) and 0 <= args.link_latency_s <= 5):
@@ -210,6 +218,7 @@ def _build(args: argparse.Namespace) -> tuple[World, CameraServer | None, MockAu
             faults=Faults(args.packet_loss, args.link_latency_s, args.withhold_acks, args.link_jitter_s),
             rng=np.random.default_rng(args.seed + 1),
             home_lat_lon_alt=(lat, lon, alt),
+            heartbeat_hz=args.heartbeat_hz,
         )
     except (OSError, _UsageError) as exc:
         if camera is not None:

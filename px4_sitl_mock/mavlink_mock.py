@@ -81,9 +81,11 @@ _IGN_YAW_RATE = 1 << 11
 
 # default stream rates (Hz), by message id; SET_MESSAGE_INTERVAL changes them. The pose streams at the rates of PX4's
 # onboard MAVLink mode, the one a companion's link runs in (src/modules/mavlink/mavlink_main.cpp,
-# `configure_stream_local` under MAVLINK_MODE_ONBOARD: ATTITUDE 100 Hz, LOCAL_POSITION_NED 30 Hz)
+# `configure_stream_local` under MAVLINK_MODE_ONBOARD: ATTITUDE 100 Hz, LOCAL_POSITION_NED 30 Hz). The heartbeat, which
+# alone carries the flight mode to a client, comes at PX4's constant 1 Hz (the same file, `configure_stream("HEARTBEAT",
+# 1.0f)` in every mode): a mode change shows up to a second after it happened.
 _DEFAULT_RATES_HZ = {
-    mav.MAVLINK_MSG_ID_HEARTBEAT: 5.0,  # PX4 sends 1 Hz; faster makes mode changes visible sooner
+    mav.MAVLINK_MSG_ID_HEARTBEAT: 1.0,
     mav.MAVLINK_MSG_ID_SYS_STATUS: 2.0,
     mav.MAVLINK_MSG_ID_EXTENDED_SYS_STATE: 5.0,
     mav.MAVLINK_MSG_ID_ATTITUDE: 100.0,
@@ -281,6 +283,7 @@ class MockAutopilot:
         rng: np.random.Generator | None = None,
         home_lat_lon_alt: tuple[float, float, float] = (47.397742, 8.545594, 488.0),
         control_host: str = "127.0.0.1",
+        heartbeat_hz: float = _DEFAULT_RATES_HZ[mav.MAVLINK_MSG_ID_HEARTBEAT],
     ) -> None:
         self.world = world
         self.camera = camera
@@ -303,6 +306,8 @@ class MockAutopilot:
         self._tie = 0
         self._next_send: dict[int, float] = {}
         self._rates_hz = dict(_DEFAULT_RATES_HZ)
+        self._rates_hz[mav.MAVLINK_MSG_ID_HEARTBEAT] = heartbeat_hz
+        self._boot_rates_hz = dict(self._rates_hz)  # what an interval of 0 ("the default") goes back to
         self.errors = 0  # handler exceptions (bad input that got past the parser)
         self.bad_packets = 0
         self.received = 0
@@ -500,7 +505,7 @@ class MockAutopilot:
             if mid not in _DEFAULT_RATES_HZ:
                 return CommandResult.UNSUPPORTED
             if interval_us == 0:
-                self._rates_hz[mid] = _DEFAULT_RATES_HZ[mid]
+                self._rates_hz[mid] = self._boot_rates_hz[mid]
             elif interval_us < 0:
                 self._rates_hz[mid] = 0.0
             else:

@@ -115,6 +115,14 @@ class _SecondClient:
             ready, _, _ = select.select([self.sock], [], [], 0)
         return out
 
+    def recv_for(self, duration_s: float) -> list[Any]:
+        """Everything received within duration_s (PX4's heartbeat comes once a second)."""
+        out: list[Any] = []
+        t_end = time.monotonic() + duration_s
+        while (left := t_end - time.monotonic()) > 0:
+            out += self.recv(left)
+        return out
+
     def close(self) -> None:
         self.sock.close()
 
@@ -286,8 +294,11 @@ def test_mode_change_from_a_second_client_ends_offboard_and_the_link_stops_comma
                 await link.start_offboard()
                 await stream_velocity(link, (0.0, 0.0, 0.0), 0.5)
                 link.drain_events()
-                # the ground station sees what PX4 shows it: mode, armed, battery, position
-                seen = _latest_by_type(gcs.recv(0.1) + [m for _ in range(15) for m in gcs.recv(0.1)])
+                # the ground station sees what PX4 shows it over a heartbeat's second (the tick streaming on)
+                msgs, _ = await asyncio.gather(
+                    asyncio.to_thread(gcs.recv_for, 1.2), stream_velocity(link, (0.0, 0.0, 0.0), 1.2)
+                )
+                seen = _latest_by_type(msgs)
                 hb = seen["HEARTBEAT"]
                 assert hb.custom_mode == 6 << 16 and hb.base_mode & mav.MAV_MODE_FLAG_SAFETY_ARMED
                 # in percent; the 2 Hz message may be up to 0.5 s older than the state, and the battery drains
@@ -317,7 +328,7 @@ def test_mode_change_from_a_second_client_ends_offboard_and_the_link_stops_comma
                 st = mock.state()
                 assert st["counters"]["setpoints"] - n0 <= 2  # at most what was in flight
                 assert st["mode"] == "POSCTL"  # and the link did not fight back into OFFBOARD
-                hb = _latest_by_type([m for _ in range(5) for m in gcs.recv(0.1)])["HEARTBEAT"]
+                hb = _latest_by_type(gcs.recv_for(1.2))["HEARTBEAT"]
                 assert hb.custom_mode == 3 << 16  # and the ground station sees the mode it set
             finally:
                 gcs.close()
@@ -541,6 +552,63 @@ def test_takeoff_altitude_is_read_and_set_through_px4_parameters() -> None:
     run(body)
 
 
+def test_an_offboard_start_outlasts_px4s_one_hertz_heartbeat_without_tripping_the_watchdog() -> None:
+    """PX4 shows OFFBOARD in its next 1 Hz heartbeat, up to a second after the ACK. The link used to wait for it
+    sending nothing itself, so its 0.3 s watchdog tripped in the middle of the start, which still reported success:
+    the vehicle then fell to PX4's offboard-loss failsafe while the service went on as if in control."""
+
+    async def body() -> None:
+        with start_mock("--no-camera", "--geofence", "none") as mock:  # the mock's default: PX4's 1 Hz heartbeat
+            link = await flying_link(mock, setpoint_stale_s=0.3)
+            try:
+                for _ in range(3):
+                    await link.start_offboard()
+                    events = [e.kind for e in link.drain_events()]
+                    assert LinkEventKind.WATCHDOG_TRIPPED not in events and events[-1] is LinkEventKind.OFFBOARD_STARTED
+                    assert link.commanding and link.watchdog_trips == 0
+                    await stream_velocity(link, (0.3, 0.0, 0.0), 1.5)  # past COM_OF_LOSS_T: still flying it
+                    assert mock.state()["mode"] == "OFFBOARD" and link.commanding
+                    await link.hold()
+                    await link.wait_until(lambda s: s.mode is VehicleMode.HOLD, 3.0, "hold")
+                    link.drain_events()
+            finally:
+                await link.close()
+
+    run(body)
+
+
+def test_a_start_the_vehicle_never_shows_ends_within_offboard_confirm_s() -> None:
+    """GIVEN an autopilot that ACKs the switch but whose heartbeat stops (so OFFBOARD is never shown) WHEN the link
+    starts offboard and the tick streams on THEN the start returns at the ACK, and offboard_confirm_s later the link
+    stops commanding and reports why: it never flies on a mode it could not see."""
+
+    async def body() -> None:
+        with start_mock("--no-camera", "--geofence", "none") as mock:
+            link = await flying_link(mock, offboard_confirm_s=1.0)
+            gcs = _SecondClient(mock.mavlink_port)
+            try:
+                gcs.mav.heartbeat_send(mav.MAV_TYPE_GCS, mav.MAV_AUTOPILOT_INVALID, 0, 0, 0)
+                gcs.mav.command_long_send(1, 1, mav.MAV_CMD_SET_MESSAGE_INTERVAL, 0, 0, -1, 0, 0, 0, 0, 0)  # no HB
+                assert _ack(gcs, mav.MAV_CMD_SET_MESSAGE_INTERVAL) == mav.MAV_RESULT_ACCEPTED
+                link.drain_events()
+                await link.start_offboard()
+                t_start = time.monotonic()
+                assert link.commanding and mock.state()["mode"] == "OFFBOARD"
+                ended: list[Any] = []
+                while time.monotonic() - t_start < 2.0 and not ended:
+                    await link.set_velocity_ned((0.0, 0.0, 0.0))
+                    ended = [e for e in link.drain_events() if e.kind is LinkEventKind.OFFBOARD_ENDED]
+                    await asyncio.sleep(1.0 / RATE_HZ)
+                assert ended and "did not show OFFBOARD within 1.0 s" in ended[0].detail
+                assert 0.9 <= time.monotonic() - t_start <= 1.5
+                assert not link.commanding and not await link.set_velocity_ned((0.0, 0.0, 0.0))
+            finally:
+                gcs.close()
+                await link.close()
+
+    run(body)
+
+
 def test_a_tripped_watchdog_brakes_instead_of_leaving_the_last_velocity_to_be_flown_on() -> None:
     """Found by the soak: a caller stalled (machine load) while commanding 1 m/s towards a wall; PX4 flies the last
     setpoint until COM_OF_LOSS_T runs out, so the vehicle flew on for the watchdog's 0.3 s plus that second and left
@@ -618,10 +686,11 @@ def test_a_mode_change_that_crosses_our_offboard_command_is_given_back() -> None
     """The pilot's mode change and our OFFBOARD command in flight at once (0.5 s each way on the link): theirs reaches
     the vehicle first, ours lands after it and takes the vehicle from them, and the link learns of their mode only
     while its start is waiting for the ACK. The start is abandoned and the vehicle put in Hold at once, not flown
-    on in OFFBOARD."""
+    on in OFFBOARD. The pilot's mode lasts 0.2 s on the vehicle: at PX4's 1 Hz heartbeat it may never be shown to
+    anyone (the link then cannot know, and the pilot sees OFFBOARD); the mock's heartbeat at 10 Hz shows it."""
 
     async def body() -> None:
-        with start_mock("--no-camera") as mock:
+        with start_mock("--no-camera", "--heartbeat-hz", "10") as mock:
             link = await flying_link(mock, prestream_s=1.0)
             gcs = _SecondClient(mock.mavlink_port)
             modes: list[str] = []

@@ -125,6 +125,7 @@ def test_malformed_packet_storm_then_it_still_answers_and_flies() -> None:
         (["--speed", "0"], "--speed"),
         (["--packet-loss", "2"], "--packet-loss"),
         (["--link-jitter-s", "nan"], "--link-jitter-s"),
+        (["--heartbeat-hz", "0"], "--heartbeat-hz"),
         (["--geofence=1,2,3"], "geofence"),
         (["--target-csv", "/nonexistent/t.csv"], "cannot read"),
         (["--scenario", "zigzag"], "scenario"),

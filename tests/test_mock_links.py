@@ -70,14 +70,15 @@ class Listener:
 
 def assert_each_message_once(msgs: list[Any], sent_delta: dict[str, int]) -> None:
     """No duplicates: every (type, timestamp) of the timestamped streams arrives once, and heartbeats arrive at the
-    documented 5 Hz, as many as the mock sent in the window (loopback loses nothing)."""
+    documented 1 Hz (PX4's), as many as the mock sent in the window (loopback loses nothing): a heartbeat sent twice
+    would show 6 in 3 s."""
     for kind in ("ATTITUDE", "LOCAL_POSITION_NED"):
         stamps = collections.Counter(m.time_boot_ms for m in msgs if m.get_type() == kind)
         assert stamps, kind
         assert max(stamps.values()) == 1, (kind, [k for k, n in stamps.items() if n > 1][:5])
     n_hb = sum(m.get_type() == "HEARTBEAT" for m in msgs)
-    assert 4.0 * WINDOW_S <= n_hb <= 6.0 * WINDOW_S, n_hb
-    assert abs(n_hb - sent_delta["HEARTBEAT"]) <= 2, (n_hb, sent_delta["HEARTBEAT"])
+    assert WINDOW_S - 1 <= n_hb <= WINDOW_S + 1, n_hb
+    assert abs(n_hb - sent_delta["HEARTBEAT"]) <= 1, (n_hb, sent_delta["HEARTBEAT"])
 
 
 def sent_counts(mock: Any) -> dict[str, int]:

@@ -11,7 +11,8 @@ What it does, and why it is built this way (../shared/reference/mavsdk-v4.md):
 - The hot setpoint call goes through a dedicated one-thread executor, never the default one.
 - Offboard: setpoints are streamed briefly before `start` (PX4's offboardCheck.cpp needs only one younger than
   COM_OF_LOSS_T; a short stream survives a lost datagram and older firmware); the vehicle's flight mode (not
-  `is_active()`, which only means "MAVSDK is streaming") decides whether we are in control. When the vehicle leaves
+  `is_active()`, which only means "MAVSDK is streaming") decides whether we are in control: the caller commands from
+  the switch's ACK, and PX4's 1 Hz heartbeat must show OFFBOARD within `offboard_confirm_s`. When the vehicle leaves
   OFFBOARD (the pilot took over, a failsafe) the link stops commanding, reports an event and never re-enters
   OFFBOARD by itself. A mode chosen by someone else during a start abandons it; if that choice crossed our OFFBOARD
   command in flight, so that ours landed after theirs, the link puts the vehicle in Hold at once.
@@ -265,6 +266,8 @@ class MavsdkLink:
         self._yaw_deg = 0.0
         self._ob_state = OffboardState.IDLE
         self._seen_offboard = False
+        self._start_mode = VehicleMode.UNKNOWN
+        self._confirm_by_s = math.inf
         self._start_overruled = ""  # the mode the vehicle was switched to during an offboard start
         self._t_setpoint = -math.inf
         self._events: deque[LinkEvent] = deque(maxlen=256)
@@ -423,8 +426,10 @@ class MavsdkLink:
                     ended = f"{mode.value} during the offboard start"
                 if self._ob_state is OffboardState.COMMANDING:
                     if mode is VehicleMode.OFFBOARD:
+                        if not self._seen_offboard:  # the start confirmed: no more re-sending by MAVSDK
+                            self._retire_offboard_locked()
                         self._seen_offboard = True
-                    elif self._seen_offboard:
+                    elif self._seen_offboard or mode is not self._start_mode:
                         # the pilot or a failsafe took over: stop, and leave the plugin's teardown to the watchdog
                         # thread (destroying a plugin from inside a MAVSDK callback could deadlock)
                         self._ob_state = OffboardState.ENDED
@@ -713,7 +718,9 @@ class MavsdkLink:
         return bool(result == OffboardResult.SUCCESS)
 
     async def start_offboard(self, v0_ned_m_s: tuple[float, float, float] = (0.0, 0.0, 0.0)) -> None:
-        """Stream v0 for prestream_s, switch to OFFBOARD and wait until the vehicle shows it.
+        """Stream v0 for prestream_s and switch to OFFBOARD; on the autopilot's ACK the caller commands. The vehicle
+        must show OFFBOARD (its heartbeat, 1 Hz on PX4) within offboard_confirm_s, else the link stops commanding
+        and reports OFFBOARD_ENDED; until it does, MAVSDK's plugin still carries (and re-sends) the setpoints.
 
         Always an explicit call: after the pilot or a failsafe ended OFFBOARD, or the watchdog tripped, only
         calling this again resumes control. If the vehicle changes mode during the pre-stream (the pilot took it,
@@ -757,17 +764,16 @@ class MavsdkLink:
             self._stop_commanding(OffboardState.IDLE)
             raise LinkError(f"offboard start refused by the autopilot: {OffboardResult(result).name}")
         with self._lock:
+            # PX4 ACKs the switch once made (commander), but shows the new mode only in its next HEARTBEAT, sent at
+            # a constant 1 Hz (mavlink_main.cpp): up to a second later. The caller's tick takes over now; the
+            # heartbeat confirms it (the mode callback), or the watchdog thread ends the start at _confirm_by_s.
             self._ob_state = OffboardState.COMMANDING
+            self._start_mode = self._mode  # what a heartbeat sent before the switch still shows
             self._seen_offboard = self._mode is VehicleMode.OFFBOARD
-        try:
-            await self.wait_until(lambda s: s.mode is VehicleMode.OFFBOARD, p.offboard_confirm_s, "offboard start")
-        except LinkError:
-            self._stop_commanding(OffboardState.IDLE)
-            raise
-        with self._lock:
-            self._seen_offboard = True
-            # from here on only the tick sends setpoints (see the module docstring): no more re-sending by MAVSDK
-            self._retire_offboard_locked()
+            self._confirm_by_s = time.monotonic() + p.offboard_confirm_s
+            self._t_setpoint = time.monotonic()  # the start's own stream counts: the tick's first is due now
+            if self._seen_offboard:
+                self._retire_offboard_locked()  # only the tick sends from here on (the module docstring)
         self._event(LinkEventKind.OFFBOARD_STARTED)
 
     async def _give_back(self, overruled: str, accepted: bool) -> None:
@@ -823,8 +829,18 @@ class MavsdkLink:
         stale_s = self.params.setpoint_stale_s
         while not self._watchdog_stop.wait(0.02):
             tripped = False
+            unconfirmed = False
             brake: Any = None
             with self._lock:
+                if (
+                    self._ob_state is OffboardState.COMMANDING
+                    and not self._seen_offboard
+                    and time.monotonic() > self._confirm_by_s
+                ):
+                    # the vehicle never showed OFFBOARD after the start: stop, as when it leaves OFFBOARD
+                    self._ob_state = OffboardState.ENDED
+                    self._retire_offboard_locked()
+                    unconfirmed = True
                 if (
                     self._ob_state is OffboardState.COMMANDING
                     and time.monotonic() - self._t_setpoint > stale_s
@@ -836,20 +852,32 @@ class MavsdkLink:
                     self.watchdog_trips += 1
                     tripped = True
                 doomed, self._offboard_to_destroy = self._offboard_to_destroy, []
+            brake_failed = ""
             if brake is not None:
                 # PX4 flies the last setpoint until COM_OF_LOSS_T runs out: make it zero velocity, so that a stalled
                 # caller's last command (towards a wall, say) is not flown on blind for another second
                 zero = VelocityNedYaw(0.0, 0.0, 0.0, yaw_deg)
-                with self._ob_lock, contextlib.suppress(Exception):
-                    if isinstance(brake, Offboard):
-                        brake.set_velocity_ned(zero)
-                    else:
-                        brake.send_message(self._setpoint_message(zero))
+                with self._ob_lock:
+                    try:
+                        if isinstance(brake, Offboard):
+                            brake.set_velocity_ned(zero)
+                        else:
+                            brake.send_message(self._setpoint_message(zero))
+                    except Exception as exc:  # said in the event: PX4's COM_OF_LOSS_T failsafe is then all there is
+                        brake_failed = f"; the zero-velocity brake failed: {exc or type(exc).__name__}"
             for ob in doomed:
                 with self._ob_lock:
                     ob.destroy()  # stops MAVSDK's 20 Hz re-sending, without a mode change
+            if unconfirmed:
+                self._event(
+                    LinkEventKind.OFFBOARD_ENDED,
+                    f"the vehicle did not show OFFBOARD within {self.params.offboard_confirm_s:.1f} s of the start",
+                )
             if tripped:
-                self._event(LinkEventKind.WATCHDOG_TRIPPED, f"no setpoint for {stale_s:.2f} s: stopped refreshing")
+                why = f"no setpoint for {stale_s:.2f} s: stopped refreshing{brake_failed}"
+                if brake_failed:
+                    _log.warning("watchdog: %s", why)
+                self._event(LinkEventKind.WATCHDOG_TRIPPED, why)
 
     # --- shutdown ----------------------------------------------------------------------------------------------
     async def close(self) -> None:

@@ -40,7 +40,14 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 
 from companion.adapters.camera_info import read_camera_info
-from companion.adapters.frames import CameraSourceParams, FrameSource, FrameSourceError, SourceStats, open_source
+from companion.adapters.frames import (
+    CameraSourceParams,
+    Frame,
+    FrameSource,
+    FrameSourceError,
+    SourceStats,
+    open_source,
+)
 from companion.adapters.mavsdk_link import LandedState, LinkError, LinkEventKind, LinkParams, LinkStatus, MavsdkLink
 from companion.adapters.mqtt_bridge import MqttBridge, StatusSnapshot
 from companion.adapters.sdnotify import NotifyEnv, SdNotifier, TickRateGate
@@ -127,11 +134,13 @@ class Perception:
 
     A source that ends (end of file, camera unplugged) or fails to open is reported (`notices`, drained by the
     tick) and opened again after a back-off that doubles up to BACKOFF_MAX_S, so the thread never spins; the
-    back-off starts over once a source has delivered for longer than BACKOFF_MAX_S (a flapping one keeps it).
+    back-off starts over once a source has delivered for longer than BACKOFF_MAX_S (a flapping one keeps it). A
+    frame whose processing raises is counted (`frame_errors`), reported and passed on without a detection.
     """
 
     BACKOFF_MIN_S = 0.5
     BACKOFF_MAX_S = 8.0
+    REPORT_EVERY = 100  # a frame that cannot be processed is reported the first time and every this many
 
     def __init__(
         self,
@@ -148,6 +157,7 @@ class Perception:
         self.results: collections.deque[FrameResult] = collections.deque(maxlen=256)
         self.notices: collections.deque[str] = collections.deque(maxlen=64)  # thread-safe appends, for events
         self.reopens = 0
+        self.frame_errors = 0
         self.recorder: Recorder | None = None
         self._stop = threading.Event()
         self._thread = threading.Thread(target=self._run, name="svt-perception", daemon=True)
@@ -203,20 +213,32 @@ class Perception:
                     self._stop.wait(backoff)
                     backoff = min(self.BACKOFF_MAX_S, 2.0 * backoff)
                 continue
-            st_c = self.link.pose_at(frame.t_capture_s)
-            if st_c is None:
-                t_done = time.monotonic()
-                self.results.append(FrameResult(FrameInput(frame.t_capture_s, None, None), t_done))
-                if self.recorder is not None:
-                    self.recorder.on_frame(frame.t_capture_s, frame.image, None, None, t_done_s=t_done)
-                continue
-            pose = Pose.from_euler(st_c.p_ned_m, st_c.roll_rad, st_c.pitch_rad, st_c.yaw_rad)
-            roi = self._roi(frame.t_capture_s, pose)
-            det = self.observer.detect(frame.image, roi)
+            try:
+                self._process(frame)
+            except Exception as e:  # one bad frame (or a detector fault) must not end perception for the flight
+                self.frame_errors += 1
+                if self.frame_errors == 1 or self.frame_errors % self.REPORT_EVERY == 0:
+                    why = f"a frame could not be processed ({type(e).__name__}: {e}); {self.frame_errors} so far"
+                    log.warning("%s", why)
+                    self.notices.append(why)
+                # the tick sees a frame without a detection, not a stalled camera: the notice names the fault
+                self.results.append(FrameResult(FrameInput(frame.t_capture_s, None, None), time.monotonic()))
+
+    def _process(self, frame: Frame) -> None:
+        st_c = self.link.pose_at(frame.t_capture_s)
+        if st_c is None:
             t_done = time.monotonic()
-            self.results.append(FrameResult(FrameInput(frame.t_capture_s, pose, det), t_done))
+            self.results.append(FrameResult(FrameInput(frame.t_capture_s, None, None), t_done))
             if self.recorder is not None:
-                self.recorder.on_frame(frame.t_capture_s, frame.image, det, roi, pose, t_done_s=t_done)
+                self.recorder.on_frame(frame.t_capture_s, frame.image, None, None, t_done_s=t_done)
+            return
+        pose = Pose.from_euler(st_c.p_ned_m, st_c.roll_rad, st_c.pitch_rad, st_c.yaw_rad)
+        roi = self._roi(frame.t_capture_s, pose)
+        det = self.observer.detect(frame.image, roi)
+        t_done = time.monotonic()
+        self.results.append(FrameResult(FrameInput(frame.t_capture_s, pose, det), t_done))
+        if self.recorder is not None:
+            self.recorder.on_frame(frame.t_capture_s, frame.image, det, roi, pose, t_done_s=t_done)
 
 
 class LogThread:
@@ -652,6 +674,12 @@ class Service:
             # auto_takeoff could arm (the supervisor's "no new flight" is this process's memory only).
             with contextlib.suppress(LinkError):
                 st = await link.wait_until(lambda s: s.battery_fraction is not None, BATTERY_WAIT_S, "battery")
+            if st.battery_fraction is None:  # said, not silently passed: the check cannot gate this flight
+                self._event(
+                    EventKind.WARNING,
+                    f"battery charge not reported within {BATTERY_WAIT_S:.0f} s: the low-battery check cannot "
+                    "stop a takeoff until it is",
+                )
             self._check_battery(st.battery_fraction)
         params, read_error = await self._read_params()
         # the envelope in the air too (a `start` after a restart flies offboard); the check only before the first

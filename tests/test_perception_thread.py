@@ -89,3 +89,44 @@ def test_a_camera_that_cannot_be_opened_is_retried_with_back_off() -> None:
     assert 3 <= len(opener.opens) <= 4, opener.opens
     assert p.notices and all("/dev/video9" in n for n in p.notices)
     assert p.stats().ended and not p.results
+
+
+@dataclass
+class _Attitude:
+    p_ned_m: np.ndarray = field(default_factory=lambda: np.zeros(3))
+    roll_rad: float = 0.0
+    pitch_rad: float = 0.0
+    yaw_rad: float = 0.0
+
+
+class PoseLink:
+    def pose_at(self, t_s: float) -> _Attitude:
+        return _Attitude()
+
+
+class FaultyObserver:
+    """Raises on the second frame only, as a detector bug on one odd image would."""
+
+    def __init__(self) -> None:
+        self.calls = 0
+
+    def detect(self, image: np.ndarray, roi: object = None) -> None:
+        self.calls += 1
+        if self.calls == 2:
+            raise ValueError("corner refinement got an empty patch")
+        return None
+
+
+def test_a_frame_that_raises_is_reported_and_perception_goes_on() -> None:
+    """GIVEN a detector that raises on the second of 5 frames WHEN the thread runs THEN it does not die: every
+    frame reaches the tick's queue (the bad one without a detection), the fault is counted and named in a notice."""
+    obs = FaultyObserver()
+    p = Perception(Opener(EndingSource(frames=5)), obs, PoseLink(), lambda t, pose: None)  # type: ignore[arg-type]
+    p.start()
+    time.sleep(0.4)  # the 5 frames, before the first reopen at 0.5 s
+    alive = p._thread.is_alive()
+    p.stop()
+    assert alive and obs.calls == 5
+    assert p.frame_errors == 1 and len(p.results) == 5
+    assert [r.frame.pose is None for r in p.results] == [False, True, False, False, False]
+    assert any("could not be processed" in n and "empty patch" in n for n in p.notices)

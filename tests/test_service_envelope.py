@@ -6,6 +6,7 @@ client: tests/test_vehicle_checks.py."""
 from __future__ import annotations
 
 import asyncio
+import dataclasses
 import math
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -126,3 +127,26 @@ def test_a_lowered_envelope_is_flown_on_the_ground_and_after_a_restart_in_the_ai
     }
     # and it goes on as before: on the ground ready and (auto_takeoff) arming; in the air, hands off
     assert svc.supervisor.state is (State.HOLDING if in_air else State.ARMING)
+
+
+@dataclass
+class NoBatteryLink(ScriptedLink):
+    """An autopilot on the ground that never reports its charge."""
+
+    def status(self) -> LinkStatus:
+        return dataclasses.replace(super().status(), battery_fraction=None)
+
+    async def wait_until(self, pred: Any, timeout_s: float, what: str) -> LinkStatus:
+        st = self.status()
+        if not pred(st):
+            raise LinkError(f"{what}: not reached within {timeout_s:.1f} s")
+        return st
+
+
+def test_a_charge_never_reported_on_the_ground_is_said_not_passed_over_in_silence() -> None:
+    # GIVEN a vehicle on the ground whose battery never reports, WHEN the service gets ready
+    svc, events = become_ready(NoBatteryLink(GOOD), "supervisor.low_battery_fraction=0.3")
+    # THEN a warning says the low-battery check cannot gate the takeoff, and the rest goes on as usual
+    (ev,) = [e for e in events if "battery charge not reported" in e.message]
+    assert ev.kind is EventKind.WARNING and "cannot stop a takeoff" in ev.message
+    assert svc.supervisor.state is not State.PREFLIGHT_FAILED

@@ -12,12 +12,16 @@ ROOT = Path(__file__).resolve().parents[1]
 
 
 def imports(path: Path) -> set[str]:
+    """Every module the file imports, relative imports resolved to absolute names (`from ..adapters import x` in
+    companion/core/a.py is companion.adapters)."""
     out: set[str] = set()
+    package = path.relative_to(ROOT).with_suffix("").parts[:-1]
     for node in ast.walk(ast.parse(path.read_text(), str(path))):
         if isinstance(node, ast.Import):
             out.update(a.name for a in node.names)
-        elif isinstance(node, ast.ImportFrom) and node.module and node.level == 0:
-            out.add(node.module)
+        elif isinstance(node, ast.ImportFrom):
+            base = package[: len(package) - node.level + 1] if node.level else ()
+            out.add(".".join([*base, *([node.module] if node.module else [])]))
     return out
 
 
@@ -25,7 +29,16 @@ def files(folder: str) -> list[Path]:
     return sorted((ROOT / folder).rglob("*.py"))
 
 
-IO_MODULES = ("asyncio", "socket", "mavsdk", "aiomqtt", "pymavlink", "threading", "subprocess", "paho")
+# time too: the core is handed the time (monotonic, by its caller), it never reads a clock
+IO_MODULES = (
+    "asyncio", "socket", "mavsdk", "aiomqtt", "pymavlink", "threading", "subprocess", "paho", "os", "io", "pathlib",
+    "time", "logging", "select", "multiprocessing", "concurrent", "shutil", "tempfile", "sys", "signal", "urllib",
+)  # fmt: skip
+
+
+def test_relative_imports_are_resolved() -> None:
+    got = imports(ROOT / "companion" / "core" / "svt_plus.py")
+    assert "companion.core.tracker" in got and "companion.core" not in got
 
 
 @pytest.mark.parametrize("path", files("companion/core"), ids=lambda p: p.name)

@@ -4,15 +4,18 @@ disengaged tick flies nothing."""
 from __future__ import annotations
 
 import dataclasses
+import itertools
 import math
 
 import numpy as np
+import pytest
 from scene import CAM, MARKER, looking_north
 
 from companion.core.events import EventKind
-from companion.core.params import Geofence, SafetyParams, ShaperParams, TrackerParams
+from companion.core.params import Geofence, SafetyParams, ShaperParams, TrackerKind, TrackerParams
 from companion.core.pipeline import FrameInput, Pipeline, PipelineParams
 from companion.core.reach import ReachBox, min_time_to_reach_s
+from companion.core.safety import SafetyReason
 from companion.core.tracker import plan_for_box
 from companion.core.types import Detection, Mode, PursuerState
 
@@ -217,3 +220,47 @@ def test_held_to_the_curve_the_shaper_still_brakes_at_its_own_rate() -> None:
     free = ticks_to_stop(Geofence(-50.0, 50.0, -50.0, 50.0, 0.3, 2.7))
     assert free < 50
     assert near <= free
+
+
+def _svt_plus_tracking_aside(t_end: float = 1.0) -> Pipeline:
+    """SVT+ that has tracked, for t_end s, a target 2 m ahead and 0.5 m to the right: it asks to fly on and to turn."""
+    pl = Pipeline(PipelineParams(tracker=TrackerParams(kind=TrackerKind.SVT_PLUS)), CAM)
+    target = np.array([2.0, 0.5, -1.5])
+    for k in range(int(t_end / 0.01)):
+        t = k * 0.01
+        pl.frame(FrameInput(t, looking_north(P_PURSUER), detection_of(target)))
+        if k % 2 == 0:
+            pl.tick(t, pursuer(t), engaged=True)
+    return pl
+
+
+def test_stale_telemetry_while_tracking_brings_the_setpoint_to_rest_and_does_not_turn() -> None:
+    """GIVEN SVT+ tracking a target ahead and to the side (flying towards it, turning towards it) WHEN the pursuer's
+    telemetry stops being fresh (its last sample ages past stale_pursuer_s) while frames still come THEN the safety
+    filter holds: the setpoint falls to zero through the shaper without ever growing, and the heading goes back to
+    the engaged one instead of the tracker's."""
+    pl = _svt_plus_tracking_aside()
+    t = 1.0
+    moving = pl.tick(t, pursuer(t), engaged=True)
+    assert np.linalg.norm(moving.setpoint_ned_m_s) > 0.2 and moving.yaw_rad > math.radians(5)
+    frozen = pursuer(t)  # the last sample: it only ages from here
+    speeds = []
+    for k in range(1, 60):
+        tk = t + 0.02 * k
+        pl.frame(FrameInput(tk, looking_north(P_PURSUER), detection_of(np.array([2.0, 0.5, -1.5]))))
+        out = pl.tick(tk, frozen, engaged=True)
+        if tk - t > 0.2 + 1e-9:
+            assert SafetyReason.STALE_PURSUER_STATE in out.safety_reasons
+            assert out.yaw_rad == pytest.approx(pl.tracker.yaw_rad)  # the engaged heading
+            speeds.append(float(np.linalg.norm(out.setpoint_ned_m_s)))
+    assert all(b <= a + 1e-9 for a, b in itertools.pairwise(speeds))  # never grows while held
+    assert speeds[-1] < 1e-6 and speeds[0] > 0.05  # brought to rest by the shaper, not cut off
+
+
+def test_an_engaged_tick_without_pursuer_state_commands_nothing() -> None:
+    """GIVEN a pipeline flying towards a target WHEN a tick comes with no pursuer state at all (no telemetry yet or
+    any more) THEN its setpoint is zero, not the last one flown."""
+    pl = _svt_plus_tracking_aside()
+    assert np.linalg.norm(pl.tick(1.0, pursuer(1.0), engaged=True).setpoint_ned_m_s) > 0.2
+    out = pl.tick(1.02, None, engaged=True)
+    assert np.array_equal(out.setpoint_ned_m_s, np.zeros(3))

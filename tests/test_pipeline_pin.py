@@ -11,22 +11,20 @@ from __future__ import annotations
 import asyncio
 import itertools
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
 
 import numpy as np
 import pytest
+from fake_adapters import tracking_service
 
-from companion.adapters.mavsdk_link import LandedState, LinkStatus, OffboardState, VehicleMode
 from companion.config import CompanionConfig, load_config
 from companion.core.events import Event, EventKind
 from companion.core.geometry import Pose
 from companion.core.pipeline import FrameInput, Pipeline
 from companion.core.types import Mode, PursuerState, SwitchReason, TickRecord
 from companion.flightlog import read_flight_log, write_flight_log
-from companion.service import FrameResult, Service, pipeline_params
-from companion.supervisor import Action, State, Trigger
+from companion.service import FrameResult, pipeline_params
 from svt_sim.lockstep import LockstepStepper
 from svt_world.camera import CameraSimParams, GeometricCamera
 
@@ -81,60 +79,9 @@ def make_script(duration_s: float = 14.0) -> Script:
     return Script(frames, [k * TICK_S for k in range(int(duration_s / TICK_S))])
 
 
-# --- the service with fake adapters ---------------------------------------------------------------------------------
-@dataclass
-class FakeLink:
-    pose: PursuerState | None = None
-    sent: list[np.ndarray] = field(default_factory=list)
-    commanding: bool = True
-
-    def latest_pose(self) -> PursuerState | None:
-        return self.pose
-
-    async def set_velocity_ned(self, v: np.ndarray, yaw_rad: float | None = None) -> bool:
-        self.sent.append(np.array(v, dtype=float))
-        return True
-
-    async def start_offboard(self, v0: tuple[float, float, float] = (0.0, 0.0, 0.0)) -> None:
-        return None
-
-    def drain_events(self) -> list[Any]:
-        return []
-
-    def status(self) -> LinkStatus:
-        return LinkStatus(
-            0.0, True, True, VehicleMode.OFFBOARD, LandedState.IN_AIR, True, True, OffboardState.COMMANDING, 0.0
-        )
-
-
-@dataclass
-class FakeBridge:
-    events: list[Event] = field(default_factory=list)
-
-    def post_event(self, ev: Event) -> bool:
-        self.events.append(ev)
-        return True
-
-
-@dataclass
-class FakeLog:
-    rows: list[TickRecord] = field(default_factory=list)
-
-    def put(self, rec: TickRecord) -> None:
-        self.rows.append(rec)
-
-
+# --- the service with fake adapters (fake_adapters.py) ---------------------------------------------------------------
 def fly_service(cfg: CompanionConfig, script: Script) -> tuple[list[np.ndarray], list[TickRecord], list[Event]]:
-    svc = Service(cfg, environ={})
-    link, bridge, flog = FakeLink(), FakeBridge(), FakeLog()
-    svc.link = link  # type: ignore[assignment]
-    svc.bridge = bridge  # type: ignore[assignment]
-    svc.flight_log = flog  # type: ignore[assignment]
-    svc.supervisor.handle(0.0, Trigger.AUTOPILOT_CONNECTED_IN_AIR)
-    assert svc.supervisor.state is State.HOLDING
-    link.pose = pursuer_at(0.0)
-    asyncio.run(svc._do(Action.START_OFFBOARD))
-    assert svc.supervisor.state is State.TRACKING
+    svc, link, bridge, flog = tracking_service(cfg, pursuer_at(0.0))
     pending = list(script.frames)
 
     async def run() -> None:

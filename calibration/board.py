@@ -18,6 +18,8 @@ import cv2
 import numpy as np
 from numpy.typing import NDArray
 
+from companion.core.aruco import aruco_dictionary
+
 __all__ = [
     "PAGE_SIZES_MM",
     "BoardSpec",
@@ -36,14 +38,6 @@ PAGE_SIZES_MM: dict[str, tuple[float, float]] = {
     "A3": (297.0, 420.0),
     "letter": (215.9, 279.4),
 }
-
-
-def aruco_dictionary(name: str) -> cv2.aruco.Dictionary:
-    """A predefined ArUco dictionary by its OpenCV name (DICT_5X5_100, ...); ValueError if there is none."""
-    value = getattr(cv2.aruco, name, None) if name.startswith("DICT_") else None
-    if not isinstance(value, int):
-        raise ValueError(f"unknown ArUco dictionary {name!r} (e.g. DICT_4X4_50, DICT_5X5_100, DICT_6X6_250)")
-    return cv2.aruco.getPredefinedDictionary(value)
 
 
 def _dictionary_size(name: str) -> int:

@@ -30,6 +30,7 @@ import math
 import os
 import signal
 import sys
+import tempfile
 import threading
 import time
 from collections.abc import Callable
@@ -39,6 +40,7 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
+from companion.adapters.aio import check_cancelled
 from companion.adapters.camera_info import read_camera_info
 from companion.adapters.frames import (
     CameraSourceParams,
@@ -52,7 +54,7 @@ from companion.adapters.mavsdk_link import LandedState, LinkError, LinkEventKind
 from companion.adapters.mqtt_bridge import MqttBridge, StatusSnapshot
 from companion.adapters.sdnotify import NotifyEnv, SdNotifier, TickRateGate
 from companion.commands import Command, CommandDesk, CommandError, CommandHandler, CommandKind, apply_set
-from companion.config import CompanionConfig, MqttConfig, read_password, tls_context
+from companion.config import CompanionConfig, ConfigError, MqttConfig, read_password, tls_context
 from companion.core.envelope import envelope_read
 from companion.core.events import Event, EventKind
 from companion.core.geometry import CameraModel, Pose, rot_y
@@ -400,6 +402,7 @@ class Service:
 
     async def _action_loop(self) -> None:
         while True:
+            check_cancelled()  # a shutdown's cancel that a wait_for swallowed (Python 3.11) would hang the stop
             try:
                 action = await asyncio.wait_for(self._actions.get(), 0.5)
             except TimeoutError:
@@ -550,6 +553,7 @@ class Service:
         t_next = time.monotonic()
         t_prev = None
         while True:
+            check_cancelled()  # as in _action_loop: the tick's wait_for on the setpoint can swallow the stop's cancel
             t_next += period
             delay = t_next - time.monotonic()
             if delay > 0:
@@ -583,7 +587,7 @@ class Service:
             await self.link.connect()
         except LinkError as e:
             log.error("autopilot: %s", e)
-            print(f"svt-companion: error: {e}", flush=True)
+            print(f"svt-companion: error: {e}", file=sys.stderr, flush=True)
             await self.link.close()
             return EXIT_FAILED
         name = time.strftime("flight-%Y%m%d-%H%M%S.csv")
@@ -711,7 +715,7 @@ class Service:
             )
         except RecorderError as e:
             log.error("%s", e)
-            print(f"svt-companion: error: {e}", flush=True)
+            print(f"svt-companion: error: {e}", file=sys.stderr, flush=True)
             return False
         if self.recorder.port is not None:
             log.info("Foxglove live view on ws://%s:%d", cfg.foxglove.host, self.recorder.port)
@@ -761,9 +765,24 @@ class _Exit(Exception):
     pass
 
 
+def check_log_dir(cfg: CompanionConfig) -> None:
+    """ConfigError unless the flight log's folder can be made and written: found before anything connects, not
+    after the takeoff."""
+    if not (cfg.log.flight_log or cfg.log.mcap):
+        return
+    d = cfg.log.dir
+    try:
+        d.mkdir(parents=True, exist_ok=True)
+        with tempfile.TemporaryFile(dir=d):
+            pass
+    except OSError as e:
+        raise ConfigError([f"config: log.dir: cannot write flight logs in {d}: {e.strerror or e}"]) from None
+
+
 def run_service(cfg: CompanionConfig) -> int:
     logging.basicConfig(
         level=getattr(logging, cfg.log.level.name, logging.INFO),
         format="%(asctime)s %(levelname)s %(name)s: %(message)s",
     )
+    check_log_dir(cfg)
     return asyncio.run(Service(cfg).run())

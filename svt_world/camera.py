@@ -25,6 +25,7 @@ import cv2
 import numpy as np
 from numpy.typing import NDArray
 
+from companion.core.aruco import aruco_dictionary_id
 from companion.core.geometry import CameraModel, Pose, floats3
 from companion.core.observer import marker_object_points
 from companion.core.params import MarkerParams
@@ -244,7 +245,7 @@ class RenderedCamera:
         self.marker = marker
         self.params = params
         self._rng = rng
-        dict_id = int(getattr(cv2.aruco, marker.dictionary))
+        dict_id = aruco_dictionary_id(marker.dictionary)
         self.wall = (
             wall
             if wall is not None

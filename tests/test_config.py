@@ -99,6 +99,9 @@ BAD = [
     ({"camera": {"mount_offset_body_m": [0, 0, 5]}}, "camera.mount_offset_body_m", "[2]: must be >= -2"),
     ({"marker": {"dictionary": "4X4_50"}}, "marker.dictionary", "ArUco dictionary"),
     ({"marker": {"marker_id": -1}}, "marker.marker_id", "must be >= 0"),
+    # a marker that can never be detected: found in the config, not at the first frame in flight
+    ({"marker": {"dictionary": "DICT_FOO"}}, "marker.dictionary", "unknown ArUco dictionary 'DICT_FOO'"),
+    ({"marker": {"marker_id": 50}}, "marker.marker_id", "DICT_4X4_50 has ids 0..49"),
     ({"target_model": {"a_max_m_s2": [2, 2, -1]}}, "target_model.a_max_m_s2", "[2]: must be >= 0"),
     ({"target_model": {"t_recovery_s": 0}}, "target_model.t_recovery_s", "must be > 0"),
     ({"estimator": {"max_gate_rejections": 2.5}}, "estimator.max_gate_rejections", "expected an integer"),
@@ -274,6 +277,25 @@ def test_run_with_a_bad_config_exits_2_before_importing_the_service(tmp_path: Pa
     assert r.returncode == 2, r.stderr
     assert r.stderr == "config: mqtt.port: must be >= 1 and <= 65535, got 70000\n"
     assert r.stdout == ""
+
+
+@pytest.mark.parametrize("where", ["a file", "under /proc"])
+def test_run_with_a_log_dir_it_cannot_write_exits_2_before_connecting(tmp_path: Path, where: str) -> None:
+    """The flight log's folder is checked before the autopilot link opens: not a traceback after the takeoff."""
+    a_file = tmp_path / "not-a-dir"
+    a_file.write_text("x")
+    log_dir = a_file if where == "a file" else Path("/proc/svt-no-such-dir")
+    # a link that opened would wait 600 s for the autopilot, past this subprocess's 60 s
+    sets = ["--set", f"log.dir={log_dir}", "--set", "autopilot.connect_timeout_s=600"]
+    r = subprocess.run(
+        [sys.executable, "-m", "companion.cli", "run", "--config", str(EXAMPLES / "sim.toml"), *sets],
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
+    assert r.returncode == 2, r.stderr
+    assert r.stderr.splitlines()[-1].startswith(f"config: log.dir: cannot write flight logs in {log_dir}: ")
+    assert "Traceback" not in r.stderr and a_file.read_text() == "x"
 
 
 def test_cli_usage_errors_exit_2(capsys: pytest.CaptureFixture[str]) -> None:

@@ -35,6 +35,7 @@ from typing import Protocol
 
 import aiomqtt
 
+from companion.adapters.aio import check_cancelled
 from companion.core.events import Event, Scalar
 
 __all__ = [
@@ -235,18 +236,6 @@ class _Counters:
     dropped_unreported: int = field(default=0)
 
 
-def _check_cancelled() -> None:
-    """Raise CancelledError if this task has a pending cancel request.
-
-    Python 3.11's asyncio.wait_for (used inside aiomqtt too) can swallow a cancellation that arrives as its inner
-    future completes; a loop would then run on and a shutdown would hang. Each loop here checks at every turn.
-    """
-    task = asyncio.current_task()
-    cancelling = getattr(task, "cancelling", None)  # Python >= 3.11
-    if cancelling is not None and cancelling():
-        raise asyncio.CancelledError
-
-
 async def _wait_for_event(event: asyncio.Event, timeout_s: float) -> None:
     """Wait until `event` is set or `timeout_s` passed, without wait_for's cancellation race."""
     waiter = asyncio.ensure_future(event.wait())
@@ -257,7 +246,7 @@ async def _wait_for_event(event: asyncio.Event, timeout_s: float) -> None:
 
 
 async def _stop_tasks(tasks: Sequence[asyncio.Future[None]], timeout_s: float = 2.0) -> None:
-    """Cancel tasks and wait for them, cancelling again if one swallowed the request (see _check_cancelled)."""
+    """Cancel tasks and wait for them, cancelling again if one swallowed the request (see aio.check_cancelled)."""
     deadline = time.monotonic() + timeout_s
     pending = {t for t in tasks if not t.done()}
     while pending and time.monotonic() < deadline:
@@ -350,7 +339,7 @@ class MqttBridge:
         loop.set_exception_handler(_loop_exception_handler(loop.get_exception_handler()))
         backoff = self._cfg.reconnect_min_s
         while True:
-            _check_cancelled()
+            check_cancelled()
             connects_before = self._n.connects
             try:
                 await self._session()
@@ -422,7 +411,7 @@ class MqttBridge:
         period_s = 1.0 / self._cfg.status_rate_hz
         next_s = self._clock()
         while True:
-            _check_cancelled()
+            check_cancelled()
             snap = self._snapshot()
             if snap is not None:
                 payload = json.dumps(snap.to_payload(), separators=(",", ":"), allow_nan=False)
@@ -442,7 +431,7 @@ class MqttBridge:
 
     async def _event_loop(self, client: aiomqtt.Client) -> None:
         while True:
-            _check_cancelled()
+            check_cancelled()
             self._wake.clear()
             while self._events:
                 event = self._events[0]  # removed only once published, so a lost connection loses nothing
@@ -460,7 +449,7 @@ class MqttBridge:
         next_msg: asyncio.Future[aiomqtt.Message] | None = None
         try:
             while True:
-                _check_cancelled()
+                check_cancelled()
                 if next_msg is None:
                     next_msg = asyncio.ensure_future(messages.__anext__())
                 # asyncio.wait leaves the pending read in place on timeout: no message is lost between turns.

@@ -25,6 +25,7 @@ import cv2
 import numpy as np
 from numpy.typing import NDArray
 
+from companion.core.aruco import aruco_dictionary
 from companion.core.geometry import CameraModel, DistortionModel, Pose
 from companion.core.params import MarkerParams
 from companion.core.types import Detection, TargetObservation
@@ -169,13 +170,6 @@ def observation(camera: CameraModel, t_capture_s: float, det: Detection, pose_at
     return TargetObservation(t_capture_s, p_ned, math.sqrt(float(p_cam @ p_cam)), det)
 
 
-def _dictionary_id(name: str) -> int:
-    value = getattr(cv2.aruco, name, None)
-    if not isinstance(value, int):
-        raise ValueError(f"unknown ArUco dictionary {name!r}")
-    return value
-
-
 class MarkerObserver:
     """Finds the configured marker in a grey image and turns it into a camera-frame position and an NED observation.
 
@@ -202,7 +196,7 @@ class MarkerObserver:
         self._frames_unfound = 0  # BUDGETED: misses since the marker was last found or the frame searched in full
         self._misses = 0  # frames in a row without the marker
         self._last_corners: F64 | None = None
-        dictionary = cv2.aruco.getPredefinedDictionary(_dictionary_id(marker.dictionary))
+        dictionary = aruco_dictionary(marker.dictionary)
         params = cv2.aruco.DetectorParameters()
         # SUBPIX: ~3 mm at 1 m instead of corners ~0.55 px inside and a 2-6 % range bias (vision-and-libs.md).
         params.cornerRefinementMethod = cv2.aruco.CORNER_REFINE_SUBPIX

@@ -18,6 +18,7 @@ from numpy.typing import NDArray
 from pydantic import Field, field_validator, model_validator
 from pydantic.dataclasses import dataclass
 
+from companion.core.aruco import aruco_dictionary
 from companion.core.envelope import envelope_from_params
 from companion.core.validation import MODEL_CONFIG, FieldProblem, Matches
 
@@ -124,6 +125,19 @@ class MarkerParams:
     ] = "DICT_4X4_50"
     marker_id: int = Field(default=0, ge=0, le=999)
     size_m: float = Field(default=0.16, ge=0.01, le=5.0)  # edge length of the black square
+
+    @model_validator(mode="after")
+    def _a_marker_of_the_dictionary(self) -> MarkerParams:
+        # here, not at the first frame: an unknown dictionary or an id it has no marker for can never be detected
+        try:
+            n = int(aruco_dictionary(self.dictionary).bytesList.shape[0])
+        except ValueError as e:
+            raise FieldProblem([("dictionary", str(e))]) from None
+        if self.marker_id >= n:
+            raise FieldProblem(
+                [("marker_id", f"must be < {n} ({self.dictionary} has ids 0..{n - 1}), got {self.marker_id}")]
+            )
+        return self
 
 
 @dataclass(frozen=True, config=MODEL_CONFIG)

@@ -81,6 +81,7 @@ EXIT_OK = 0
 EXIT_FAILED = 1
 SETPOINT_TIMEOUT_S = 0.1  # the tick's wait for MAVSDK to take a setpoint
 BATTERY_WAIT_S = 5.0  # at start-up on the ground, for the battery's first report
+CAMERA_WAIT_S = 10.0  # before arming, for the camera's frames (a network camera takes a few seconds to connect)
 
 
 @dataclass(frozen=True)
@@ -375,6 +376,12 @@ class Service:
         link = self.link
         try:
             if action is Action.ARM:
+                if not await self._camera_delivering(CAMERA_WAIT_S):
+                    # a flight that can never see the target is not started; the perception notices say why
+                    why = f"the camera delivered no frame within {CAMERA_WAIT_S:.0f} s: not arming"
+                    self._event(EventKind.ERROR, why, cause="camera")
+                    self._trigger(Trigger.ERROR, why)
+                    return
                 await link.arm()
                 self._trigger(Trigger.ARMED)
             elif action is Action.TAKEOFF:
@@ -399,6 +406,15 @@ class Service:
         except LinkError as e:
             self._event(EventKind.ERROR, f"{action.value} failed: {e}")
             self._trigger(Trigger.ERROR, f"{action.value}: {e}")
+
+    async def _camera_delivering(self, timeout_s: float) -> bool:
+        """Whether the control tick has fused a fresh frame, waiting up to timeout_s for one."""
+        deadline = time.monotonic() + timeout_s
+        while not self.pipeline.camera_live(time.monotonic()):
+            if time.monotonic() > deadline:
+                return False
+            await asyncio.sleep(0.05)
+        return True
 
     async def _action_loop(self) -> None:
         while True:

@@ -24,6 +24,7 @@ class FakeLink:
     commanding: bool = True
     events: list[LinkEvent] = field(default_factory=list)  # what the next drain_events hands out
     holds: int = 0
+    arms: int = 0
 
     def latest_pose(self) -> PursuerState | None:
         return self.pose
@@ -34,6 +35,9 @@ class FakeLink:
 
     async def start_offboard(self, v0: tuple[float, float, float] = (0.0, 0.0, 0.0)) -> None:
         return None
+
+    async def arm(self) -> None:
+        self.arms += 1
 
     async def hold(self) -> None:
         self.holds += 1

@@ -1,5 +1,6 @@
 """The service acts on what its control tick finds: the pursuer outside the geofence and a tripped setpoint watchdog
-each end tracking and put the vehicle in Hold (fake adapters; the rules themselves are the supervisor's)."""
+each end tracking and put the vehicle in Hold; a camera that delivers nothing keeps it from arming (fake adapters;
+the rules themselves are the supervisor's)."""
 
 from __future__ import annotations
 
@@ -7,13 +8,16 @@ import asyncio
 from pathlib import Path
 
 import numpy as np
-from fake_adapters import tracking_service
+import pytest
+from fake_adapters import FakeBridge, FakeLink, FakeLog, tracking_service
 
 from companion.adapters.mavsdk_link import LinkEvent, LinkEventKind
 from companion.config import load_config
 from companion.core.events import EventKind
+from companion.core.pipeline import FrameInput
 from companion.core.types import PursuerState
-from companion.supervisor import Action, State
+from companion.service import FrameResult, Service
+from companion.supervisor import Action, State, Trigger
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -72,3 +76,35 @@ def test_a_tripped_setpoint_watchdog_ends_tracking_and_holds(tmp_path: Path) -> 
         assert queued(svc) == [Action.HOLD]
 
     asyncio.run(fly())
+
+
+@pytest.mark.parametrize("frames", [False, True])
+def test_a_camera_that_delivers_nothing_keeps_the_vehicle_on_the_ground(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch, frames: bool
+) -> None:
+    """GIVEN the service ready on the ground and asked to start WHEN the camera has delivered no frame by the time
+    it would arm (a camera that never opened) THEN it does not arm, goes back to READY and says why; with frames
+    arriving it arms."""
+    monkeypatch.setattr("companion.service.CAMERA_WAIT_S", 0.3)
+    cfg = load_config(ROOT / "examples" / "sim.toml", [f"log.dir={tmp_path}"], check_files_exist=False)
+    svc = Service(cfg, environ={})
+    link, bridge = FakeLink(pose=at(0.0, (0.0, 0.0, 0.0))), FakeBridge()
+    svc.link, svc.bridge, svc.flight_log = link, bridge, FakeLog()  # type: ignore[assignment]
+    # sim.toml takes off by itself once the autopilot is ready
+    assert svc.supervisor.handle(0.0, Trigger.AUTOPILOT_CONNECTED) == [Action.ARM]
+
+    async def fly() -> None:
+        if frames:  # a frame just captured, fused by a tick
+            import time
+
+            svc.perception.results.append(FrameResult(FrameInput(time.monotonic(), None, None), time.monotonic()))
+            await svc._tick(time.monotonic())
+        await svc._do(Action.ARM)
+
+    asyncio.run(fly())
+    if frames:
+        assert link.arms == 1 and svc.supervisor.state is State.TAKING_OFF
+    else:
+        assert link.arms == 0 and svc.supervisor.state is State.READY
+        (ev,) = [e for e in bridge.events if e.kind is EventKind.ERROR]
+        assert "camera delivered no frame within 0 s: not arming" in ev.message

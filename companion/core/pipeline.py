@@ -313,6 +313,11 @@ class Pipeline:
         msg = f"{self._last_mode.value} -> {mode.value}"
         return Event.make(t_s, EventKind.MODE_SWITCH, msg, reason=switch, **extra)
 
+    def camera_live(self, t_s: float) -> bool:
+        """A frame was captured within stale_frame_s of t_s (the camera is delivering)."""
+        t = self._t_last_frame_s
+        return t is not None and t_s - t <= self.params.stale_frame_s
+
     def _check_camera(self, t_s: float, events: list[Event]) -> None:
         since = self._t_last_frame_s if self._t_last_frame_s is not None else self._t_first_tick_s
         assert since is not None

@@ -15,6 +15,7 @@ import argparse
 import asyncio
 import inspect
 import logging
+import math
 import sys
 from collections.abc import Sequence
 from pathlib import Path
@@ -102,7 +103,18 @@ def _log_report(
     import json
 
     from companion.evaluation.metrics import compute_metrics
+    from companion.outputs import output_path_problems
 
+    if still_at is not None and not math.isfinite(still_at):
+        print(f"svt-companion: error: --still-at must be a number of seconds, got {still_at}", file=sys.stderr)
+        return EXIT_BAD_INPUT
+    images = (".png", ".jpg", ".jpeg")
+    problems = output_path_problems(
+        [path], {"--plot": plot, "--video": video, "--still": still}, {"--still": images, "--video": (".mp4",)}
+    )
+    if problems:  # before any work, and before anything is written
+        print(f"svt-companion: error: {problems[0]}", file=sys.stderr)
+        return EXIT_BAD_INPUT
     try:
         ticks = _read_ticks(path)
     except OSError as e:

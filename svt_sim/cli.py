@@ -6,6 +6,7 @@ from __future__ import annotations
 import argparse
 import json
 import math
+import os
 import sys
 from dataclasses import replace
 from pathlib import Path
@@ -153,16 +154,32 @@ def check_target_csv(a: argparse.Namespace) -> None:
 
 
 def _cmd_run(a: argparse.Namespace) -> int:
+    from companion.outputs import output_path_problems
+
     cfg = build_config(a)
     check_target_csv(a)
-    recorder = _recorder(a, cfg) if a.mcap else None
+    problems = output_path_problems(
+        [a.target_csv], {"--log": a.log, "--plot": a.plot, "--mcap": a.mcap, "--log's metadata": _meta_path(a.log)}
+    )
+    if problems:  # before flying, and before anything is written
+        raise UsageError(problems[0])
+    # the recording is written beside its path and moved there only once the flight has run: a flight that fails
+    # leaves an earlier recording of that name as it was
+    partial = a.mcap.with_name(f".{a.mcap.name}.partial") if a.mcap else None
+    recorder = _recorder(a, cfg, partial) if partial is not None else None
     try:
         res = run_flight(cfg, recorder)
     except ValueError as e:
-        raise UsageError(str(e)) from None
+        if recorder is not None:
+            recorder.close()
+            recorder = None
+            partial.unlink(missing_ok=True)  # type: ignore[union-attr]
+        raise UsageError(_flag_named(one_line(e))) from None
     finally:
         if recorder is not None:
             recorder.close()
+    if partial is not None:
+        os.replace(partial, a.mcap)
     if a.log:
         from companion.flightlog import write_flight_log
 
@@ -180,13 +197,24 @@ def _cmd_run(a: argparse.Namespace) -> int:
     return 0
 
 
-def _recorder(a: argparse.Namespace, cfg: SimConfig) -> Any:
+def _meta_path(log: Path | None) -> Path | None:
+    from companion.flightlog import metadata_path
+
+    return metadata_path(log) if log is not None else None
+
+
+def _flag_named(why: str) -> str:
+    """A flight's parameter problem with the flag it comes from (the lead horizon is --tau-v's and --latency-s's)."""
+    return f"--tau-v / --latency-s: the lead horizon {why}" if why.startswith("lead_tau_s") else why
+
+
+def _recorder(a: argparse.Namespace, cfg: SimConfig, path: Path) -> Any:
     from companion.recording import RecorderError
 
     from .lockstep import open_recorder
 
     try:
-        return open_recorder(cfg, a.mcap, a.mcap_image_hz)
+        return open_recorder(cfg, path, a.mcap_image_hz)
     except (ValueError, RecorderError) as e:
         raise UsageError(str(e)) from None
 
@@ -210,11 +238,12 @@ def _human(s: dict[str, Any]) -> str:
         f"({s['camera']} camera)\n"
         f"  AE {f(s.get('ae_m'), '.3f')} m (depth {f(s.get('ae_depth_m'), '.3f')}, "
         f"across {f(s.get('ae_across_m'), '.3f')})"
-        f"   FTV {100 * s['ftv']:.1f} %   tau_as {f(s.get('tau_as_s'), '.2f')} s   "
+        f"   FTV {f(s.get('ftv') and 100 * s['ftv'], '.1f')} %   tau_as {f(s.get('tau_as_s'), '.2f')} s   "
         f"d_max {f(s.get('d_max_m'), '.2f')} m\n"
         f"  switches {s['switches']}   loss episodes {s['loss_episodes']}   geofence violations "
         f"{s['geofence_violations']}\n"
-        f"  {s['sim_time_s']:.0f} s simulated in {s['wall_time_s']:.1f} s ({s['realtime_factor']:.1f}x real time)"
+        f"  {f(s.get('sim_time_s'), '.0f')} s simulated in {f(s.get('wall_time_s'), '.1f')} s "
+        f"({f(s.get('realtime_factor'), '.1f')}x real time)"
     )
 
 

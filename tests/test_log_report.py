@@ -33,3 +33,25 @@ def test_a_bad_log_is_one_line_and_exit_2(tmp_path, capsys, content):
     assert companion_main(["log-report", str(p)]) == 2
     err = capsys.readouterr().err
     assert len(err.strip().splitlines()) == 1 and "Traceback" not in err
+
+
+@pytest.mark.parametrize(
+    ("flag", "name", "needle"),
+    [
+        ("--plot", "SELF", "would overwrite an input"),  # the flight log itself: it used to become a PNG
+        ("--plot", "/proc/svt-x.png", "cannot write into /proc"),
+        ("--still", "still.txt", "must end in .png or .jpg or .jpeg"),
+        ("--still-at", "nan", "--still-at must be a number"),
+    ],
+)
+def test_a_bad_output_is_refused_before_anything_is_written(tmp_path, capsys, flag, name, needle):
+    log = tmp_path / "f.csv"
+    assert sim_main(["run", "--camera", "geometric", "--duration", "2", "--log", str(log)]) == 0
+    before = log.read_bytes()
+    capsys.readouterr()
+    value = str(log) if name == "SELF" else (name if name.startswith(("/", "nan")) else str(tmp_path / name))
+    extra = ["--still", str(tmp_path / "s.png")] if flag == "--still-at" else []
+    assert companion_main(["log-report", str(log), flag, value, *extra]) == 2
+    err = capsys.readouterr().err
+    assert len(err.strip().splitlines()) == 1 and needle in err and "Traceback" not in err
+    assert log.read_bytes() == before and sorted(p.name for p in tmp_path.iterdir()) == ["f.csv", "f.meta.json"]

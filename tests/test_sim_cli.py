@@ -46,6 +46,9 @@ def write_csv(path: Path, text: str) -> Path:
         (["run", "--yaw-max-deg", "120"], "yaw_max_deg"),
         (["run", "--yaw-max-deg", "-1"], "yaw_max_deg"),
         (["run", "--yaw-max-deg", "nan"], "yaw_max_deg"),
+        (["run", "--tau-v", "50", "--camera", "geometric"], "--tau-v / --latency-s: the lead horizon"),
+        (["run", "--log", "/proc/svt-x.csv"], "--log /proc/svt-x.csv: cannot write into /proc"),
+        (["run", "--log", "/tmp"], "--log /tmp: is a folder"),
     ],
 )
 def test_bad_input_is_one_line_and_exit_2(args, needle, capsys):
@@ -150,3 +153,34 @@ def test_console_script_entry_point_works_from_a_subprocess():
         [sys.executable, "-m", "svt_sim.cli", "run", "--offset", "-2"], capture_output=True, text=True, timeout=60
     )
     assert r.returncode == 2 and r.stderr.count("\n") == 1 and "offset" in r.stderr
+
+
+def test_no_output_overwrites_an_input_or_another_output(tmp_path, capsys):
+    """GIVEN a replayed trajectory WHEN a run is asked to write its flight log over it, or its plot over its log
+    THEN it refuses before flying (exit 2, one line) and the files are as they were."""
+    csv = write_csv(tmp_path / "t.csv", "t_s,north_m,east_m,down_m\n0,1.5,0,-1.5\n10,1.5,1,-1.5\n")
+    before = csv.read_text()
+    base = ["run", "--camera", "geometric", "--duration", "1", "--target-csv", str(csv)]
+    code, out, err = run_cli([*base, "--log", str(csv)], capsys)
+    assert code == 2 and out == "" and "--log" in err and "would overwrite an input" in err
+    code, out, err = run_cli([*base, "--log", str(tmp_path / "f.csv"), "--plot", str(tmp_path / "f.csv")], capsys)
+    assert code == 2 and "--plot" in err and "also --log's output" in err
+    assert csv.read_text() == before and not (tmp_path / "f.csv").exists()
+
+
+def test_a_run_that_fails_leaves_an_earlier_recording_as_it_was(tmp_path, capsys):
+    """GIVEN an MCAP recording from an earlier run WHEN a run of the same name fails (its start is outside the
+    geofence) THEN the earlier file is untouched and no partial file is left; a run that flies replaces it."""
+    mcap = tmp_path / "flight.mcap"
+    mcap.write_bytes(b"an earlier recording")
+    args = ["run", "--camera", "geometric", "--duration", "1", "--mcap", str(mcap)]
+    code, _, err = run_cli([*args, "--geofence", "10,11,10,11,0,3"], capsys)
+    assert code == 2 and "excludes the start" in err
+    assert mcap.read_bytes() == b"an earlier recording" and sorted(tmp_path.iterdir()) == [mcap]
+    code, _, _ = run_cli(args, capsys)
+    assert code == 0 and mcap.read_bytes()[:5] == b"\x89MCAP" and sorted(tmp_path.iterdir()) == [mcap]
+
+
+def test_a_flight_shorter_than_a_tick_prints_its_summary(capsys):
+    code, out, err = run_cli(["run", "--camera", "geometric", "--duration", "0.01"], capsys)
+    assert code == 0 and "Traceback" not in err and "FTV n/a %" in out

@@ -1,0 +1,65 @@
+"""Output paths of the command-line tools, checked before any work is done: a bad one is a one-line error naming the
+flag, and no output may overwrite an input or another output (a flight log overwritten by its own plot is lost)."""
+
+from __future__ import annotations
+
+import os
+import tempfile
+from collections.abc import Iterable, Mapping
+from pathlib import Path
+
+__all__ = ["output_path_problems"]
+
+
+def _writable(folder: Path) -> bool:
+    """Whether a file can be made there (tried: permissions alone say nothing to root, nor of /proc)."""
+    try:
+        with tempfile.TemporaryFile(dir=folder):
+            return True
+    except OSError:
+        return False
+
+
+def _same(a: Path, b: Path) -> bool:
+    try:
+        return a.exists() and b.exists() and os.path.samefile(a, b)
+    except OSError:
+        return False
+
+
+def output_path_problems(
+    inputs: Iterable[str | Path | None],
+    outputs: Mapping[str, str | Path | None],
+    suffixes: Mapping[str, tuple[str, ...]] | None = None,
+) -> list[str]:
+    """One line per problem: `outputs` maps a flag (e.g. "--plot") to its path (None: not asked for). A path must
+    not be a folder, its folder must exist or be creatable, and it must differ from every input and other output;
+    `suffixes` limits a flag's file types (e.g. {"--still": (".png", ".jpg")})."""
+    ins = [Path(p) for p in inputs if p is not None]
+    problems: list[str] = []
+    seen: dict[Path, str] = {}
+    for flag, raw in outputs.items():
+        if raw is None:
+            continue
+        p = Path(raw)
+        allowed = (suffixes or {}).get(flag)
+        if allowed and p.suffix.lower() not in allowed:
+            problems.append(f"{flag} {p}: must end in {' or '.join(allowed)}")
+            continue
+        if p.is_dir():
+            problems.append(f"{flag} {p}: is a folder")
+            continue
+        parent = p.parent
+        existing = next((a for a in (parent, *parent.parents) if a.exists()), None)
+        if existing is None or not existing.is_dir() or not _writable(existing):
+            problems.append(f"{flag} {p}: cannot write into {existing or parent}")
+            continue
+        if any(_same(p, i) or p.resolve() == i.resolve() for i in ins):
+            problems.append(f"{flag} {p}: would overwrite an input")
+            continue
+        key = p.resolve()
+        if key in seen:
+            problems.append(f"{flag} {p}: is also {seen[key]}'s output")
+            continue
+        seen[key] = flag
+    return problems

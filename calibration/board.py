@@ -328,7 +328,7 @@ def write_marker(
         raise ValueError(f"dpi must be within 72..2400, got {dpi}")
     n = marker_cells(dictionary, marker_id).shape[0]
     q = 2 * size_mm / n if quiet_mm is None else quiet_mm
-    if not (math.isfinite(q) and q >= size_mm / n):
-        raise ValueError(f"quiet zone must be at least one marker cell ({size_mm / n:.1f} mm), got {q} mm")
+    if not (math.isfinite(q) and size_mm / n <= q <= 500.0):
+        raise ValueError(f"quiet zone must be {size_mm / n:.1f} (one marker cell) to 500 mm, got {q:g} mm")
     _save_sheet(_marker_sheet(dictionary, marker_id, size_mm, q, page, margin_mm), p, dpi)
     return p

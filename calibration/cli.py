@@ -14,6 +14,7 @@ from __future__ import annotations
 import argparse
 import datetime
 import math
+import os
 import sys
 from collections.abc import Callable, Sequence
 from pathlib import Path
@@ -104,11 +105,26 @@ def _out_file(text: str, suffixes: tuple[str, ...]) -> list[Path]:
 # --- subcommands --------------------------------------------------------------------------------------------------
 
 
+def _write_all(outs: list[Path], write: Callable[[Path], object]) -> None:
+    """Write every output beside its name first and move them into place only once all are written: a failure
+    leaves no file, and an earlier one of that name as it was."""
+    partial = [o.with_name(f".{o.stem}.partial{o.suffix}") for o in outs]
+    try:
+        for p in partial:
+            write(p)
+    except BaseException:
+        for p in partial:
+            p.unlink(missing_ok=True)
+        raise
+    for p, o in zip(partial, outs, strict=True):
+        os.replace(p, o)
+
+
 def cmd_board(a: argparse.Namespace) -> int:
     spec = _spec(a)
     outs = _out_file(a.out, (".pdf", ".png"))
+    _write_all(outs, lambda o: write_board(spec, o, dpi=a.dpi, page=a.page))
     for o in outs:
-        write_board(spec, o, dpi=a.dpi, page=a.page)
         print(f"wrote {o}" + (f" ({a.dpi:g} dpi)" if o.suffix.lower() == ".png" else " (print at 100 %, actual size)"))
     print(f"board: {spec.describe()}")
     print(f"after printing, measure a square; solve with: {spec.cli_args()}")
@@ -117,8 +133,10 @@ def cmd_board(a: argparse.Namespace) -> int:
 
 def cmd_marker(a: argparse.Namespace) -> int:
     outs = _out_file(a.out, (".pdf", ".png"))
+    _write_all(
+        outs, lambda o: write_marker(a.dictionary, a.id, a.size_mm, o, quiet_mm=a.quiet_mm, dpi=a.dpi, page=a.page)
+    )
     for o in outs:
-        write_marker(a.dictionary, a.id, a.size_mm, o, quiet_mm=a.quiet_mm, dpi=a.dpi, page=a.page)
         print(f"wrote {o}")
     print(f"companion [marker]: dictionary = {a.dictionary!r}, marker_id = {a.id}, size_m = {a.size_mm / 1000:g}")
     return 0

@@ -53,6 +53,9 @@ class SolveParams:
     outlier_factor: float = 3.0  # a view whose RMS error exceeds this many times the median ...
     outlier_floor_px: float = 0.5  # ... and this many pixels is rejected
     max_rejected_fraction: float = 0.3
+    # a view whose shared corners lie within this RMS distance of an earlier view's is the same view again (the same
+    # file twice, or a camera that did not move): it adds no constraint but would count towards min_views
+    duplicate_px: float = 2.0
 
     def __post_init__(self) -> None:
         try:
@@ -66,6 +69,8 @@ class SolveParams:
             raise ValueError(f"at least 3 views are needed, got min_views={self.min_views}")
         if self.min_corners < 6:
             raise ValueError(f"at least 6 corners per view are needed, got {self.min_corners}")
+        if not (math.isfinite(self.duplicate_px) and self.duplicate_px >= 0):
+            raise ValueError(f"the duplicate-view distance must be >= 0 px, got {self.duplicate_px}")
         if not (self.outlier_factor > 1 and self.outlier_floor_px >= 0):
             raise ValueError("outlier factor must be > 1 and the floor >= 0 px")
 
@@ -248,6 +253,8 @@ def calibrate(
             board_skip.append((v.name, f"{v.n_corners} corners (< {params.min_corners})"))
         elif _collinear(v.obj_m):
             board_skip.append((v.name, "corners on one line"))
+        elif (twin := next((u for u in usable if _same_view(u, v, params.duplicate_px)), None)) is not None:
+            board_skip.append((v.name, f"the same view as {twin.name} (the board did not move)"))
         else:
             usable.append(v)
     if len(usable) < params.min_views:
@@ -277,6 +284,15 @@ def calibrate(
     camera = _camera_model(params.model, K, D, image_size)
     std_t = None if std is None else (float(std[0]), float(std[1]), float(std[2]), float(std[3]))
     return Calibration(camera, rms, results, tuple(board_skip), std_t)
+
+
+def _same_view(a: ViewDetection, b: ViewDetection, tol_px: float) -> bool:
+    """The two views' shared corners (by id) lie within tol_px RMS of each other, and they share most corners."""
+    common, ia, ib = np.intersect1d(a.ids, b.ids, return_indices=True)
+    if len(common) < 0.5 * min(len(a.ids), len(b.ids)) or len(common) < 4:
+        return False
+    d = a.corners_px[ia] - b.corners_px[ib]
+    return bool(math.sqrt(float(np.mean(np.sum(d * d, axis=1)))) <= tol_px)
 
 
 def _collinear(obj_m: F64) -> bool:

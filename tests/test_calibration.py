@@ -144,6 +144,20 @@ def test_too_few_views(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> No
     assert not out.exists()
 
 
+def test_the_same_view_over_and_over_is_not_a_calibration(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    """Found by an audit: 12 copies of one view solved (exit 0, RMS 0.14 px) to fx 712 where the lens has 461, and a
+    marker at 1.0 m then measured 1.62 m. A copy (or a camera that did not move) is not another view."""
+    one = _write(_views()[:1], tmp_path / "one")[0]
+    out = tmp_path / "c.yaml"
+    _expect_error(["solve", *([one] * 12), *BOARD_ARGS, "--out", str(out)], capsys, "only 1 usable views")
+    assert not out.exists()
+    # beside distinct views the copies are left out and said, and the lens is still recovered
+    views = detect_views(SPEC, [(f"v{i}", img) for i, img in enumerate(_views())] + [("copy", _views()[0])])
+    cal = calibrate(views, (640, 480), SolveParams())
+    assert ("copy", "the same view as v0 (the board did not move)") in cal.skipped
+    _assert_recovered(cal.camera)
+
+
 def test_mixed_resolution(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     images = list(_views()[:12])
     images[5] = cv2.resize(images[5], (800, 600))

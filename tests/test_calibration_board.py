@@ -158,3 +158,16 @@ def test_bad_input_one_line_exit_2_nothing_written(
     err = capsys.readouterr().err
     assert needle in err and err.count("\n") == 1, err
     assert list(tmp_path.iterdir()) == []
+
+
+def test_a_marker_that_cannot_be_made_writes_nothing(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    """GIVEN a good marker.pdf from before WHEN a new marker cannot be made (a 1 km quiet zone: the PNG would be
+    gigapixels) THEN exit 2 with one line, the earlier file as it was, and no new or partial file beside it."""
+    old = tmp_path / "marker.pdf"
+    old.write_bytes(b"the marker printed last week")
+    assert main(["marker", "--quiet-mm", "1e6", "--out", str(tmp_path / "marker")]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "quiet zone must be" in err[0]
+    assert old.read_bytes() == b"the marker printed last week" and sorted(tmp_path.iterdir()) == [old]
+    assert main(["marker", "--out", str(tmp_path / "marker")]) == 0  # both written, none left partial
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["marker.pdf", "marker.png"]

@@ -19,12 +19,14 @@ from types import FrameType
 
 import numpy as np
 
+from companion.argtypes import seed
 from companion.core.params import Geofence
+from companion.core.validation import one_line
 from px4_sitl_mock.autopilot import PX4_PARAM_BY_NAME, AutopilotParams, FenceAction, with_param
 from px4_sitl_mock.camera_server import CameraServer
 from px4_sitl_mock.mavlink_mock import Faults, MockAutopilot, open_serial
 from px4_sitl_mock.world import World, WorldParams, make_renderer
-from svt_world.scenarios import SCENARIOS, CsvTrajectory, TargetTrajectory, make_scenario
+from svt_world.scenarios import SCENARIOS, TargetTrajectory, target_trajectory
 
 __all__ = ["main", "parse_host_port"]
 
@@ -89,7 +91,7 @@ def build_parser() -> argparse.ArgumentParser:
     w.add_argument("--camera-fps", type=float, default=100.0, help="camera frame rate")
     w.add_argument("--camera-render", choices=("rendered", "flat"), default="rendered", help="frame content")
     w.add_argument("--no-camera", action="store_true", help="serve no camera")
-    w.add_argument("--seed", type=int, default=0, help="seed of the camera noise and the fault injection")
+    w.add_argument("--seed", type=seed, default=0, help="seed of the camera noise and the fault injection")
     a = p.add_argument_group("autopilot (PX4 parameters)")
     a.add_argument("--takeoff-alt", type=float, default=1.5, help="MIS_TAKEOFF_ALT, m (PX4's default is 2.5)")
     a.add_argument("--offboard-loss-s", type=float, default=1.0, help="COM_OF_LOSS_T, s")
@@ -157,7 +159,7 @@ def _build(args: argparse.Namespace) -> tuple[World, CameraServer | None, MockAu
         try:
             g = Geofence.parse(args.geofence)
         except ValueError as exc:
-            raise _UsageError(f"--geofence: {exc}") from None
+            raise _UsageError(f"--geofence: {one_line(exc)}") from None
         fence_ne, fence_alt = (g.north_min_m, g.north_max_m, g.east_min_m, g.east_max_m), g.alt_max_m
     try:
         lat, lon, alt = (float(x) for x in args.home.split(","))
@@ -167,9 +169,10 @@ def _build(args: argparse.Namespace) -> tuple[World, CameraServer | None, MockAu
         raise _UsageError(f"--home out of range: {args.home!r}")
     target: TargetTrajectory
     try:
-        target = (
-            CsvTrajectory.load(args.target_csv) if args.target_csv else make_scenario(args.scenario, args.speed_scale)
-        )
+        if args.target_csv and args.scenario != "ellip":
+            raise _UsageError("--scenario and --target-csv: give one (the replayed trajectory replaces the scenario)")
+        # as the simulator flies it: the replay played --speed-scale times faster too
+        target = target_trajectory(args.scenario, args.target_csv, args.speed_scale)
         ap = AutopilotParams(
             takeoff_alt_m=_positive("--takeoff-alt", args.takeoff_alt),
             offboard_loss_s=_positive("--offboard-loss-s", args.offboard_loss_s),
@@ -189,7 +192,7 @@ def _build(args: argparse.Namespace) -> tuple[World, CameraServer | None, MockAu
                 raise _UsageError(f"--param {item}: {exc}") from None
         params = WorldParams(offset_m=args.offset, speed=args.speed, autopilot=ap, target_start=args.target_start)
     except ValueError as exc:
-        raise _UsageError(str(exc)) from None
+        raise _UsageError(one_line(exc)) from None
     bind = parse_host_port(args.bind, "--bind") if args.bind else None
     tgt = parse_host_port(args.target, "--target")
     cam_host, cam_port = parse_host_port(args.camera_bind, "--camera-bind")
@@ -205,7 +208,10 @@ def _build(args: argparse.Namespace) -> tuple[World, CameraServer | None, MockAu
             except (OSError, ValueError) as exc:
                 raise _UsageError(f"--serial {args.serial}: {getattr(exc, 'strerror', None) or exc}") from None
         if not args.no_camera:
-            renderer = make_renderer(args.camera_render, world.camera_model, rng, args.camera_fps)
+            try:
+                renderer = make_renderer(args.camera_render, world.camera_model, rng, args.camera_fps)
+            except ValueError as exc:  # e.g. a frame rate the rendered camera's exposure cannot keep
+                raise _UsageError(f"--camera-fps {args.camera_fps:g}: {one_line(exc)}") from None
             cam_rng = np.random.default_rng(args.seed + 2)
             camera = CameraServer(world, renderer, args.camera_fps, cam_host, cam_port, rng=cam_rng)
         mock = MockAutopilot(

@@ -21,7 +21,10 @@ import sys
 import tempfile
 import time
 from pathlib import Path
-from typing import Any
+from typing import Any, NoReturn
+
+from companion.argtypes import positive_float, positive_int
+from companion.argtypes import seed as seed_arg
 
 from .machine import cpu_name
 
@@ -218,36 +221,41 @@ def _machine_line(res: dict[str, Any], tail: str, used: str = "") -> str:
     )
 
 
+class _Parser(argparse.ArgumentParser):
+    def error(self, message: str) -> NoReturn:  # one line and exit 2, as every other bad input
+        self.exit(2, f"svt-bench: error: {message}\n")
+
+
 def main(argv: list[str] | None = None) -> int:
     from svt_world.camera import CameraMode
 
-    p = argparse.ArgumentParser(prog="svt-bench", description=__doc__)
-    sub = p.add_subparsers(dest="cmd")
+    p = _Parser(prog="svt-bench", description=__doc__, allow_abbrev=False)
+    sub = p.add_subparsers(dest="cmd", parser_class=_Parser)
     sp = sub.add_parser("speed", help="lockstep simulator speed, rendered and geometric camera, one core")
-    sp.add_argument("--duration", type=float, default=20.0)
-    sp.add_argument("--repeats", type=int, default=5)
+    sp.add_argument("--duration", type=positive_float(3600), default=20.0)
+    sp.add_argument("--repeats", type=positive_int, default=5)
     sp.add_argument("--json", action="store_true")
     ins = sub.add_parser("instructions", help="instructions per simulated second under valgrind (noise-free)")
     ins.add_argument("--speed-scale", type=float, default=1.0)
     ins.add_argument("--camera", default=CameraMode.GEOMETRIC.value, choices=[m.value for m in CameraMode])
-    ins.add_argument("--seed", type=int, default=0)
+    ins.add_argument("--seed", type=seed_arg, default=0)
     ins.add_argument("--json", action="store_true")
     fl = sub.add_parser("_flight")  # one flight and nothing else: what `instructions` runs under valgrind
-    fl.add_argument("--duration", type=float, required=True)
+    fl.add_argument("--duration", type=positive_float(3600), required=True)
     fl.add_argument("--speed-scale", type=float, required=True)
-    fl.add_argument("--camera", required=True)
-    fl.add_argument("--seed", type=int, required=True)
+    fl.add_argument("--camera", required=True, choices=[m.value for m in CameraMode])
+    fl.add_argument("--seed", type=seed_arg, required=True)
     lat = sub.add_parser("latency", help="per-frame perception cost: full-frame detectMarkers vs the pipeline")
     lat.add_argument("--frames", type=int, default=2000)
     lat.add_argument("--json", action="store_true")
-    lat.add_argument("--seed", type=int, default=0)
+    lat.add_argument("--seed", type=seed_arg, default=0)
     lv = sub.add_parser("live", help="tick jitter and capture -> setpoint latency with Foxglove clients (real time)")
-    lv.add_argument("--duration", type=float, default=30.0, help="s of tracking per flight")
-    lv.add_argument("--rounds", type=int, default=2)
+    lv.add_argument("--duration", type=positive_float(3600), default=30.0, help="s of tracking per flight")
+    lv.add_argument("--rounds", type=positive_int, default=2)
     lv.add_argument("--json", action="store_true")
     so = sub.add_parser("soak", help="the full stack under a seeded schedule of combined faults; invariants checked")
     so.add_argument("--minutes", type=float, default=60.0)
-    so.add_argument("--seed", type=int, default=0)
+    so.add_argument("--seed", type=seed_arg, default=0)
     so.add_argument("--out", default="out/soak", help="directory for the runs' logs, the report and the timeline")
     so.add_argument("--json", action="store_true", help="print the report as one JSON object")
     a = p.parse_args(argv)
@@ -358,8 +366,12 @@ def _soak(minutes: float, seed: int, out: str, as_json: bool) -> int:
             file=sys.stderr,
         )
         return 2
-    out_dir.mkdir(parents=True, exist_ok=True)
-    progress = open(out_dir / "soak.log", "a", buffering=1)  # noqa: SIM115 (closed below)
+    try:
+        out_dir.mkdir(parents=True, exist_ok=True)
+        progress = open(out_dir / "soak.log", "a", buffering=1)  # noqa: SIM115 (closed below)
+    except OSError as e:
+        print(f"svt-bench: error: --out {out}: cannot write there: {e.strerror or e}", file=sys.stderr)
+        return 2
     try:
         res = run_soak(minutes, seed, out_dir, log=lambda s: print(s, file=progress))
     except (RuntimeError, OSError, TimeoutError) as e:  # a broker or mock that cannot start, a full disk

@@ -12,6 +12,7 @@ from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
+from companion.argtypes import nonnegative_int, positive_float, seed
 from companion.core.observer import FullFrameSearch
 from companion.core.params import Geofence, SafetyParams, TargetModelParams, TrackerKind, TrackerParams, VisualLaw
 from companion.core.validation import one_line
@@ -70,7 +71,7 @@ def add_flight_args(p: argparse.ArgumentParser, *, one_arm: bool = True) -> None
     p.add_argument("--fps", type=float, default=CameraSimParams().fps)
     p.add_argument("--duration", type=float, default=60.0, help="simulated seconds")
     if one_arm:
-        p.add_argument("--seed", type=int, default=0)
+        p.add_argument("--seed", type=seed, default=0)
     p.add_argument("--speed-scale", type=float, default=1.0, help="play the target's trajectory X times faster")
     p.add_argument("--latency-s", type=float, default=CameraSimParams().latency_s, help="exposure -> estimate, s")
     p.add_argument(
@@ -248,21 +249,21 @@ def _human(s: dict[str, Any]) -> str:
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = _Parser(prog="svt-sim", description=__doc__)
+    parser = _Parser(prog="svt-sim", description=__doc__, allow_abbrev=False)
     sub = parser.add_subparsers(dest="cmd", parser_class=_Parser)
-    run = sub.add_parser("run", help="one closed-loop flight")
+    run = sub.add_parser("run", allow_abbrev=False, help="one closed-loop flight")
     add_flight_args(run)
     run.add_argument("--log", type=Path, help="per-tick flight log (CSV)")
     run.add_argument("--plot", type=Path, help="figure of the run (PNG)")
     run.add_argument("--json", action="store_true", help="print one JSON object")
     run.add_argument("--mcap", type=Path, help="record the flight as MCAP (docs/visualize.md)")
     run.add_argument("--mcap-image-hz", type=float, default=10.0, help="camera frames recorded per second (default 10)")
-    table = sub.add_parser("table", help="reproduce the paper's Tables I-IV and a stress table")
+    table = sub.add_parser("table", allow_abbrev=False, help="reproduce the paper's Tables I-IV and a stress table")
     table.add_argument("--runs", type=int, default=4, help="seeds per cell")
     table.add_argument("--out", type=Path, default=Path("results"))
     table.add_argument("--camera", default=CameraMode.RENDERED.value, help=" or ".join(m.value for m in CameraMode))
-    table.add_argument("--duration", type=float, default=60.0)
-    table.add_argument("--jobs", type=int, default=0, help="worker processes (default: all cores)")
+    table.add_argument("--duration", type=positive_float(), default=60.0)
+    table.add_argument("--jobs", type=nonnegative_int, default=0, help="worker processes (default: all cores)")
     table.add_argument("--only", help="comma-separated subset: I,II,III,IV,stress,arms,ablation")
     table.add_argument(
         "--scheduler",
@@ -276,7 +277,9 @@ def main(argv: list[str] | None = None) -> int:
         choices=[m.name.lower() for m in FullFrameSearch],
         help="when the ROI misses: budgeted (default, as the service), full, coarse, coarse_then_full",
     )
-    compare = sub.add_parser("compare", help="two trackers flown on the same seeds: the paired difference")
+    compare = sub.add_parser(
+        "compare", allow_abbrev=False, help="two trackers flown on the same seeds: the paired difference"
+    )
     add_flight_args(compare, one_arm=False)
     compare.add_argument(
         "--arms",
@@ -285,7 +288,7 @@ def main(argv: list[str] | None = None) -> int:
         "the second's",
     )
     compare.add_argument("--seeds", type=int, default=4, help="seeds 0..N-1 (default 4, as svt-sim table)")
-    compare.add_argument("--jobs", type=int, default=0, help="worker processes (default: all cores)")
+    compare.add_argument("--jobs", type=nonnegative_int, default=0, help="worker processes (default: all cores)")
     compare.add_argument("--json", action="store_true", help="print one JSON object")
     try:
         a = parser.parse_args(argv)

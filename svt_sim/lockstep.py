@@ -37,7 +37,7 @@ from companion.core.types import Mode, PursuerState, TickRecord
 from companion.evaluation.metrics import compute_metrics
 from svt_world.camera import CameraMode, CameraSimParams, ExposureMotion, GeometricCamera, RenderedCamera
 from svt_world.dynamics import PursuerParams, PursuerSim
-from svt_world.scenarios import CsvTrajectory, TargetTrajectory, make_scenario, scenario_name
+from svt_world.scenarios import TargetTrajectory, scenario_name, target_trajectory
 
 if TYPE_CHECKING:  # the recorder (and the Foxglove SDK) is imported only by a caller that records
     from companion.recording import Recorder
@@ -46,20 +46,6 @@ __all__ = ["FlightResult", "LockstepStepper", "SimConfig", "open_recorder", "pip
 
 F64 = NDArray[np.float64]
 _NAN3 = np.full(3, np.nan)
-
-
-@dataclass(frozen=True)
-class ScaledTrajectory:
-    """Plays a trajectory `scale` times faster."""
-
-    inner: TargetTrajectory
-    scale: float
-
-    def position(self, t_s: float) -> F64:
-        return self.inner.position(self.scale * t_s)
-
-    def velocity(self, t_s: float) -> F64:
-        return self.scale * self.inner.velocity(self.scale * t_s)
 
 
 @dataclass(frozen=True)
@@ -139,11 +125,7 @@ class FlightResult:
 
 
 def make_trajectory(cfg: SimConfig) -> TargetTrajectory:
-    inner: TargetTrajectory
-    if cfg.target_csv is not None:
-        inner = CsvTrajectory.load(cfg.target_csv)
-        return inner if cfg.speed_scale == 1.0 else ScaledTrajectory(inner, cfg.speed_scale)
-    return make_scenario(cfg.scenario, cfg.speed_scale)
+    return target_trajectory(cfg.scenario, cfg.target_csv, cfg.speed_scale)
 
 
 def _body_rates(prev: Pose | None, now: Pose, dt_s: float) -> F64:

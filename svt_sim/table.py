@@ -14,6 +14,7 @@ import multiprocessing
 import os
 import platform
 import sys
+import tempfile
 import time
 from collections.abc import Callable, Iterable, Iterator
 from concurrent.futures import ProcessPoolExecutor, as_completed
@@ -219,7 +220,10 @@ class TableError(Exception):
 
 
 def run_tables(a: argparse.Namespace) -> int:
-    only = set((a.only or ",".join(TABLES)).split(","))
+    if a.only is not None and not a.only.strip(","):
+        print(f"svt-sim: error: --only names no table ({', '.join(TABLES)})", file=sys.stderr)
+        return 2
+    only = set((a.only or ",".join(TABLES)).split(",")) - {""}
     unknown = only - set(TABLES)
     if unknown:
         print(f"svt-sim: error: unknown table(s) {', '.join(sorted(unknown))} ({', '.join(TABLES)})", file=sys.stderr)
@@ -230,6 +234,13 @@ def run_tables(a: argparse.Namespace) -> int:
     if a.camera not in {m.value for m in CameraMode}:
         choices = " or ".join(m.value for m in CameraMode)
         print(f"svt-sim: error: unknown camera {a.camera!r} ({choices})", file=sys.stderr)
+        return 2
+    try:  # the results folder before the flights: found unwritable after them, the flights are lost
+        a.out.mkdir(parents=True, exist_ok=True)
+        with tempfile.TemporaryFile(dir=a.out):
+            pass
+    except OSError as e:
+        print(f"svt-sim: error: --out {a.out}: cannot write there: {e.strerror or e}", file=sys.stderr)
         return 2
     cells = _cells(only)
     use_roi = not getattr(a, "no_roi", False)

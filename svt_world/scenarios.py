@@ -22,9 +22,11 @@ __all__ = [
     "SCENARIOS",
     "CsvTrajectory",
     "LissajousTrajectory",
+    "ScaledTrajectory",
     "TargetTrajectory",
     "make_scenario",
     "scenario_name",
+    "target_trajectory",
 ]
 
 F64 = NDArray[np.float64]
@@ -173,3 +175,28 @@ class CsvTrajectory:
     @property
     def duration_s(self) -> float:
         return float(self.t[-1] - self.t[0])
+
+
+@dataclass(frozen=True)
+class ScaledTrajectory:
+    """Plays a trajectory `scale` times faster."""
+
+    inner: TargetTrajectory
+    scale: float
+
+    def position(self, t_s: float) -> F64:
+        return self.inner.position(self.scale * t_s)
+
+    def velocity(self, t_s: float) -> F64:
+        return self.scale * self.inner.velocity(self.scale * t_s)
+
+
+def target_trajectory(scenario: str, target_csv: str | Path | None, speed_scale: float) -> TargetTrajectory:
+    """The target's trajectory as the simulator and the mock fly it: the replayed CSV if given, else the reference
+    scenario, played speed_scale times faster. ValueError (one line) for a bad file or scale."""
+    if not (math.isfinite(speed_scale) and speed_scale > 0):
+        raise ValueError(f"speed scale must be > 0, got {speed_scale}")
+    if target_csv is not None:
+        inner = CsvTrajectory.load(target_csv)
+        return inner if speed_scale == 1.0 else ScaledTrajectory(inner, speed_scale)
+    return make_scenario(scenario, speed_scale)

@@ -126,6 +126,9 @@ def test_malformed_packet_storm_then_it_still_answers_and_flies() -> None:
         (["--packet-loss", "2"], "--packet-loss"),
         (["--link-jitter-s", "nan"], "--link-jitter-s"),
         (["--heartbeat-hz", "0"], "--heartbeat-hz"),
+        (["--seed", "-1"], "--seed"),
+        (["--geofence=nan,1,-1,1,0,3"], "N_MIN must be a finite number"),
+        (["--target-csv", "examples/trajectories/zigzag.csv", "--scenario", "slem"], "give one"),
         (["--geofence=1,2,3"], "geofence"),
         (["--target-csv", "/nonexistent/t.csv"], "cannot read"),
         (["--scenario", "zigzag"], "scenario"),
@@ -138,3 +141,21 @@ def test_bad_flags_exit_2_with_one_line(args: list[str], needle: str) -> None:
     assert r.returncode == 2
     lines = r.stderr.strip().splitlines()
     assert len(lines) == 1 and needle in lines[0] and "Traceback" not in r.stderr
+
+
+def test_a_replay_is_played_at_the_speed_scale_as_the_simulator_plays_it() -> None:
+    """The mock ignored --speed-scale with --target-csv, so the mock and svt-sim flew different targets."""
+    from px4_sitl_mock.cli import _build, build_parser
+    from svt_world.scenarios import CsvTrajectory
+
+    csv = "examples/trajectories/dash.csv"
+    args = build_parser().parse_args(
+        ["--bind", "127.0.0.1:0", "--no-camera", "--target-csv", csv, "--speed-scale", "2"]
+    )
+    world, _, mock = _build(args)
+    try:
+        inner = CsvTrajectory.load(csv)
+        for t in (0.0, 1.3, 4.0):
+            np.testing.assert_allclose(world.target.position(t), inner.position(2.0 * t))
+    finally:
+        mock.close()

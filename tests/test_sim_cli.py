@@ -49,6 +49,12 @@ def write_csv(path: Path, text: str) -> Path:
         (["run", "--tau-v", "50", "--camera", "geometric"], "--tau-v / --latency-s: the lead horizon"),
         (["run", "--log", "/proc/svt-x.csv"], "--log /proc/svt-x.csv: cannot write into /proc"),
         (["run", "--log", "/tmp"], "--log /tmp: is a folder"),
+        (["run", "--seed", "-1"], "argument --seed: must be an integer >= 0"),
+        (["compare", "--seed", "3", "--arms", "svt,baseline"], "unrecognized arguments: --seed"),  # not --seeds
+        (["table", "--only", ""], "--only names no table"),
+        (["table", "--duration", "nan"], "argument --duration: must be a number > 0"),
+        (["table", "--jobs", "-1"], "argument --jobs: must be an integer >= 0"),
+        (["table", "--out", "/proc/svt-x", "--only", "I"], "--out /proc/svt-x: cannot write there"),
     ],
 )
 def test_bad_input_is_one_line_and_exit_2(args, needle, capsys):
@@ -184,3 +190,23 @@ def test_a_run_that_fails_leaves_an_earlier_recording_as_it_was(tmp_path, capsys
 def test_a_flight_shorter_than_a_tick_prints_its_summary(capsys):
     code, out, err = run_cli(["run", "--camera", "geometric", "--duration", "0.01"], capsys)
     assert code == 0 and "Traceback" not in err and "FTV n/a %" in out
+
+
+@pytest.mark.parametrize(
+    ("args", "needle"),
+    [
+        (["speed", "--duration", "nan"], "argument --duration: must be a number > 0"),
+        (["latency", "--seed", "-1"], "argument --seed: must be an integer >= 0"),
+        (["live", "--rounds", "0"], "argument --rounds: must be an integer >= 1"),
+        (["soak", "--minutes", "1", "--out", "/proc/svt-x"], "--out /proc/svt-x: cannot write there"),
+    ],
+)
+def test_bench_bad_input_is_one_line_and_exit_2(args, needle, capsys):
+    from svt_sim.bench import main as bench_main
+
+    try:
+        code = bench_main(args)
+    except SystemExit as e:  # argparse's own errors
+        code = e.code
+    err = capsys.readouterr().err
+    assert code == 2 and len(err.strip().splitlines()) == 1 and needle in err, err

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import dataclasses
 import enum
+import math
 from collections.abc import Sequence
 from typing import Annotated
 
@@ -96,6 +97,9 @@ class Geofence:
             vals = [float(p) for p in parts]
         except ValueError:
             raise ValueError(f"geofence values must be numbers, got {text!r}") from None
+        for name, v in zip(("N_MIN", "N_MAX", "E_MIN", "E_MAX", "ALT_MIN", "ALT_MAX"), vals, strict=True):
+            if not math.isfinite(v):
+                raise ValueError(f"geofence {name} must be a finite number, got {v}")
         return Geofence(*vals)
 
     def contains(self, p_ned_m: Sequence[float] | NDArray[np.float64], tol_m: float = 0.0) -> bool:

@@ -252,9 +252,17 @@ def read_flight_log(path: str | Path) -> FlightLog:
             if not row:
                 continue
             try:
-                ticks.append(_parse_row(row, idx))
+                tick = _parse_row(row, idx)
             except (ValueError, IndexError) as e:
                 raise FlightLogError(f"flight log {p} line {line_no}: {e}") from None
+            # the tick's time orders everything the metrics compute: a NaN or a step back is a broken log
+            if not math.isfinite(tick.t_s):
+                raise FlightLogError(f"flight log {p} line {line_no}: t_s must be a finite number, got {tick.t_s}")
+            if ticks and tick.t_s < ticks[-1].t_s:
+                raise FlightLogError(
+                    f"flight log {p} line {line_no}: t_s goes back in time ({tick.t_s:g} after {ticks[-1].t_s:g})"
+                )
+            ticks.append(tick)
     meta: dict[str, Any] = {}
     mp = metadata_path(p)
     if mp.exists():

@@ -31,6 +31,9 @@ __all__ = [
 
 F64 = NDArray[np.float64]
 
+MAX_ABS_POSITION_M = 1000.0  # a replayed position beyond this is refused
+MAX_SPEED_M_S = 100.0  # ... and so is a segment faster than this
+
 PLANE_NORTH_M = 1.5
 AMP_EAST_M = 1.5
 ALT_MEAN_M = 1.5
@@ -128,6 +131,14 @@ class CsvTrajectory:
         if np.any(np.diff(self.t) <= 0):
             i = int(np.argmax(np.diff(self.t) <= 0)) + 2
             raise ValueError(f"{source}: t_s must increase strictly (row {i} does not)")
+        # a target drone near its pursuer: kilometres or a jump faster than any multirotor is a unit or export error
+        if np.any(np.abs(self.p) > MAX_ABS_POSITION_M):
+            i = int(np.argmax(np.any(np.abs(self.p) > MAX_ABS_POSITION_M, axis=1))) + 2
+            raise ValueError(f"{source}: row {i} is more than {MAX_ABS_POSITION_M:g} m from the origin (units?)")
+        speed = np.linalg.norm(np.diff(self.p, axis=0), axis=1) / np.diff(self.t)
+        if np.any(speed > MAX_SPEED_M_S):
+            i = int(np.argmax(speed > MAX_SPEED_M_S)) + 3
+            raise ValueError(f"{source}: row {i} implies {float(np.max(speed)):.3g} m/s, above {MAX_SPEED_M_S:g} m/s")
         # velocity on each segment, evaluated piecewise-constant (the derivative of the linear interpolant)
         self.v_seg = np.diff(self.p, axis=0) / np.diff(self.t)[:, None]
         self.t0 = float(self.t[0])
@@ -136,7 +147,7 @@ class CsvTrajectory:
     def load(path: str | Path) -> CsvTrajectory:
         path = Path(path)
         try:
-            with path.open(newline="") as f:
+            with path.open(newline="", encoding="utf-8-sig") as f:  # -sig: a spreadsheet's byte-order mark
                 reader = csv.reader(f)
                 header = next(reader, None)
                 if header is None:

@@ -55,3 +55,19 @@ def test_a_bad_output_is_refused_before_anything_is_written(tmp_path, capsys, fl
     err = capsys.readouterr().err
     assert len(err.strip().splitlines()) == 1 and needle in err and "Traceback" not in err
     assert log.read_bytes() == before and sorted(p.name for p in tmp_path.iterdir()) == ["f.csv", "f.meta.json"]
+
+
+@pytest.mark.parametrize(("edit", "needle"), [("nan", "t_s must be a finite number"), ("back", "goes back in time")])
+def test_a_log_whose_time_is_broken_is_refused(tmp_path, capsys, edit, needle):
+    """A NaN or a step back in t_s used to report '101 ticks, nan s' or '-2.0 s' with exit 0."""
+    log = tmp_path / "f.csv"
+    assert sim_main(["run", "--camera", "geometric", "--duration", "2", "--log", str(log)]) == 0
+    lines = log.read_text().splitlines()
+    cells = lines[5].split(",")
+    cells[0] = "nan" if edit == "nan" else "-1"
+    lines[5] = ",".join(cells)
+    log.write_text("\n".join(lines) + "\n")
+    capsys.readouterr()
+    assert companion_main(["log-report", str(log)]) == 2
+    err = capsys.readouterr().err
+    assert len(err.strip().splitlines()) == 1 and needle in err and "line 6" in err, err

@@ -76,6 +76,8 @@ def test_bad_input_is_one_line_and_exit_2(args, needle, capsys):
         ("t_s,north_m,east_m,down_m\n0,1,2,-1\n0,1,2,-1\n", "increase"),
         ("t_s,north_m,east_m,down_m\n0,1,2,-1\n1,x,2,-1\n", "not four numbers"),
         ("", "empty"),
+        ("t_s,north_m,east_m,down_m\n1,1e300,0,-1.5\n2,-1e300,0,-1.5\n", "more than 1000 m from the origin"),
+        ("t_s,north_m,east_m,down_m\n0,1,0,-1.5\n1e-300,101,0,-1.5\n", "m/s, above 100 m/s"),
     ],
 )
 def test_malformed_csv_is_rejected_in_one_line(tmp_path, text, needle, capsys):
@@ -210,3 +212,11 @@ def test_bench_bad_input_is_one_line_and_exit_2(args, needle, capsys):
         code = e.code
     err = capsys.readouterr().err
     assert code == 2 and len(err.strip().splitlines()) == 1 and needle in err, err
+
+
+def test_a_csv_saved_with_a_byte_order_mark_reads(tmp_path, capsys):
+    """A spreadsheet's "CSV UTF-8" starts with a byte-order mark: it was refused as missing column t_s."""
+    p = tmp_path / "t.csv"
+    p.write_bytes("\ufefft_s,north_m,east_m,down_m\n0,1.5,0,-1.5\n10,1.5,1,-1.5\n".encode())
+    code, _, err = run_cli(["run", "--target-csv", str(p), "--camera", "geometric", "--duration", "1"], capsys)
+    assert code == 0, err

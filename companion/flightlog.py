@@ -247,7 +247,7 @@ def read_flight_log(path: str | Path) -> FlightLog:
         if missing:
             raise FlightLogError(f"flight log {p} lacks column(s) {', '.join(missing)}")
         idx = {c: header.index(c) for c in COLUMNS if c in header}
-        ticks = []
+        ticks: list[TickRecord] = []
         for line_no, row in enumerate(reader, start=2):
             if not row:
                 continue

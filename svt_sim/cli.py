@@ -6,7 +6,6 @@ from __future__ import annotations
 import argparse
 import json
 import math
-import os
 import sys
 from dataclasses import replace
 from pathlib import Path
@@ -164,23 +163,21 @@ def _cmd_run(a: argparse.Namespace) -> int:
     )
     if problems:  # before flying, and before anything is written
         raise UsageError(problems[0])
-    # the recording is written beside its path and moved there only once the flight has run: a flight that fails
-    # leaves an earlier recording of that name as it was
-    partial = a.mcap.with_name(f".{a.mcap.name}.partial") if a.mcap else None
-    recorder = _recorder(a, cfg, partial) if partial is not None else None
+    if a.mcap:
+        # the flight's set-up (its trajectory, the limits it derives, the start inside the fence) tried first, in a
+        # flight of one tick: a run that cannot fly fails before the recorder replaces an earlier file of that name
+        try:
+            run_flight(replace(cfg, duration_s=1.0 / cfg.control_rate_hz))
+        except ValueError as e:
+            raise UsageError(_flag_named(one_line(e))) from None
+    recorder = _recorder(a, cfg) if a.mcap else None
     try:
         res = run_flight(cfg, recorder)
     except ValueError as e:
-        if recorder is not None:
-            recorder.close()
-            recorder = None
-            partial.unlink(missing_ok=True)  # type: ignore[union-attr]
         raise UsageError(_flag_named(one_line(e))) from None
     finally:
         if recorder is not None:
             recorder.close()
-    if partial is not None:
-        os.replace(partial, a.mcap)
     if a.log:
         from companion.flightlog import write_flight_log
 
@@ -209,13 +206,13 @@ def _flag_named(why: str) -> str:
     return f"--tau-v / --latency-s: the lead horizon {why}" if why.startswith("lead_tau_s") else why
 
 
-def _recorder(a: argparse.Namespace, cfg: SimConfig, path: Path) -> Any:
+def _recorder(a: argparse.Namespace, cfg: SimConfig) -> Any:
     from companion.recording import RecorderError
 
     from .lockstep import open_recorder
 
     try:
-        return open_recorder(cfg, path, a.mcap_image_hz)
+        return open_recorder(cfg, a.mcap, a.mcap_image_hz)
     except (ValueError, RecorderError) as e:
         raise UsageError(str(e)) from None
 

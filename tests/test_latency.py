@@ -73,7 +73,9 @@ def test_speed_bench_reports_every_configuration_with_the_machine(capsys: pytest
     for r in runs.values():
         assert 0 < r["realtime_factor_min"] <= r["realtime_factor_median"] <= r["realtime_factor_max"]
     assert res["machine_before"]["cores"] >= 1 and res["machine_before"]["python"]
-    assert bench_main(["speed", "--repeats", "0"]) == 2
+    with pytest.raises(SystemExit) as bad:  # argparse's one-line error
+        bench_main(["speed", "--repeats", "0"])
+    assert bad.value.code == 2
 
 
 def test_instructions_bench_rejects_bad_input(capsys: pytest.CaptureFixture[str]) -> None:

@@ -230,8 +230,15 @@ def cmd_check(a: argparse.Namespace) -> int:
     from companion.adapters.camera_info import load_camera_info
     from companion.adapters.frames import ImageFolderSource
     from companion.core.params import MarkerParams
+    from companion.core.validation import one_line
 
-    marker = MarkerParams(a.dictionary, a.id, a.size_m)
+    try:  # by keyword, so that a problem names the field; then the field is named as its flag
+        marker = MarkerParams(dictionary=a.dictionary, marker_id=a.id, size_m=a.size_m)
+    except ValueError as e:
+        why = one_line(e)
+        for field, flag in (("dictionary", "--dict"), ("marker_id", "--id"), ("size_m", "--size-m")):
+            why = why.replace(f"{field}: ", f"{flag}: ")
+        raise UserError(why) from None
     load_camera_info(a.calibration)  # a broken file fails here, before the camera is opened
     undistorted = Path(a.undistorted) if a.undistorted else None
     if undistorted is not None:

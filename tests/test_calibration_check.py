@@ -183,7 +183,7 @@ def test_cli_check_without_a_marker(camera_yaml: Path, tmp_path: Path, capsys: p
     assert und.is_file()  # still worth a look: straight lines in the scene
 
 
-@pytest.mark.parametrize("problem", ["broken_file", "resolution", "both_sources", "bad_out"])
+@pytest.mark.parametrize("problem", ["broken_file", "resolution", "both_sources", "bad_out", "bad_id", "unknown_id"])
 def test_cli_check_bad_input(
     camera_yaml: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str], problem: str
 ) -> None:
@@ -202,6 +202,12 @@ def test_cli_check_bad_input(
     elif problem == "both_sources":
         extra += ["--source", "file:x.mp4"]
         needle = "either images or --source"
+    elif problem == "bad_id":  # the marker's problems name their flag
+        extra += ["--id", "-1"]
+        needle = "--id: must be >= 0, got -1"
+    elif problem == "unknown_id":
+        extra += ["--id", "99"]
+        needle = "--id: must be < 50 (DICT_4X4_50 has ids 0..49), got 99"
     else:
         extra = ["--undistorted", str(tmp_path / "nodir" / "u.png")]
         needle = "does not exist"

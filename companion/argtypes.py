@@ -20,17 +20,15 @@ def _int(text: str, lo: int) -> int:
     return v
 
 
-def seed(text: str) -> int:
-    """A random seed: an integer >= 0 (numpy's generators take no negative seed)."""
-    return _int(text, 0)
-
-
 def positive_int(text: str) -> int:
     return _int(text, 1)
 
 
 def nonnegative_int(text: str) -> int:
     return _int(text, 0)
+
+
+seed = nonnegative_int  # a random seed: numpy's generators take no negative one
 
 
 def positive_float(hi: float = math.inf) -> Callable[[str], float]:

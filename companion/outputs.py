@@ -8,16 +8,19 @@ import tempfile
 from collections.abc import Iterable, Mapping
 from pathlib import Path
 
-__all__ = ["output_path_problems"]
+__all__ = ["folder_problem", "output_path_problems"]
 
 
-def _writable(folder: Path) -> bool:
-    """Whether a file can be made there (tried: permissions alone say nothing to root, nor of /proc)."""
+def folder_problem(folder: Path, *, make: bool = True) -> str | None:
+    """Try a file in the folder (made first, with its parents, if `make`): None if that works, else the OS's reason.
+    Tried, since permissions alone say nothing to root, nor of /proc."""
     try:
+        if make:
+            folder.mkdir(parents=True, exist_ok=True)
         with tempfile.TemporaryFile(dir=folder):
-            return True
-    except OSError:
-        return False
+            return None
+    except OSError as e:
+        return str(e.strerror or e)
 
 
 def _same(a: Path, b: Path) -> bool:
@@ -51,7 +54,7 @@ def output_path_problems(
             continue
         parent = p.parent
         existing = next((a for a in (parent, *parent.parents) if a.exists()), None)
-        if existing is None or not existing.is_dir() or not _writable(existing):
+        if existing is None or not existing.is_dir() or folder_problem(existing, make=False):
             problems.append(f"{flag} {p}: cannot write into {existing or parent}")
             continue
         if any(_same(p, i) or p.resolve() == i.resolve() for i in ins):

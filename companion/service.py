@@ -30,7 +30,6 @@ import math
 import os
 import signal
 import sys
-import tempfile
 import threading
 import time
 from collections.abc import Callable
@@ -786,13 +785,11 @@ def check_log_dir(cfg: CompanionConfig) -> None:
     after the takeoff."""
     if not (cfg.log.flight_log or cfg.log.mcap):
         return
-    d = cfg.log.dir
-    try:
-        d.mkdir(parents=True, exist_ok=True)
-        with tempfile.TemporaryFile(dir=d):
-            pass
-    except OSError as e:
-        raise ConfigError([f"config: log.dir: cannot write flight logs in {d}: {e.strerror or e}"]) from None
+    from companion.outputs import folder_problem
+
+    why = folder_problem(cfg.log.dir)
+    if why is not None:
+        raise ConfigError([f"config: log.dir: cannot write flight logs in {cfg.log.dir}: {why}"])
 
 
 def run_service(cfg: CompanionConfig) -> int:

@@ -25,6 +25,7 @@ from typing import Any, NoReturn
 
 from companion.argtypes import positive_float, positive_int
 from companion.argtypes import seed as seed_arg
+from companion.outputs import folder_problem
 
 from .machine import cpu_name
 
@@ -366,12 +367,11 @@ def _soak(minutes: float, seed: int, out: str, as_json: bool) -> int:
             file=sys.stderr,
         )
         return 2
-    try:
-        out_dir.mkdir(parents=True, exist_ok=True)
-        progress = open(out_dir / "soak.log", "a", buffering=1)  # noqa: SIM115 (closed below)
-    except OSError as e:
-        print(f"svt-bench: error: --out {out}: cannot write there: {e.strerror or e}", file=sys.stderr)
+    why = folder_problem(out_dir)
+    if why is not None:
+        print(f"svt-bench: error: --out {out}: cannot write there: {why}", file=sys.stderr)
         return 2
+    progress = open(out_dir / "soak.log", "a", buffering=1)  # noqa: SIM115 (closed below)
     try:
         res = run_soak(minutes, seed, out_dir, log=lambda s: print(s, file=progress))
     except (RuntimeError, OSError, TimeoutError) as e:  # a broker or mock that cannot start, a full disk

@@ -14,7 +14,6 @@ import multiprocessing
 import os
 import platform
 import sys
-import tempfile
 import time
 from collections.abc import Callable, Iterable, Iterator
 from concurrent.futures import ProcessPoolExecutor, as_completed
@@ -27,6 +26,7 @@ from tqdm import tqdm
 
 from companion.core.observer import FullFrameSearch
 from companion.core.params import TargetModelParams, TrackerKind, TrackerParams, VisualLaw
+from companion.outputs import folder_problem
 from svt_world.camera import CameraMode
 
 from .lockstep import SimConfig, run_flight
@@ -235,12 +235,9 @@ def run_tables(a: argparse.Namespace) -> int:
         choices = " or ".join(m.value for m in CameraMode)
         print(f"svt-sim: error: unknown camera {a.camera!r} ({choices})", file=sys.stderr)
         return 2
-    try:  # the results folder before the flights: found unwritable after them, the flights are lost
-        a.out.mkdir(parents=True, exist_ok=True)
-        with tempfile.TemporaryFile(dir=a.out):
-            pass
-    except OSError as e:
-        print(f"svt-sim: error: --out {a.out}: cannot write there: {e.strerror or e}", file=sys.stderr)
+    why = folder_problem(a.out)  # the results folder before the flights: found unwritable after them, they are lost
+    if why is not None:
+        print(f"svt-sim: error: --out {a.out}: cannot write there: {why}", file=sys.stderr)
         return 2
     cells = _cells(only)
     use_roi = not getattr(a, "no_roi", False)

@@ -205,9 +205,9 @@ class ScaledTrajectory:
 def target_trajectory(scenario: str, target_csv: str | Path | None, speed_scale: float) -> TargetTrajectory:
     """The target's trajectory as the simulator and the mock fly it: the replayed CSV if given, else the reference
     scenario, played speed_scale times faster. ValueError (one line) for a bad file or scale."""
-    if not (math.isfinite(speed_scale) and speed_scale > 0):
+    if target_csv is None:
+        return make_scenario(scenario, speed_scale)
+    if not (math.isfinite(speed_scale) and speed_scale > 0):  # as make_scenario checks it
         raise ValueError(f"speed scale must be > 0, got {speed_scale}")
-    if target_csv is not None:
-        inner = CsvTrajectory.load(target_csv)
-        return inner if speed_scale == 1.0 else ScaledTrajectory(inner, speed_scale)
-    return make_scenario(scenario, speed_scale)
+    inner = CsvTrajectory.load(target_csv)
+    return inner if speed_scale == 1.0 else ScaledTrajectory(inner, speed_scale)

@@ -70,16 +70,21 @@ class FakeLog:
         self.rows.append(rec)
 
 
-def tracking_service(cfg: CompanionConfig, pose: PursuerState) -> tuple[Service, FakeLink, FakeBridge, FakeLog]:
-    """The service on fake adapters, airborne and tracking (OFFBOARD started from `pose`)."""
+def service_on_fakes(cfg: CompanionConfig, pose: PursuerState) -> tuple[Service, FakeLink, FakeBridge, FakeLog]:
+    """The service on fake adapters, the link reporting `pose`; nothing connected yet."""
     svc = Service(cfg, environ={})
-    link, bridge, flog = FakeLink(), FakeBridge(), FakeLog()
+    link, bridge, flog = FakeLink(pose=pose), FakeBridge(), FakeLog()
     svc.link = link  # type: ignore[assignment]
     svc.bridge = bridge  # type: ignore[assignment]
     svc.flight_log = flog  # type: ignore[assignment]
+    return svc, link, bridge, flog
+
+
+def tracking_service(cfg: CompanionConfig, pose: PursuerState) -> tuple[Service, FakeLink, FakeBridge, FakeLog]:
+    """The service on fake adapters, airborne and tracking (OFFBOARD started from `pose`)."""
+    svc, link, bridge, flog = service_on_fakes(cfg, pose)
     svc.supervisor.handle(0.0, Trigger.AUTOPILOT_CONNECTED_IN_AIR)
     assert svc.supervisor.state is State.HOLDING
-    link.pose = pose
     asyncio.run(svc._do(Action.START_OFFBOARD))
     assert svc.supervisor.state is State.TRACKING
     return svc, link, bridge, flog

@@ -18,12 +18,11 @@ ROOT = Path(__file__).resolve().parents[1]
 pytestmark = pytest.mark.skipif(sys.version_info < (3, 11), reason="Task.cancelling() is Python >= 3.11")
 
 
-async def _swallowing_loop(turns: list[int], check: bool) -> None:
+async def _swallowing_loop(check: bool) -> None:
     swallowed = False
     while True:
         if check:
             check_cancelled()
-        turns.append(1)
         try:
             await asyncio.sleep(0.01)
         except asyncio.CancelledError:
@@ -35,7 +34,7 @@ async def _swallowing_loop(turns: list[int], check: bool) -> None:
 @pytest.mark.parametrize("check", [True, False])
 def test_a_loop_that_checks_ends_on_a_swallowed_cancel(check: bool) -> None:
     async def body() -> bool:
-        task = asyncio.ensure_future(_swallowing_loop([], check))
+        task = asyncio.ensure_future(_swallowing_loop(check))
         await asyncio.sleep(0.05)
         task.cancel()
         await asyncio.sleep(0.1)

@@ -32,12 +32,13 @@ def detection_of(p_target: np.ndarray, p_pursuer: tuple[float, float, float] = P
     return Detection(MARKER.marker_id, np.zeros((4, 2)), p_cam, 0.1)
 
 
-def tracking_pipeline(t_end: float = 1.0, **kw: object) -> Pipeline:
-    """A pipeline that has seen the target at rest in front for `t_end` seconds (frames at 100 Hz, ticks at 50)."""
+def tracking_pipeline(t_end: float = 1.0, target: np.ndarray = P_TARGET, **kw: object) -> Pipeline:
+    """A pipeline that has seen the target at rest (in front by default) for `t_end` seconds (frames at 100 Hz,
+    ticks at 50)."""
     pl = Pipeline(PipelineParams(**kw), CAM)  # type: ignore[arg-type]
     for k in range(int(t_end / 0.01)):
         t = k * 0.01
-        pl.frame(FrameInput(t, looking_north(P_PURSUER), detection_of(P_TARGET)))
+        pl.frame(FrameInput(t, looking_north(P_PURSUER), detection_of(target)))
         if k % 2 == 0:
             pl.tick(t, pursuer(t), engaged=True)
     return pl
@@ -222,16 +223,11 @@ def test_held_to_the_curve_the_shaper_still_brakes_at_its_own_rate() -> None:
     assert near <= free
 
 
-def _svt_plus_tracking_aside(t_end: float = 1.0) -> Pipeline:
-    """SVT+ that has tracked, for t_end s, a target 2 m ahead and 0.5 m to the right: it asks to fly on and to turn."""
-    pl = Pipeline(PipelineParams(tracker=TrackerParams(kind=TrackerKind.SVT_PLUS)), CAM)
-    target = np.array([2.0, 0.5, -1.5])
-    for k in range(int(t_end / 0.01)):
-        t = k * 0.01
-        pl.frame(FrameInput(t, looking_north(P_PURSUER), detection_of(target)))
-        if k % 2 == 0:
-            pl.tick(t, pursuer(t), engaged=True)
-    return pl
+ASIDE = np.array([2.0, 0.5, -1.5])  # 2 m ahead, 0.5 m to the right: SVT+ asks to fly on and to turn
+
+
+def _svt_plus_tracking_aside() -> Pipeline:
+    return tracking_pipeline(target=ASIDE, tracker=TrackerParams(kind=TrackerKind.SVT_PLUS))
 
 
 def test_stale_telemetry_while_tracking_brings_the_setpoint_to_rest_and_does_not_turn() -> None:
@@ -247,7 +243,7 @@ def test_stale_telemetry_while_tracking_brings_the_setpoint_to_rest_and_does_not
     speeds = []
     for k in range(1, 60):
         tk = t + 0.02 * k
-        pl.frame(FrameInput(tk, looking_north(P_PURSUER), detection_of(np.array([2.0, 0.5, -1.5]))))
+        pl.frame(FrameInput(tk, looking_north(P_PURSUER), detection_of(ASIDE)))
         out = pl.tick(tk, frozen, engaged=True)
         if tk - t > 0.2 + 1e-9:
             assert SafetyReason.STALE_PURSUER_STATE in out.safety_reasons

@@ -5,18 +5,19 @@ the rules themselves are the supervisor's)."""
 from __future__ import annotations
 
 import asyncio
+import time
 from pathlib import Path
 
 import numpy as np
 import pytest
-from fake_adapters import FakeBridge, FakeLink, FakeLog, tracking_service
+from fake_adapters import service_on_fakes, tracking_service
 
 from companion.adapters.mavsdk_link import LinkEvent, LinkEventKind
 from companion.config import load_config
 from companion.core.events import EventKind
 from companion.core.pipeline import FrameInput
 from companion.core.types import PursuerState
-from companion.service import FrameResult, Service
+from companion.service import FrameResult
 from companion.supervisor import Action, State, Trigger
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -87,16 +88,12 @@ def test_a_camera_that_delivers_nothing_keeps_the_vehicle_on_the_ground(
     arriving it arms."""
     monkeypatch.setattr("companion.service.CAMERA_WAIT_S", 0.3)
     cfg = load_config(ROOT / "examples" / "sim.toml", [f"log.dir={tmp_path}"], check_files_exist=False)
-    svc = Service(cfg, environ={})
-    link, bridge = FakeLink(pose=at(0.0, (0.0, 0.0, 0.0))), FakeBridge()
-    svc.link, svc.bridge, svc.flight_log = link, bridge, FakeLog()  # type: ignore[assignment]
+    svc, link, bridge, _ = service_on_fakes(cfg, at(0.0, (0.0, 0.0, 0.0)))
     # sim.toml takes off by itself once the autopilot is ready
     assert svc.supervisor.handle(0.0, Trigger.AUTOPILOT_CONNECTED) == [Action.ARM]
 
     async def fly() -> None:
         if frames:  # a frame just captured, fused by a tick
-            import time
-
             svc.perception.results.append(FrameResult(FrameInput(time.monotonic(), None, None), time.monotonic()))
             await svc._tick(time.monotonic())
         await svc._do(Action.ARM)

@@ -630,6 +630,34 @@ def test_a_tripped_watchdog_brakes_instead_of_leaving_the_last_velocity_to_be_fl
     run(body)
 
 
+def test_a_setpoint_call_stuck_in_mavsdk_does_not_silence_the_watchdog() -> None:
+    """GIVEN the vehicle commanded at 1 m/s in OFFBOARD, WHEN a setpoint call hangs in MAVSDK (it holds the plugin
+    lock and never returns) and the caller stops, THEN the watchdog still trips within its 0.3 s plus a call's
+    timeout, says that its brake could not be sent, and PX4's offboard-loss failsafe holds the vehicle."""
+
+    async def body() -> None:
+        async with commanding_north() as (mock, link):
+            t_last = time.monotonic()
+            assert link._ob_lock.acquire(timeout=1.0)  # the hung call
+            try:
+                trip: list[Any] = []
+                while not trip and time.monotonic() - t_last < 2.0:
+                    await asyncio.sleep(0.02)
+                    trip = [e for e in link.drain_events() if e.kind is LinkEventKind.WATCHDOG_TRIPPED]
+                assert len(trip) == 1, "the watchdog waited on the hung call"
+                t_trip = trip[0].t_s - t_last
+                assert t_trip < 0.3 + link.params.setpoint_call_timeout_s + 0.3, t_trip
+                assert "brake was not sent: a setpoint call into MAVSDK hangs" in trip[0].detail
+                assert not link.commanding
+                st = mock.wait_for(lambda s: s["mode"] == "HOLD", 2.5)  # COM_OF_LOSS_T after the last setpoint
+                assert st["mode"] == "HOLD"
+            finally:
+                link._ob_lock.release()
+            assert not await link.set_velocity_ned((1.0, 0.0, 0.0))  # no re-entry once it has tripped
+
+    run(body)
+
+
 def test_a_starved_companion_sends_nothing_so_px4_holds_after_com_of_loss_t() -> None:
     """Found by the soak: with the whole service starved of CPU for over a second, MAVSDK's Offboard plugin kept
     re-sending the last velocity from its C thread while every Python thread (the watchdog's too) waited, and the

@@ -28,6 +28,7 @@ What it does, and why it is built this way (../shared/reference/mavsdk-v4.md):
 - Watchdog: a thread (so it also works when the event loop itself is frozen) stops commanding when no fresh setpoint
   came for `setpoint_stale_s`. Its last act is a zero-velocity setpoint: PX4 flies the last one it got until its
   failsafe, so the vehicle brakes at once instead of flying a stalled caller's last command on for COM_OF_LOSS_T.
+  It waits for a hung setpoint call no longer than a call may take: the trip is reported even then.
 - Parameters: `get_params(names)` reads PX4 parameters by name (the pre-flight check uses it). MAVSDK's Param plugin
   has only blocking calls: they run on their own one-thread executor, bounded by a timeout, and count as pending
   calls so close() waits for them.
@@ -857,7 +858,11 @@ class MavsdkLink:
                 # PX4 flies the last setpoint until COM_OF_LOSS_T runs out: make it zero velocity, so that a stalled
                 # caller's last command (towards a wall, say) is not flown on blind for another second
                 zero = VelocityNedYaw(0.0, 0.0, 0.0, yaw_deg)
-                with self._ob_lock:
+                # A setpoint call stuck in MAVSDK holds the plugin lock: wait for it no longer than a call may take,
+                # so that the trip is still reported (and the service holds) while that call hangs.
+                if not self._ob_lock.acquire(timeout=self.params.setpoint_call_timeout_s):
+                    brake_failed = "; the zero-velocity brake was not sent: a setpoint call into MAVSDK hangs"
+                else:
                     try:
                         if isinstance(brake, Offboard):
                             brake.set_velocity_ned(zero)
@@ -865,9 +870,17 @@ class MavsdkLink:
                             brake.send_message(self._setpoint_message(zero))
                     except Exception as exc:  # said in the event: PX4's COM_OF_LOSS_T failsafe is then all there is
                         brake_failed = f"; the zero-velocity brake failed: {exc or type(exc).__name__}"
-            for ob in doomed:
-                with self._ob_lock:
+                    finally:
+                        self._ob_lock.release()
+            for i, ob in enumerate(doomed):
+                if not self._ob_lock.acquire(timeout=self.params.setpoint_call_timeout_s):
+                    with self._lock:  # the call in flight still uses them: destroy them on a later round
+                        self._offboard_to_destroy[:0] = doomed[i:]
+                    break
+                try:
                     ob.destroy()  # stops MAVSDK's 20 Hz re-sending, without a mode change
+                finally:
+                    self._ob_lock.release()
             if unconfirmed:
                 self._event(
                     LinkEventKind.OFFBOARD_ENDED,

@@ -18,10 +18,11 @@ import os
 import sys
 from collections.abc import Callable, Sequence
 from pathlib import Path
-from typing import TYPE_CHECKING, NoReturn
+from typing import TYPE_CHECKING
 
 from calibration.board import PAGE_SIZES_MM, BoardSpec, write_board, write_marker
 from calibration.solve import CalibrationError, SolveParams, calibrate, detect_views, load_images
+from companion.argtypes import OneLineParser
 from companion.core.geometry import DistortionModel
 
 if TYPE_CHECKING:
@@ -30,13 +31,6 @@ if TYPE_CHECKING:
 __all__ = ["build_parser", "main"]
 
 PROG = "svt-calibrate"
-
-
-class _Parser(argparse.ArgumentParser):
-    """argparse that reports a usage error in one line (and exit code 2, as argparse does)."""
-
-    def error(self, message: str) -> NoReturn:
-        self.exit(2, f"{self.prog}: error: {message} (see --help)\n")
 
 
 class UserError(Exception):
@@ -305,8 +299,8 @@ def _expand(items: Sequence[str]) -> list[str]:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    p = _Parser(prog=PROG, description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    sub = p.add_subparsers(dest="command", required=True, parser_class=_Parser)
+    p = OneLineParser(prog=PROG, description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    sub = p.add_subparsers(dest="command", required=True, parser_class=OneLineParser)
     pages = ["fit", *PAGE_SIZES_MM]
 
     b = sub.add_parser("board", help="a print-ready ChArUco board (PDF at true scale, PNG at a DPI)")

@@ -1,13 +1,29 @@
-"""Argument types for the command-line tools: a bad number is argparse's one-line error naming the flag
-("argument --seed: must be an integer >= 0, got -1"), never a traceback from deep in the work."""
+"""Argument types and the parser for the command-line tools: a bad number is argparse's one-line error naming the
+flag ("argument --seed: must be an integer >= 0, got -1"), never a traceback from deep in the work."""
 
 from __future__ import annotations
 
 import argparse
 import math
 from collections.abc import Callable
+from typing import NoReturn
 
-__all__ = ["nonnegative_int", "positive_float", "positive_int", "seed"]
+__all__ = [
+    "DURATION_MAX_S",
+    "OneLineParser",
+    "nonnegative_float",
+    "nonnegative_int",
+    "positive_float",
+    "positive_int",
+    "seed",
+]
+
+
+class OneLineParser(argparse.ArgumentParser):
+    """argparse, but a usage error is one line and exit 2 (argparse prints the whole usage first)."""
+
+    def error(self, message: str) -> NoReturn:
+        self.exit(2, f"{self.prog}: error: {message} (see {self.prog} --help)\n")
 
 
 def _int(text: str, lo: int) -> int:
@@ -30,18 +46,30 @@ def nonnegative_int(text: str) -> int:
 
 seed = nonnegative_int  # a random seed: numpy's generators take no negative one
 
+DURATION_MAX_S = 3600.0  # a simulated flight's longest: a battery's hour; a typo's 1e9 s would run for days
 
-def positive_float(hi: float = math.inf) -> Callable[[str], float]:
-    """A finite number > 0 and <= hi."""
+
+def _float(lo: float, lo_open: bool, hi: float) -> Callable[[str], float]:
+    low = f"> {lo:g}" if lo_open else f">= {lo:g}"
+    bound = "" if math.isinf(hi) else f" and <= {hi:g}"
 
     def parse(text: str) -> float:
         try:
             v = float(text)
         except ValueError:
-            raise argparse.ArgumentTypeError(f"must be a number > 0, got {text!r}") from None
-        if not (math.isfinite(v) and 0 < v <= hi):
-            bound = "" if math.isinf(hi) else f" and <= {hi:g}"
-            raise argparse.ArgumentTypeError(f"must be a number > 0{bound}, got {text}")
+            raise argparse.ArgumentTypeError(f"must be a number {low}, got {text!r}") from None
+        if not (math.isfinite(v) and (v > lo if lo_open else v >= lo) and v <= hi):
+            raise argparse.ArgumentTypeError(f"must be a number {low}{bound}, got {text}")
         return v
 
     return parse
+
+
+def positive_float(hi: float = math.inf) -> Callable[[str], float]:
+    """A finite number > 0 and <= hi."""
+    return _float(0.0, True, hi)
+
+
+def nonnegative_float(hi: float = math.inf) -> Callable[[str], float]:
+    """A finite number >= 0 and <= hi."""
+    return _float(0.0, False, hi)

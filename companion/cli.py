@@ -19,21 +19,15 @@ import math
 import sys
 from collections.abc import Sequence
 from pathlib import Path
-from typing import Any, NoReturn
+from typing import Any
 
+from companion.argtypes import OneLineParser
 from companion.config import CompanionConfig, ConfigError, load_config
 
 __all__ = ["EXIT_BAD_INPUT", "EXIT_FAILED", "build_parser", "main"]
 
 EXIT_FAILED = 1
 EXIT_BAD_INPUT = 2
-
-
-class _Parser(argparse.ArgumentParser):
-    """argparse, but a usage error is one line and exit 2 (argparse prints the whole usage first)."""
-
-    def error(self, message: str) -> NoReturn:
-        self.exit(EXIT_BAD_INPUT, f"{self.prog}: {message} (see {self.prog} --help)\n")
 
 
 def _add_overrides(p: argparse.ArgumentParser) -> None:
@@ -48,8 +42,8 @@ def _add_overrides(p: argparse.ArgumentParser) -> None:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    parser = _Parser(prog="svt-companion", description="Switched Visual Tracker companion service")
-    sub = parser.add_subparsers(dest="command", required=True, parser_class=_Parser)
+    parser = OneLineParser(prog="svt-companion", description="Switched Visual Tracker companion service")
+    sub = parser.add_subparsers(dest="command", required=True, parser_class=OneLineParser)
     check = sub.add_parser("check-config", help="validate a config file and print a summary")
     check.add_argument("file", metavar="FILE")
     check.add_argument(

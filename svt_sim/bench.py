@@ -8,7 +8,6 @@ so "x real time" means on one core.
 
 from __future__ import annotations
 
-import argparse
 import contextlib
 import json
 import math
@@ -21,9 +20,9 @@ import sys
 import tempfile
 import time
 from pathlib import Path
-from typing import Any, NoReturn
+from typing import Any
 
-from companion.argtypes import positive_float, positive_int
+from companion.argtypes import DURATION_MAX_S, OneLineParser, positive_float, positive_int
 from companion.argtypes import seed as seed_arg
 from companion.outputs import folder_problem
 
@@ -133,6 +132,7 @@ def bench_instructions(scale: float, camera: str, seed: int) -> dict[str, Any]:
     }
 
 
+SOAK_MINUTES_MAX = 24 * 60.0  # a soak runs in real time: a day at the most
 LIVE_CONFIGS = ("no recorder", "no client", "reading client", "stalled client")
 
 
@@ -222,28 +222,23 @@ def _machine_line(res: dict[str, Any], tail: str, used: str = "") -> str:
     )
 
 
-class _Parser(argparse.ArgumentParser):
-    def error(self, message: str) -> NoReturn:  # one line and exit 2, as every other bad input
-        self.exit(2, f"svt-bench: error: {message}\n")
-
-
 def main(argv: list[str] | None = None) -> int:
     from svt_world.camera import CameraMode
 
-    p = _Parser(prog="svt-bench", description=__doc__, allow_abbrev=False)
-    sub = p.add_subparsers(dest="cmd", parser_class=_Parser)
+    p = OneLineParser(prog="svt-bench", description=__doc__, allow_abbrev=False)
+    sub = p.add_subparsers(dest="cmd", parser_class=OneLineParser)
     sp = sub.add_parser("speed", help="lockstep simulator speed, rendered and geometric camera, one core")
-    sp.add_argument("--duration", type=positive_float(3600), default=20.0)
+    sp.add_argument("--duration", type=positive_float(DURATION_MAX_S), default=20.0)
     sp.add_argument("--repeats", type=positive_int, default=5)
     sp.add_argument("--json", action="store_true")
     ins = sub.add_parser("instructions", help="instructions per simulated second under valgrind (noise-free)")
-    ins.add_argument("--speed-scale", type=float, default=1.0)
+    ins.add_argument("--speed-scale", type=positive_float(), default=1.0)
     ins.add_argument("--camera", default=CameraMode.GEOMETRIC.value, choices=[m.value for m in CameraMode])
     ins.add_argument("--seed", type=seed_arg, default=0)
     ins.add_argument("--json", action="store_true")
     fl = sub.add_parser("_flight")  # one flight and nothing else: what `instructions` runs under valgrind
-    fl.add_argument("--duration", type=positive_float(3600), required=True)
-    fl.add_argument("--speed-scale", type=float, required=True)
+    fl.add_argument("--duration", type=positive_float(DURATION_MAX_S), required=True)
+    fl.add_argument("--speed-scale", type=positive_float(), required=True)
     fl.add_argument("--camera", required=True, choices=[m.value for m in CameraMode])
     fl.add_argument("--seed", type=seed_arg, required=True)
     lat = sub.add_parser("latency", help="per-frame perception cost: full-frame detectMarkers vs the pipeline")
@@ -251,11 +246,11 @@ def main(argv: list[str] | None = None) -> int:
     lat.add_argument("--json", action="store_true")
     lat.add_argument("--seed", type=seed_arg, default=0)
     lv = sub.add_parser("live", help="tick jitter and capture -> setpoint latency with Foxglove clients (real time)")
-    lv.add_argument("--duration", type=positive_float(3600), default=30.0, help="s of tracking per flight")
+    lv.add_argument("--duration", type=positive_float(DURATION_MAX_S), default=30.0, help="s of tracking per flight")
     lv.add_argument("--rounds", type=positive_int, default=2)
     lv.add_argument("--json", action="store_true")
     so = sub.add_parser("soak", help="the full stack under a seeded schedule of combined faults; invariants checked")
-    so.add_argument("--minutes", type=float, default=60.0)
+    so.add_argument("--minutes", type=positive_float(SOAK_MINUTES_MAX), default=60.0)
     so.add_argument("--seed", type=seed_arg, default=0)
     so.add_argument("--out", default="out/soak", help="directory for the runs' logs, the report and the timeline")
     so.add_argument("--json", action="store_true", help="print the report as one JSON object")
@@ -307,9 +302,6 @@ def main(argv: list[str] | None = None) -> int:
                 )
         return 0
     if a.cmd == "instructions":
-        if not (math.isfinite(a.speed_scale) and a.speed_scale > 0):
-            print("svt-bench: error: --speed-scale must be > 0", file=sys.stderr)
-            return 2
         if shutil.which("valgrind") is None:
             print("svt-bench: error: valgrind is not installed (Debian: apt install valgrind)", file=sys.stderr)
             return 2

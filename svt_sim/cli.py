@@ -11,7 +11,7 @@ from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
-from companion.argtypes import nonnegative_int, positive_float, seed
+from companion.argtypes import DURATION_MAX_S, nonnegative_float, nonnegative_int, positive_float, seed
 from companion.core.observer import FullFrameSearch
 from companion.core.params import Geofence, SafetyParams, TargetModelParams, TrackerKind, TrackerParams, VisualLaw
 from companion.core.validation import one_line
@@ -33,16 +33,13 @@ class _Parser(argparse.ArgumentParser):
         raise UsageError(message)
 
 
-def _positive(name: str, v: float) -> float:
-    if not (math.isfinite(v) and v > 0):
-        raise UsageError(f"{name} must be a number > 0, got {v}")
-    return v
+FPS_MAX = 1000.0  # the rendered camera's highest frame rate that is still a camera
 
 
 def add_flight_args(p: argparse.ArgumentParser, *, one_arm: bool = True) -> None:
     """The flight's arguments; `one_arm`: also the tracker, its law and the seed (`compare` takes several)."""
     p.add_argument("--scenario", default="ellip", help=f"reference trajectory: {', '.join(SCENARIOS)}")
-    p.add_argument("--offset", type=float, default=1.0, help="tracking offset along the camera axis, m")
+    p.add_argument("--offset", type=positive_float(), default=1.0, help="tracking offset along the camera axis, m")
     p.add_argument("--target-csv", type=Path, help="replay a trajectory: header t_s,north_m,east_m,down_m")
     if one_arm:
         p.add_argument("--tracker", default=TrackerKind.SVT.value, help=" or ".join(k.value for k in TrackerKind))
@@ -54,11 +51,11 @@ def add_flight_args(p: argparse.ArgumentParser, *, one_arm: bool = True) -> None
         )
     p.add_argument(
         "--vmax",
-        type=float,
+        type=positive_float(),
         default=TrackerParams().vmax_axis_m_s,
         help="speed limit along the camera axis in visual mode, m/s",
     )
-    p.add_argument("--t-recovery", type=float, default=TargetModelParams().t_recovery_s, help="t_R, s")
+    p.add_argument("--t-recovery", type=positive_float(), default=TargetModelParams().t_recovery_s, help="t_R, s")
     p.add_argument(
         "--yaw-max-deg",
         type=float,
@@ -67,14 +64,21 @@ def add_flight_args(p: argparse.ArgumentParser, *, one_arm: bool = True) -> None
         "tracker.yaw_max_deg)",
     )
     p.add_argument("--camera", default=CameraMode.RENDERED.value, help=" or ".join(m.value for m in CameraMode))
-    p.add_argument("--fps", type=float, default=CameraSimParams().fps)
-    p.add_argument("--duration", type=float, default=60.0, help="simulated seconds")
+    p.add_argument("--fps", type=positive_float(FPS_MAX), default=CameraSimParams().fps)
+    p.add_argument("--duration", type=positive_float(DURATION_MAX_S), default=60.0, help="simulated seconds")
     if one_arm:
         p.add_argument("--seed", type=seed, default=0)
-    p.add_argument("--speed-scale", type=float, default=1.0, help="play the target's trajectory X times faster")
-    p.add_argument("--latency-s", type=float, default=CameraSimParams().latency_s, help="exposure -> estimate, s")
     p.add_argument(
-        "--tau-v", type=float, default=PursuerParams().tau_v_s, help="the pursuer's velocity response time constant, s"
+        "--speed-scale", type=positive_float(), default=1.0, help="play the target's trajectory X times faster"
+    )
+    p.add_argument(
+        "--latency-s", type=nonnegative_float(), default=CameraSimParams().latency_s, help="exposure -> estimate, s"
+    )
+    p.add_argument(
+        "--tau-v",
+        type=positive_float(),
+        default=PursuerParams().tau_v_s,
+        help="the pursuer's velocity response time constant, s",
     )
     p.add_argument(
         "--geofence", help="N_MIN,N_MAX,E_MIN,E_MAX,ALT_MIN,ALT_MAX in metres (default: the room less 0.3 m)"
@@ -97,15 +101,6 @@ def build_config(a: argparse.Namespace) -> SimConfig:
         raise UsageError(f"unknown visual law {a.visual_law!r} ({' or '.join(v.value for v in VisualLaw)})")
     if a.camera not in {m.value for m in CameraMode}:
         raise UsageError(f"unknown camera {a.camera!r} ({' or '.join(m.value for m in CameraMode)})")
-    _positive("--offset", a.offset)
-    _positive("--vmax", a.vmax)
-    _positive("--t-recovery", a.t_recovery)
-    _positive("--fps", a.fps)
-    _positive("--duration", a.duration)
-    _positive("--speed-scale", a.speed_scale)
-    _positive("--tau-v", a.tau_v)
-    if not (math.isfinite(a.latency_s) and a.latency_s >= 0):
-        raise UsageError(f"--latency-s must be a number >= 0, got {a.latency_s}")
     if a.target_csv is not None and not a.target_csv.is_file():
         raise UsageError(f"--target-csv: no such file {a.target_csv}")
     try:
@@ -259,7 +254,7 @@ def main(argv: list[str] | None = None) -> int:
     table.add_argument("--runs", type=int, default=4, help="seeds per cell")
     table.add_argument("--out", type=Path, default=Path("results"))
     table.add_argument("--camera", default=CameraMode.RENDERED.value, help=" or ".join(m.value for m in CameraMode))
-    table.add_argument("--duration", type=positive_float(), default=60.0)
+    table.add_argument("--duration", type=positive_float(DURATION_MAX_S), default=60.0)
     table.add_argument("--jobs", type=nonnegative_int, default=0, help="worker processes (default: all cores)")
     table.add_argument("--only", help="comma-separated subset: I,II,III,IV,stress,arms,ablation")
     table.add_argument(

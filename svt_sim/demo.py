@@ -25,6 +25,7 @@ import sys
 from pathlib import Path
 from typing import Any
 
+from companion.argtypes import DURATION_MAX_S, OneLineParser, positive_float
 from companion.core.params import TrackerKind, TrackerParams
 from companion.evaluation.plot import plot_run
 from svt_world.scenarios import SCENARIOS
@@ -44,19 +45,16 @@ def _f(v: Any, fmt: str) -> str:
 
 
 def main(argv: list[str] | None = None) -> int:
-    p = argparse.ArgumentParser(prog="svt-demo", description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
-    p.add_argument("--duration", type=float, default=60.0)
+    p = OneLineParser(prog="svt-demo", description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
+    p.add_argument("--duration", type=positive_float(DURATION_MAX_S), default=60.0)
     p.add_argument("--scenario", default="slem", choices=SCENARIOS)
-    p.add_argument("--offset", type=float, default=1.0)
+    p.add_argument("--offset", type=positive_float(), default=1.0)
     p.add_argument("--tracker", default=TrackerKind.SVT_PLUS.value, choices=[k.value for k in TrackerKind])
-    p.add_argument("--speed-scale", type=float, default=2.5)
+    p.add_argument("--speed-scale", type=positive_float(), default=2.5)
     p.add_argument("--out", type=Path, default=Path("out"))
     p.add_argument("--json", action="store_true", help="print one JSON object (the metrics of both runs)")
     p.add_argument("--mcap", action="store_true", help="record both flights as MCAP")
     a = p.parse_args(argv)
-    if not (a.duration > 0 and a.offset > 0 and a.speed_scale > 0):
-        print("svt-demo: error: --duration, --offset and --speed-scale must be > 0", file=sys.stderr)
-        return 2
     out: Path = a.out
     name = f"{'Ellip' if a.scenario == 'ellip' else 'SLem'}-{a.offset:.1f} {a.tracker} x{a.speed_scale:g}"
 

@@ -79,7 +79,9 @@ def test_speed_bench_reports_every_configuration_with_the_machine(capsys: pytest
 
 
 def test_instructions_bench_rejects_bad_input(capsys: pytest.CaptureFixture[str]) -> None:
-    assert bench_main(["instructions", "--speed-scale", "0"]) == 2
+    with pytest.raises(SystemExit) as e:  # argparse's own error, as for every flag's number
+        bench_main(["instructions", "--speed-scale", "0"])
+    assert e.value.code == 2
     err = capsys.readouterr().err
     assert "--speed-scale" in err and "Traceback" not in err
 

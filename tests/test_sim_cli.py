@@ -50,6 +50,11 @@ def write_csv(path: Path, text: str) -> Path:
         (["run", "--log", "/proc/svt-x.csv"], "--log /proc/svt-x.csv: cannot write into /proc"),
         (["run", "--log", "/tmp"], "--log /tmp: is a folder"),
         (["run", "--seed", "-1"], "argument --seed: must be an integer >= 0"),
+        (["run", "--duration", "1e9"], "argument --duration: must be a number > 0 and <= 3600, got 1e9"),
+        (["run", "--fps", "5000"], "argument --fps: must be a number > 0 and <= 1000"),
+        (["run", "--speed-scale", "inf"], "argument --speed-scale: must be a number > 0"),
+        (["run", "--latency-s", "-0.1"], "argument --latency-s: must be a number >= 0"),
+        (["compare", "--duration", "7200", "--arms", "svt,baseline"], "argument --duration: must be a number > 0"),
         (["compare", "--seed", "3", "--arms", "svt,baseline"], "unrecognized arguments: --seed"),  # not --seeds
         (["table", "--only", ""], "--only names no table"),
         (["table", "--duration", "nan"], "argument --duration: must be a number > 0"),
@@ -201,6 +206,7 @@ def test_a_flight_shorter_than_a_tick_prints_its_summary(capsys):
         (["latency", "--seed", "-1"], "argument --seed: must be an integer >= 0"),
         (["live", "--rounds", "0"], "argument --rounds: must be an integer >= 1"),
         (["soak", "--minutes", "1", "--out", "/proc/svt-x"], "--out /proc/svt-x: cannot write there"),
+        (["soak", "--minutes", "1e9"], "argument --minutes: must be a number > 0 and <= 1440"),
     ],
 )
 def test_bench_bad_input_is_one_line_and_exit_2(args, needle, capsys):
@@ -220,3 +226,21 @@ def test_a_csv_saved_with_a_byte_order_mark_reads(tmp_path, capsys):
     p.write_bytes("\ufefft_s,north_m,east_m,down_m\n0,1.5,0,-1.5\n10,1.5,1,-1.5\n".encode())
     code, _, err = run_cli(["run", "--target-csv", str(p), "--camera", "geometric", "--duration", "1"], capsys)
     assert code == 0, err
+
+
+@pytest.mark.parametrize(
+    ("args", "needle"),
+    [
+        (["--duration", "inf"], "argument --duration: must be a number > 0 and <= 3600"),
+        (["--offset", "0"], "argument --offset: must be a number > 0"),
+        (["--speed-scale", "nan"], "argument --speed-scale: must be a number > 0"),
+        (["--scenario", "circle"], "argument --scenario: invalid choice"),
+    ],
+)
+def test_demo_bad_input_is_one_line_and_exit_2(args, needle, capsys):
+    from svt_sim.demo import main as demo_main
+
+    with pytest.raises(SystemExit) as e:
+        demo_main(args)
+    err = capsys.readouterr().err
+    assert e.value.code == 2 and len(err.strip().splitlines()) == 1 and needle in err, err

@@ -13,6 +13,7 @@ __all__ = [
     "OneLineParser",
     "nonnegative_float",
     "nonnegative_int",
+    "number",
     "positive_float",
     "positive_int",
     "seed",
@@ -49,7 +50,8 @@ seed = nonnegative_int  # a random seed: numpy's generators take no negative one
 DURATION_MAX_S = 3600.0  # a simulated flight's longest: a battery's hour; a typo's 1e9 s would run for days
 
 
-def _float(lo: float, lo_open: bool, hi: float) -> Callable[[str], float]:
+def number(lo: float, hi: float = math.inf, *, lo_open: bool = False) -> Callable[[str], float]:
+    """A finite number >= lo (> lo with `lo_open`) and <= hi."""
     low = f"> {lo:g}" if lo_open else f">= {lo:g}"
     bound = "" if math.isinf(hi) else f" and <= {hi:g}"
 
@@ -67,9 +69,9 @@ def _float(lo: float, lo_open: bool, hi: float) -> Callable[[str], float]:
 
 def positive_float(hi: float = math.inf) -> Callable[[str], float]:
     """A finite number > 0 and <= hi."""
-    return _float(0.0, True, hi)
+    return number(0.0, hi, lo_open=True)
 
 
 def nonnegative_float(hi: float = math.inf) -> Callable[[str], float]:
     """A finite number >= 0 and <= hi."""
-    return _float(0.0, False, hi)
+    return number(0.0, hi)

@@ -19,7 +19,7 @@ from types import FrameType
 
 import numpy as np
 
-from companion.argtypes import seed
+from companion.argtypes import number, positive_float, seed
 from companion.core.params import Geofence
 from companion.core.validation import one_line
 from px4_sitl_mock.autopilot import PX4_PARAM_BY_NAME, AutopilotParams, FenceAction, with_param
@@ -57,12 +57,6 @@ def parse_serial(text: str) -> tuple[str, int]:
     return text, 921600
 
 
-def _positive(name: str, v: float) -> float:
-    if not (math.isfinite(v) and v > 0):
-        raise _UsageError(f"{name} must be > 0, got {v}")
-    return v
-
-
 def build_parser() -> argparse.ArgumentParser:
     p = _Parser(prog="px4-sitl-mock", description=__doc__.splitlines()[0] if __doc__ else None)
     net = p.add_argument_group("network")
@@ -77,25 +71,29 @@ def build_parser() -> argparse.ArgumentParser:
     )
     net.add_argument("--camera-bind", metavar="HOST:PORT", default="127.0.0.1:0", help="the camera's TCP port")
     w = p.add_argument_group("world")
-    w.add_argument("--scenario", choices=SCENARIOS, default="ellip", help="the target's reference trajectory")
-    w.add_argument("--offset", type=float, default=1.0, help="start this far (m) south of the target")
+    w.add_argument("--scenario", choices=SCENARIOS, help="the target's reference trajectory (default: ellip)")
+    w.add_argument("--offset", type=positive_float(), default=1.0, help="start this far (m) south of the target")
     w.add_argument("--target-csv", metavar="PATH", help="replay this t_s,north_m,east_m,down_m trajectory instead")
-    w.add_argument("--speed-scale", type=float, default=1.0, help="play the target's trajectory this much faster")
-    w.add_argument("--speed", type=float, default=1.0, help="world seconds per real second")
+    w.add_argument(
+        "--speed-scale", type=positive_float(), default=1.0, help="play the target's trajectory this much faster"
+    )
+    w.add_argument("--speed", type=positive_float(20.0), default=1.0, help="world seconds per real second")
     w.add_argument(
         "--target-start",
         choices=("offboard", "now"),
         default="offboard",
         help="the target hovers at its start until the pursuer first enters OFFBOARD (default), or starts now",
     )
-    w.add_argument("--camera-fps", type=float, default=100.0, help="camera frame rate")
+    w.add_argument("--camera-fps", type=positive_float(1000.0), default=100.0, help="camera frame rate")
     w.add_argument("--camera-render", choices=("rendered", "flat"), default="rendered", help="frame content")
     w.add_argument("--no-camera", action="store_true", help="serve no camera")
     w.add_argument("--seed", type=seed, default=0, help="seed of the camera noise and the fault injection")
     a = p.add_argument_group("autopilot (PX4 parameters)")
-    a.add_argument("--takeoff-alt", type=float, default=1.5, help="MIS_TAKEOFF_ALT, m (PX4's default is 2.5)")
-    a.add_argument("--offboard-loss-s", type=float, default=1.0, help="COM_OF_LOSS_T, s")
-    a.add_argument("--disarm-land-s", type=float, default=2.0, help="COM_DISARM_LAND, s")
+    a.add_argument(
+        "--takeoff-alt", type=positive_float(), default=1.5, help="MIS_TAKEOFF_ALT, m (PX4's default is 2.5)"
+    )
+    a.add_argument("--offboard-loss-s", type=positive_float(), default=1.0, help="COM_OF_LOSS_T, s")
+    a.add_argument("--disarm-land-s", type=positive_float(), default=2.0, help="COM_DISARM_LAND, s")
     a.add_argument(
         "--geofence",
         metavar="N_MIN,N_MAX,E_MIN,E_MAX,ALT_MIN,ALT_MAX",
@@ -107,7 +105,7 @@ def build_parser() -> argparse.ArgumentParser:
     )
     a.add_argument(
         "--battery-endurance-s",
-        type=float,
+        type=positive_float(),
         default=900.0,
         help="the battery goes from full to empty in this much armed time (s)",
     )
@@ -121,17 +119,21 @@ def build_parser() -> argparse.ArgumentParser:
     )
     a.add_argument(
         "--heartbeat-hz",
-        type=float,
+        type=number(0.2, 50.0),
         default=1.0,
         help="HEARTBEAT rate, which carries the flight mode (PX4 sends a constant 1 Hz)",
     )
     a.add_argument("--home", metavar="LAT,LON,ALT", default="47.397742,8.545594,488.0", help="home position")
     f = p.add_argument_group("fault injection (also at runtime on the control port)")
-    f.add_argument("--packet-loss", type=float, default=0.0, help="drop this fraction of datagrams, both directions")
-    f.add_argument("--link-latency-s", type=float, default=0.0, help="delay every datagram this long, each direction")
+    f.add_argument(
+        "--packet-loss", type=number(0.0, 1.0), default=0.0, help="drop this fraction of datagrams, both directions"
+    )
+    f.add_argument(
+        "--link-latency-s", type=number(0.0, 5.0), default=0.0, help="delay every datagram this long, each direction"
+    )
     f.add_argument(
         "--link-jitter-s",
-        type=float,
+        type=number(0.0, 1.0),
         default=0.0,
         help="delay every datagram a further 0..this long (uniform, in order), each direction",
     )
@@ -140,19 +142,6 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def _build(args: argparse.Namespace) -> tuple[World, CameraServer | None, MockAutopilot]:
-    _positive("--offset", args.offset)
-    _positive("--speed-scale", args.speed_scale)
-    _positive("--camera-fps", args.camera_fps)
-    if not (math.isfinite(args.speed) and 0 < args.speed <= 20):
-        raise _UsageError(f"--speed must be within (0, 20], got {args.speed}")
-    if not (math.isfinite(args.heartbeat_hz) and 0.2 <= args.heartbeat_hz <= 50):
-        raise _UsageError(f"--heartbeat-hz must be within [0.2, 50], got {args.heartbeat_hz}")
-    if not 0.0 <= args.packet_loss <= 1.0:
-        raise _UsageError(f"--packet-loss must be within [0, 1], got {args.packet_loss}")
-    if not (math.isfinite(args.link_latency_s) and 0 <= args.link_latency_s <= 5):
-        raise _UsageError(f"--link-latency-s must be within [0, 5], got {args.link_latency_s}")
-    if not (math.isfinite(args.link_jitter_s) and 0 <= args.link_jitter_s <= 1):
-        raise _UsageError(f"--link-jitter-s must be within [0, 1], got {args.link_jitter_s}")
     fence_ne: tuple[float, float, float, float] | None = None
     fence_alt: float | None = None
     if args.geofence.strip().lower() != "none":
@@ -169,18 +158,18 @@ def _build(args: argparse.Namespace) -> tuple[World, CameraServer | None, MockAu
         raise _UsageError(f"--home out of range: {args.home!r}")
     target: TargetTrajectory
     try:
-        if args.target_csv and args.scenario != "ellip":
+        if args.target_csv and args.scenario:
             raise _UsageError("--scenario and --target-csv: give one (the replayed trajectory replaces the scenario)")
         # as the simulator flies it: the replay played --speed-scale times faster too
-        target = target_trajectory(args.scenario, args.target_csv, args.speed_scale)
+        target = target_trajectory(args.scenario or "ellip", args.target_csv, args.speed_scale)
         ap = AutopilotParams(
-            takeoff_alt_m=_positive("--takeoff-alt", args.takeoff_alt),
-            offboard_loss_s=_positive("--offboard-loss-s", args.offboard_loss_s),
-            disarm_land_s=_positive("--disarm-land-s", args.disarm_land_s),
+            takeoff_alt_m=args.takeoff_alt,
+            offboard_loss_s=args.offboard_loss_s,
+            disarm_land_s=args.disarm_land_s,
             fence_ne_m=fence_ne,
             fence_alt_max_m=fence_alt,
             fence_action=FenceAction[args.fence_action.upper()],
-            battery_endurance_s=_positive("--battery-endurance-s", args.battery_endurance_s),
+            battery_endurance_s=args.battery_endurance_s,
         )
         for item in args.params:
             name, sep, value = item.partition("=")

@@ -129,6 +129,10 @@ def test_malformed_packet_storm_then_it_still_answers_and_flies() -> None:
         (["--seed", "-1"], "--seed"),
         (["--geofence=nan,1,-1,1,0,3"], "N_MIN must be a finite number"),
         (["--target-csv", "examples/trajectories/zigzag.csv", "--scenario", "slem"], "give one"),
+        (["--target-csv", "examples/trajectories/zigzag.csv", "--scenario", "ellip"], "give one"),  # the default too
+        (["--speed", "21"], "argument --speed: must be a number > 0 and <= 20, got 21"),
+        (["--camera-fps", "inf"], "argument --camera-fps: must be a number > 0"),
+        (["--takeoff-alt", "0"], "argument --takeoff-alt: must be a number > 0"),
         (["--geofence=1,2,3"], "geofence"),
         (["--target-csv", "/nonexistent/t.csv"], "cannot read"),
         (["--scenario", "zigzag"], "scenario"),

@@ -22,7 +22,7 @@ from typing import TYPE_CHECKING
 
 from calibration.board import PAGE_SIZES_MM, BoardSpec, write_board, write_marker
 from calibration.solve import CalibrationError, SolveParams, calibrate, detect_views, load_images
-from companion.argtypes import OneLineParser
+from companion.argtypes import OneLineParser, add_version
 from companion.core.geometry import DistortionModel
 
 if TYPE_CHECKING:
@@ -300,6 +300,7 @@ def _expand(items: Sequence[str]) -> list[str]:
 
 def build_parser() -> argparse.ArgumentParser:
     p = OneLineParser(prog=PROG, description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    add_version(p)
     sub = p.add_subparsers(dest="command", required=True, parser_class=OneLineParser)
     pages = ["fit", *PAGE_SIZES_MM]
 

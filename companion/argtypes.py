@@ -11,6 +11,7 @@ from typing import NoReturn
 __all__ = [
     "DURATION_MAX_S",
     "OneLineParser",
+    "add_version",
     "nonnegative_float",
     "nonnegative_int",
     "number",
@@ -25,6 +26,13 @@ class OneLineParser(argparse.ArgumentParser):
 
     def error(self, message: str) -> NoReturn:
         self.exit(2, f"{self.prog}: error: {message} (see {self.prog} --help)\n")
+
+
+def add_version(p: argparse.ArgumentParser) -> None:
+    """`--version`: the installed package's version, so that a log or a bug report can say what ran."""
+    from companion import __version__
+
+    p.add_argument("--version", action="version", version=f"%(prog)s {__version__}")
 
 
 def _int(text: str, lo: int) -> int:

@@ -21,7 +21,7 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
-from companion.argtypes import OneLineParser
+from companion.argtypes import OneLineParser, add_version
 from companion.config import CompanionConfig, ConfigError, load_config
 
 __all__ = ["EXIT_BAD_INPUT", "EXIT_FAILED", "build_parser", "main"]
@@ -43,6 +43,7 @@ def _add_overrides(p: argparse.ArgumentParser) -> None:
 
 def build_parser() -> argparse.ArgumentParser:
     parser = OneLineParser(prog="svt-companion", description="Switched Visual Tracker companion service")
+    add_version(parser)
     sub = parser.add_subparsers(dest="command", required=True, parser_class=OneLineParser)
     check = sub.add_parser("check-config", help="validate a config file and print a summary")
     check.add_argument("file", metavar="FILE")

@@ -39,6 +39,7 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
+from companion import __version__
 from companion.adapters.aio import check_cancelled
 from companion.adapters.camera_info import read_camera_info
 from companion.adapters.frames import (
@@ -609,9 +610,7 @@ class Service:
         if self.cfg.log.flight_log or self.cfg.log.mcap:
             self.cfg.log.dir.mkdir(parents=True, exist_ok=True)
         if self.cfg.log.flight_log:
-            self.flight_log = LogThread(
-                self.cfg.log.dir / name, {"vehicle": self.cfg.vehicle.id, "tracker": self.cfg.tracker.kind}
-            )
+            self.flight_log = LogThread(self.cfg.log.dir / name, self._log_metadata())
         wants_recorder = self.cfg.log.mcap or self.cfg.foxglove.port
         if wants_recorder and not self._open_recorder(self.cfg.log.dir / Path(name).with_suffix(".mcap")):
             if self.flight_log is not None:
@@ -712,6 +711,10 @@ class Service:
             self._trigger(Trigger.AUTOPILOT_CONNECTED_IN_AIR if in_air else Trigger.AUTOPILOT_CONNECTED)
         self.notifier.ready(f"{self.supervisor.state.value}")
 
+    def _log_metadata(self) -> dict[str, Any]:
+        """What every flight log and recording says of the run: which vehicle, which tracker, which version flew."""
+        return {"vehicle": self.cfg.vehicle.id, "tracker": self.cfg.tracker.kind, "version": __version__}
+
     def _open_recorder(self, mcap_path: Path) -> bool:
         """The MCAP recording and/or the live Foxglove server (companion/recording); False if it cannot start."""
         from companion.recording import Recorder, RecorderError, RecorderParams
@@ -723,10 +726,13 @@ class Service:
             server_host=cfg.foxglove.host,
             image_hz=cfg.log.mcap_image_hz,
         )
-        meta = {"vehicle": cfg.vehicle.id, "tracker": cfg.tracker.kind}
         try:
             self.recorder = Recorder(
-                params, self.camera, cfg.safety.geofence, time_offset_s=time.time() - time.monotonic(), metadata=meta
+                params,
+                self.camera,
+                cfg.safety.geofence,
+                time_offset_s=time.time() - time.monotonic(),
+                metadata=self._log_metadata(),
             )
         except RecorderError as e:
             log.error("%s", e)
@@ -798,4 +804,5 @@ def run_service(cfg: CompanionConfig) -> int:
         format="%(asctime)s %(levelname)s %(name)s: %(message)s",
     )
     check_log_dir(cfg)
+    log.info("svt-companion %s: vehicle %s, tracker %s", __version__, cfg.vehicle.id, cfg.tracker.kind.value)
     return asyncio.run(Service(cfg).run())

@@ -19,7 +19,7 @@ from types import FrameType
 
 import numpy as np
 
-from companion.argtypes import number, positive_float, seed
+from companion.argtypes import add_version, number, positive_float, seed
 from companion.core.params import Geofence
 from companion.core.validation import one_line
 from px4_sitl_mock.autopilot import PX4_PARAM_BY_NAME, AutopilotParams, FenceAction, with_param
@@ -59,6 +59,7 @@ def parse_serial(text: str) -> tuple[str, int]:
 
 def build_parser() -> argparse.ArgumentParser:
     p = _Parser(prog="px4-sitl-mock", description=__doc__.splitlines()[0] if __doc__ else None)
+    add_version(p)
     net = p.add_argument_group("network")
     net.add_argument("--bind", metavar="HOST:PORT", help="bind this UDP port (0: a free one) and talk to whoever sends")
     net.add_argument(

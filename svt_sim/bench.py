@@ -22,7 +22,7 @@ import time
 from pathlib import Path
 from typing import Any
 
-from companion.argtypes import DURATION_MAX_S, OneLineParser, positive_float, positive_int
+from companion.argtypes import DURATION_MAX_S, OneLineParser, add_version, positive_float, positive_int
 from companion.argtypes import seed as seed_arg
 from companion.outputs import folder_problem
 
@@ -226,6 +226,7 @@ def main(argv: list[str] | None = None) -> int:
     from svt_world.camera import CameraMode
 
     p = OneLineParser(prog="svt-bench", description=__doc__, allow_abbrev=False)
+    add_version(p)
     sub = p.add_subparsers(dest="cmd", parser_class=OneLineParser)
     sp = sub.add_parser("speed", help="lockstep simulator speed, rendered and geometric camera, one core")
     sp.add_argument("--duration", type=positive_float(DURATION_MAX_S), default=20.0)

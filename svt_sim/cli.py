@@ -11,7 +11,7 @@ from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
-from companion.argtypes import DURATION_MAX_S, nonnegative_float, nonnegative_int, positive_float, seed
+from companion.argtypes import DURATION_MAX_S, add_version, nonnegative_float, nonnegative_int, positive_float, seed
 from companion.core.observer import FullFrameSearch
 from companion.core.params import Geofence, SafetyParams, TargetModelParams, TrackerKind, TrackerParams, VisualLaw
 from companion.core.validation import one_line
@@ -242,6 +242,7 @@ def _human(s: dict[str, Any]) -> str:
 
 def main(argv: list[str] | None = None) -> int:
     parser = _Parser(prog="svt-sim", description=__doc__, allow_abbrev=False)
+    add_version(parser)
     sub = parser.add_subparsers(dest="cmd", parser_class=_Parser)
     run = sub.add_parser("run", allow_abbrev=False, help="one closed-loop flight")
     add_flight_args(run)

@@ -25,7 +25,7 @@ import sys
 from pathlib import Path
 from typing import Any
 
-from companion.argtypes import DURATION_MAX_S, OneLineParser, positive_float
+from companion.argtypes import DURATION_MAX_S, OneLineParser, add_version, positive_float
 from companion.core.params import TrackerKind, TrackerParams
 from companion.evaluation.plot import plot_run
 from svt_world.scenarios import SCENARIOS
@@ -46,6 +46,7 @@ def _f(v: Any, fmt: str) -> str:
 
 def main(argv: list[str] | None = None) -> int:
     p = OneLineParser(prog="svt-demo", description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
+    add_version(p)
     p.add_argument("--duration", type=positive_float(DURATION_MAX_S), default=60.0)
     p.add_argument("--scenario", default="slem", choices=SCENARIOS)
     p.add_argument("--offset", type=positive_float(), default=1.0)

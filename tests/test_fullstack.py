@@ -8,7 +8,9 @@ from pathlib import Path
 import pytest
 from mosquitto import mosquitto_available
 
+from companion import __version__
 from companion.core.params import TrackerParams
+from companion.flightlog import read_flight_log
 from companion.schemas import validate
 from svt_sim.fullstack import FullStackConfig, interval_stats, run_fullstack
 from svt_sim.lockstep import SimConfig, run_flight
@@ -36,7 +38,11 @@ def test_full_stack_flight_tracks_like_the_lockstep_simulator(tmp_path: Path) ->
     standoff) is off by far more than the tolerance (AE >= 0.3 m, FTV well below 95 %).
     """
     fs = run_fullstack(FullStackConfig(duration_s=DURATION_S, out_dir=tmp_path / "fs", mqtt=True))
-    log_tail = (tmp_path / "fs" / "service.log").read_text(errors="replace")[-3000:]
+    service_log = (tmp_path / "fs" / "service.log").read_text(errors="replace")
+    log_tail = service_log[-3000:]
+    # what flew is on record: the service's first log line and the flight log's metadata name its version
+    assert f"svt-companion {__version__}: vehicle sim1, tracker svt" in service_log, service_log[:2000]
+    assert read_flight_log(fs.log_path).metadata["version"] == __version__
     # the service took off by itself and tracked: the mock stayed in OFFBOARD with the target moving
     states = [e["message"] for e in fs.events if e["kind"] == "state_change"]
     assert any(m.endswith("-> arming") for m in states), states

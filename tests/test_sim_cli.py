@@ -244,3 +244,26 @@ def test_demo_bad_input_is_one_line_and_exit_2(args, needle, capsys):
         demo_main(args)
     err = capsys.readouterr().err
     assert e.value.code == 2 and len(err.strip().splitlines()) == 1 and needle in err, err
+
+
+@pytest.mark.parametrize(
+    ("module", "prog"),
+    [
+        ("companion.cli", "svt-companion"),
+        ("svt_sim.cli", "svt-sim"),
+        ("svt_sim.bench", "svt-bench"),
+        ("svt_sim.demo", "svt-demo"),
+        ("calibration.cli", "svt-calibrate"),
+        ("px4_sitl_mock.cli", "px4-sitl-mock"),
+    ],
+)
+def test_every_tool_names_its_version(module, prog, capsys):
+    """What a bug report or a drone's log needs first: `--version` prints the installed package's version."""
+    import importlib
+    from importlib.metadata import version
+
+    main = importlib.import_module(module).main
+    with pytest.raises(SystemExit) as e:
+        main(["--version"])
+    assert e.value.code == 0
+    assert capsys.readouterr().out == f"{prog} {version('svt-companion')}\n"

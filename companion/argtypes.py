@@ -12,6 +12,7 @@ __all__ = [
     "DURATION_MAX_S",
     "OneLineParser",
     "add_version",
+    "integer",
     "nonnegative_float",
     "nonnegative_int",
     "number",
@@ -43,6 +44,11 @@ def _int(text: str, lo: int) -> int:
     if v < lo:
         raise argparse.ArgumentTypeError(f"must be an integer >= {lo}, got {v}")
     return v
+
+
+def integer(lo: int) -> Callable[[str], int]:
+    """An integer >= lo."""
+    return lambda text: _int(text, lo)
 
 
 def positive_int(text: str) -> int:

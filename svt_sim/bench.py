@@ -22,7 +22,7 @@ import time
 from pathlib import Path
 from typing import Any
 
-from companion.argtypes import DURATION_MAX_S, OneLineParser, add_version, positive_float, positive_int
+from companion.argtypes import DURATION_MAX_S, OneLineParser, add_version, integer, positive_float, positive_int
 from companion.argtypes import seed as seed_arg
 from companion.outputs import folder_problem
 
@@ -243,7 +243,7 @@ def main(argv: list[str] | None = None) -> int:
     fl.add_argument("--camera", required=True, choices=[m.value for m in CameraMode])
     fl.add_argument("--seed", type=seed_arg, required=True)
     lat = sub.add_parser("latency", help="per-frame perception cost: full-frame detectMarkers vs the pipeline")
-    lat.add_argument("--frames", type=int, default=2000)
+    lat.add_argument("--frames", type=integer(10), default=2000)
     lat.add_argument("--json", action="store_true")
     lat.add_argument("--seed", type=seed_arg, default=0)
     lv = sub.add_parser("live", help="tick jitter and capture -> setpoint latency with Foxglove clients (real time)")
@@ -325,9 +325,6 @@ def main(argv: list[str] | None = None) -> int:
         run_flight(SimConfig(camera_mode=a.camera, duration_s=a.duration, speed_scale=a.speed_scale, seed=a.seed))
         return 0
     if a.cmd == "latency":
-        if a.frames < 10:
-            print("svt-bench: error: --frames must be >= 10", file=sys.stderr)
-            return 2
         from .latency import run_latency_bench
 
         _one_core()

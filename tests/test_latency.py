@@ -59,7 +59,9 @@ def test_record_and_replay_are_deterministic() -> None:
 
 
 def test_bench_cli_rejects_too_few_frames(capsys: pytest.CaptureFixture[str]) -> None:
-    assert bench_main(["latency", "--frames", "5"]) == 2
+    with pytest.raises(SystemExit) as e:  # argparse's own error, as for every flag's number
+        bench_main(["latency", "--frames", "5"])
+    assert e.value.code == 2
     err = capsys.readouterr().err
     assert "--frames" in err and "Traceback" not in err
 

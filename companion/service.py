@@ -713,7 +713,7 @@ class Service:
 
     def _log_metadata(self) -> dict[str, Any]:
         """What every flight log and recording says of the run: which vehicle, which tracker, which version flew."""
-        return {"vehicle": self.cfg.vehicle.id, "tracker": self.cfg.tracker.kind, "version": __version__}
+        return {"vehicle": self.cfg.vehicle.id, "tracker": self.cfg.tracker.kind, "software_version": __version__}
 
     def _open_recorder(self, mcap_path: Path) -> bool:
         """The MCAP recording and/or the live Foxglove server (companion/recording); False if it cannot start."""

@@ -42,7 +42,7 @@ def test_full_stack_flight_tracks_like_the_lockstep_simulator(tmp_path: Path) ->
     log_tail = service_log[-3000:]
     # what flew is on record: the service's first log line and the flight log's metadata name its version
     assert f"svt-companion {__version__}: vehicle sim1, tracker svt" in service_log, service_log[:2000]
-    assert read_flight_log(fs.log_path).metadata["version"] == __version__
+    assert read_flight_log(fs.log_path).metadata["run"]["software_version"] == __version__
     # the service took off by itself and tracked: the mock stayed in OFFBOARD with the target moving
     states = [e["message"] for e in fs.events if e["kind"] == "state_change"]
     assert any(m.endswith("-> arming") for m in states), states

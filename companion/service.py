@@ -594,6 +594,10 @@ class Service:
         raise _Exit
 
     async def run(self) -> int:
+        # once the config and what it names have been read: a bad config stays the one line that says so
+        log.info(
+            "svt-companion %s: vehicle %s, tracker %s", __version__, self.cfg.vehicle.id, self.cfg.tracker.kind.value
+        )
         loop = asyncio.get_running_loop()
         for sig in (signal.SIGTERM, signal.SIGINT):
             with contextlib.suppress(NotImplementedError, RuntimeError):  # not the main thread (tests)
@@ -804,5 +808,4 @@ def run_service(cfg: CompanionConfig) -> int:
         format="%(asctime)s %(levelname)s %(name)s: %(message)s",
     )
     check_log_dir(cfg)
-    log.info("svt-companion %s: vehicle %s, tracker %s", __version__, cfg.vehicle.id, cfg.tracker.kind.value)
     return asyncio.run(Service(cfg).run())

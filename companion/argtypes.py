@@ -10,6 +10,7 @@ from typing import NoReturn
 
 __all__ = [
     "DURATION_MAX_S",
+    "FPS_MAX",
     "OneLineParser",
     "add_version",
     "integer",
@@ -62,6 +63,7 @@ def nonnegative_int(text: str) -> int:
 seed = nonnegative_int  # a random seed: numpy's generators take no negative one
 
 DURATION_MAX_S = 3600.0  # a simulated flight's longest: a battery's hour; a typo's 1e9 s would run for days
+FPS_MAX = 1000.0  # a simulated camera's highest frame rate that is still a camera
 
 
 def number(lo: float, hi: float = math.inf, *, lo_open: bool = False) -> Callable[[str], float]:

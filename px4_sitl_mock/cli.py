@@ -19,7 +19,7 @@ from types import FrameType
 
 import numpy as np
 
-from companion.argtypes import add_version, number, positive_float, seed
+from companion.argtypes import FPS_MAX, add_version, number, positive_float, seed
 from companion.core.params import Geofence
 from companion.core.validation import one_line
 from px4_sitl_mock.autopilot import PX4_PARAM_BY_NAME, AutopilotParams, FenceAction, with_param
@@ -85,7 +85,7 @@ def build_parser() -> argparse.ArgumentParser:
         default="offboard",
         help="the target hovers at its start until the pursuer first enters OFFBOARD (default), or starts now",
     )
-    w.add_argument("--camera-fps", type=positive_float(1000.0), default=100.0, help="camera frame rate")
+    w.add_argument("--camera-fps", type=positive_float(FPS_MAX), default=100.0, help="camera frame rate")
     w.add_argument("--camera-render", choices=("rendered", "flat"), default="rendered", help="frame content")
     w.add_argument("--no-camera", action="store_true", help="serve no camera")
     w.add_argument("--seed", type=seed, default=0, help="seed of the camera noise and the fault injection")

@@ -11,7 +11,15 @@ from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
-from companion.argtypes import DURATION_MAX_S, add_version, nonnegative_float, nonnegative_int, positive_float, seed
+from companion.argtypes import (
+    DURATION_MAX_S,
+    FPS_MAX,
+    add_version,
+    nonnegative_float,
+    nonnegative_int,
+    positive_float,
+    seed,
+)
 from companion.core.observer import FullFrameSearch
 from companion.core.params import Geofence, SafetyParams, TargetModelParams, TrackerKind, TrackerParams, VisualLaw
 from companion.core.validation import one_line
@@ -31,9 +39,6 @@ class UsageError(Exception):
 class _Parser(argparse.ArgumentParser):
     def error(self, message: str) -> Any:  # one line, exit 2, like every other bad input
         raise UsageError(message)
-
-
-FPS_MAX = 1000.0  # the rendered camera's highest frame rate that is still a camera
 
 
 def add_flight_args(p: argparse.ArgumentParser, *, one_arm: bool = True) -> None:

@@ -47,7 +47,7 @@ import math
 import threading
 import time
 from collections import deque
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass, field
 from typing import Any, TypeVar
 
@@ -826,6 +826,17 @@ class MavsdkLink:
             return self._ob_state is OffboardState.COMMANDING
 
     # --- watchdog ----------------------------------------------------------------------------------------------
+    @contextlib.contextmanager
+    def _plugin_lock_bounded(self) -> Iterator[bool]:
+        """The plugin lock, waited for no longer than a setpoint call may take; yields whether it was taken. A call
+        stuck in MAVSDK holds it: the watchdog must still trip and report (and the service hold) meanwhile."""
+        got = self._ob_lock.acquire(timeout=self.params.setpoint_call_timeout_s)
+        try:
+            yield got
+        finally:
+            if got:
+                self._ob_lock.release()
+
     def _watchdog_loop(self) -> None:
         stale_s = self.params.setpoint_stale_s
         while not self._watchdog_stop.wait(0.02):
@@ -858,29 +869,24 @@ class MavsdkLink:
                 # PX4 flies the last setpoint until COM_OF_LOSS_T runs out: make it zero velocity, so that a stalled
                 # caller's last command (towards a wall, say) is not flown on blind for another second
                 zero = VelocityNedYaw(0.0, 0.0, 0.0, yaw_deg)
-                # A setpoint call stuck in MAVSDK holds the plugin lock: wait for it no longer than a call may take,
-                # so that the trip is still reported (and the service holds) while that call hangs.
-                if not self._ob_lock.acquire(timeout=self.params.setpoint_call_timeout_s):
-                    brake_failed = "; the zero-velocity brake was not sent: a setpoint call into MAVSDK hangs"
-                else:
-                    try:
-                        if isinstance(brake, Offboard):
-                            brake.set_velocity_ned(zero)
-                        else:
-                            brake.send_message(self._setpoint_message(zero))
-                    except Exception as exc:  # said in the event: PX4's COM_OF_LOSS_T failsafe is then all there is
-                        brake_failed = f"; the zero-velocity brake failed: {exc or type(exc).__name__}"
-                    finally:
-                        self._ob_lock.release()
+                with self._plugin_lock_bounded() as got:
+                    if not got:
+                        brake_failed = "; the zero-velocity brake was not sent: a setpoint call into MAVSDK hangs"
+                    else:
+                        try:
+                            if isinstance(brake, Offboard):
+                                brake.set_velocity_ned(zero)
+                            else:
+                                brake.send_message(self._setpoint_message(zero))
+                        except Exception as exc:  # said in the event: PX4's COM_OF_LOSS_T failsafe is all there is
+                            brake_failed = f"; the zero-velocity brake failed: {exc or type(exc).__name__}"
             for i, ob in enumerate(doomed):
-                if not self._ob_lock.acquire(timeout=self.params.setpoint_call_timeout_s):
-                    with self._lock:  # the call in flight still uses them: destroy them on a later round
-                        self._offboard_to_destroy[:0] = doomed[i:]
-                    break
-                try:
+                with self._plugin_lock_bounded() as got:
+                    if not got:
+                        with self._lock:  # the call in flight still uses them: destroy them on a later round
+                            self._offboard_to_destroy[:0] = doomed[i:]
+                        break
                     ob.destroy()  # stops MAVSDK's 20 Hz re-sending, without a mode change
-                finally:
-                    self._ob_lock.release()
             if unconfirmed:
                 self._event(
                     LinkEventKind.OFFBOARD_ENDED,

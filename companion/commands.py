@@ -121,6 +121,8 @@ def parse_command(
         doc = json.loads(raw.decode("utf-8"), parse_constant=_reject_constant)
     except (UnicodeDecodeError, ValueError) as e:
         raise CommandError(f"not valid JSON: {str(e).splitlines()[0]}") from None
+    except RecursionError:  # a few KB of brackets exhaust the decoder's stack: one rejected command, nothing more
+        raise CommandError("not valid JSON: nested too deeply") from None
     if not isinstance(doc, dict):
         raise CommandError(f"expected a JSON object, got {type_name(doc, 'object')}")
     try:

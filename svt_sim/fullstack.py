@@ -144,7 +144,7 @@ class StatusListener:
         payload = m.payload if isinstance(m.payload, bytes | bytearray) else str(m.payload).encode()
         try:
             body: Any = json.loads(payload)
-        except ValueError:
+        except (ValueError, RecursionError):  # a malformed command on the topic is kept as it came
             body = payload.decode(errors="replace")
         self.messages.append((time.monotonic(), str(m.topic), body))
 

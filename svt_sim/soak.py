@@ -150,6 +150,7 @@ MALFORMED: tuple[bytes, ...] = (
     b'{"id": "m5", "command": "start", "extra": true}',
     b"\xff\xfe\x00garbage",
     b'{"id": "' + b"x" * 5000 + b'", "command": "hold"}',
+    b'{"id": "m6", "command": "land", "p": ' + b"[" * 2000 + b"]" * 2000 + b"}",  # json's RecursionError
     b"",
 )
 

@@ -391,6 +391,79 @@ def test_commands_disabled_get_an_error_ack_and_never_reach_the_handler(broker: 
 
 
 @needs_broker
+def test_a_payload_that_breaks_the_parser_is_one_rejected_command_and_the_bridge_serves_on(broker: Mosquitto) -> None:
+    """A deeply nested JSON document (4 KB of brackets) raised RecursionError out of the command loop, which ended
+    the bridge's run() and with it the service's task group: the flight service exited mid-flight. Whatever the
+    command handling raises is now an error ack, and the next command is answered."""
+    handled: list[str] = []
+
+    async def main() -> None:
+        async with ground(broker) as (client, inbox):
+            for enabled in (False, True):
+                cfg = mqtt_cfg(broker.port, commands_enabled=enabled)
+                bridge = MqttBridge(cfg, "v1", lambda: None, desk(cfg, lambda c: handled.append(c.id)))
+                task = asyncio.ensure_future(bridge.run())
+                try:
+                    assert await bridge.wait_connected(10)
+                    n = len(inbox.on("test/v1/cmd/ack"))
+                    deep = b'{"id": "x", "command": "land", "p": ' + b"[" * 2000 + b"]" * 2000 + b"}"
+                    await client.publish("test/v1/cmd", deep, qos=1)
+                    await send(client, {"id": f"after-{enabled}", "command": "hold"})
+                    await inbox.wait_for(lambda n=n: len(inbox.on("test/v1/cmd/ack")) >= n + 2)
+                    assert not task.done(), "the bridge ended on a command payload"
+                finally:
+                    task.cancel()
+                    await asyncio.wait({task}, timeout=10)
+                first, second = inbox.payloads("test/v1/cmd/ack")[n : n + 2]
+                assert first == {"id": None, "ok": False, "error": "not valid JSON: nested too deeply"}
+                assert second["id"] == f"after-{enabled}" and second["ok"] is enabled
+            assert handled == ["after-True"]
+
+    run(main())
+
+
+@needs_broker
+def test_a_bug_in_a_session_is_reported_and_the_bridge_reconnects(broker: Mosquitto) -> None:
+    """Only the broker's errors were retried; any other exception out of a session ended run(), and the service."""
+
+    class Flaky(CommandDesk):
+        calls = 0
+
+        async def answer(self, payload: bytes, retained: bool) -> tuple[str | None, str | None]:
+            Flaky.calls += 1
+            if Flaky.calls == 1:
+                raise KeyError("a bug")
+            return await super().answer(payload, retained)
+
+    class Broken(MqttBridge):
+        sessions = 0
+
+        async def _session(self) -> None:
+            Broken.sessions += 1
+            if Broken.sessions == 1:
+                raise RuntimeError("a bug in the session")
+            await super()._session()
+
+    async def main() -> None:
+        async with ground(broker) as (client, inbox):
+            cfg = mqtt_cfg(broker.port)
+            bridge = Broken(cfg, "v1", lambda: None, Flaky(lambda c: None, True, cfg.allowed_commands, 1.0))
+            async with running(bridge):
+                assert await bridge.wait_connected(10)
+                await send(client, {"id": "c1", "command": "hold"})
+                await send(client, {"id": "c2", "command": "hold"})
+                await inbox.wait_for(lambda: len(inbox.on("test/v1/cmd/ack")) >= 2)
+                assert bridge.stats().last_error == "RuntimeError: a bug in the session"
+            assert Broken.sessions == 2
+            assert inbox.payloads("test/v1/cmd/ack") == [
+                {"id": None, "ok": False, "error": "internal error: KeyError"},
+                {"id": "c2", "ok": True, "error": None},
+            ]
+
+    run(main())
+
+
+@needs_broker
 def test_not_allowed_retained_slow_and_failing_commands(broker: Mosquitto) -> None:
     handled: list[str] = []
 

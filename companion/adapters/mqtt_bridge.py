@@ -348,6 +348,9 @@ class MqttBridge:
                 if self._n.connects == connects_before:
                     self._n.connect_failures += 1
                 log.warning("mqtt: %s; retrying in %.2f s", self._n.last_error, backoff)
+            except Exception as e:  # a bug here must not end the service's task group: report it, reconnect
+                self._n.last_error = f"{type(e).__name__}: {e}"
+                log.exception("mqtt: session failed; retrying in %.2f s", backoff)
             finally:
                 self._n.connected = False
             if self._n.connects > connects_before:
@@ -480,7 +483,11 @@ class MqttBridge:
             return
         payload = msg.payload
         raw = bytes(payload) if isinstance(payload, (bytes, bytearray)) else str(payload or "").encode()
-        cid, error = await self._commands.answer(raw, bool(msg.retain))
+        try:
+            cid, error = await self._commands.answer(raw, bool(msg.retain))
+        except Exception as e:  # a bug in one command's handling must not end the command loop (and the service)
+            log.exception("mqtt: command handling failed")
+            cid, error = None, f"internal error: {type(e).__name__}"
         if error is None:
             self._n.commands_accepted += 1
         else:

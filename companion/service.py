@@ -50,7 +50,15 @@ from companion.adapters.frames import (
     SourceStats,
     open_source,
 )
-from companion.adapters.mavsdk_link import LandedState, LinkError, LinkEventKind, LinkParams, LinkStatus, MavsdkLink
+from companion.adapters.mavsdk_link import (
+    LandedState,
+    LinkError,
+    LinkEventKind,
+    LinkParams,
+    LinkStatus,
+    MavsdkLink,
+    Overruled,
+)
 from companion.adapters.mqtt_bridge import MqttBridge, StatusSnapshot
 from companion.adapters.sdnotify import NotifyEnv, SdNotifier, TickRateGate
 from companion.commands import Command, CommandDesk, CommandError, CommandHandler, CommandKind, apply_set
@@ -403,6 +411,10 @@ class Service:
                 self._trigger(Trigger.LANDED)
             elif action is Action.EXIT:
                 self._exit.set()
+        except Overruled as e:
+            # the pilot or a failsafe has the vehicle: hands off (an ERROR here would put it in Hold)
+            self._event(EventKind.ERROR, f"{action.value} failed: {e}")
+            self._trigger(Trigger.PILOT_TOOK_OVER, f"{action.value}: {e}")
         except LinkError as e:
             self._event(EventKind.ERROR, f"{action.value} failed: {e}")
             self._trigger(Trigger.ERROR, f"{action.value}: {e}")
@@ -457,10 +469,9 @@ class Service:
                 if out.record.detected:
                     self.stats.frame_to_setpoint_s.append(time.monotonic() - self.pipeline.t_newest_fused_s)
         for lev in self.link.drain_events():
-            if lev.kind is LinkEventKind.OFFBOARD_ENDED:
-                self._event(
-                    EventKind.FAILSAFE, f"offboard ended ({lev.detail}): stopped commanding", cause="mode_change"
-                )
+            if lev.kind in (LinkEventKind.OFFBOARD_ENDED, LinkEventKind.TAKEOFF_ENDED):
+                what = "offboard" if lev.kind is LinkEventKind.OFFBOARD_ENDED else "takeoff"
+                self._event(EventKind.FAILSAFE, f"{what} ended ({lev.detail}): stopped commanding", cause="mode_change")
                 self._trigger(Trigger.PILOT_TOOK_OVER, lev.detail)
             elif lev.kind is LinkEventKind.DISCONNECTED:
                 self._trigger(Trigger.AUTOPILOT_LOST, lev.detail)

@@ -1,12 +1,15 @@
 """The service's supervisor: a pure state machine from triggers (commands, vehicle events, errors) to actions.
 
-The service feeds it what happened and carries out the actions it returns; nothing here talks to the vehicle. Two
+The service feeds it what happened and carries out the actions it returns; nothing here talks to the vehicle. Three
 rules a pilot relies on are enforced here, where a test can pin them:
 - after the pilot (or a failsafe) takes the vehicle out of OFFBOARD, the supervisor never re-enters OFFBOARD on its
   own: only an explicit `start` command does. The takeover stands across a landing: a `start` from the ground after
   it takes off and holds, and only the next `start`, in the air, starts tracking;
 - a service that starts while the vehicle is already flying (a restart in flight) holds back and waits for a
-  command; `auto_takeoff` applies only on the ground, and `auto_start` only to a flight this service took off.
+  command; `auto_takeoff` applies only on the ground, and `auto_start` only to a flight this service took off;
+- hands off: from a takeover (or a restart in flight) until a command of the ground's (start, land), a stop
+  (SIGTERM, `stop`) exits without the configured Hold or Land: the vehicle is the pilot's or a failsafe's. A low
+  battery still lands it (below): a vehicle that nobody may be flying must come down.
 Two more protect the vehicle from the companion's own assumptions:
 - a failed pre-flight check (companion/preflight.py) keeps the service out of READY for good: nothing arms;
 - a battery below `low_battery_fraction` stops tracking and lands (once), and no new flight starts.
@@ -98,6 +101,7 @@ class Supervisor:
     history: list[Transition] = field(default_factory=list)
     _start_requested: bool = False  # a `start` from the ground means: take off, then track
     _pilot_took_over: bool = False
+    _hands_off: bool = False  # the pilot, a failsafe or nobody known flies it: no mode of ours until a command
     _battery_low: bool = False
     _not_ready: bool = False  # FAILSAFE because the autopilot never became ready: nothing was armed
 
@@ -113,6 +117,12 @@ class Supervisor:
         if self._not_ready:
             return False
         return self.state in (State.TAKING_OFF, State.TRACKING, State.HOLDING, State.LANDING, State.FAILSAFE)
+
+    @property
+    def hands_off(self) -> bool:
+        """Whether the vehicle is the pilot's or a failsafe's (a takeover, a restart in flight) and no command of
+        the ground's has given it back: a stop then leaves the vehicle's mode alone."""
+        return self._hands_off
 
     @property
     def battery_low(self) -> bool:
@@ -161,7 +171,7 @@ class Supervisor:
             else:
                 return []
         if trig is T.SHUTDOWN:
-            if s in (State.TRACKING, State.HOLDING, State.TAKING_OFF, State.FAILSAFE):
+            if s in (State.TRACKING, State.HOLDING, State.TAKING_OFF, State.FAILSAFE) and not self._hands_off:
                 if self.on_stop is StopAction.LAND:
                     self._go(t_s, State.LANDING, trig, detail)
                     return [Action.LAND, Action.EXIT]
@@ -194,9 +204,11 @@ class Supervisor:
                     return [Action.ARM]
             elif trig is T.AUTOPILOT_CONNECTED_IN_AIR:
                 # a restart in flight: hands off until someone says start
+                self._hands_off = True
                 self._go(t_s, State.HOLDING, trig, detail or "vehicle already in the air")
             return []
         if trig is T.CMD_LAND and s in (State.TRACKING, State.HOLDING, State.TAKING_OFF, State.FAILSAFE):
+            self._hands_off = False
             self._go(t_s, State.LANDING, trig, detail)
             return [Action.LAND]
         if trig in (T.LOW_HEALTH,) and self.flying and s is not State.LANDING:
@@ -214,6 +226,7 @@ class Supervisor:
                 return [Action.HOLD]
             return []
         if s in (State.READY, State.LANDED) and trig is T.CMD_START and not self._battery_low:
+            self._hands_off = False
             self._start_requested = True
             self._go(t_s, State.ARMING, trig, detail)
             return [Action.ARM]
@@ -230,9 +243,12 @@ class Supervisor:
             return []
         if trig is T.CMD_START and s in (State.HOLDING, State.FAILSAFE):
             self._pilot_took_over = False  # an explicit start is the only way back into OFFBOARD
+            self._hands_off = False
             return [Action.START_OFFBOARD]
-        if trig is T.PILOT_TOOK_OVER and s in (State.TRACKING, State.TAKING_OFF, State.HOLDING):
-            self._pilot_took_over = True
+        if trig is T.PILOT_TOOK_OVER and s in (State.TRACKING, State.TAKING_OFF, State.HOLDING, State.FAILSAFE):
+            self._pilot_took_over = self._hands_off = True
+            if s is State.FAILSAFE:  # e.g. a start from failsafe that the pilot overruled: already hands off
+                return []
             self._go(t_s, State.FAILSAFE, trig, detail or "pilot took over")
             return [Action.STOP_COMMANDING]
         if s is State.TRACKING and trig in (T.CMD_HOLD, T.CMD_STOP, T.TARGET_LOST_TOO_LONG, T.GEOFENCE):

@@ -25,6 +25,8 @@ class FakeLink:
     events: list[LinkEvent] = field(default_factory=list)  # what the next drain_events hands out
     holds: int = 0
     arms: int = 0
+    stops: int = 0
+    takeoff_error: Exception | None = None  # what takeoff() raises (None: it reaches Hold)
 
     def latest_pose(self) -> PursuerState | None:
         return self.pose
@@ -42,6 +44,17 @@ class FakeLink:
     async def hold(self) -> None:
         self.holds += 1
         self.commanding = False
+
+    def stop_commanding(self) -> None:
+        self.stops += 1
+        self.commanding = False
+
+    async def set_takeoff_altitude(self, alt_m: float) -> None:
+        return None
+
+    async def takeoff(self, wait: bool = True) -> None:
+        if self.takeoff_error is not None:
+            raise self.takeoff_error
 
     def drain_events(self) -> list[Any]:
         out, self.events = self.events, []

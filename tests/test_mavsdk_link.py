@@ -22,7 +22,16 @@ import pytest
 from mock_process import MockProcess, free_udp_port, start_mock
 from pymavlink.dialects.v20 import common as mav
 
-from companion.adapters.mavsdk_link import LinkError, LinkEventKind, LinkParams, MavsdkLink, OffboardState, VehicleMode
+from companion.adapters.mavsdk_link import (
+    LinkError,
+    LinkEvent,
+    LinkEventKind,
+    LinkParams,
+    MavsdkLink,
+    OffboardState,
+    Overruled,
+    VehicleMode,
+)
 from svt_world.dynamics import PursuerParams, PursuerSim
 
 pytestmark = [pytest.mark.integration, pytest.mark.slow, pytest.mark.timeout(90)]
@@ -677,6 +686,47 @@ def test_a_starved_companion_sends_nothing_so_px4_holds_after_com_of_loss_t() ->
             assert st["p_ned_m"][0] - st0["p_ned_m"][0] < 1.4  # 1 s of the last setpoint, then braking
             await asyncio.sleep(0.3)
             assert not await link.set_velocity_ned((1.0, 0.0, 0.0))  # the link saw the failsafe: no re-entry
+
+    run(body)
+
+
+@pytest.mark.parametrize("when", ["climbing", "holding after it"])
+def test_a_mode_change_during_our_takeoff_is_the_pilots(when: str) -> None:
+    """GIVEN our takeoff WHEN the pilot switches to Position mode while the vehicle climbs (or once it holds at the
+    takeoff altitude, before we start OFFBOARD) THEN the link reports TAKEOFF_ENDED, a takeoff still under way raises
+    Overruled at once (it waited 30 s, and its LinkError put the vehicle in Hold, out of the pilot's hands), and the
+    vehicle stays in the pilot's mode. A takeoff nobody interrupts reports nothing."""
+
+    async def body() -> None:
+        with start_mock("--no-camera") as mock:
+            link = MavsdkLink(LinkParams(url=mock.mavsdk_url))
+            gcs = _SecondClient(mock.mavlink_port)
+            try:
+                await link.connect()
+                await link.arm()
+                taking_off = asyncio.ensure_future(link.takeoff())
+                if when == "climbing":
+                    await link.wait_until(lambda s: s.mode is VehicleMode.TAKEOFF, 5.0, "takeoff mode")
+                else:
+                    await taking_off
+                    assert all(e.kind is not LinkEventKind.TAKEOFF_ENDED for e in link.drain_events())
+                t0 = time.monotonic()
+                gcs.mav.command_long_send(1, 1, mav.MAV_CMD_DO_SET_MODE, 0, 1, 3, 0, 0, 0, 0, 0)  # Position mode
+                if when == "climbing":
+                    with pytest.raises(Overruled, match="switched to posctl during it"):
+                        await asyncio.wait_for(taking_off, 5.0)
+                    assert time.monotonic() - t0 < 2.5  # PX4's 1 Hz heartbeat shows the mode, not 30 s later
+                ended: list[LinkEvent] = []
+                while time.monotonic() - t0 < 3.0 and not ended:
+                    ended = [e for e in link.drain_events() if e.kind is LinkEventKind.TAKEOFF_ENDED]
+                    await asyncio.sleep(0.05)
+                assert len(ended) == 1 and ended[0].detail == "vehicle switched to posctl during the takeoff"
+                await asyncio.sleep(1.0)
+                assert mock.state()["mode"] == "POSCTL"  # the pilot keeps it
+                assert not link.commanding
+            finally:
+                gcs.close()
+                await link.close()
 
     run(body)
 

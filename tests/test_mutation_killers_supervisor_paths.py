@@ -108,7 +108,8 @@ def test_refusals_and_errors_on_the_way_up() -> None:
             (T.ERROR, "takeoff", [A.HOLD], S.FAILSAFE, (T.ERROR, "takeoff")),
             (T.AIRBORNE, "", [], S.FAILSAFE, None),
             (T.PILOT_TOOK_OVER, "", [], S.FAILSAFE, None),
-            (T.SHUTDOWN, "sigterm", [A.HOLD, A.EXIT], S.HOLDING, (T.SHUTDOWN, "sigterm")),
+            # the pilot has it now: a stop leaves it to them (no Hold)
+            (T.SHUTDOWN, "sigterm", [A.STOP_COMMANDING, A.EXIT], S.FAILSAFE, None),
         ],
     )
 

@@ -141,3 +141,33 @@ def test_after_a_takeover_only_a_start_re_enters_offboard(auto, trigs) -> None:
         if Action.START_OFFBOARD in actions:
             taken_over = False
             sv.handle(float(i) + 0.5, Trigger.OFFBOARD_STARTED)
+
+
+@settings(deadline=None)
+@given(
+    auto=st.tuples(st.booleans(), st.booleans()),
+    on_stop=st.sampled_from(["hold", "land"]),
+    trigs=st.lists(st.sampled_from(list(Trigger)), max_size=40),
+)
+def test_hands_off_after_a_takeover_until_the_ground_gives_a_command(auto, on_stop, trigs) -> None:
+    """GIVEN any sequence of commands and vehicle events
+    WHEN the pilot takes over in flight, or the service starts with the vehicle in the air
+    THEN until a `start` or `land` is answered, nothing puts the vehicle in Hold, and only a low battery (or low
+    health) lands it: a stop exits and leaves the vehicle's mode to whoever flies it."""
+    sv = Supervisor(auto_takeoff=auto[0], auto_start=auto[1], on_stop=on_stop)  # type: ignore[arg-type]
+    hands_off = False
+    for i, trig in enumerate(trigs):
+        before = sv.state
+        actions = sv.handle(float(i), trig)
+        flying = before in (State.TRACKING, State.TAKING_OFF, State.HOLDING, State.FAILSAFE)
+        if (trig is Trigger.PILOT_TOOK_OVER and flying and not sv._not_ready) or (
+            trig is Trigger.AUTOPILOT_CONNECTED_IN_AIR and before is State.WAITING_FOR_AUTOPILOT
+        ):
+            hands_off = True
+        elif trig in (Trigger.CMD_START, Trigger.CMD_LAND) and actions:
+            hands_off = False
+        if hands_off:
+            assert Action.HOLD not in actions, (trig, before)
+            if trig not in (Trigger.LOW_BATTERY, Trigger.LOW_HEALTH):
+                assert Action.LAND not in actions, (trig, before)
+            assert sv.hands_off

@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 from fake_adapters import service_on_fakes, tracking_service
 
-from companion.adapters.mavsdk_link import LinkEvent, LinkEventKind
+from companion.adapters.mavsdk_link import LinkEvent, LinkEventKind, Overruled
 from companion.config import load_config
 from companion.core.events import EventKind
 from companion.core.pipeline import FrameInput
@@ -105,3 +105,38 @@ def test_a_camera_that_delivers_nothing_keeps_the_vehicle_on_the_ground(
         assert link.arms == 0 and svc.supervisor.state is State.READY
         (ev,) = [e for e in bridge.events if e.kind is EventKind.ERROR]
         assert "camera delivered no frame within 0 s: not arming" in ev.message
+
+
+@pytest.mark.parametrize("how", ["takeoff raises", "event first"])
+def test_a_pilot_who_takes_the_vehicle_during_the_takeoff_keeps_it(tmp_path: Path, how: str) -> None:
+    """GIVEN the service taking off by itself WHEN the pilot switches to Position mode before the takeoff ends
+    THEN the service stops commanding and never puts the vehicle in Hold or OFFBOARD: not when the takeoff fails
+    (that was an ERROR, and the failsafe's Hold took the vehicle from the pilot 30 s into their flight), and not
+    when the service is stopped afterwards (on_stop's Hold or Land is for a vehicle the service flies)."""
+    cfg = load_config(ROOT / "examples" / "sim.toml", [f"log.dir={tmp_path}"], check_files_exist=False)
+    svc, link, bridge, _ = service_on_fakes(cfg, at(0.0, (0.0, 0.0, -0.5)))
+    assert svc.supervisor.handle(0.0, Trigger.AUTOPILOT_CONNECTED) == [Action.ARM]
+    svc.supervisor.handle(0.1, Trigger.ARMED)
+    assert svc.supervisor.state is State.TAKING_OFF
+    link.takeoff_error = Overruled("takeoff: the vehicle was switched to posctl during it (the pilot or a failsafe)")
+
+    async def fly() -> None:
+        if how == "event first":  # the mode callback's event drained by a tick before the takeoff returns
+            link.events.append(
+                LinkEvent(0.2, LinkEventKind.TAKEOFF_ENDED, "vehicle switched to posctl during the takeoff")
+            )
+            await svc._tick(0.2)
+            assert svc.supervisor.state is State.FAILSAFE
+        await svc._do(Action.TAKEOFF)
+        assert svc.supervisor.state is State.FAILSAFE
+        for a in queued(svc):
+            await svc._do(a)
+        svc._trigger(Trigger.SHUTDOWN, "SIGTERM")
+        assert queued(svc) == [Action.STOP_COMMANDING, Action.EXIT]
+
+    asyncio.run(fly())
+    assert link.holds == 0 and link.stops >= 1
+    assert svc.supervisor.hands_off
+    if how == "event first":
+        (ev,) = [e for e in bridge.events if e.kind is EventKind.FAILSAFE]
+        assert ev.message == "takeoff ended (vehicle switched to posctl during the takeoff): stopped commanding"

@@ -197,3 +197,48 @@ def test_a_failed_preflight_after_a_ready_timeout_still_keeps_it_grounded():
     assert sv.state is State.FAILSAFE
     assert sv.handle(1, T.PREFLIGHT_FAILED, "GF_ACTION = 1") == [] and sv.state is State.PREFLIGHT_FAILED
     assert sv.handle(2, T.AUTOPILOT_CONNECTED) == [] and sv.state is State.PREFLIGHT_FAILED
+
+
+@pytest.mark.parametrize("on_stop", ["hold", "land"])
+@pytest.mark.parametrize("src", [State.TRACKING, State.TAKING_OFF, State.HOLDING])
+def test_a_stop_after_a_takeover_leaves_the_vehicle_to_the_pilot(on_stop: str, src: State) -> None:
+    """GIVEN the pilot took the vehicle (in OFFBOARD, during the takeoff, or while it held after it) WHEN the service
+    is stopped (systemctl stop, a `stop`) THEN it stops commanding and exits: the configured Hold or Land would take
+    the vehicle out of the pilot's hands."""
+    sv = Supervisor(on_stop=on_stop)  # type: ignore[arg-type]
+    sv.state = src
+    assert sv.handle(1.0, T.PILOT_TOOK_OVER, "mode POSCTL") == [Action.STOP_COMMANDING]
+    assert sv.hands_off
+    assert sv.handle(2.0, T.SHUTDOWN, "SIGTERM") == [Action.STOP_COMMANDING, Action.EXIT]
+    assert sv.state is State.FAILSAFE
+    # a low battery still lands it: nobody may be flying it
+    sv2 = Supervisor(on_stop=on_stop, low_battery_fraction=0.2)  # type: ignore[arg-type]
+    sv2.state = src
+    sv2.handle(1.0, T.PILOT_TOOK_OVER)
+    assert sv2.handle(2.0, T.LOW_BATTERY, "battery 15 %") == [Action.LAND]
+
+
+def test_a_stop_after_a_restart_in_the_air_exits_without_commanding() -> None:
+    """GIVEN the service restarted with the vehicle in the air (held by PX4's failsafe, or flown by a pilot) WHEN it
+    is stopped before anyone sent `start` THEN it exits without commanding a mode; after a `start` the stop is the
+    configured one again."""
+    sv = Supervisor(on_stop="land")  # type: ignore[arg-type]
+    sv.handle(0.0, T.AUTOPILOT_CONNECTED_IN_AIR)
+    assert sv.hands_off and sv.handle(1.0, T.SHUTDOWN) == [Action.STOP_COMMANDING, Action.EXIT]
+    sv = Supervisor(on_stop="land")  # type: ignore[arg-type]
+    sv.handle(0.0, T.AUTOPILOT_CONNECTED_IN_AIR)
+    assert sv.handle(1.0, T.CMD_START) == [Action.START_OFFBOARD]
+    assert not sv.hands_off
+    assert sv.handle(2.0, T.SHUTDOWN) == [Action.LAND, Action.EXIT]
+
+
+def test_a_start_overruled_in_failsafe_is_a_takeover_too() -> None:
+    """GIVEN the vehicle in FAILSAFE and a `start` WHEN the pilot switches mode during its offboard start (the link
+    abandons it: Overruled) THEN the supervisor counts it as the pilot's, and a stop leaves the vehicle alone."""
+    sv = Supervisor()
+    sv.state = State.FAILSAFE
+    assert sv.handle(1.0, T.CMD_START) == [Action.START_OFFBOARD]
+    assert sv.handle(2.0, T.PILOT_TOOK_OVER, "start_offboard: switched to posctl") == []
+    assert sv.hands_off and sv.state is State.FAILSAFE
+    assert sv.handle(3.0, T.SHUTDOWN) == [Action.STOP_COMMANDING, Action.EXIT]
+    assert sv.handle(4.0, T.AIRBORNE) == []  # no START_OFFBOARD of its own either

@@ -74,6 +74,7 @@ __all__ = [
     "LinkStatus",
     "MavsdkLink",
     "OffboardState",
+    "Overruled",
     "VehicleMode",
     "route_mavsdk_logs",
 ]
@@ -91,6 +92,10 @@ _log = logging.getLogger("svt.link")
 
 class CommandTimeout(LinkError):
     """A command got no answer: it may still have run (on a lossy link the ACK is what got lost)."""
+
+
+class Overruled(LinkError):
+    """The pilot or a failsafe changed the vehicle's mode while our command was under way: the vehicle is theirs."""
 
 
 class VehicleMode(enum.Enum):
@@ -134,6 +139,7 @@ class LinkEventKind(enum.Enum):
     DISCONNECTED = "disconnected"
     OFFBOARD_STARTED = "offboard_started"
     OFFBOARD_ENDED = "offboard_ended"  # the vehicle left OFFBOARD while we commanded it (or changed mode as we started)
+    TAKEOFF_ENDED = "takeoff_ended"  # the vehicle changed mode during our takeoff, or while it held after it
     WATCHDOG_TRIPPED = "watchdog_tripped"
 
 
@@ -197,6 +203,10 @@ class LinkStatus:
 
 
 _MODES = {m.value: m for m in VehicleMode}
+
+
+# the modes a PX4 takeoff passes through (READY: armed on the ground in an auto mode; UNKNOWN: not a pilot's choice)
+_TAKEOFF_MODES = frozenset({VehicleMode.TAKEOFF, VehicleMode.HOLD, VehicleMode.READY, VehicleMode.UNKNOWN})
 
 
 def _mode_from_mavsdk(m: Any) -> VehicleMode:
@@ -270,6 +280,10 @@ class MavsdkLink:
         self._start_mode = VehicleMode.UNKNOWN
         self._confirm_by_s = math.inf
         self._start_overruled = ""  # the mode the vehicle was switched to during an offboard start
+        # from our takeoff until we start OFFBOARD or command a mode: a change to a mode that is not the takeoff's
+        # own (TAKEOFF, then Hold) is the pilot's or a failsafe's, and the takeoff is theirs
+        self._takeoff_watch = False
+        self._takeoff_overruled = ""
         self._t_setpoint = -math.inf
         self._events: deque[LinkEvent] = deque(maxlen=256)
         self._event_signal: asyncio.Event | None = None
@@ -418,9 +432,14 @@ class MavsdkLink:
         def flight_mode(m: Any, _: Any = None) -> None:
             mode = _mode_from_mavsdk(m)
             ended = ""
+            takeoff_ended = ""
             with self._lock:
                 changed = mode is not self._mode
                 self._mode = mode
+                if self._takeoff_watch and changed and mode not in _TAKEOFF_MODES:
+                    self._takeoff_watch = False
+                    self._takeoff_overruled = mode.value
+                    takeoff_ended = f"{mode.value} during the takeoff"
                 if self._ob_state is OffboardState.PRESTREAM and changed and mode is not VehicleMode.OFFBOARD:
                     # the pilot (or a failsafe) chose a mode while we were about to switch: that start is off
                     self._start_overruled = mode.value
@@ -438,6 +457,8 @@ class MavsdkLink:
                         ended = mode.value
             if ended:
                 self._event(LinkEventKind.OFFBOARD_ENDED, f"vehicle switched to {ended}")
+            if takeoff_ended:
+                self._event(LinkEventKind.TAKEOFF_ENDED, f"vehicle switched to {takeoff_ended}")
 
         def connected(c: Any, _: Any = None) -> None:
             with self._lock:
@@ -610,16 +631,34 @@ class MavsdkLink:
             raise LinkError(f"get parameters: no complete answer within {timeout:.1f} s") from None
 
     async def takeoff(self, wait: bool = True) -> None:
-        """Take off to the autopilot's takeoff altitude (MIS_TAKEOFF_ALT); with wait, until it holds there."""
+        """Take off to the autopilot's takeoff altitude (MIS_TAKEOFF_ALT); with wait, until it holds there.
+
+        If the vehicle is switched to another mode meanwhile (the pilot or a failsafe: anything but TAKEOFF and
+        Hold), or later while it holds, before we start OFFBOARD or command a mode, a TAKEOFF_ENDED event says so,
+        and a takeoff still under way raises Overruled: the vehicle is theirs, and nothing may put it in Hold."""
+        with self._lock:
+            self._takeoff_watch, self._takeoff_overruled = True, ""
         await self._confirmed_call(
-            "takeoff", lambda s: s.in_air or s.mode is VehicleMode.TAKEOFF, self.params.command_timeout_s
+            "takeoff",
+            lambda s: s.in_air or s.mode is VehicleMode.TAKEOFF or self._overruled_takeoff() != "",
+            self.params.command_timeout_s,
         )
         if wait:
             await self.wait_until(
-                lambda s: s.in_air and s.landed is LandedState.IN_AIR and s.mode is VehicleMode.HOLD,
+                lambda s: (
+                    (s.in_air and s.landed is LandedState.IN_AIR and s.mode is VehicleMode.HOLD)
+                    or self._overruled_takeoff() != ""
+                ),
                 self.params.takeoff_timeout_s,
                 "takeoff",
             )
+        overruled = self._overruled_takeoff()
+        if overruled:
+            raise Overruled(f"takeoff: the vehicle was switched to {overruled} during it (the pilot or a failsafe)")
+
+    def _overruled_takeoff(self) -> str:
+        with self._lock:
+            return self._takeoff_overruled
 
     def stop_commanding(self) -> None:
         """Stop sending setpoints and leave the vehicle's mode to whoever changed it (the pilot, a failsafe)."""
@@ -656,6 +695,7 @@ class MavsdkLink:
             if self._ob_state in (OffboardState.PRESTREAM, OffboardState.COMMANDING):
                 self._retire_offboard_locked()
             self._ob_state = state
+            self._takeoff_watch = False  # a mode we command (Hold, Land) or leave to others ends the watch
 
     def _setpoint_message(self, sp: VelocityNedYaw | VelocityBodyYawspeed) -> MavlinkMessage:
         """The SET_POSITION_TARGET_LOCAL_NED that MAVSDK's Offboard plugin sends for this setpoint (frame and type
@@ -741,6 +781,7 @@ class MavsdkLink:
             self._ob_state = OffboardState.PRESTREAM
             self._seen_offboard = False
             self._start_overruled = ""
+            self._takeoff_watch = False  # from here the pre-stream's own check sees a change of mode
             yaw = self._yaw_deg
         sp = VelocityNedYaw(*v0_ned_m_s, yaw)
         t_end = time.monotonic() + p.prestream_s
@@ -753,7 +794,7 @@ class MavsdkLink:
         if overruled:
             # A start that was asked for before the pilot took over must not take the vehicle back from them.
             self._stop_commanding(OffboardState.IDLE)
-            raise LinkError(f"offboard start abandoned: the vehicle switched to {overruled} meanwhile")
+            raise Overruled(f"offboard start abandoned: the vehicle switched to {overruled} meanwhile")
         if ob is None:
             raise LinkError("start_offboard: streaming was interrupted")
         result = await self._call(ob.start_async, "offboard start", p.command_timeout_s)
@@ -792,15 +833,15 @@ class MavsdkLink:
                 try:
                     await self.hold()
                 except LinkError as e:
-                    raise LinkError(
+                    raise Overruled(
                         f"offboard start abandoned: the vehicle switched to {overruled} meanwhile, then to OFFBOARD "
                         f"by our late start, and Hold failed: {e}"
                     ) from None
-                raise LinkError(
+                raise Overruled(
                     f"offboard start abandoned: the vehicle switched to {overruled} meanwhile; our late start took "
                     "it to OFFBOARD after that, so it is in Hold now"
                 )
-        raise LinkError(f"offboard start abandoned: the vehicle switched to {overruled} meanwhile")
+        raise Overruled(f"offboard start abandoned: the vehicle switched to {overruled} meanwhile")
 
     def _check_finite(self, *xs: float) -> None:
         if not all(math.isfinite(x) for x in xs):

@@ -253,6 +253,45 @@ def test_stale_telemetry_while_tracking_brings_the_setpoint_to_rest_and_does_not
     assert speeds[-1] < 1e-6 and speeds[0] > 0.05  # brought to rest by the shaper, not cut off
 
 
+def test_a_hold_for_stale_telemetry_never_speeds_up_from_an_accelerating_setpoint() -> None:
+    """GIVEN the setpoint still accelerating (the shaper ramping towards 3 m/s) WHEN the pursuer's telemetry goes
+    stale THEN from the last setpoint flown on fresh telemetry on, the held setpoints only fall to rest. The shaper
+    carried its acceleration on into the hold (its jerk limit ramps it down): the setpoint rose from 2.3 to 3.0 m/s
+    with no position known."""
+    pl = _svt_plus_tracking_aside()
+    real = pl.tracker.update
+    pl.tracker.update = lambda t, p, e: dataclasses.replace(real(t, p, e), v_cmd_ned_m_s=np.array([3.0, 0.0, 0.0]))
+    pl.shaper.reset(np.zeros(3))
+    t = 1.0
+    for k in range(15):
+        t = 1.0 + 0.02 * k
+        pl.tick(t, pursuer(t), engaged=True)
+    assert pl.shaper.a_ned_m_s2[0] > 2.0  # still speeding up
+    frozen = pursuer(t)  # the last sample: it only ages from here
+    speeds, held = [], []
+    for k in range(1, 80):
+        out = pl.tick(t + 0.02 * k, frozen, engaged=True)
+        speeds.append(float(np.linalg.norm(out.setpoint_ned_m_s)))
+        held.append(SafetyReason.STALE_PURSUER_STATE in out.safety_reasons)
+    first = held.index(True)
+    assert all(held[first:])
+    after = speeds[first - 1 :]  # from the last setpoint flown before the hold
+    assert all(b <= a + 1e-9 for a, b in itertools.pairwise(after)), after[:8]
+    assert after[-1] < 1e-6
+
+
+def test_a_tick_without_pursuer_state_restarts_the_shaper_from_the_zero_it_flew() -> None:
+    """GIVEN a pipeline flying at speed WHEN one engaged tick has no pursuer state (its setpoint is zero) THEN the
+    next setpoint is shaped from that zero, not from the speed before it: it jumped back to it, unshaped."""
+    pl = _svt_plus_tracking_aside()
+    before = pl.tick(1.0, pursuer(1.0), engaged=True)
+    assert np.linalg.norm(before.setpoint_ned_m_s) > 0.2
+    assert np.array_equal(pl.tick(1.02, None, engaged=True).setpoint_ned_m_s, np.zeros(3))
+    after = pl.tick(1.04, pursuer(1.04), engaged=True)
+    a_max = np.array(pl.params.shaper.a_max_m_s2)
+    assert np.all(np.abs(after.setpoint_ned_m_s) <= a_max * 0.02 + 1e-9), after.setpoint_ned_m_s
+
+
 def test_an_engaged_tick_without_pursuer_state_commands_nothing() -> None:
     """GIVEN a pipeline flying towards a target WHEN a tick comes with no pursuer state at all (no telemetry yet or
     any more) THEN its setpoint is zero, not the last one flown."""

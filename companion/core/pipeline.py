@@ -255,6 +255,11 @@ class Pipeline:
             if engaged:
                 safe = self.safety.apply(t_s, out.v_cmd_ned_m_s, pursuer)
                 reasons = safe.reasons
+                if safe.hold:
+                    # bad input, nothing to steer by: brake from the setpoint flown now; an acceleration that would
+                    # still push the speed on (the jerk limit ramps it down) is dropped
+                    v, a = self.shaper.v_ned_m_s, self.shaper.a_ned_m_s2
+                    self.shaper.reset(v, np.where(a * v > 0.0, 0.0, a))
                 shaped = self.shaper.step(safe.v_ned_m_s)
                 held = safe.bound(shaped.v_ned_m_s)
                 if held is None:
@@ -271,6 +276,8 @@ class Pipeline:
                 # the tracker's heading unless the safety filter holds (bad input: nothing to turn towards)
                 if out.yaw_rad is not None and math.isfinite(out.yaw_rad) and not safe.hold:
                     yaw = out.yaw_rad
+        elif engaged:
+            self.shaper.reset()  # the zero flown now is where the next shaped setpoint starts from
         lost_for = t_s - self._t_lost_s if mode is Mode.LOST else None
 
         rec = TickRecord(

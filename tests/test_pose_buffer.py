@@ -151,9 +151,44 @@ def test_the_offset_follows_a_drifting_autopilot_clock() -> None:
     assert max(abs(e - 0.001) for e in errs[100:]) < 0.001
 
 
+@pytest.mark.parametrize("extra_s", [0.3, 0.9, 1.5])
+def test_a_link_that_delays_every_sample_shows_them_old_for_as_long_as_it_lasts(extra_s: float) -> None:
+    """GIVEN a synced clock (2 ms in transit) WHEN every sample is delayed `extra_s` more, for 20 s THEN each is
+    mapped to when it was taken, so it reads `extra_s` old and the service's staleness check holds it. Following the
+    window's least transit made them read fresh after its 2 s (0.3, 0.9 s), and a delay over reset_s (1.5 s) was
+    taken for a clock jump and restamped fresh at once: the geofence then flew on the pursuer's position of 1.5 s
+    before. Once the delay ends the mapping is as before."""
+    clock = RemoteClock()
+    before = 20.0 + 0.02 * np.arange(500)
+    assert np.max(np.abs(_stream(clock, before, np.full(500, 0.002)) - 0.002)) < 1e-9
+    during = before[-1] + 0.02 * np.arange(1, 1001)
+    err = _stream(clock, during, np.full(1000, 0.002 + extra_s))
+    # mapped within 20 ms of the sampling time: the offset rises at most 1 ms/s (clock drift), 20 ms over 20 s
+    assert np.all(err >= 0.002 - 1e-9) and np.all(err <= 0.002 + 0.02 + 1e-9), (err.min(), err.max())
+    assert clock.resets == 0
+    after = during[-1] + 0.02 * np.arange(1, 51)
+    assert np.max(np.abs(_stream(clock, after, np.full(50, 0.002)) - 0.002)) < 1e-9
+
+
+def test_the_offset_follows_an_autopilot_clock_that_runs_slow() -> None:
+    """GIVEN an autopilot clock 200 ppm slow (the offset grows 0.2 ms a second) WHEN mapped over 60 s THEN the error
+    stays within 1 ms of the least transit time: drift is allowed to move the offset up, up to 1 ms/s."""
+    remote = 0.02 * np.arange(3000)
+    local_true = remote / (1.0 - 2e-4)
+    clock = RemoteClock()
+    rng = np.random.default_rng(6)
+    errs = [
+        clock.to_local(BOOT_AT + t + 0.001 + 0.01 * rng.random(), r) - (BOOT_AT + t)
+        for r, t in zip(remote, local_true, strict=True)
+    ]
+    assert max(abs(e - 0.001) for e in errs[100:]) < 0.001
+
+
 def test_a_sample_without_an_autopilot_time_keeps_its_arrival() -> None:
     clock = RemoteClock()
     assert clock.to_local(12.5, 0.0) == 12.5  # MAVSDK gives 0 when it has no time
     assert clock.to_local(12.6, math.nan) == 12.6
     with pytest.raises(ValueError, match="window"):
         RemoteClock(window_s=0.0)
+    with pytest.raises(ValueError, match="drift"):
+        RemoteClock(drift_max_s_s=math.inf)

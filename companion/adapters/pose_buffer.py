@@ -50,18 +50,27 @@ class RemoteClock:
     sample. The offset between the two clocks is taken as the smallest (arrival - remote) over the last `window_s`:
     the sample that waited least. What stays is the least transit time, which one-way timestamps cannot see (below a
     millisecond on a serial link or the loopback); the varying part, which stamping on arrival pairs frames with,
-    is gone. A remote clock that goes back (the autopilot rebooted) or a sample more than `reset_s` later than the
-    offset predicts (the clocks jumped apart) starts the estimate over. One clock per telemetry stream: each stream's
-    stamps increase, two streams' need not interleave in order.
+    is gone. The offset falls at once (a sample that waited less) but rises no faster than `drift_max_s_s` seconds a
+    second, what two clocks can drift apart (crystals, NTP's slew of CLOCK_MONOTONIC: at most 500 ppm): a link that
+    delays every sample by 0.5 s, even for minutes, then shows samples 0.5 s old, and the service holds them as
+    stale. (Following the window's minimum, as this did, made them look fresh after `window_s`, and a delay over a
+    second was taken for the clocks jumping apart.) A remote clock that goes back more than `reset_s` (the autopilot
+    rebooted) starts the estimate over. One clock per telemetry stream: each stream's stamps increase, two streams'
+    need not interleave in order.
 
     Pure: the arrival time is passed in."""
 
-    def __init__(self, window_s: float = 2.0, reset_s: float = 1.0) -> None:
+    def __init__(self, window_s: float = 2.0, reset_s: float = 1.0, drift_max_s_s: float = 1e-3) -> None:
         if not (math.isfinite(window_s) and window_s > 0 and math.isfinite(reset_s) and reset_s > 0):
             raise ValueError(f"remote clock window and reset must be > 0 s, got {window_s}, {reset_s}")
+        if not (math.isfinite(drift_max_s_s) and 0 <= drift_max_s_s < 0.1):
+            raise ValueError(f"remote clock drift must be >= 0 and < 0.1 s/s, got {drift_max_s_s}")
         self.window_s = window_s
         self.reset_s = reset_s
+        self.drift_max_s_s = drift_max_s_s
         self._win: deque[tuple[float, float]] = deque()  # (remote time, offset), offsets increasing: a sliding min
+        self._offset: float | None = None  # the offset in use, and the remote time it was last updated at
+        self._t_offset = 0.0
         self.resets = 0
 
     def to_local(self, t_arrival_s: float, t_remote_s: float) -> float:
@@ -71,15 +80,23 @@ class RemoteClock:
             return t_arrival_s
         off = t_arrival_s - t_remote_s
         w = self._win
-        if w and (t_remote_s < w[-1][0] - self.reset_s or off - w[0][1] > self.reset_s):
+        if w and t_remote_s < w[-1][0] - self.reset_s:
             w.clear()
+            self._offset = None
             self.resets += 1
         while w and w[-1][1] >= off:
             w.pop()
         w.append((t_remote_s, off))
         while w[0][0] < t_remote_s - self.window_s:
             w.popleft()
-        return min(t_arrival_s, t_remote_s + w[0][1])
+        least = w[0][1]
+        if self._offset is None or least <= self._offset:
+            self._offset = least
+        else:  # the least transit grew: only drift may move the offset up, and only that fast
+            rise = self.drift_max_s_s * max(0.0, t_remote_s - self._t_offset)
+            self._offset = min(least, self._offset + rise)
+        self._t_offset = t_remote_s
+        return min(t_arrival_s, t_remote_s + self._offset)
 
 
 class _Series:

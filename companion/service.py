@@ -45,6 +45,7 @@ from companion.adapters.camera_info import read_camera_info
 from companion.adapters.frames import (
     CameraSourceParams,
     Frame,
+    FrameSkipped,
     FrameSource,
     FrameSourceError,
     SourceStats,
@@ -146,12 +147,15 @@ class Perception:
     A source that ends (end of file, camera unplugged) or fails to open is reported (`notices`, drained by the
     tick) and opened again after a back-off that doubles up to BACKOFF_MAX_S, so the thread never spins; the
     back-off starts over once a source has delivered for longer than BACKOFF_MAX_S (a flapping one keeps it). A
-    frame whose processing raises is counted (`frame_errors`), reported and passed on without a detection.
+    frame whose processing raises is counted (`frame_errors`), reported and passed on without a detection. A read
+    that raises is counted (`read_errors`) and reported; a frame the source skipped (FrameSkipped: an image file
+    that does not decode) is read past at once, any other read error is retried after READ_RETRY_S.
     """
 
     BACKOFF_MIN_S = 0.5
     BACKOFF_MAX_S = 8.0
-    REPORT_EVERY = 100  # a frame that cannot be processed is reported the first time and every this many
+    REPORT_EVERY = 100  # a frame that cannot be read or processed is reported the first time and every this many
+    READ_RETRY_S = 0.2
 
     def __init__(
         self,
@@ -169,6 +173,7 @@ class Perception:
         self.notices: collections.deque[str] = collections.deque(maxlen=64)  # thread-safe appends, for events
         self.reopens = 0
         self.frame_errors = 0
+        self.read_errors = 0
         self.recorder: Recorder | None = None
         self._stop = threading.Event()
         self._thread = threading.Thread(target=self._run, name="svt-perception", daemon=True)
@@ -208,9 +213,12 @@ class Perception:
                     continue
             try:
                 frame = self.source.read(timeout_s=0.2)
+            except FrameSkipped as e:  # the source has moved past the bad frame: the next one can come at once
+                self._read_failed(e)
+                continue
             except Exception as e:  # a camera adapter error must not kill the thread silently
-                log.warning("camera read failed: %s", e)
-                self._stop.wait(0.2)
+                self._read_failed(e)
+                self._stop.wait(self.READ_RETRY_S)
                 continue
             if frame is None:
                 st = self.source.stats()
@@ -234,6 +242,14 @@ class Perception:
                     self.notices.append(why)
                 # the tick sees a frame without a detection, not a stalled camera: the notice names the fault
                 self.results.append(FrameResult(FrameInput(frame.t_capture_s, None, None), time.monotonic()))
+
+    def _read_failed(self, e: Exception) -> None:
+        self.read_errors += 1
+        if self.read_errors == 1 or self.read_errors % self.REPORT_EVERY == 0:
+            what = "a camera frame was skipped" if isinstance(e, FrameSkipped) else "a camera read failed"
+            why = f"{what} ({e}); {self.read_errors} so far"
+            log.warning("%s", why)
+            self.notices.append(why)  # the tick turns it into an event for the ground
 
     def _process(self, frame: Frame) -> None:
         st_c = self.link.pose_at(frame.t_capture_s)
@@ -784,6 +800,7 @@ class Service:
             "camera_fps": _finite_or_none(cam.fps),
             "camera_dropped": cam.dropped,
             "camera_reopens": self.perception.reopens,
+            "camera_read_errors": self.perception.read_errors,
             "flight_log_dropped": self.flight_log.dropped if self.flight_log is not None else 0,
             "recording": self.recorder.stats() if self.recorder is not None else None,
         }

@@ -13,6 +13,7 @@ import pytest
 from companion.adapters.frames import (
     CameraSourceParams,
     Frame,
+    FrameSkipped,
     FrameSource,
     FrameSourceError,
     ImageFolderSource,
@@ -131,14 +132,25 @@ def test_image_folder_in_name_order_with_seq_index(tmp_path: Path) -> None:
     assert len(_drain(glob_src)) == 2
 
 
-def test_unreadable_image_names_the_file(tmp_path: Path) -> None:
+def test_an_unreadable_image_is_named_once_and_the_rest_still_play(tmp_path: Path) -> None:
+    """An image that does not decode used to raise before the source moved on, so every later read raised on the
+    same file and the images after it never came. It is named once (FrameSkipped, still a FrameSourceError for
+    a caller that wants every image), counted, and the next read goes on with the next file."""
     cv2.imwrite(str(tmp_path / "a.png"), _frame_image(0))
     (tmp_path / "b.png").write_bytes(b"\x89PNG garbage")
+    cv2.imwrite(str(tmp_path / "c.png"), _frame_image(2))
     src = ImageFolderSource(tmp_path)
     src.start()
-    assert src.read(0.1) is not None
-    with pytest.raises(FrameSourceError, match=r"cannot read image .*b\.png"):
+    first = src.read(0.1)
+    assert first is not None and first.seq == 0
+    with pytest.raises(FrameSkipped, match=r"cannot read image .*b\.png") as exc:
         src.read(0.1)
+    assert isinstance(exc.value, FrameSourceError)
+    after = src.read(0.1)
+    assert after is not None and after.seq == 2 and _frame_number(after) == 2
+    assert src.read(0.1) is None
+    st = src.stats()
+    assert (st.frames, st.skipped, st.ended) == (2, 1, True)
 
 
 def test_empty_image_folder_cannot_start(tmp_path: Path) -> None:

@@ -6,10 +6,12 @@ from __future__ import annotations
 import threading
 import time
 from dataclasses import dataclass, field
+from pathlib import Path
 
+import cv2
 import numpy as np
 
-from companion.adapters.frames import Frame, FrameSourceError, SourceStats
+from companion.adapters.frames import Frame, FrameSourceError, SourceStats, open_source
 from companion.core.geometry import default_camera
 from companion.core.observer import FullFrameSearch, MarkerObserver
 from companion.core.params import MarkerParams
@@ -130,3 +132,19 @@ def test_a_frame_that_raises_is_reported_and_perception_goes_on() -> None:
     assert p.frame_errors == 1 and len(p.results) == 5
     assert [r.frame.pose is None for r in p.results] == [False, True, False, False, False]
     assert any("could not be processed" in n and "empty patch" in n for n in p.notices)
+
+
+def test_an_image_that_does_not_decode_is_reported_once_and_the_rest_reach_the_tick(tmp_path: Path) -> None:
+    """Found on an images: camera: the first file did not decode, the source raised on it at every read without
+    moving on, and the thread retried it every 0.2 s for good: no frame reached the tick and the ground heard
+    nothing. Now the file is skipped, the fault is counted and named in one notice (an event), the rest flow."""
+    (tmp_path / "a.png").write_bytes(b"not a png")
+    for name in "bcd":
+        cv2.imwrite(str(tmp_path / f"{name}.png"), np.zeros((48, 64), np.uint8))
+    p = Perception(lambda: open_source(f"images:{tmp_path}"), None, NoPoseLink(), lambda t, pose: None)  # type: ignore[arg-type]
+    p.start()
+    time.sleep(0.3)  # the folder once, before the first reopen at 0.5 s
+    p.stop()
+    assert len(p.results) == 3 and p.read_errors == 1
+    named = [n for n in p.notices if "a.png" in n]
+    assert len(named) == 1 and "skipped" in named[0] and "not a decodable image" in named[0]

@@ -35,6 +35,7 @@ __all__ = [
     "IMAGE_SUFFIXES",
     "CameraSourceParams",
     "Frame",
+    "FrameSkipped",
     "FrameSource",
     "FrameSourceError",
     "ImageFolderSource",
@@ -57,6 +58,10 @@ class FrameSourceError(RuntimeError):
     """A source that cannot be opened or stopped delivering; the message is one line for the user."""
 
 
+class FrameSkipped(FrameSourceError):
+    """One frame the source could not decode and has passed over: the next read() goes on with the next one."""
+
+
 @dataclass(frozen=True, slots=True)
 class Frame:
     """One image: capture time (CLOCK_MONOTONIC s), gray uint8 pixels (H, W) and the source's frame number."""
@@ -75,6 +80,7 @@ class SourceStats:
     dropped: int  # frames replaced by a newer one before being read
     ended: bool = False  # the source will deliver no more frames (end of file, device gone)
     error: str = ""  # why it ended, if it was not a clean end of file
+    skipped: int = 0  # frames that could not be decoded and were passed over (FrameSkipped)
 
 
 @dataclass(frozen=True)
@@ -375,13 +381,15 @@ class ImageFolderSource:
     """Still images from a folder, a glob or a list, in name order, each delivered once (lossless).
 
     For calibration and tests. `seq` is the index into `paths`, so a frame can be traced back to its file. An image
-    that cannot be decoded raises FrameSourceError naming the file.
+    that cannot be decoded raises FrameSkipped naming the file, once: the source has moved past it, so a caller that
+    wants the rest (the service) reads on, and one that wants every image (calibration) stops with the file's name.
     """
 
     def __init__(self, images: str | os.PathLike[str] | Sequence[str | os.PathLike[str]]) -> None:
         self.paths: list[Path] = expand_images(images)
         self._next = 0
         self._delivered = 0
+        self._skipped = 0
         self._started = False
         self._rate = RateMeter()
 
@@ -396,18 +404,27 @@ class ImageFolderSource:
     def read(self, timeout_s: float) -> Frame | None:
         if not self._started or self._next >= len(self.paths):
             return None
-        path = self.paths[self._next]
+        seq = self._next
+        path = self.paths[seq]
+        self._next += 1  # before decoding: a bad file is passed over, not read again at every call
         img = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
-        if img is None:
-            raise FrameSourceError(f"cannot read image {path}")
-        frame = Frame(time.monotonic(), to_gray_u8(img), self._next)
-        self._next += 1
+        gray: U8 | None = None
+        why = "not a decodable image"
+        if img is not None:
+            try:
+                gray = to_gray_u8(img)
+            except FrameSourceError as exc:
+                why = str(exc)
+        if gray is None:
+            self._skipped += 1
+            raise FrameSkipped(f"cannot read image {path}: {why}")
+        frame = Frame(time.monotonic(), gray, seq)
         self._delivered += 1
         self._rate.add(frame.t_capture_s)
         return frame
 
     def stats(self) -> SourceStats:
-        return SourceStats(self._rate.fps(), self._delivered, 0, self._next >= len(self.paths))
+        return SourceStats(self._rate.fps(), self._delivered, 0, self._next >= len(self.paths), skipped=self._skipped)
 
     def close(self) -> None:
         self._next = len(self.paths)

@@ -9,15 +9,18 @@ next to `<log>.csv` holds the format name and version, the column list and whate
 (scenario, parameters, seed, software version).
 
 A log written while flying stays readable if the process dies: rows are flushed every `flush_every` ticks (the
-service writes and flushes each row in its tick, so a kill -9 loses none, and fsyncs once a second for a crash of
-the machine).
+service writes each row in its tick with `direct=True`, one write() to the descriptor, so a kill -9 loses none,
+and fsyncs once a second for a crash of the machine). A direct row the kernel does not take (a full disk) raises
+OSError and leaves nothing of itself in the file: the rows on disk are exactly those whose write() returned.
 """
 
 from __future__ import annotations
 
+import contextlib
 import csv
 import dataclasses
 import enum
+import io
 import json
 import math
 import os
@@ -172,17 +175,31 @@ def _write_metadata(path: Path, metadata: Mapping[str, Any] | None) -> None:
 
 
 class FlightLogWriter:
-    """Streams ticks to `path` (CSV) and writes the sidecar on open. Use as a context manager."""
+    """Streams ticks to `path` (CSV) and writes the sidecar on open. Use as a context manager.
 
-    def __init__(self, path: str | Path, metadata: Mapping[str, Any] | None = None, *, flush_every: int = 50) -> None:
+    `direct=True` bypasses the file object's buffer: each row is one os.write() of its whole line, so a row that
+    fails is known at once and exactly (a buffered file keeps the bytes of a failed flush and writes them later, so
+    which rows were lost could not be told). `flush_every` then does not apply."""
+
+    def __init__(
+        self,
+        path: str | Path,
+        metadata: Mapping[str, Any] | None = None,
+        *,
+        flush_every: int = 50,
+        direct: bool = False,
+    ) -> None:
         self.path = Path(path)
         self._flush_every = max(1, int(flush_every))
+        self._direct = direct
         self._n = 0
         _write_metadata(self.path, metadata)
         self._fh: IO[str] | None = self.path.open("w", newline="", encoding="utf-8")
         self._csv = csv.writer(self._fh, lineterminator="\n")
         self._csv.writerow(COLUMNS)
         self._fh.flush()  # a process killed before its first row leaves a log that parses (no rows), not an empty file
+        self._line = io.StringIO()  # direct rows are formatted here, then written in one piece
+        self._line_csv = csv.writer(self._line, lineterminator="\n")
 
     @property
     def rows(self) -> int:
@@ -191,10 +208,32 @@ class FlightLogWriter:
     def write(self, tick: TickRecord) -> None:
         if self._fh is None:
             raise ValueError(f"flight log {self.path} is closed")
-        self._csv.writerow(_row(tick))
+        if self._direct:
+            self._write_direct(_row(tick))
+        else:
+            self._csv.writerow(_row(tick))
         self._n += 1
-        if self._n % self._flush_every == 0:
+        if not self._direct and self._n % self._flush_every == 0:
             self._fh.flush()
+
+    def _write_direct(self, row: list[str]) -> None:
+        assert self._fh is not None
+        self._line.seek(0)
+        self._line.truncate()
+        self._line_csv.writerow(row)
+        data = self._line.getvalue().encode("utf-8")
+        fd = self._fh.fileno()
+        done = 0
+        try:
+            while done < len(data):  # a regular file may take part of a row when the disk fills
+                done += os.write(fd, data[done:])
+        except OSError:
+            if done:  # cut the torn row off: a partial line would make the whole log unreadable
+                with contextlib.suppress(OSError):
+                    start = os.lseek(fd, 0, os.SEEK_CUR) - done
+                    os.ftruncate(fd, start)
+                    os.lseek(fd, start, os.SEEK_SET)
+            raise
 
     def flush(self) -> None:
         if self._fh is not None:

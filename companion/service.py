@@ -272,13 +272,14 @@ class LogThread:
     """The flight log: each row is written by the tick that made it, straight to the kernel (one write of a few
     hundred bytes into the page cache), so a kill -9 or the watchdog's abort loses no tick that ran; a thread
     fsyncs the file every SYNC_S, so that the disk's own latency never reaches the tick. A row that cannot be
-    written is counted in `dropped`, never raised."""
+    written is counted in `dropped`, never raised; it leaves nothing in the file (FlightLogWriter's direct rows),
+    so the rows on disk plus `dropped` are the rows put, through a full disk too."""
 
     SYNC_S = 1.0
 
     def __init__(self, path: Path, metadata: dict[str, Any]) -> None:
         self.path = path
-        self._writer = FlightLogWriter(path, metadata, flush_every=1)
+        self._writer = FlightLogWriter(path, metadata, direct=True)
         self._fd = self._writer.fileno()
         self._stop = threading.Event()
         self._thread = threading.Thread(target=self._run, name="svt-flightlog-sync", daemon=True)

@@ -259,3 +259,90 @@ def test_a_log_with_no_row_yet_already_parses(tmp_path: Path) -> None:
         assert read_flight_log(path).ticks == []  # read while the writer still has it open
     finally:
         w.close()
+
+
+def _tick(i: int) -> TickRecord:
+    z = np.zeros(3)
+    return TickRecord(
+        t_s=float(i),
+        mode=Mode.VISUAL,
+        detected=True,
+        frames=i,
+        frames_detected=i,
+        p_pursuer_ned_m=z,
+        v_pursuer_ned_m_s=z,
+        p_target_est_ned_m=z,
+        v_target_est_ned_m_s=z,
+        v_cmd_ned_m_s=z,
+        p_target_true_ned_m=z,
+        offset_ned_m=z,
+    )
+
+
+def test_the_services_log_counts_exactly_the_rows_a_full_disk_lost(tmp_path: Path) -> None:
+    """Found with the log's descriptor on /dev/full: the file's buffer kept the rows whose flush failed and wrote
+    them once space came back, so 50 rows were counted dropped while 27 were missing. Each row is now one write()
+    that either lands whole or leaves nothing: the rows on disk and `dropped` add up to the rows put, and the ones
+    missing are those put while the disk was full."""
+    import os
+
+    from companion.service import LogThread
+
+    path = tmp_path / "flight.csv"
+    log = LogThread(path, {})
+    try:
+        for i in range(10):
+            log.put(_tick(i))
+        saved = os.dup(log._fd)
+        full = os.open("/dev/full", os.O_WRONLY)
+        try:
+            os.dup2(full, log._fd)
+            for i in range(10, 60):
+                log.put(_tick(i))
+            assert log.dropped == 50
+        finally:
+            os.dup2(saved, log._fd)
+            os.close(full)
+            os.close(saved)
+        for i in range(60, 70):
+            log.put(_tick(i))
+    finally:
+        log.close()
+    frames = [tk.frames for tk in read_flight_log(path).ticks]
+    assert len(frames) + log.dropped == 70
+    assert frames == [*range(10), *range(60, 70)]
+
+
+def test_a_row_the_disk_took_only_part_of_leaves_no_torn_line(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    """A regular file on a filling disk may take the first bytes of a row and refuse the rest. The torn part is cut
+    off again, the row is dropped as a whole, and the log still reads."""
+    import errno
+    import os
+
+    import companion.flightlog as flightlog
+
+    path = tmp_path / "flight.csv"
+    w = FlightLogWriter(path, {}, direct=True)
+    real_write = os.write
+    calls = {"n": 0}
+
+    def write(fd: int, data: bytes) -> int:
+        """As the kernel does at the last free block: a short write, then ENOSPC for the rest."""
+        if fd != w.fileno():
+            return real_write(fd, data)
+        calls["n"] += 1
+        if calls["n"] == 1:
+            return real_write(fd, data[: len(data) // 2])
+        if calls["n"] == 2:
+            raise OSError(errno.ENOSPC, "No space left on device")
+        return real_write(fd, data)
+
+    try:
+        w.write(_tick(0))
+        monkeypatch.setattr(flightlog.os, "write", write)
+        with pytest.raises(OSError, match="No space"):
+            w.write(_tick(1))
+        w.write(_tick(2))
+    finally:
+        w.close()
+    assert [tk.frames for tk in read_flight_log(path).ticks] == [0, 2]

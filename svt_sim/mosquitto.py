@@ -6,6 +6,7 @@
         broker.stop(); broker.start()     # same port, e.g. to test reconnection
         broker.pause(); broker.resume()   # SIGSTOP / SIGCONT: a broker that stalls but keeps its sockets
     Mosquitto(tmp_path, persistence=True)  # sessions and queued messages survive stop(); start()
+    Mosquitto(tmp_path, max_packet_size=0)  # no packet size limit (default MAX_PACKET_SIZE, as in docs/mqtt.md)
 
 The port is picked free by binding port 0; if another process takes it before Mosquitto binds, `start` retries on a
 new port (only the first start; a restart keeps its port and retries binding it for a few seconds).
@@ -24,11 +25,14 @@ import time
 from pathlib import Path
 from types import TracebackType
 
-__all__ = ["MOSQUITTO", "Mosquitto", "free_port", "mosquitto_available"]
+__all__ = ["MAX_PACKET_SIZE", "MOSQUITTO", "Mosquitto", "free_port", "mosquitto_available"]
 
 MOSQUITTO = shutil.which("mosquitto") or ("/usr/sbin/mosquitto" if Path("/usr/sbin/mosquitto").exists() else None)
 MOSQUITTO_PASSWD = shutil.which("mosquitto_passwd")
 OPENSSL = shutil.which("openssl")
+# The broker's limit docs/mqtt.md recommends: the broker disconnects a client that sends a larger packet, so a huge
+# command never reaches the vehicle, whose MQTT client would otherwise read all of it on the service's event loop.
+MAX_PACKET_SIZE = 65536
 
 
 def mosquitto_available() -> bool:
@@ -70,6 +74,7 @@ class Mosquitto:
         tls: bool = False,
         port: int | None = None,
         persistence: bool = False,
+        max_packet_size: int = MAX_PACKET_SIZE,
     ) -> None:
         if MOSQUITTO is None:
             raise RuntimeError("mosquitto is not installed (Debian package mosquitto)")
@@ -78,6 +83,7 @@ class Mosquitto:
         self.users = dict(users or {})
         self.tls = tls
         self.persistence = persistence  # sessions, queued QoS 1 messages and retained ones survive a restart
+        self.max_packet_size = max_packet_size  # 0: no limit
         self.port = port or free_port()
         self._fixed_port = port is not None
         self._started_once = False
@@ -114,6 +120,7 @@ class Mosquitto:
                 else ["persistence false"]
             ),
             "set_tcp_nodelay true",  # else Nagle + delayed ACK add ~40 ms to every QoS 1 exchange
+            *([f"max_packet_size {self.max_packet_size}"] if self.max_packet_size > 0 else []),
             # As root, mosquitto drops to user "mosquitto", which cannot read this test's private tmp directory.
             *([f"user {pwd.getpwuid(os.geteuid()).pw_name}"] if os.geteuid() == 0 else []),
             f"log_dest file {self.log_file}",

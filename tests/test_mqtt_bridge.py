@@ -19,7 +19,7 @@ from typing import Any
 
 import aiomqtt
 import pytest
-from mosquitto import Mosquitto, free_port, mosquitto_available
+from mosquitto import MAX_PACKET_SIZE, Mosquitto, free_port, mosquitto_available
 
 from companion.adapters.mqtt_bridge import (
     COMMAND_BURST,
@@ -459,6 +459,50 @@ def test_a_bug_in_a_session_is_reported_and_the_bridge_reconnects(broker: Mosqui
                 {"id": None, "ok": False, "error": "internal error: KeyError"},
                 {"id": "c2", "ok": True, "error": None},
             ]
+
+    run(main())
+
+
+HUGE_SENDER = textwrap.dedent(
+    """
+    import asyncio, sys
+    import aiomqtt
+    async def main():
+        async with aiomqtt.Client("127.0.0.1", int(sys.argv[1]), timeout=5) as c:
+            payload = b'{"id": "huge", "command": "land", "p": "' + b"x" * int(sys.argv[2]) + b'"}'
+            await asyncio.wait_for(c.publish("test/v1/cmd", payload, qos=1), 10)
+    asyncio.run(main())
+    """
+)
+
+
+@needs_broker
+def test_a_huge_command_is_stopped_at_the_broker_and_never_reaches_the_bridge(broker: Mosquitto) -> None:
+    """A 128 MB publish on cmd was read whole by the vehicle's MQTT client, on the service's event loop, before the
+    4096-byte check rejected it (0.3 s without a tick). MQTT 3.1.1 gives the vehicle no way to tell the broker a
+    limit: the broker's max_packet_size (docs/mqtt.md) disconnects the sender instead, and the bridge sees nothing
+    of it and answers the next command as usual."""
+    assert broker.max_packet_size == MAX_PACKET_SIZE
+    handled: list[str] = []
+
+    async def main() -> None:
+        async with ground(broker) as (client, inbox):
+            cfg = mqtt_cfg(broker.port)
+            bridge = MqttBridge(cfg, "v1", lambda: None, desk(cfg, lambda c: handled.append(c.id)))
+            async with running(bridge):
+                assert await bridge.wait_connected(10)
+                # from another process, as a ground station would: the broker's disconnect ends its publish
+                sender = await asyncio.create_subprocess_exec(
+                    sys.executable, "-c", HUGE_SENDER, str(broker.port), str(4 * MAX_PACKET_SIZE),
+                    stdout=asyncio.subprocess.DEVNULL, stderr=asyncio.subprocess.DEVNULL,
+                )  # fmt: skip
+                assert await asyncio.wait_for(sender.wait(), 30) != 0, "the broker took the huge publish"
+                await send(client, {"id": "after", "command": "hold"})
+                await inbox.wait_for(lambda: len(inbox.on("test/v1/cmd/ack")) >= 1)
+                await asyncio.sleep(0.2)  # a forwarded huge command would have been answered before "after"
+                stats = bridge.stats()
+            assert inbox.payloads("test/v1/cmd/ack") == [{"id": "after", "ok": True, "error": None}]
+            assert handled == ["after"] and stats.commands_rejected == 0 and stats.connects == 1
 
     run(main())
 

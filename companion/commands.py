@@ -94,6 +94,16 @@ def _reject_constant(c: str) -> float:
     raise ValueError(f"{c} is not allowed")
 
 
+def _unique_keys(pairs: list[tuple[str, Any]]) -> dict[str, Any]:
+    # json keeps the last of two equal keys: {"command": "start", "command": "land"} would land
+    out: dict[str, Any] = {}
+    for k, v in pairs:
+        if k in out:
+            raise ValueError(f"duplicate key {k!r}")
+        out[k] = v
+    return out
+
+
 # Which problem a command's ack reports first: the id (so that the ack can carry it), unknown fields, the command,
 # and the params only after the command itself is known to be allowed.
 def _rank(error: Any) -> int:
@@ -118,7 +128,7 @@ def parse_command(
         raise CommandError(f"payload too large: {len(raw)} bytes (at most {MAX_PAYLOAD_BYTES})")
     try:
         # NaN / Infinity are not JSON; Python's json would accept them.
-        doc = json.loads(raw.decode("utf-8"), parse_constant=_reject_constant)
+        doc = json.loads(raw.decode("utf-8"), parse_constant=_reject_constant, object_pairs_hook=_unique_keys)
     except (UnicodeDecodeError, ValueError) as e:
         raise CommandError(f"not valid JSON: {str(e).splitlines()[0]}") from None
     except RecursionError:  # a few KB of brackets exhaust the decoder's stack: one rejected command, nothing more

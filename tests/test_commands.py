@@ -118,6 +118,9 @@ REJECTED: list[tuple[bytes | str, str | None, str]] = [
         "params.gain_1_s: must be >= 0.2 and <= 3, got 99",
     ),
     (b"{" + b" " * MAX_PAYLOAD_BYTES + b"}", None, "payload too large"),
+    # json keeps the last of two equal keys: this one would have landed
+    (b'{"id": "a", "command": "start", "command": "land"}', None, "not valid JSON: duplicate key 'command'"),
+    (b'{"id": "a", "command": "set", "params": {"offset_m": 1.0, "offset_m": 2.9}}', None, "duplicate key 'offset_m'"),
     # 4 KB of brackets exhaust json's stack (RecursionError, not ValueError): one rejected command, not a crash
     (b'{"id": "a", "command": "start", "x": ' + b"[" * 2000 + b"]" * 2000 + b"}", None, "nested too deeply"),
     (b'{"id": "a", "command": "set", "params": {"offset_m": ' + b"[" * 1000 + b"]" * 1000 + b"}}", None, "nested"),

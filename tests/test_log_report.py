@@ -39,6 +39,7 @@ def test_a_bad_log_is_one_line_and_exit_2(tmp_path, capsys, content):
     ("flag", "name", "needle"),
     [
         ("--plot", "SELF", "would overwrite an input"),  # the flight log itself: it used to become a PNG
+        ("--plot", "SIDECAR", "would overwrite an input"),  # its metadata, read with it: that too became a PNG
         ("--plot", "/proc/svt-x.png", "cannot write into /proc"),
         ("--still", "still.txt", "must end in .png or .jpg or .jpeg"),
         ("--still-at", "nan", "--still-at must be a number"),
@@ -47,14 +48,19 @@ def test_a_bad_log_is_one_line_and_exit_2(tmp_path, capsys, content):
 def test_a_bad_output_is_refused_before_anything_is_written(tmp_path, capsys, flag, name, needle):
     log = tmp_path / "f.csv"
     assert sim_main(["run", "--camera", "geometric", "--duration", "2", "--log", str(log)]) == 0
-    before = log.read_bytes()
+    meta = tmp_path / "f.meta.json"
+    before, meta_before = log.read_bytes(), meta.read_bytes()
     capsys.readouterr()
-    value = str(log) if name == "SELF" else (name if name.startswith(("/", "nan")) else str(tmp_path / name))
+    named = {"SELF": str(log), "SIDECAR": str(meta)}
+    value = named.get(name) or (name if name.startswith(("/", "nan")) else str(tmp_path / name))
     extra = ["--still", str(tmp_path / "s.png")] if flag == "--still-at" else []
     assert companion_main(["log-report", str(log), flag, value, *extra]) == 2
     err = capsys.readouterr().err
     assert len(err.strip().splitlines()) == 1 and needle in err and "Traceback" not in err
-    assert log.read_bytes() == before and sorted(p.name for p in tmp_path.iterdir()) == ["f.csv", "f.meta.json"]
+    if name in named:
+        assert err == f"svt-companion: error: {flag} {value}: would overwrite an input\n"
+    assert log.read_bytes() == before and meta.read_bytes() == meta_before
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["f.csv", "f.meta.json"]
 
 
 @pytest.mark.parametrize(("edit", "needle"), [("nan", "t_s must be a finite number"), ("back", "goes back in time")])

@@ -37,7 +37,8 @@ def output_path_problems(
 ) -> list[str]:
     """One line per problem: `outputs` maps a flag (e.g. "--plot") to its path (None: not asked for). A path must
     not be a folder, its folder must exist or be creatable, and it must differ from every input and other output;
-    `suffixes` limits a flag's file types (e.g. {"--still": (".png", ".jpg")})."""
+    `suffixes` limits a flag's file types (e.g. {"--still": (".png", ".jpg")}). With no problem, the folders that
+    are missing are made: no writer (CSV, MCAP, video, image) then fails after the work for want of one."""
     ins = [Path(p) for p in inputs if p is not None]
     problems: list[str] = []
     seen: dict[Path, str] = {}
@@ -65,4 +66,8 @@ def output_path_problems(
             problems.append(f"{flag} {p}: is also {seen[key]}'s output")
             continue
         seen[key] = flag
+    if not problems:
+        for flag, raw in outputs.items():
+            if raw is not None and (why := folder_problem(Path(raw).parent)):
+                problems.append(f"{flag} {raw}: cannot make its folder: {why}")
     return problems

@@ -181,6 +181,16 @@ def test_no_output_overwrites_an_input_or_another_output(tmp_path, capsys):
     assert csv.read_text() == before and not (tmp_path / "f.csv").exists()
 
 
+def test_outputs_in_a_folder_not_made_yet_are_written(tmp_path, capsys):
+    """The output checks accept a folder that can be made: the flight log's writer then died after the flight (no
+    such file for its sidecar), the flight lost, and the recorder refused its file."""
+    new = tmp_path / "new" / "run"
+    args = ["--log", str(new / "f.csv"), "--mcap", str(new / "f.mcap"), "--plot", str(new / "f.png")]
+    code, _, err = run_cli(["run", "--camera", "geometric", "--duration", "1", *args], capsys)
+    assert code == 0, err
+    assert sorted(p.name for p in new.iterdir()) == ["f.csv", "f.mcap", "f.meta.json", "f.png"]
+
+
 def test_a_run_that_fails_leaves_an_earlier_recording_as_it_was(tmp_path, capsys):
     """GIVEN an MCAP recording from an earlier run WHEN a run of the same name fails (its start is outside the
     geofence) THEN the earlier file is untouched and no partial file is left; a run that flies replaces it."""

@@ -96,6 +96,20 @@ def _out_file(text: str, suffixes: tuple[str, ...]) -> list[Path]:
     return outs
 
 
+_IMAGES = (".png", ".jpg", ".jpeg")
+
+
+def _check_outputs(
+    inputs: Sequence[str | Path], outputs: dict[str, Path | None], suffixes: dict[str, tuple[str, ...]]
+) -> None:
+    """The checks every tool makes of its outputs, before any work: the first problem is the error."""
+    from companion.outputs import output_path_problems
+
+    problems = output_path_problems(inputs, outputs, suffixes)
+    if problems:
+        raise UserError(problems[0])
+
+
 # --- subcommands --------------------------------------------------------------------------------------------------
 
 
@@ -177,12 +191,9 @@ def cmd_solve(a: argparse.Namespace) -> int:
 
     spec = _spec(a)
     out = Path(a.out)
-    if out.suffix.lower() not in (".yaml", ".yml"):
-        raise UserError(f"--out {out} must end in .yaml")
-    if not out.parent.is_dir():
-        raise UserError(f"output folder {out.parent} does not exist")
     params = SolveParams(model=a.model, k_coefficients=a.k_coefficients, min_views=a.min_views)
     paths = _expand(a.images)
+    _check_outputs(paths, {"--out": out}, {"--out": (".yaml", ".yml")})
     images = load_images(paths)
     size = (images[0][1].shape[1], images[0][1].shape[0])
     print(f"{len(images)} images, {size[0]}x{size[1]}; board {spec.describe()}")
@@ -235,17 +246,15 @@ def cmd_check(a: argparse.Namespace) -> int:
         raise UserError(why) from None
     load_camera_info(a.calibration)  # a broken file fails here, before the camera is opened
     undistorted = Path(a.undistorted) if a.undistorted else None
-    if undistorted is not None:
-        if undistorted.suffix.lower() not in (".png", ".jpg", ".jpeg"):
-            raise UserError(f"--undistorted {undistorted} must end in .png or .jpg")
-        if not undistorted.parent.is_dir():
-            raise UserError(f"output folder {undistorted.parent} does not exist")
     if bool(a.images) == bool(a.source):
         raise UserError("give either images or --source, not both and not neither")
+    images = _expand(a.images) if a.images else []
+    # the image written may not replace one that is read (a view, or the calibration itself)
+    _check_outputs([a.calibration, *images], {"--undistorted": undistorted}, {"--undistorted": _IMAGES})
     names: list[str] | None = None
     src: FrameSource
     if a.images:
-        folder = ImageFolderSource(_expand(a.images))
+        folder = ImageFolderSource(images)
         names = [p.name for p in folder.paths]
         src = folder
     else:

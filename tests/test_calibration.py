@@ -240,6 +240,16 @@ def test_out_must_be_yaml(tmp_path: Path, capsys: pytest.CaptureFixture[str]) ->
     _expect_error(["solve", *paths, *BOARD_ARGS, "--out", str(tmp_path / "c.txt")], capsys, "must end in .yaml")
 
 
+def test_solve_never_writes_over_a_view(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    views = tmp_path / "views"
+    paths = _write(_views()[:1], views)
+    cal = views / "c.yaml"  # named as a view: read, so not to be written over
+    cal.write_text("kept\n")
+    assert main(["solve", str(cal), *paths, *BOARD_ARGS, "--out", str(cal)]) == 2
+    assert capsys.readouterr().err == f"svt-calibrate solve: error: --out {cal}: would overwrite an input\n"
+    assert cal.read_text() == "kept\n"
+
+
 FISHEYE_CAMERA = CameraModel(640, 480, 300.0, 301.0, 318.0, 243.0, (0.02, -0.01, 0.004, -0.001), "fisheye")
 
 

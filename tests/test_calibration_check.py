@@ -208,13 +208,38 @@ def test_cli_check_bad_input(
     elif problem == "unknown_id":
         extra += ["--id", "99"]
         needle = "--id: must be < 50 (DICT_4X4_50 has ids 0..49), got 99"
-    else:
-        extra = ["--undistorted", str(tmp_path / "nodir" / "u.png")]
-        needle = "does not exist"
+    else:  # a file where its folder would be
+        extra = ["--undistorted", str(img / "u.png")]
+        needle = f"--undistorted {img / 'u.png'}: cannot write into {img}"
     assert main(["check", str(img), "--calibration", cal, *extra]) == 2
     err = capsys.readouterr().err
     assert needle in err and err.count("\n") == 1, err
     assert not und.exists()
+
+
+@pytest.mark.parametrize("which", ["image", "calibration"])
+def test_cli_check_never_writes_over_what_it_reads(
+    camera_yaml: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str], which: str
+) -> None:
+    """--undistorted naming the input image used to replace it with the undistorted view."""
+    img = tmp_path / "m.png"
+    cv2.imwrite(str(img), _marker_view(np.array([0.0, 0.0, 1.0]), np.eye(3), 1))
+    cal = tmp_path / "cal.png"  # a calibration under an image's name: read, so not to be written over either
+    cal.write_bytes(camera_yaml.read_bytes())
+    target = img if which == "image" else cal
+    before = {p: p.read_bytes() for p in (img, cal)}
+    assert main(["check", str(img), "--calibration", str(cal), "--undistorted", str(target)]) == 2
+    assert capsys.readouterr().err == f"svt-calibrate check: error: --undistorted {target}: would overwrite an input\n"
+    assert {p: p.read_bytes() for p in (img, cal)} == before
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["cal.png", "m.png"]
+
+
+def test_cli_check_makes_the_folder_of_its_output(camera_yaml: Path, tmp_path: Path) -> None:
+    img = tmp_path / "m.png"
+    cv2.imwrite(str(img), _marker_view(np.array([0.0, 0.0, 1.0]), np.eye(3), 1))
+    und = tmp_path / "new" / "u.png"
+    assert main(["check", str(img), "--calibration", str(camera_yaml), "--undistorted", str(und)]) == 0
+    assert cv2.imread(str(und)) is not None
 
 
 def test_reference_accuracy_scales() -> None:

@@ -71,8 +71,9 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
-def _read_ticks(path: str) -> list[Any]:
-    """The ticks of a flight log (CSV) or a recording (MCAP); raises ValueError (one line)."""
+def _read_ticks(path: str) -> tuple[list[Any], str | None]:
+    """The ticks of a flight log (CSV) or a recording (MCAP), and a warning if the file was cut; raises ValueError
+    (one line)."""
     from companion.flightlog import read_flight_log
 
     with open(path, "rb") as f:
@@ -81,10 +82,8 @@ def _read_ticks(path: str) -> list[Any]:
         from companion.recording.reader import read_recording
 
         rec = read_recording(path)
-        if rec.truncated:
-            print(f"svt-companion: warning: {path} ends early (cut off); read up to its last chunk", file=sys.stderr)
-        return rec.ticks
-    return read_flight_log(path).ticks
+        return rec.ticks, f"{path} ends early (cut off); read up to its last chunk" if rec.truncated else None
+    return read_flight_log(path).ticks, None
 
 
 def _log_report(
@@ -116,16 +115,18 @@ def _log_report(
         print(f"svt-companion: error: {problems[0]}", file=sys.stderr)
         return EXIT_BAD_INPUT
     try:
-        ticks = _read_ticks(path)
+        ticks, cut = _read_ticks(path)
     except OSError as e:
         print(f"svt-companion: error: cannot open {path}: {e.strerror}", file=sys.stderr)
         return EXIT_BAD_INPUT
     except ValueError as e:  # FlightLogError, RecordingError
         print(f"svt-companion: error: {e}", file=sys.stderr)
         return EXIT_BAD_INPUT
-    if not ticks:
-        print(f"svt-companion: error: {path}: the log has no ticks", file=sys.stderr)
+    if not ticks:  # one line, the cut said in it
+        print(f"svt-companion: error: {path}: the log has no ticks{' (it ends early)' if cut else ''}", file=sys.stderr)
         return EXIT_BAD_INPUT
+    if cut:
+        print(f"svt-companion: warning: {cut}", file=sys.stderr)
     if video or still:
         from companion.recording.reader import RecordingError, is_mcap
         from companion.recording.video import render_video

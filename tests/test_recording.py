@@ -351,3 +351,63 @@ def _strings(doc: Any) -> list[str]:
     if isinstance(doc, list):
         return [s for v in doc for s in _strings(v)]
     return []
+
+
+@pytest.fixture(scope="module")
+def small_recording(tmp_path_factory: pytest.TempPathFactory) -> bytes:
+    """A 2 s geometric-camera flight's recording, as bytes: cut and damaged copies are made of it."""
+    path = tmp_path_factory.mktemp("small") / "f.mcap"
+    assert sim_main(["run", "--duration", "2", "--camera", "geometric", "--mcap", str(path)]) == 0
+    return path.read_bytes()
+
+
+@pytest.mark.parametrize("tail", ["cut 10", "cut 30", "cut 300", "cut 1000", "zeros 100", "zeros 3000"])
+def test_a_recording_cut_in_its_summary_or_zero_filled_reads_with_a_warning(
+    small_recording: bytes, tmp_path: Path, capsys: Any, tail: str
+) -> None:
+    """A cut in the last bytes (the summary section) ended inside a record, which mcap's reader reports as
+    struct.error: it was refused as 'not a readable MCAP file'. A power loss may zero-fill the tail instead."""
+    how, n = tail.split()
+    cut = small_recording[: -int(n)]
+    path = tmp_path / "cut.mcap"
+    path.write_bytes(cut if how == "cut" else cut + bytes(int(n)))
+    before = path.read_bytes()
+    capsys.readouterr()
+    assert companion_main(["log-report", str(path), "--json"]) == 0
+    err = capsys.readouterr().err
+    assert err == f"svt-companion: warning: {path} ends early (cut off); read up to its last chunk\n"
+    full = tmp_path / "full.mcap"
+    full.write_bytes(small_recording)
+    got, want = read_recording(path), read_recording(full)
+    assert got.truncated and got.counts == want.counts  # the messages were all before the cut
+    assert path.read_bytes() == before
+
+
+def _first_chunk(data: bytes) -> tuple[int, int]:
+    """(where the first chunk's compression name starts, where the chunk ends): after the name come the records'
+    length (8 bytes) and the zstd frame; before it, the name's length (4) and the uncompressed CRC (4)."""
+    i = data.index(b"\x04\x00\x00\x00zstd")
+    length = int.from_bytes(data[i + 8 : i + 16], "little")
+    return i, i + 16 + length
+
+
+@pytest.mark.parametrize(
+    ("where", "why"),
+    [("crc", "crc validation failed in Chunk"), ("zstd", "error determining content size from frame header")],
+)
+def test_a_damaged_chunk_is_a_one_line_error(
+    small_recording: bytes, tmp_path: Path, capsys: Any, where: str, why: str
+) -> None:
+    """Changed bytes in a chunk (not at the file's end) are damage, not a cut: one line, exit 2. A chunk that did
+    not decompress was zstandard's ZstdError traceback."""
+    i, end = _first_chunk(small_recording)
+    at = i - 4 if where == "crc" else i + 16  # the CRC, or the zstd frame's magic
+    data = bytearray(small_recording)
+    data[at] ^= 0xFF
+    path = tmp_path / "bad.mcap"
+    path.write_bytes(bytes(data))
+    capsys.readouterr()
+    assert companion_main(["log-report", str(path)]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith(f"svt-companion: error: recording {path} is damaged before byte {end}: {why}"), err
+    assert err.count("\n") == 1 and path.read_bytes() == bytes(data)

@@ -3,21 +3,26 @@
 Reads the file front to back (mcap's NonSeekingReader), so a recording whose writer was killed reads up to its last
 complete chunk: what a SIGKILL loses is the chunk being filled (at most `RecorderParams.chunk_size_bytes` of
 messages, under a second at the defaults) and the summary section (index and statistics), which only speeds up
-seeking. `Recording.truncated` says whether the file ended early.
+seeking. A power loss may instead leave the file's tail zero-filled (the blocks allocated, their data never
+written): read the same way. `Recording.truncated` says whether the file ended early. Damage before the tail (a
+chunk whose bytes changed) is an error: what follows it cannot be trusted.
 """
 
 from __future__ import annotations
 
 import json
+import os
 import struct
 from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import IO, Any
 
 from mcap.exceptions import EndOfFile, McapError, RecordLengthLimitExceeded
 from mcap.reader import NonSeekingReader
+from mcap.stream_reader import CRCValidationError
 from mcap_protobuf.decoder import DecoderFactory
+from zstandard import ZstdError
 
 from companion.core.types import TickRecord
 
@@ -97,15 +102,34 @@ def iter_messages(
                     msg.data,
                     dec(msg.data) if dec is not None else None,
                 )
-        except (EndOfFile, RecordLengthLimitExceeded) as e:
-            # the file ends inside a record, or in the chunk being written (its length still the writer's
-            # placeholder, filled in when the chunk is finished): a cut file, readable up to here
-            if isinstance(e, RecordLengthLimitExceeded) and f"length {_UNFINISHED} " not in str(e):
-                raise RecordingError(f"recording {p} is damaged: {e}") from None
+        except (EndOfFile, RecordLengthLimitExceeded, CRCValidationError, ZstdError, struct.error) as e:
+            # mcap's reader raises struct.error for a record that ends early, ZstdError for a chunk that does not
+            # decompress. A cut file (or its zero-filled tail) reads up to here; so does the chunk being written,
+            # its length still the writer's placeholder (filled in when the chunk is finished)
+            unfinished = isinstance(e, RecordLengthLimitExceeded) and f"length {_UNFINISHED} " in str(e)
+            if not (unfinished or _in_tail(f)):
+                why = str(e) or type(e).__name__
+                raise RecordingError(f"recording {p} is damaged before byte {f.tell()}: {why}") from None
             if on_truncated is not None:
                 on_truncated()
-        except (McapError, struct.error) as e:  # mcap's reader raises struct.error on a garbled record
+        except McapError as e:
             raise RecordingError(f"recording {p} is not a readable MCAP file: {e or type(e).__name__}") from None
+
+
+def _in_tail(f: IO[bytes]) -> bool:
+    """Whether a read that failed reached the end of the file or its zero-filled tail (what a cut or a power loss
+    leaves; a finished recording ends in the MCAP magic, never in a zero byte)."""
+    pos = f.tell()
+    if pos >= os.fstat(f.fileno()).st_size:
+        return True
+    f.seek(pos - 1)  # the failed record's last byte on: all zero if it ran into the tail
+    try:
+        while block := f.read(1 << 16):
+            if block.count(0) != len(block):
+                return False
+        return True
+    finally:
+        f.seek(pos)
 
 
 def read_recording(path: str | Path) -> Recording:
@@ -166,6 +190,6 @@ def _metadata(p: Path) -> dict[str, dict[str, str]]:
         try:
             for rec in NonSeekingReader(f).iter_metadata():
                 out[rec.name] = dict(rec.metadata)
-        except (McapError, struct.error):
-            pass  # metadata after the cut of a truncated file
+        except (McapError, struct.error, ZstdError):
+            pass  # metadata after the cut of a truncated file (iter_messages said whether it was damaged)
     return out

@@ -149,22 +149,28 @@ class CsvTrajectory:
         try:
             with path.open(newline="", encoding="utf-8-sig") as f:  # -sig: a spreadsheet's byte-order mark
                 reader = csv.reader(f)
-                header = next(reader, None)
-                if header is None:
-                    raise ValueError(f"{path}: empty file")
-                header = [h.strip() for h in header]
-                missing = [c for c in CsvTrajectory.COLUMNS if c not in header]
-                if missing:
-                    raise ValueError(f"{path}: missing column(s) {', '.join(missing)} (need t_s,north_m,east_m,down_m)")
-                idx = [header.index(c) for c in CsvTrajectory.COLUMNS]
-                rows = []
-                for lineno, row in enumerate(reader, start=2):
-                    if not row or all(not c.strip() for c in row):
-                        continue
-                    try:
-                        rows.append([float(row[i]) for i in idx])
-                    except (ValueError, IndexError):
-                        raise ValueError(f"{path}: line {lineno}: not four numbers") from None
+                lineno = 1  # where the next row starts: a quoted field may span lines
+                try:
+                    header = next(reader, None)
+                    if header is None:
+                        raise ValueError(f"{path}: empty file")
+                    header = [h.strip() for h in header]
+                    missing = [c for c in CsvTrajectory.COLUMNS if c not in header]
+                    if missing:
+                        need = "need t_s,north_m,east_m,down_m"
+                        raise ValueError(f"{path}: missing column(s) {', '.join(missing)} ({need})")
+                    idx = [header.index(c) for c in CsvTrajectory.COLUMNS]
+                    rows = []
+                    lineno = reader.line_num + 1
+                    for row in reader:
+                        if row and any(c.strip() for c in row):
+                            try:
+                                rows.append([float(row[i]) for i in idx])
+                            except (ValueError, IndexError):
+                                raise ValueError(f"{path}: line {lineno}: not four numbers") from None
+                        lineno = reader.line_num + 1
+                except csv.Error as e:  # a quote never closed swallows the lines after it into one field
+                    raise ValueError(f"{path}: line {lineno}: {e}") from None
         except OSError as e:
             raise ValueError(f"{path}: cannot read ({e.strerror})") from None
         except UnicodeDecodeError:

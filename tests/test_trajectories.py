@@ -61,3 +61,19 @@ def test_weave_is_zigzags_pattern_at_a_drones_acceleration():
     zv_d, _ = _derivatives(zdown, dt)
     assert np.max(np.abs(za_e)) > 100.0 and np.max(np.abs(zv_d)) > 25.0
     assert math.isclose(float(np.max(np.abs(east))), 0.96, abs_tol=0.005)
+
+
+@pytest.mark.parametrize("line3", ['"0.02,1.5,0,-1.5', "1" * 200_000])
+def test_a_stray_quote_or_a_huge_field_is_one_line_naming_the_line(tmp_path, capsys, line3):
+    """A quote never closed makes the rest of the file one field: csv's field limit raised _csv.Error as a
+    traceback."""
+    from svt_sim.cli import main as sim_main
+
+    p = tmp_path / "t.csv"
+    rows = "".join(f"{0.04 * i:.2f},1.5,0,-1.5\n" for i in range(1, 12_000))  # more than the 128 KiB limit
+    p.write_text(f"t_s,north_m,east_m,down_m\n0,1.5,0,-1.5\n{line3}\n{rows}")
+    before = p.read_bytes()
+    assert sim_main(["run", "--camera", "geometric", "--duration", "1", "--target-csv", str(p)]) == 2
+    out, err = capsys.readouterr()
+    assert out == "" and err == f"svt-sim: error: {p}: line 3: field larger than field limit (131072)\n"
+    assert p.read_bytes() == before

@@ -279,37 +279,52 @@ def read_flight_log(path: str | Path) -> FlightLog:
         raise FlightLogError(f"cannot open flight log {p}: {e.strerror}") from None
     with fh:
         reader = csv.reader(fh)
-        header = next(reader, None)
-        if header is None:
-            raise FlightLogError(f"flight log {p} is empty (no header)")
-        missing = [c for c in COLUMNS if c not in header and c not in _COLUMNS_V2]
-        if missing:
-            raise FlightLogError(f"flight log {p} lacks column(s) {', '.join(missing)}")
-        idx = {c: header.index(c) for c in COLUMNS if c in header}
-        ticks: list[TickRecord] = []
-        for line_no, row in enumerate(reader, start=2):
-            if not row:
-                continue
-            try:
-                tick = _parse_row(row, idx)
-            except (ValueError, IndexError) as e:
-                raise FlightLogError(f"flight log {p} line {line_no}: {e}") from None
-            # the tick's time orders everything the metrics compute: a NaN or a step back is a broken log
-            if not math.isfinite(tick.t_s):
-                raise FlightLogError(f"flight log {p} line {line_no}: t_s must be a finite number, got {tick.t_s}")
-            if ticks and tick.t_s < ticks[-1].t_s:
-                raise FlightLogError(
-                    f"flight log {p} line {line_no}: t_s goes back in time ({tick.t_s:g} after {ticks[-1].t_s:g})"
-                )
-            ticks.append(tick)
+        line_no = 1  # where the next row starts: a quoted field may span lines
+        try:
+            header = next(reader, None)
+            if header is None:
+                raise FlightLogError(f"flight log {p} is empty (no header)")
+            missing = [c for c in COLUMNS if c not in header and c not in _COLUMNS_V2]
+            if missing:
+                raise FlightLogError(f"flight log {p} lacks column(s) {', '.join(missing)}")
+            idx = {c: header.index(c) for c in COLUMNS if c in header}
+            ticks: list[TickRecord] = []
+            line_no = reader.line_num + 1
+            for row in reader:
+                if row:
+                    ticks.append(_checked_tick(p, line_no, row, idx, ticks[-1] if ticks else None))
+                line_no = reader.line_num + 1
+        except csv.Error as e:  # a quote never closed swallows the lines after it into one field
+            raise FlightLogError(f"flight log {p} line {line_no}: {e}") from None
+        except UnicodeDecodeError:
+            raise FlightLogError(f"flight log {p} line {line_no}: not UTF-8 text") from None
     meta: dict[str, Any] = {}
     mp = metadata_path(p)
     if mp.exists():
         try:
             meta = json.loads(mp.read_text(encoding="utf-8"))
-        except (OSError, json.JSONDecodeError) as e:
+        except OSError as e:
+            raise FlightLogError(f"cannot open flight log metadata {mp}: {e.strerror}") from None
+        except ValueError as e:  # JSONDecodeError, or not UTF-8 text at all (an image written over it)
             raise FlightLogError(f"flight log metadata {mp} is not valid JSON: {e}") from None
+        if not isinstance(meta, dict):
+            raise FlightLogError(f"flight log metadata {mp} is not a JSON object")
     return FlightLog(ticks=ticks, metadata=meta)
+
+
+def _checked_tick(p: Path, line_no: int, row: list[str], idx: Mapping[str, int], last: TickRecord | None) -> TickRecord:
+    try:
+        tick = _parse_row(row, idx)
+    except (ValueError, IndexError) as e:
+        why = str(e)  # it may quote a cell: a quote not closed makes one of many lines
+        why = why if len(why) <= 200 else why[:200] + "..."
+        raise FlightLogError(f"flight log {p} line {line_no}: {why}") from None
+    # the tick's time orders everything the metrics compute: a NaN or a step back is a broken log
+    if not math.isfinite(tick.t_s):
+        raise FlightLogError(f"flight log {p} line {line_no}: t_s must be a finite number, got {tick.t_s}")
+    if last is not None and tick.t_s < last.t_s:
+        raise FlightLogError(f"flight log {p} line {line_no}: t_s goes back in time ({tick.t_s:g} after {last.t_s:g})")
+    return tick
 
 
 def _parse_row(row: list[str], idx: Mapping[str, int]) -> TickRecord:

@@ -166,6 +166,41 @@ def test_malformed_logs_give_one_line_errors(tmp_path: Path) -> None:
         read_flight_log(tmp_path / "absent.csv")
 
 
+@pytest.mark.parametrize("where", ["in a quote never closed", "in a cell quoted whole"])
+def test_a_stray_quote_is_one_short_line_naming_the_file_and_line(tmp_path: Path, capsys, where: str) -> None:
+    """A quote not closed makes the rest of the log one field: csv's field limit was a _csv.Error traceback, and a
+    quote closed further on made a cell of many lines that the error quoted whole."""
+    from companion.cli import main as companion_main
+
+    p = tmp_path / "f.csv"
+    write_flight_log(p, random_ticks(np.random.default_rng(5), 400))  # > 128 KiB after line 3
+    lines = p.read_text(encoding="utf-8").splitlines(keepends=True)
+    lines[2] = '"' + lines[2]
+    if where == "in a cell quoted whole":
+        lines[4] = lines[4].replace(",", '",', 1)
+    p.write_text("".join(lines), encoding="utf-8")
+    before = p.read_bytes()
+    assert companion_main(["log-report", str(p)]) == 2
+    err = capsys.readouterr().err
+    if where == "in a quote never closed":
+        assert err == f"svt-companion: error: flight log {p} line 3: field larger than field limit (131072)\n"
+    else:
+        assert err.startswith(f"svt-companion: error: flight log {p} line 3: could not convert string to float")
+        assert err.endswith("...\n") and err.count("\n") == 1 and len(err) < 400 + len(str(p))
+    assert p.read_bytes() == before
+
+
+@pytest.mark.parametrize(("sidecar", "why"), [(b"\x89PNG\r\n", "is not valid JSON"), (b"[1]", "is not a JSON object")])
+def test_a_sidecar_that_is_no_json_object_is_one_line(tmp_path: Path, sidecar: bytes, why: str) -> None:
+    """A sidecar that is not UTF-8 (a plot written over it) was UnicodeDecodeError's message, naming no file."""
+    p = tmp_path / "f.csv"
+    write_flight_log(p, random_ticks(np.random.default_rng(6), 2))
+    metadata_path(p).write_bytes(sidecar)
+    with pytest.raises(FlightLogError) as ei:
+        read_flight_log(p)
+    assert str(ei.value).startswith(f"flight log metadata {metadata_path(p)} {why}") and "\n" not in str(ei.value)
+
+
 def test_plot_of_a_logged_run(tmp_path: Path) -> None:
     """A logged run read back and plotted: a PNG showing both visible (green) and hidden (red) path colours."""
     from matplotlib.image import imread

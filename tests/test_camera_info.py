@@ -160,3 +160,32 @@ def test_write_is_atomic_and_leaves_no_temp_files(tmp_path: Path) -> None:
     write_camera_info(path, FISHEYE, "b")
     assert [p.name for p in tmp_path.iterdir()] == ["camera.yaml"]
     assert load_camera_info(path).camera_name == "b"
+
+
+@pytest.mark.parametrize(
+    ("old", "new", "message"),
+    [
+        (
+            "distortion_model: plumb_bob",
+            "distortion_model: [plumb_bob]",
+            "unsupported distortion_model ['plumb_bob'] (plumb_bob or equidistant)",
+        ),
+        ("[423.3, 0, 325.2,", f"[{'9' * 400}, 0, 325.2,", "camera_matrix has non-finite values"),
+        ("image_width: 640", f"image_width: {'9' * 400}", "image_width and image_height must be at most 65535 px"),
+        ("image_width: 640", "image_width: [" * 5000, "not a camera_info file (nested too deeply)"),
+    ],
+    ids=["model_list", "huge_int", "huge_width", "deep"],
+)
+def test_values_of_the_wrong_kind_are_one_line_and_exit_2(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str], old: str, new: str, message: str
+) -> None:
+    """A list for distortion_model was TypeError (unhashable), a 400-digit integer OverflowError, deep nesting
+    PyYAML's RecursionError: tracebacks of svt-calibrate check and of the service's start."""
+    from calibration.cli import main as calibrate_main
+
+    path = tmp_path / "bad.yaml"
+    path.write_text(_broken(ROS_FILE, old, new))
+    before = path.read_bytes()
+    assert calibrate_main(["check", "--calibration", str(path), str(tmp_path / "m.png")]) == 2
+    assert capsys.readouterr().err == f"svt-calibrate check: error: {path}: {message}\n"
+    assert path.read_bytes() == before

@@ -35,6 +35,7 @@ _OUR_MODEL = {
     "fisheye": DistortionModel.FISHEYE,
 }
 _N_COEFFS = {DistortionModel.PLUMB_BOB: (4, 5), DistortionModel.FISHEYE: (4,)}
+_MAX_SIDE_PX = 65535
 
 
 @dataclass(frozen=True)
@@ -134,6 +135,8 @@ def _read_matrix(doc: Mapping[str, Any], key: str, where: str, shapes: tuple[tup
         arr = np.array([float(v) for v in data], dtype=float)
     except (TypeError, ValueError):
         raise ValueError(f"{where}: {key} data must be numbers") from None
+    except OverflowError:  # an integer beyond any float
+        raise ValueError(f"{where}: {key} has non-finite values") from None
     if not np.all(np.isfinite(arr)):
         raise ValueError(f"{where}: {key} has non-finite values")
     return arr.reshape(rows, cols)
@@ -157,14 +160,20 @@ def load_camera_info(
         mark = getattr(exc, "problem_mark", None)
         at = f" at line {mark.line + 1}" if mark is not None else ""
         raise ValueError(f"{where}: not valid YAML{at}") from None
+    except RecursionError:  # PyYAML's parser recurses once per level of nesting
+        raise ValueError(f"{where}: not a camera_info file (nested too deeply)") from None
+    except ValueError as exc:  # a value PyYAML cannot build, e.g. an integer of more digits than Python reads
+        raise ValueError(f"{where}: not valid YAML ({exc})") from None
     if not isinstance(doc, Mapping):
         raise ValueError(f"{where}: not a camera_info file (expected a YAML mapping)")
     width, height = _get(doc, "image_width", where), _get(doc, "image_height", where)
     if not all(isinstance(v, int) and not isinstance(v, bool) and v > 0 for v in (width, height)):
         raise ValueError(f"{where}: image_width and image_height must be positive integers, got {width}x{height}")
+    if max(width, height) > _MAX_SIDE_PX:  # beyond any camera, and beyond a float for a 400-digit one
+        raise ValueError(f"{where}: image_width and image_height must be at most {_MAX_SIDE_PX} px")
     name = str(doc.get("camera_name", "") or "")
     ros_model = _get(doc, "distortion_model", where)
-    if ros_model not in _OUR_MODEL:
+    if not isinstance(ros_model, str) or ros_model not in _OUR_MODEL:  # a list is not even hashable
         raise ValueError(f"{where}: unsupported distortion_model {ros_model!r} (plumb_bob or equidistant)")
     model = _OUR_MODEL[ros_model]
     k = _read_matrix(doc, "camera_matrix", where, ((3, 3),))

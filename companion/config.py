@@ -89,6 +89,8 @@ class LogLevel(str, enum.Enum):
 
 def _path(v: object) -> object:
     if isinstance(v, Path) or (isinstance(v, str) and v):
+        if "\0" in str(v):  # no file can be named so: the OS refuses it with ValueError, not OSError
+            raise ValueError("a path cannot hold a NUL character (\\u0000)")
         return v
     raise ValueError(f"expected a non-empty path string, got {got(v)}")
 
@@ -380,6 +382,8 @@ def parse_override(text: str) -> tuple[list[str], object]:
         value: object = tomllib.loads(f"v = {raw}")["v"]
     except tomllib.TOMLDecodeError:
         value = raw
+    except RecursionError:  # tomllib recurses once per nested array or inline table
+        raise ConfigError([f"config: --set {path.strip()}: the value is nested too deeply"]) from None
     return keys, value
 
 
@@ -495,6 +499,8 @@ def load_config(path: str | Path, overrides: Sequence[str] = (), *, check_files_
         doc = tomllib.loads(text)
     except tomllib.TOMLDecodeError as e:
         raise ConfigError([f"config: {p}: not valid TOML: {e}"]) from None
+    except RecursionError:  # tomllib recurses once per nested array or inline table
+        raise ConfigError([f"config: {p}: not valid TOML: nested too deeply"]) from None
     cfg = parse_config(doc, overrides, base_dir=p.resolve().parent)
     cfg = dataclasses.replace(cfg, source_path=p)
     if check_files_exist:

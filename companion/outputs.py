@@ -21,6 +21,8 @@ def folder_problem(folder: Path, *, make: bool = True) -> str | None:
             return None
     except OSError as e:
         return str(e.strerror or e)
+    except ValueError as e:  # a name the OS cannot take (a NUL in it)
+        return str(e)
 
 
 def _same(a: Path, b: Path) -> bool:
@@ -39,13 +41,16 @@ def output_path_problems(
     not be a folder, its folder must exist or be creatable, and it must differ from every input and other output;
     `suffixes` limits a flag's file types (e.g. {"--still": (".png", ".jpg")}). With no problem, the folders that
     are missing are made: no writer (CSV, MCAP, video, image) then fails after the work for want of one."""
-    ins = [Path(p) for p in inputs if p is not None]
+    ins = [Path(p) for p in inputs if p is not None and "\0" not in str(p)]  # such an input was never read
     problems: list[str] = []
     seen: dict[Path, str] = {}
     for flag, raw in outputs.items():
         if raw is None:
             continue
         p = Path(raw)
+        if "\0" in str(p):  # the OS takes no such name (ValueError, not OSError, from every call below)
+            problems.append(f"{flag} {str(p)!r}: a path cannot hold a NUL character")
+            continue
         allowed = (suffixes or {}).get(flag)
         if allowed and p.suffix.lower() not in allowed:
             problems.append(f"{flag} {p}: must end in {' or '.join(allowed)}")

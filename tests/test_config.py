@@ -417,3 +417,47 @@ def test_the_documented_defaults_and_ranges_are_the_models() -> None:
 
 
 DOC = (ROOT / "docs" / "configuration.md").read_text()
+
+
+@pytest.mark.parametrize("command", ["check-config", "run"])
+def test_a_nul_in_a_path_is_one_line_and_exit_2(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str], command: str
+) -> None:
+    """TOML can spell a NUL (\\u0000) that no file name holds: the OS refuses it with ValueError, which the log
+    folder's check (catching OSError) let through as a traceback."""
+    p = write(tmp_path, (EXAMPLES / "sim.toml").read_text())
+    (tmp_path / "camera_info.yaml").write_text(CAMERA_INFO)
+    before = p.read_bytes()
+    args = [str(p)] if command == "check-config" else ["--config", str(p)]
+    assert main([command, *args, "--set", 'log.dir="a\\u0000b"']) == 2
+    assert capsys.readouterr().err == "config: log.dir: a path cannot hold a NUL character (\\u0000)\n"
+    assert p.read_bytes() == before and sorted(q.name for q in tmp_path.iterdir()) == ["c.toml", "camera_info.yaml"]
+
+
+def test_the_output_checks_name_a_nul_instead_of_raising() -> None:
+    from companion.outputs import folder_problem, output_path_problems
+
+    assert folder_problem(Path("a\0b")) == "embedded null byte"
+    assert output_path_problems(["in\0.csv"], {"--plot": "x\0.png"}) == [
+        "--plot 'x\\x00.png': a path cannot hold a NUL character"
+    ]
+
+
+@pytest.mark.parametrize("where", ["file", "--set"])
+def test_values_nested_thousands_deep_are_one_line_and_exit_2(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str], where: str
+) -> None:
+    """tomllib recurses once per nested array: thousands of them were a RecursionError traceback."""
+    deep = "[" * 5000 + "]" * 5000
+    if where == "file":
+        p = write(tmp_path, f"[vehicle]\nid = {deep}\n")
+        sets: list[str] = []
+        want = f"config: {p}: not valid TOML: nested too deeply\n"
+    else:
+        p = write(tmp_path, "[tracker]\noffset_m = 1.0\n")
+        sets = ["--set", f"vehicle.id={deep}"]
+        want = "config: --set vehicle.id: the value is nested too deeply\n"
+    before = p.read_bytes()
+    assert main(["check-config", str(p), "--no-files", *sets]) == 2
+    assert capsys.readouterr().err == want
+    assert p.read_bytes() == before

@@ -83,7 +83,14 @@ def _read_ticks(path: str) -> tuple[list[Any], str | None]:
 
         rec = read_recording(path)
         return rec.ticks, f"{path} ends early (cut off); read up to its last chunk" if rec.truncated else None
-    return read_flight_log(path).ticks, None
+    log = read_flight_log(path, allow_torn_tail=True)  # what a crash of the machine leaves is read up to it
+    torn = log.torn_tail
+    if torn is None:
+        return log.ticks, None
+    return log.ticks, (
+        f"{path} ends in a torn row or zero fill: dropped its last {torn.dropped_bytes} bytes (line {torn.line} on); "
+        "read up to its last complete row"
+    )
 
 
 def _log_report(

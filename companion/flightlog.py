@@ -42,6 +42,7 @@ __all__ = [
     "FlightLog",
     "FlightLogError",
     "FlightLogWriter",
+    "TornTail",
     "metadata_path",
     "read_flight_log",
     "write_flight_log",
@@ -96,9 +97,21 @@ class FlightLogError(ValueError):
 
 
 @dataclass(frozen=True)
+class TornTail:
+    """What a crash left at a log's end, dropped when read: a row cut short and / or zero fill."""
+
+    line: int  # the line it starts on
+    dropped_bytes: int
+
+    def describe(self) -> str:
+        return f"the file ends in a torn row or zero fill ({self.dropped_bytes} bytes from this line on)"
+
+
+@dataclass(frozen=True)
 class FlightLog:
     ticks: list[TickRecord]
     metadata: dict[str, Any]
+    torn_tail: TornTail | None = None  # read_flight_log(allow_torn_tail=True) only
 
 
 def metadata_path(log_path: str | Path) -> Path:
@@ -270,34 +283,46 @@ def write_flight_log(path: str | Path, ticks: Iterable[TickRecord], metadata: Ma
             w.write(tk)
 
 
-def read_flight_log(path: str | Path) -> FlightLog:
-    """Read a log written by FlightLogWriter; the sidecar is optional (metadata {} without it)."""
+def read_flight_log(path: str | Path, *, allow_torn_tail: bool = False) -> FlightLog:
+    """Read a log written by FlightLogWriter; the sidecar is optional (metadata {} without it).
+
+    A crash of the machine may leave the last row torn (no end of line) or the file's tail zero-filled. That is an
+    error naming the line, unless `allow_torn_tail`: then the log reads up to its last complete row and
+    `FlightLog.torn_tail` says what was dropped. A damaged row before the tail is an error either way."""
     p = Path(path)
     try:
-        fh = p.open(newline="", encoding="utf-8")
+        with p.open("rb") as f:
+            keep, size = _complete_part(f)
+            data = f.read(keep)
     except OSError as e:
         raise FlightLogError(f"cannot open flight log {p}: {e.strerror}") from None
-    with fh:
-        reader = csv.reader(fh)
-        line_no = 1  # where the next row starts: a quoted field may span lines
-        try:
-            header = next(reader, None)
-            if header is None:
-                raise FlightLogError(f"flight log {p} is empty (no header)")
-            missing = [c for c in COLUMNS if c not in header and c not in _COLUMNS_V2]
-            if missing:
-                raise FlightLogError(f"flight log {p} lacks column(s) {', '.join(missing)}")
-            idx = {c: header.index(c) for c in COLUMNS if c in header}
-            ticks: list[TickRecord] = []
+    torn = None if keep == size else TornTail(line=data.count(b"\n") + 1, dropped_bytes=size - keep)
+    if torn is not None and not allow_torn_tail:
+        raise FlightLogError(f"flight log {p} line {torn.line}: {torn.describe()}")
+    try:
+        text = data.decode("utf-8")
+    except UnicodeDecodeError as e:
+        line = data.count(b"\n", 0, e.start) + 1
+        raise FlightLogError(f"flight log {p} line {line}: not UTF-8 text") from None
+    del data
+    reader = csv.reader(io.StringIO(text, newline=""))
+    line_no = 1  # where the next row starts: a quoted field may span lines
+    try:
+        header = next(reader, None)
+        if header is None:
+            raise FlightLogError(f"flight log {p} {'has no complete line' if torn else 'is empty'} (no header)")
+        missing = [c for c in COLUMNS if c not in header and c not in _COLUMNS_V2]
+        if missing:
+            raise FlightLogError(f"flight log {p} lacks column(s) {', '.join(missing)}")
+        idx = {c: header.index(c) for c in COLUMNS if c in header}
+        ticks: list[TickRecord] = []
+        line_no = reader.line_num + 1
+        for row in reader:
+            if row:
+                ticks.append(_checked_tick(p, line_no, row, idx, ticks[-1] if ticks else None))
             line_no = reader.line_num + 1
-            for row in reader:
-                if row:
-                    ticks.append(_checked_tick(p, line_no, row, idx, ticks[-1] if ticks else None))
-                line_no = reader.line_num + 1
-        except csv.Error as e:  # a quote never closed swallows the lines after it into one field
-            raise FlightLogError(f"flight log {p} line {line_no}: {e}") from None
-        except UnicodeDecodeError:
-            raise FlightLogError(f"flight log {p} line {line_no}: not UTF-8 text") from None
+    except csv.Error as e:  # a quote never closed swallows the lines after it into one field
+        raise FlightLogError(f"flight log {p} line {line_no}: {e}") from None
     meta: dict[str, Any] = {}
     mp = metadata_path(p)
     if mp.exists():
@@ -309,7 +334,32 @@ def read_flight_log(path: str | Path) -> FlightLog:
             raise FlightLogError(f"flight log metadata {mp} is not valid JSON: {e}") from None
         if not isinstance(meta, dict):
             raise FlightLogError(f"flight log metadata {mp} is not a JSON object")
-    return FlightLog(ticks=ticks, metadata=meta)
+    return FlightLog(ticks=ticks, metadata=meta, torn_tail=torn)
+
+
+def _complete_part(f: IO[bytes]) -> tuple[int, int]:
+    """(bytes up to the end of the last complete row, the file's size): what follows is zero fill (blocks a crash
+    allocated but never wrote) and the row it cut short. The writer ends every row, the header too, in a newline."""
+    size = f.seek(0, os.SEEK_END)
+    end = size
+    while end > 0:  # the zero fill, from the end back
+        f.seek(max(0, end - (1 << 16)))
+        block = f.read(end - f.tell())
+        stripped = block.rstrip(b"\0")
+        end -= len(block) - len(stripped)
+        if stripped:
+            break
+    keep = end
+    while keep > 0:  # back to the last newline
+        f.seek(max(0, keep - (1 << 16)))
+        block = f.read(keep - f.tell())
+        nl = block.rfind(b"\n")
+        if nl >= 0:
+            keep -= len(block) - nl - 1
+            break
+        keep -= len(block)
+    f.seek(0)
+    return keep, size
 
 
 def _checked_tick(p: Path, line_no: int, row: list[str], idx: Mapping[str, int], last: TickRecord | None) -> TickRecord:

@@ -201,6 +201,66 @@ def test_a_sidecar_that_is_no_json_object_is_one_line(tmp_path: Path, sidecar: b
     assert str(ei.value).startswith(f"flight log metadata {metadata_path(p)} {why}") and "\n" not in str(ei.value)
 
 
+def _log_with_tail(tmp_path: Path, tail: str) -> tuple[Path, int, int]:
+    """A 20-row log whose end a crash damaged: (path, rows intact, bytes dropped)."""
+    p = tmp_path / "f.csv"
+    write_flight_log(p, random_ticks(np.random.default_rng(7), 20))
+    data = p.read_bytes()
+    last = data.rstrip(b"\n").rfind(b"\n") + 1  # where the last row starts
+    if tail == "torn":
+        data = data[: last + 40]
+    elif tail == "zeros after a torn row":
+        data = data[: last + 40] + bytes(4096)
+    else:  # zero fill after a complete row
+        data += bytes(4096)
+    p.write_bytes(data)
+    return p, 20 if tail == "zeros" else 19, len(data) - (len(data) - 4096 if tail == "zeros" else last)
+
+
+@pytest.mark.parametrize("tail", ["torn", "zeros after a torn row", "zeros"])
+def test_log_report_reads_a_log_with_a_torn_tail_up_to_its_last_complete_row(tmp_path: Path, capsys, tail: str) -> None:
+    """A power loss leaves the last row cut short or the tail zero-filled: the whole log was refused ("line 22:
+    list index out of range")."""
+    from companion.cli import main as companion_main
+
+    p, rows, dropped = _log_with_tail(tmp_path, tail)
+    before = p.read_bytes()
+    assert companion_main(["log-report", str(p), "--json"]) == 0
+    out, err = capsys.readouterr()
+    line = 22 if tail == "zeros" else 21
+    assert err == (
+        f"svt-companion: warning: {p} ends in a torn row or zero fill: dropped its last {dropped} bytes (line {line} "
+        "on); read up to its last complete row\n"
+    )
+    assert json.loads(out)["switches"] >= 0  # the report of the rows kept
+    log = read_flight_log(p, allow_torn_tail=True)
+    assert len(log.ticks) == rows and log.torn_tail is not None and log.torn_tail.dropped_bytes == dropped
+    assert p.read_bytes() == before
+
+
+def test_a_torn_tail_is_an_error_unless_allowed(tmp_path: Path) -> None:
+    """By default the reader refuses it: the soak's flight_log invariant reads so, and counts a torn row (the
+    service's one write per row should leave none) as a violation."""
+    p, _, dropped = _log_with_tail(tmp_path, "torn")
+    with pytest.raises(FlightLogError) as ei:
+        read_flight_log(p)
+    assert str(ei.value) == (
+        f"flight log {p} line 21: the file ends in a torn row or zero fill ({dropped} bytes from this line on)"
+    )
+
+
+def test_a_damaged_row_before_the_last_is_still_an_error(tmp_path: Path, capsys) -> None:
+    from companion.cli import main as companion_main
+
+    p = tmp_path / "f.csv"
+    write_flight_log(p, random_ticks(np.random.default_rng(8), 20))
+    lines = p.read_bytes().split(b"\n")
+    lines[10] = lines[10][:30]  # line 11 torn, the rows after it whole
+    p.write_bytes(b"\n".join(lines))
+    assert companion_main(["log-report", str(p)]) == 2
+    assert capsys.readouterr().err == f"svt-companion: error: flight log {p} line 11: list index out of range\n"
+
+
 def test_plot_of_a_logged_run(tmp_path: Path) -> None:
     """A logged run read back and plotted: a PNG showing both visible (green) and hidden (red) path colours."""
     from matplotlib.image import imread

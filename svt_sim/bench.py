@@ -227,7 +227,7 @@ def main(argv: list[str] | None = None) -> int:
 
     p = OneLineParser(prog="svt-bench", description=__doc__, allow_abbrev=False)
     add_version(p)
-    sub = p.add_subparsers(dest="cmd", parser_class=OneLineParser)
+    sub = p.add_subparsers(dest="cmd", metavar="command", required=True, parser_class=OneLineParser)
     sp = sub.add_parser("speed", help="lockstep simulator speed, rendered and geometric camera, one core")
     sp.add_argument("--duration", type=positive_float(DURATION_MAX_S), default=20.0)
     sp.add_argument("--repeats", type=positive_int, default=5)

@@ -248,7 +248,7 @@ def _human(s: dict[str, Any]) -> str:
 def main(argv: list[str] | None = None) -> int:
     parser = _Parser(prog="svt-sim", description=__doc__, allow_abbrev=False)
     add_version(parser)
-    sub = parser.add_subparsers(dest="cmd", parser_class=_Parser)
+    sub = parser.add_subparsers(dest="cmd", metavar="command", required=True, parser_class=_Parser)
     run = sub.add_parser("run", allow_abbrev=False, help="one closed-loop flight")
     add_flight_args(run)
     run.add_argument("--log", type=Path, help="per-tick flight log (CSV)")

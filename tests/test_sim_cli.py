@@ -277,3 +277,22 @@ def test_every_tool_names_its_version(module, prog, capsys):
         main(["--version"])
     assert e.value.code == 0
     assert capsys.readouterr().out == f"{prog} {version('svt-companion')}\n"
+
+
+@pytest.mark.parametrize(
+    ("module", "want"),
+    [
+        ("svt_sim.cli", "svt-sim: error: the following arguments are required: command\n"),
+        ("svt_sim.bench", "svt-bench: error: the following arguments are required: command (see svt-bench --help)\n"),
+    ],
+)
+def test_no_subcommand_is_one_line_and_exit_2(module, want, capsys):
+    """Without a subcommand both printed their whole help to stdout (exit 2), unlike every other bad input."""
+    import importlib
+
+    try:
+        code = importlib.import_module(module).main([])
+    except SystemExit as e:  # argparse's own errors
+        code = e.code
+    out, err = capsys.readouterr()
+    assert code == 2 and out == "" and err == want

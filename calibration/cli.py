@@ -110,6 +110,17 @@ def _check_outputs(
         raise UserError(problems[0])
 
 
+def _files_read(src: FrameSource) -> list[Path]:
+    """The files a camera source reads: its images, or its video file (none for a device or a pipeline)."""
+    from companion.adapters.frames import ImageFolderSource, OpenCVSource
+
+    if isinstance(src, ImageFolderSource):
+        return list(src.paths)
+    if isinstance(src, OpenCVSource) and src.kind == "file":
+        return [Path(str(src.target))]
+    return []
+
+
 # --- subcommands --------------------------------------------------------------------------------------------------
 
 
@@ -248,17 +259,16 @@ def cmd_check(a: argparse.Namespace) -> int:
     undistorted = Path(a.undistorted) if a.undistorted else None
     if bool(a.images) == bool(a.source):
         raise UserError("give either images or --source, not both and not neither")
-    images = _expand(a.images) if a.images else []
-    # the image written may not replace one that is read (a view, or the calibration itself)
-    _check_outputs([a.calibration, *images], {"--undistorted": undistorted}, {"--undistorted": _IMAGES})
     names: list[str] | None = None
     src: FrameSource
     if a.images:
-        folder = ImageFolderSource(images)
+        folder = ImageFolderSource(_expand(a.images))
         names = [p.name for p in folder.paths]
         src = folder
     else:
-        src = _open(a, realtime=True)
+        src = _open(a, realtime=True)  # made, not started: nothing is read yet
+    # the image written may not replace one that is read (a view, a video, or the calibration itself)
+    _check_outputs([a.calibration, *_files_read(src)], {"--undistorted": undistorted}, {"--undistorted": _IMAGES})
     src.start()
     try:
         result = run_check(a.calibration, src, marker, names=names, max_frames=a.frames, undistorted_out=undistorted)

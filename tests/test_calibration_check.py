@@ -217,7 +217,7 @@ def test_cli_check_bad_input(
     assert not und.exists()
 
 
-@pytest.mark.parametrize("which", ["image", "calibration"])
+@pytest.mark.parametrize("which", ["image", "calibration", "--source image", "--source folder"])
 def test_cli_check_never_writes_over_what_it_reads(
     camera_yaml: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str], which: str
 ) -> None:
@@ -226,9 +226,11 @@ def test_cli_check_never_writes_over_what_it_reads(
     cv2.imwrite(str(img), _marker_view(np.array([0.0, 0.0, 1.0]), np.eye(3), 1))
     cal = tmp_path / "cal.png"  # a calibration under an image's name: read, so not to be written over either
     cal.write_bytes(camera_yaml.read_bytes())
-    target = img if which == "image" else cal
+    target = cal if which == "calibration" else img
     before = {p: p.read_bytes() for p in (img, cal)}
-    assert main(["check", str(img), "--calibration", str(cal), "--undistorted", str(target)]) == 2
+    source = {"--source image": [f"--source={img}"], "--source folder": [f"--source=images:{tmp_path}"]}
+    images = source.get(which, [str(img)])
+    assert main(["check", *images, "--calibration", str(cal), "--undistorted", str(target)]) == 2
     assert capsys.readouterr().err == f"svt-calibrate check: error: --undistorted {target}: would overwrite an input\n"
     assert {p: p.read_bytes() for p in (img, cal)} == before
     assert sorted(p.name for p in tmp_path.iterdir()) == ["cal.png", "m.png"]

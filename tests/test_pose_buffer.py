@@ -136,14 +136,16 @@ def test_a_reboot_of_the_autopilot_starts_the_mapping_over() -> None:
     assert max(abs(e - 0.002) for e in after) < 1e-9
 
 
-def test_the_offset_follows_a_drifting_autopilot_clock() -> None:
-    """GIVEN an autopilot clock 100 ppm fast (1 ms in 10 s) WHEN mapped over 60 s THEN the error stays within 1 ms of
-    the least transit time (the 2 s window's drift, 0.2 ms, plus the window's least random delay), where an offset
-    fixed at the start would be 6 ms off by the end."""
+@pytest.mark.parametrize(("ppm", "seed"), [(100.0, 5), (-200.0, 6)])
+def test_the_offset_follows_a_drifting_autopilot_clock(ppm: float, seed: int) -> None:
+    """GIVEN an autopilot clock 100 ppm fast (1 ms in 10 s: the offset falls) or 200 ppm slow (it rises 0.2 ms a
+    second, within the 1 ms/s that drift may move it up) WHEN mapped over 60 s THEN the error stays within 1 ms of
+    the least transit time (the 2 s window's drift plus the window's least random delay), where an offset fixed at
+    the start would be 6-12 ms off by the end."""
     remote = 0.02 * np.arange(3000)
-    local_true = remote / (1.0 + 1e-4)
+    local_true = remote / (1.0 + ppm * 1e-6)
     clock = RemoteClock()
-    rng = np.random.default_rng(5)
+    rng = np.random.default_rng(seed)
     errs = [
         clock.to_local(BOOT_AT + t + 0.001 + 0.01 * rng.random(), r) - (BOOT_AT + t)
         for r, t in zip(remote, local_true, strict=True)
@@ -168,20 +170,6 @@ def test_a_link_that_delays_every_sample_shows_them_old_for_as_long_as_it_lasts(
     assert clock.resets == 0
     after = during[-1] + 0.02 * np.arange(1, 51)
     assert np.max(np.abs(_stream(clock, after, np.full(50, 0.002)) - 0.002)) < 1e-9
-
-
-def test_the_offset_follows_an_autopilot_clock_that_runs_slow() -> None:
-    """GIVEN an autopilot clock 200 ppm slow (the offset grows 0.2 ms a second) WHEN mapped over 60 s THEN the error
-    stays within 1 ms of the least transit time: drift is allowed to move the offset up, up to 1 ms/s."""
-    remote = 0.02 * np.arange(3000)
-    local_true = remote / (1.0 - 2e-4)
-    clock = RemoteClock()
-    rng = np.random.default_rng(6)
-    errs = [
-        clock.to_local(BOOT_AT + t + 0.001 + 0.01 * rng.random(), r) - (BOOT_AT + t)
-        for r, t in zip(remote, local_true, strict=True)
-    ]
-    assert max(abs(e - 0.001) for e in errs[100:]) < 0.001
 
 
 def test_a_sample_without_an_autopilot_time_keeps_its_arrival() -> None:

@@ -253,6 +253,25 @@ def test_stale_telemetry_while_tracking_brings_the_setpoint_to_rest_and_does_not
     assert speeds[-1] < 1e-6 and speeds[0] > 0.05  # brought to rest by the shaper, not cut off
 
 
+def test_a_safety_hold_is_reported_once_when_it_begins_and_once_when_it_ends() -> None:
+    """GIVEN SVT+ tracking WHEN the pursuer's telemetry goes stale for a while, then is fresh again THEN one warning
+    event says the safety filter holds and why, and one says when it ended: the ground sees why the vehicle stopped."""
+    pl = _svt_plus_tracking_aside()
+    t = 1.0
+    pl.tick(t, pursuer(t), engaged=True)
+    frozen = pursuer(t)
+    events = []
+    for k in range(1, 40):
+        tk = t + 0.02 * k
+        pl.frame(FrameInput(tk, looking_north(P_PURSUER), detection_of(ASIDE)))
+        events += pl.tick(tk, frozen if k < 30 else pursuer(tk), engaged=True).events
+    said = [(e.kind, e.message, dict(e.data)) for e in events if dict(e.data).get("safety")]
+    assert said == [
+        (EventKind.WARNING, "safety hold: stale_pursuer_state", {"safety": "hold", "reasons": "stale_pursuer_state"}),
+        (EventKind.INFO, "safety hold ended", {"safety": "ok"}),
+    ]
+
+
 def test_a_hold_for_stale_telemetry_never_speeds_up_from_an_accelerating_setpoint() -> None:
     """GIVEN the setpoint still accelerating (the shaper ramping towards 3 m/s) WHEN the pursuer's telemetry goes
     stale THEN from the last setpoint flown on fresh telemetry on, the held setpoints only fall to rest. The shaper

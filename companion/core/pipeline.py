@@ -33,7 +33,7 @@ from .geometry import CameraModel, Pose
 from .observer import ROI_SIGMAS, Roi, observation, roi_from_prediction
 from .params import EstimatorParams, MarkerParams, SafetyParams, ShaperParams, TargetModelParams, TrackerParams
 from .reach import RecoveryPlan
-from .safety import SafetyFilter, SafetyReason
+from .safety import HOLD_REASONS, SafetyFilter, SafetyReason
 from .shaper import VelocityShaper
 from .svt_plus import SvtPlusParams
 from .tracker import Tracker
@@ -131,6 +131,7 @@ class Pipeline:
         self._t_last_frame_s: float | None = None  # capture time of the newest frame (None: none since start)
         self._t_first_tick_s: float | None = None
         self._camera_stalled = False
+        self._safety_holding = False  # the last engaged tick's safety filter held for bad input
         self.t_newest_fused_s = -math.inf  # capture time of the newest fused detection
 
     def _set_limits(self, params: PipelineParams, shaper: ShaperParams, safety: SafetyParams) -> None:
@@ -273,11 +274,14 @@ class Pipeline:
                     setpoint = held
                     reasons |= {SafetyReason.GEOFENCE_BRAKE}
                 self.counters.safety_interventions += bool(reasons)
+                self._check_hold(t_s, reasons, events)
                 # the tracker's heading unless the safety filter holds (bad input: nothing to turn towards)
                 if out.yaw_rad is not None and math.isfinite(out.yaw_rad) and not safe.hold:
                     yaw = out.yaw_rad
         elif engaged:
             self.shaper.reset()  # the zero flown now is where the next shaped setpoint starts from
+        if not engaged:
+            self._safety_holding = False
         lost_for = t_s - self._t_lost_s if mode is Mode.LOST else None
 
         rec = TickRecord(
@@ -337,6 +341,17 @@ class Pipeline:
         elif not stalled and self._camera_stalled:
             events.append(Event.make(t_s, EventKind.INFO, "camera frames again", camera="ok"))
         self._camera_stalled = stalled
+
+    def _check_hold(self, t_s: float, reasons: frozenset[SafetyReason], events: list[Event]) -> None:
+        """Say when the safety filter starts and stops holding the vehicle for bad input: the ground sees why it
+        stopped (a link that delays telemetry holds it for as long as the delay lasts)."""
+        why = sorted(r.value for r in reasons & HOLD_REASONS)
+        if why and not self._safety_holding:
+            msg = f"safety hold: {', '.join(why)}"
+            events.append(Event.make(t_s, EventKind.WARNING, msg, safety="hold", reasons=",".join(why)))
+        elif not why and self._safety_holding:
+            events.append(Event.make(t_s, EventKind.INFO, "safety hold ended", safety="ok"))
+        self._safety_holding = bool(why)
 
     @property
     def camera_stalled(self) -> bool:

@@ -239,6 +239,7 @@ class Supervisor:
             self._go(t_s, State.HOLDING, trig, "airborne, waiting for start")
             return []
         if trig is T.OFFBOARD_STARTED and s in (State.TAKING_OFF, State.HOLDING, State.FAILSAFE):
+            self._hands_off = False  # we command it again
             self._go(t_s, State.TRACKING, trig, detail)
             return []
         if trig is T.CMD_START and s in (State.HOLDING, State.FAILSAFE):

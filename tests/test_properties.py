@@ -5,7 +5,7 @@ from __future__ import annotations
 import math
 
 import numpy as np
-from hypothesis import given, settings
+from hypothesis import example, given, settings
 from hypothesis import strategies as st
 
 from companion.core.geometry import default_camera
@@ -149,6 +149,11 @@ def test_after_a_takeover_only_a_start_re_enters_offboard(auto, trigs) -> None:
     on_stop=st.sampled_from(["hold", "land"]),
     trigs=st.lists(st.sampled_from(list(Trigger)), max_size=40),
 )
+@example(  # found by CI: OFFBOARD started again (we fly it), then a stop
+    auto=(False, False),
+    on_stop="land",
+    trigs=[Trigger.AUTOPILOT_CONNECTED_IN_AIR, Trigger.OFFBOARD_STARTED, Trigger.CMD_STOP],
+)
 def test_hands_off_after_a_takeover_until_the_ground_gives_a_command(auto, on_stop, trigs) -> None:
     """GIVEN any sequence of commands and vehicle events
     WHEN the pilot takes over in flight, or the service starts with the vehicle in the air
@@ -161,13 +166,13 @@ def test_hands_off_after_a_takeover_until_the_ground_gives_a_command(auto, on_st
         actions = sv.handle(float(i), trig)
         flying = before in (State.TRACKING, State.TAKING_OFF, State.HOLDING, State.FAILSAFE)
         if (trig is Trigger.PILOT_TOOK_OVER and flying and not sv._not_ready) or (
-            trig is Trigger.AUTOPILOT_CONNECTED_IN_AIR and before is State.WAITING_FOR_AUTOPILOT
+            trig is Trigger.AUTOPILOT_CONNECTED_IN_AIR and sv.state is State.HOLDING and before is not State.HOLDING
         ):
             hands_off = True
-        elif trig in (Trigger.CMD_START, Trigger.CMD_LAND) and actions:
-            hands_off = False
+        elif (trig in (Trigger.CMD_START, Trigger.CMD_LAND) and actions) or sv.state is State.TRACKING:
+            hands_off = False  # the ground's command, or OFFBOARD started: the companion flies it again
+        assert sv.hands_off == hands_off, (trig, before)
         if hands_off:
             assert Action.HOLD not in actions, (trig, before)
             if trig not in (Trigger.LOW_BATTERY, Trigger.LOW_HEALTH):
                 assert Action.LAND not in actions, (trig, before)
-            assert sv.hands_off

@@ -249,3 +249,11 @@ def test_reference_accuracy_scales() -> None:
     assert reference_accuracy_m(2.0) == pytest.approx(0.014)
     assert reference_accuracy_m(2.0, fx_px=914.0) == pytest.approx(0.007)
     assert reference_accuracy_m(4.0) > reference_accuracy_m(3.0) == pytest.approx(0.054)
+
+
+def test_cli_check_a_camera_that_is_not_there_is_one_line(camera_yaml: Path, capfd: pytest.CaptureFixture[str]) -> None:
+    """OpenCV printed its own '[ WARN:0@...] ... can't be used to capture by name' on the terminal (its C++ logger,
+    past Python's stderr) before the tool's one-line error."""
+    assert main(["check", "--calibration", str(camera_yaml), "--source", "v4l2:/dev/video99"]) == 2
+    err = capfd.readouterr().err
+    assert err == "svt-calibrate check: error: cannot open v4l2 source /dev/video99\n", err

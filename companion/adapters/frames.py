@@ -17,12 +17,13 @@ Specs for `open_source`:
 from __future__ import annotations
 
 import collections
+import contextlib
 import glob
 import math
 import os
 import threading
 import time
-from collections.abc import Sequence
+from collections.abc import Iterator, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Protocol, runtime_checkable
@@ -56,6 +57,19 @@ _FPS_WINDOW = 60  # delivered frames over which the measured rate is averaged
 
 class FrameSourceError(RuntimeError):
     """A source that cannot be opened or stopped delivering; the message is one line for the user."""
+
+
+@contextlib.contextmanager
+def _opencv_quiet() -> Iterator[None]:
+    """OpenCV's own warnings while a capture opens ("[ WARN:0] ... can't be used to capture by name") come before
+    the one-line FrameSourceError that says what failed; errors still print."""
+    log = cv2.utils.logging
+    level = log.getLogLevel()
+    log.setLogLevel(log.LOG_LEVEL_ERROR)
+    try:
+        yield
+    finally:
+        log.setLogLevel(level)
 
 
 class FrameSkipped(FrameSourceError):
@@ -205,6 +219,10 @@ class OpenCVSource:
 
     # --- opening ----------------------------------------------------------------------------------------------
     def _open(self) -> cv2.VideoCapture:
+        with _opencv_quiet():
+            return self._open_loud()
+
+    def _open_loud(self) -> cv2.VideoCapture:
         p = self.params
         if self.kind == "gst":
             if "GStreamer:                   YES" not in cv2.getBuildInformation():

@@ -96,9 +96,6 @@ def _out_file(text: str, suffixes: tuple[str, ...]) -> list[Path]:
     return outs
 
 
-_IMAGES = (".png", ".jpg", ".jpeg")
-
-
 def _check_outputs(
     inputs: Sequence[str | Path], outputs: dict[str, Path | None], suffixes: dict[str, tuple[str, ...]]
 ) -> None:
@@ -247,6 +244,7 @@ def cmd_check(a: argparse.Namespace) -> int:
     from companion.adapters.frames import ImageFolderSource
     from companion.core.params import MarkerParams
     from companion.core.validation import one_line
+    from companion.outputs import IMAGE_OUTPUTS
 
     try:  # by keyword, so that a problem names the field; then the field is named as its flag
         marker = MarkerParams(dictionary=a.dictionary, marker_id=a.id, size_m=a.size_m)
@@ -268,7 +266,7 @@ def cmd_check(a: argparse.Namespace) -> int:
     else:
         src = _open(a, realtime=True)  # made, not started: nothing is read yet
     # the image written may not replace one that is read (a view, a video, or the calibration itself)
-    _check_outputs([a.calibration, *_files_read(src)], {"--undistorted": undistorted}, {"--undistorted": _IMAGES})
+    _check_outputs([a.calibration, *_files_read(src)], {"--undistorted": undistorted}, {"--undistorted": IMAGE_OUTPUTS})
     src.start()
     try:
         result = run_check(a.calibration, src, marker, names=names, max_frames=a.frames, undistorted_out=undistorted)

@@ -104,7 +104,7 @@ def _log_report(
     import json
 
     from companion.evaluation.metrics import compute_metrics
-    from companion.outputs import output_path_problems
+    from companion.outputs import IMAGE_OUTPUTS, output_path_problems
 
     if still_at is not None and not math.isfinite(still_at):
         print(f"svt-companion: error: --still-at must be a number of seconds, got {still_at}", file=sys.stderr)
@@ -112,11 +112,10 @@ def _log_report(
     from companion.flightlog import metadata_path
     from companion.recording.reader import is_mcap
 
-    images = (".png", ".jpg", ".jpeg")
     # a CSV log is read with its sidecar: a plot written over that would lose the run's metadata
     inputs: list[str | Path] = [path] if is_mcap(path) else [path, metadata_path(path)]
     problems = output_path_problems(
-        inputs, {"--plot": plot, "--video": video, "--still": still}, {"--still": images, "--video": (".mp4",)}
+        inputs, {"--plot": plot, "--video": video, "--still": still}, {"--still": IMAGE_OUTPUTS, "--video": (".mp4",)}
     )
     if problems:  # before any work, and before anything is written
         print(f"svt-companion: error: {problems[0]}", file=sys.stderr)

@@ -8,7 +8,9 @@ import tempfile
 from collections.abc import Iterable, Mapping
 from pathlib import Path
 
-__all__ = ["folder_problem", "output_path_problems"]
+__all__ = ["IMAGE_OUTPUTS", "folder_problem", "output_path_problems"]
+
+IMAGE_OUTPUTS = (".png", ".jpg", ".jpeg")  # what the tools write still images as
 
 
 def folder_problem(folder: Path, *, make: bool = True) -> str | None:

@@ -428,13 +428,11 @@ class Service:
                 self._trigger(Trigger.LANDED)
             elif action is Action.EXIT:
                 self._exit.set()
-        except Overruled as e:
-            # the pilot or a failsafe has the vehicle: hands off (an ERROR here would put it in Hold)
-            self._event(EventKind.ERROR, f"{action.value} failed: {e}")
-            self._trigger(Trigger.PILOT_TOOK_OVER, f"{action.value}: {e}")
         except LinkError as e:
             self._event(EventKind.ERROR, f"{action.value} failed: {e}")
-            self._trigger(Trigger.ERROR, f"{action.value}: {e}")
+            # Overruled: the pilot or a failsafe has the vehicle, hands off (an ERROR would put it in Hold)
+            trig = Trigger.PILOT_TOOK_OVER if isinstance(e, Overruled) else Trigger.ERROR
+            self._trigger(trig, f"{action.value}: {e}")
 
     async def _camera_delivering(self, timeout_s: float) -> bool:
         """Whether the control tick has fused a fresh frame, waiting up to timeout_s for one."""

@@ -248,7 +248,7 @@ class Supervisor:
             return [Action.START_OFFBOARD]
         if trig is T.PILOT_TOOK_OVER and s in (State.TRACKING, State.TAKING_OFF, State.HOLDING, State.FAILSAFE):
             self._pilot_took_over = self._hands_off = True
-            if s is State.FAILSAFE:  # e.g. a start from failsafe that the pilot overruled: already hands off
+            if s is State.FAILSAFE:  # e.g. a start from failsafe that the pilot overruled: nothing is commanded
                 return []
             self._go(t_s, State.FAILSAFE, trig, detail or "pilot took over")
             return [Action.STOP_COMMANDING]
